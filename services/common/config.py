@@ -1,0 +1,142 @@
+"""The project's one typed config.
+
+Loaded, in increasing precedence, from: the defaults written in the section models below (each
+service's own `config.py`), a TOML file (`--config FILE` or `SAR_CONFIG`), environment
+variables `SAR_<SECTION>__<FIELD>[__<SUBFIELD>]=value` (values parsed as TOML scalars/arrays when
+they parse, else taken as strings), and `--set section.field=value` overrides from the CLI.
+The launcher hands the merged result to each child as SAR_CONFIG_JSON so every process of a run
+sees the same config. `sar config show` prints the effective config as TOML.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from ground_station.config import GroundStationConfig
+from services.controller.config import ControllerConfig
+from services.detector.config import DetectorConfig
+from services.mavlink_gateway.config import GatewayConfig
+from services.planner.config import PlannerConfig
+from services.sim.config import SimConfig
+
+
+class BusConfig(BaseModel):
+    """How a process opens its Zenoh session (services.common.bus)."""
+    model_config = ConfigDict(extra="forbid")
+    mode: str = Field("client", description="zenoh mode of services: client | peer | router")
+    # Services connect to the launcher's router by explicit endpoint; scouting stays off so a
+    # run never wanders onto another run's (or another machine's) bus.
+    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: list[str] = Field(default_factory=list, description="endpoints to listen on (peer/router)")
+    router_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    multicast_scouting: bool = False
+    # A dead peer is dropped after lease_ms; keep-alives go out lease/keep_alive often. 1 s makes
+    # a SIGSTOPped service vanish from liveliness within about a second.
+    lease_ms: int = 1000
+    keep_alive: int = 4
+    # Zenoh shared memory does not cross containers and leaves /dev/shm segments behind a
+    # SIGKILL: off by default.
+    shared_memory: bool = False
+    drop_log_interval_s: float = 1.0
+    health_period_s: float = 1.0
+
+
+class RunConfig(BaseModel):
+    """What a run is: vehicles, sim-time speed factor, seed, where logs go."""
+    model_config = ConfigDict(extra="forbid")
+    vehicles: int = Field(1, ge=1, le=32)
+    speed: float = Field(1.0, gt=0.0, le=100.0, description="sim seconds per wall second")
+    seed: int = 0
+    log_dir: str = "logs"
+    # Sim time = (wall time - epoch) * speed. The launcher fixes epoch for all its children so
+    # their clocks agree; 0 means "now" when the process starts.
+    epoch: float = 0.0
+
+
+class LauncherConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    restart_backoff_s: list[float] = Field(default_factory=lambda: [0.5, 1.0, 2.0, 4.0, 8.0])
+    restart_reset_after_s: float = 30.0  # a service up this long gets its backoff reset
+    stop_timeout_s: float = 5.0  # SIGTERM grace before SIGKILL
+
+
+class SarConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    run: RunConfig = Field(default_factory=RunConfig)
+    bus: BusConfig = Field(default_factory=BusConfig)
+    launcher: LauncherConfig = Field(default_factory=LauncherConfig)
+    sim: SimConfig = Field(default_factory=SimConfig)
+    controller: ControllerConfig = Field(default_factory=ControllerConfig)
+    planner: PlannerConfig = Field(default_factory=PlannerConfig)
+    detector: DetectorConfig = Field(default_factory=DetectorConfig)
+    mavlink_gateway: GatewayConfig = Field(default_factory=GatewayConfig)
+    ground_station: GroundStationConfig = Field(default_factory=GroundStationConfig)
+
+
+ENV_PREFIX = "SAR_"
+_RESERVED_ENV = {"SAR_CONFIG", "SAR_CONFIG_JSON", "SAR_VEHICLE", "SAR_SERVICE"}
+
+
+def _parse_scalar(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def _set_path(tree: dict, path: list[str], value: Any) -> None:
+    node = tree
+    for part in path[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ValueError(f"config path {'.'.join(path)} crosses a non-table value")
+    node[path[-1]] = value
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None,
+                env: dict[str, str] | None = None) -> SarConfig:
+    """Build the effective config. Raises ValueError naming the bad key or value."""
+    env = dict(os.environ if env is None else env)
+    tree: dict = {}
+    if "SAR_CONFIG_JSON" in env:  # set by the launcher: the parent's merged config, verbatim
+        tree = json.loads(env["SAR_CONFIG_JSON"])
+    path = path or env.get("SAR_CONFIG")
+    if path:
+        p = Path(path)
+        if not p.is_file():
+            raise ValueError(f"config file not found: {p}")
+        with p.open("rb") as f:
+            tree = _deep_merge(tree, tomllib.load(f))
+    for key, text in sorted(env.items()):
+        if not key.startswith(ENV_PREFIX) or key in _RESERVED_ENV or "__" not in key:
+            continue
+        parts = [p.lower() for p in key[len(ENV_PREFIX):].split("__")]
+        _set_path(tree, parts, _parse_scalar(text))
+    for item in overrides or []:
+        if "=" not in item:
+            raise ValueError(f"--set expects section.field=value, got {item!r}")
+        k, v = item.split("=", 1)
+        _set_path(tree, k.strip().split("."), _parse_scalar(v.strip()))
+    try:
+        return SarConfig.model_validate(tree)
+    except Exception as exc:  # pydantic.ValidationError: re-raise with a short message
+        raise ValueError(f"invalid config: {exc}") from exc
+
+
+def config_to_json(cfg: SarConfig) -> str:
+    return cfg.model_dump_json()

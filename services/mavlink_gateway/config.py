@@ -1,0 +1,9 @@
+"""Tunables of services/mavlink_gateway: one section (`[mavlink_gateway]`) of the project's one config
+(services.common.config). Every tunable has a documented default here, none lives in code."""
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict
+
+
+class GatewayConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
