@@ -1,9 +1,101 @@
 """Tunables of services/controller: one section (`[controller]`) of the project's one config
-(services.common.config). Every tunable has a documented default here, none lives in code."""
+(services.common.config). Every tunable has a documented default here, none lives in code.
+
+Gains are per axis [x, y, z] in the ENU world frame (z up). Laws output a desired acceleration
+(m/s^2) that the shared extraction in `services.controller.laws` turns into thrust + attitude.
+"""
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+Vec3 = list[float]
+
+
+def _positive3(name: str, v: list[float], allow_zero: bool = False) -> list[float]:
+    if len(v) != 3:
+        raise ValueError(f"{name} needs 3 values [x, y, z], got {len(v)}")
+    for x in v:
+        if not (x >= 0.0 if allow_zero else x > 0.0):
+            raise ValueError(f"{name} values must be {'>= 0' if allow_zero else '> 0'}, got {v}")
+    return [float(x) for x in v]
+
+
+class SfthosmcGains(BaseModel):
+    """SFTHOSMC gains, defaults = the paper's flight gains (Section 4; CONTROL-NOTES)."""
+    model_config = ConfigDict(extra="forbid")
+    # The one exponent parameter: alpha1 = alpha/(2-alpha) (eq. 8), alpha2 = alpha.
+    alpha: float = Field(0.78, gt=0.0, lt=1.0)
+    lambda1: Vec3 = Field(default_factory=lambda: [7.5, 7.5, 4.0], description="eq. 8, on e1")
+    lambda2: Vec3 = Field(default_factory=lambda: [3.2, 3.2, 1.7], description="eq. 8, on e2")
+    k1: Vec3 = Field(default_factory=lambda: [3.65, 3.65, 3.65], description="eq. 10, sat(sig(s)^1/2)")
+    k2: Vec3 = Field(default_factory=lambda: [6.4, 6.4, 6.4], description="eq. 11, sign(s) in w_dot")
+    k3: Vec3 = Field(default_factory=lambda: [0.7, 0.7, 0.7], description="eq. 11, leakage of w")
+    eps1: float = Field(4.0, gt=0.0, description="saturation level of the surface terms (eq. 8)")
+    eps2: float = Field(5.8, gt=0.0, description="saturation level of the reaching term (eq. 10)")
+    # Anti-windup: "freeze" stops the surface integral and w on the axes whose command the
+    # physical limiter cut (and everything on the ground); "none" integrates regardless.
+    anti_windup: Literal["freeze", "none"] = "freeze"
+
+    @field_validator("lambda1", "lambda2", "k1", "k2", "k3")
+    @classmethod
+    def _check3(cls, v, info):
+        return _positive3(info.field_name, v)
+
+
+class PidGains(BaseModel):
+    """PX4 mc_pos_control defaults as read off PX4 SITL (PX4-FACTS.md). *_ACC gains map velocity
+    error [m/s] to acceleration [m/s^2]; thrust is acceleration * MPC_THR_HOVER / g."""
+    model_config = ConfigDict(extra="forbid")
+    mpc_xy_p: float = Field(0.95, ge=0.0)
+    mpc_z_p: float = Field(1.0, ge=0.0)
+    mpc_xy_vel_p_acc: float = Field(1.8, gt=0.0)
+    mpc_xy_vel_i_acc: float = Field(0.4, ge=0.0)
+    mpc_xy_vel_d_acc: float = Field(0.2, ge=0.0)
+    mpc_z_vel_p_acc: float = Field(4.0, gt=0.0)
+    mpc_z_vel_i_acc: float = Field(2.0, ge=0.0)
+    mpc_z_vel_d_acc: float = Field(0.0, ge=0.0)
+    mpc_thr_min: float = Field(0.12, ge=0.0, le=1.0, description="normalised thrust floor")
+    mpc_thr_max: float = Field(1.0, gt=0.0, le=1.0, description="normalised thrust ceiling")
+    mpc_thr_xy_marg: float = Field(0.3, ge=0.0, le=1.0, description="horizontal thrust margin")
+    mpc_tiltmax_air_deg: float = Field(45.0, gt=0.0, lt=90.0)
+    mpc_xy_vel_max: float = Field(12.0, gt=0.0, description="m/s")
+    mpc_z_vel_max_up: float = Field(3.0, gt=0.0, description="m/s")
+    mpc_z_vel_max_dn: float = Field(1.5, gt=0.0, description="m/s")
+    mpc_veld_lp_hz: float = Field(5.0, gt=0.0, description="low-pass on the velocity derivative (D term)")
+    # None: take the hover thrust from the airframe (m g / thrust_max), what PX4's hover-thrust
+    # estimator converges to on the nominal vehicle. A number: fixed MPC_THR_HOVER (0..1).
+    mpc_thr_hover: float | None = Field(None, gt=0.0, lt=1.0)
+
+
+class SmcGains(BaseModel):
+    """Classic first-order sliding mode: s = e2 + c e1, u = acc_d - c e2 - K sign(s).
+    K must exceed the lumped disturbance (wind drag, mass error) to keep sliding; sign() then
+    switches K at the control rate: the chattering this law exists to show."""
+    model_config = ConfigDict(extra="forbid")
+    c: Vec3 = Field(default_factory=lambda: [1.5, 1.5, 1.5], description="surface slope [1/s]")
+    k: Vec3 = Field(default_factory=lambda: [4.0, 4.0, 4.0], description="switching gain [m/s^2]")
+
+    @field_validator("c", "k")
+    @classmethod
+    def _check3(cls, v, info):
+        return _positive3(info.field_name, v)
 
 
 class ControllerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
+    law: Literal["sfthosmc", "pid", "smc"] = Field("sfthosmc", description="position law")
+    control_hz: float = Field(100.0, gt=0.0, le=2000.0, description="position-loop rate")
+    # Shared physical limiting (all laws): the vertical axis keeps priority but leaves this
+    # fraction of max thrust for horizontal control (PX4's MPC_THR_XY_MARG, same meaning).
+    thr_xy_margin: float = Field(0.3, ge=0.0, le=1.0)
+    sfthosmc: SfthosmcGains = Field(default_factory=SfthosmcGains)
+    pid: PidGains = Field(default_factory=PidGains)
+    smc: SmcGains = Field(default_factory=SmcGains)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.pid.mpc_thr_min >= self.pid.mpc_thr_max:
+            raise ValueError("controller.pid.mpc_thr_min must be below mpc_thr_max")
+        return self

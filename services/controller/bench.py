@@ -1,0 +1,191 @@
+"""`sar bench tracking`: every law flies the same reference under the same seeds, in process,
+lockstep (as fast as the CPU allows). Laws see the simulator's measured state; metrics use truth.
+
+Vehicle: services.sim (6-DOF, PX4-like inner loop, seeded disturbances). If the simulator
+package is not importable, the bench falls back to the laws' own point-mass stand-in
+(services.controller.plant) and says so on stderr.
+"""
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from services.controller.config import ControllerConfig
+from services.controller.laws import LAW_NAMES, make_law
+from services.controller.metrics import log_metrics, mean_metrics, rdp
+from services.controller.sfthosmc import eq17_bound
+from services.controller.trajectories import bench_trajectory
+
+SCENARIOS = ("nominal", "outdoor")
+AIRFRAMES = ("f450_jetson", "px4_sih_quadx")
+
+
+def sim_available() -> bool:
+    try:
+        return all(importlib.util.find_spec(m) is not None for m in
+                   ("services.sim.quadrotor", "services.sim.lockstep", "services.sim.airframes"))
+    except ModuleNotFoundError:
+        return False
+
+
+def _log_to_dict(log) -> dict[str, np.ndarray]:
+    """The sim's FlightLog (or a dict) -> the bench's field names."""
+    if isinstance(log, dict):
+        return log
+    names = {"t": ("t",), "pos": ("pos", "true_pos", "pos_true"), "vel": ("vel", "true_vel", "vel_true"),
+             "ref_pos": ("ref_pos",), "ref_vel": ("ref_vel",), "ref_acc": ("ref_acc",),
+             "thrust": ("thrust", "thrust_n"), "acc_cmd": ("acc_cmd",), "saturated": ("saturated",)}
+    out = {}
+    for key, cands in names.items():
+        for c in cands:
+            if hasattr(log, c):
+                out[key] = np.asarray(getattr(log, c))
+                break
+    missing = {"t", "pos", "ref_pos", "acc_cmd", "saturated"} - set(out)
+    if missing:
+        raise ValueError(f"simulator FlightLog lacks fields {sorted(missing)}")
+    return out
+
+
+def fly_one(law_name: str, scenario: str, seed: int, airframe: str, cfg: ControllerConfig,
+            reference, duration_s: float) -> dict[str, np.ndarray]:
+    if sim_available():
+        from services.sim import airframes as af_mod
+        from services.sim.lockstep import simulate
+        from services.sim.quadrotor import Quadrotor
+        af = getattr(af_mod, airframe)()
+        quad = Quadrotor(af, seed=seed, disturbances=scenario)
+        limits = getattr(quad, "limits", None) or af.limits()
+        law = make_law(law_name, limits, cfg)
+        return _log_to_dict(simulate(quad, law, reference, duration_s, control_hz=cfg.control_hz))
+    from services.controller.plant import PointMassParams, PointMassQuad, fly
+    rng = np.random.default_rng(seed)
+    if scenario == "outdoor":
+        speed, heading = rng.uniform(3.0, 5.0), rng.uniform(0, 2 * math.pi)
+        params = PointMassParams(wind_mps=(speed * math.cos(heading), speed * math.sin(heading), 0.0),
+                                 mass_factor=1.15)
+    else:
+        params = PointMassParams()
+    v = PointMassQuad(params)
+    return fly(v, make_law(law_name, v.limits, cfg), reference, duration_s, cfg.control_hz)
+
+
+def run_tracking_bench(scenario: str = "outdoor", seeds: int = 5, airframe: str = "f450_jetson",
+                       cfg: ControllerConfig | None = None, plots_dir: str | None = None,
+                       laws: tuple[str, ...] = LAW_NAMES, duration_s: float | None = None) -> dict:
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; choose one of {', '.join(SCENARIOS)}")
+    if airframe not in AIRFRAMES:
+        raise ValueError(f"unknown airframe {airframe!r}; choose one of {', '.join(AIRFRAMES)}")
+    if not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"--seeds must be an integer >= 1, got {seeds!r}")
+    for name in laws:
+        if name not in LAW_NAMES:
+            raise ValueError(f"unknown law {name!r}; choose from {', '.join(LAW_NAMES)}")
+    cfg = cfg or ControllerConfig()
+    if not sim_available():
+        print("sar bench tracking: services.sim not importable, flying the point-mass stand-in "
+              "(services.controller.plant)", file=sys.stderr)
+    ref = bench_trajectory()
+    duration = ref.duration if duration_s is None else float(duration_s)
+    acc_ref_max = ref.acc_max()
+    bound = eq17_bound(cfg.sfthosmc, acc_ref_max)
+    per_law: dict[str, dict] = {}
+    first_logs: dict[str, dict] = {}
+    for name in laws:
+        runs = []
+        for seed in range(seeds):
+            log = fly_one(name, scenario, seed, airframe, cfg, ref, duration)
+            if seed == 0:
+                first_logs[name] = log
+            runs.append(log_metrics(log))
+        m = mean_metrics(runs)
+        # u_max: worst over seeds (a bound must hold on every run, not on the mean).
+        m["u_max"] = float(max(r["u_max"] for r in runs))
+        m["u_max_axis"] = np.max([r["u_max_axis"] for r in runs], axis=0).tolist()
+        # eq. 17 is SFTHOSMC's theorem; the other laws have no such bound (null).
+        m["u_bound"] = float(np.max(bound)) if name == "sfthosmc" else None
+        if name == "sfthosmc":
+            m["u_bound_axis"] = bound.tolist()
+        per_law[name] = m
+    out = {"scenario": scenario, "seeds": seeds,
+           "laws": {k: {f: v[f] for f in ("rmse", "ise", "max_err", "iadu", "sat_frac", "u_max", "u_bound")}
+                    for k, v in per_law.items()}}
+    if "pid" in per_law and "sfthosmc" in per_law:
+        out["rdp_rmse"] = rdp(per_law["pid"]["rmse"], per_law["sfthosmc"]["rmse"])
+        out["rdp_ise"] = rdp(per_law["pid"]["ise"], per_law["sfthosmc"]["ise"])
+    out["_detail"] = per_law  # stripped before printing JSON; used by tests and the table
+    if plots_dir:
+        write_plots(first_logs, Path(plots_dir), scenario)
+    return out
+
+
+def format_table(res: dict) -> str:
+    lines = [f"tracking bench: scenario={res['scenario']} seeds={res['seeds']} (means over seeds; "
+             "metrics on true position)"]
+    hdr = f"{'law':9s} {'RMSE x/y/z [m]':>22s} {'ISE x/y/z [m2 s]':>24s} {'max|e| x/y/z [m]':>20s} " \
+          f"{'IADU x/y/z [m/s2]':>26s} {'sat':>6s} {'u_max':>7s} {'eq17':>7s}"
+    lines.append(hdr)
+    for name, m in res["laws"].items():
+        f3 = lambda v, p: "/".join(f"{x:.{p}f}" for x in v)  # noqa: E731
+        ub = "-" if m["u_bound"] is None else f"{m['u_bound']:.1f}"
+        lines.append(f"{name:9s} {f3(m['rmse'], 3):>22s} {f3(m['ise'], 2):>24s} {f3(m['max_err'], 2):>20s} "
+                     f"{f3(m['iadu'], 0):>26s} {m['sat_frac']:6.3f} {m['u_max']:7.2f} {ub:>7s}")
+    if "rdp_rmse" in res:
+        lines.append("RDP sfthosmc vs pid [%]: RMSE " + " / ".join(f"{x:.1f}" for x in res["rdp_rmse"])
+                     + "   ISE " + " / ".join(f"{x:.1f}" for x in res["rdp_ise"]))
+    return "\n".join(lines)
+
+
+def write_plots(logs: dict[str, dict], out_dir: Path, scenario: str) -> list[Path]:
+    """PNGs like the paper's Figs. 5-7 (seed 0): 3-D and 2-D paths, positions, errors, and the
+    control signals (acceleration command per axis, thrust)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    any_log = next(iter(logs.values()))
+    t, rp = any_log["t"], any_log["ref_pos"]
+    paths = []
+    fig = plt.figure(figsize=(12, 5.5))
+    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
+    ax2 = fig.add_subplot(1, 2, 2)
+    ax3.plot(rp[:, 0], rp[:, 1], rp[:, 2], "k--", lw=1, label="reference")
+    ax2.plot(rp[:, 0], rp[:, 1], "k--", lw=1, label="reference")
+    for name, lg in logs.items():
+        p = lg["pos"]
+        ax3.plot(p[:, 0], p[:, 1], p[:, 2], lw=0.9, label=name)
+        ax2.plot(p[:, 0], p[:, 1], lw=0.9, label=name)
+    ax3.set_xlabel("x [m]"); ax3.set_ylabel("y [m]"); ax3.set_zlabel("z [m]")
+    ax2.set_xlabel("x [m]"); ax2.set_ylabel("y [m]"); ax2.set_aspect("equal"); ax2.legend()
+    fig.suptitle(f"3-D and 2-D trajectory tracking ({scenario})")
+    paths.append(out_dir / "fig5_paths.png"); fig.savefig(paths[-1], dpi=120); plt.close(fig)
+
+    for fname, title, key in (("fig6_positions.png", "position states", "pos"),
+                              ("fig7_errors.png", "position tracking errors e1", "err"),
+                              ("controls.png", "acceleration command u = F_d", "acc_cmd")):
+        fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
+        for i, axn in enumerate("xyz"):
+            if key == "pos":
+                axes[i].plot(t, rp[:, i], "k--", lw=1, label="reference")
+            for name, lg in logs.items():
+                y = lg["pos"][:, i] - lg["ref_pos"][:, i] if key == "err" else lg[key][:, i]
+                axes[i].plot(lg["t"], y, lw=0.8, label=name)
+            axes[i].set_ylabel({"pos": f"{axn} [m]", "err": f"e_{axn} [m]", "acc_cmd": f"u_{axn} [m/s2]"}[key])
+            axes[i].grid(alpha=0.3)
+        axes[0].legend(loc="upper right"); axes[-1].set_xlabel("t [s]")
+        fig.suptitle(f"{title} ({scenario})")
+        paths.append(out_dir / fname); fig.savefig(paths[-1], dpi=120); plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(11, 3.5))
+    for name, lg in logs.items():
+        if "thrust" in lg:
+            ax.plot(lg["t"], lg["thrust"], lw=0.8, label=name)
+    ax.set_xlabel("t [s]"); ax.set_ylabel("thrust u_z [N]"); ax.legend(); ax.grid(alpha=0.3)
+    paths.append(out_dir / "thrust.png"); fig.savefig(paths[-1], dpi=120); plt.close(fig)
+    return paths

@@ -1,0 +1,80 @@
+"""SFTHOSMC: Saturated Finite-Time High-Order Sliding Mode Control (the paper, Section 3), read as
+in shared/paper/CONTROL-NOTES.md. Per axis xi in {x, y, z} (ENU, z up):
+
+    e1 = xi - xi_d,  e2 = xi_dot - xi_d_dot                                   (eq. 6, typo fixed)
+    s  = e2 + integral( l1 sat_eps1(sig(e1)^a1) + l2 sat_eps1(sig(e2)^a2) ) dt (eq. 8)
+         a1 = alpha/(2 - alpha),  a2 = alpha
+    u_r = -k1 sat_eps2(sig(s)^(1/2)) + w                                      (eq. 10, stabilising sign)
+    w_dot = -k2 sign(s) - k3 w                                                (eq. 11 = eq. 16 fixed)
+    F_d = xi_d_ddot - l1 sat_eps1(sig(e1)^a1) - l2 sat_eps1(sig(e2)^a2) + u_r (eq. 14-15, no d_hat)
+
+F_d then goes through the shared limiter and extraction (services.controller.laws).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from services.common.flight import Reference, VehicleLimits, VehicleState
+from services.controller.config import SfthosmcGains
+from services.controller.laws import PositionLaw, sat_sig
+
+
+def eq17_bound(gains: SfthosmcGains, acc_ref_max) -> np.ndarray:
+    """Theorem 1 (iii), eq. 17, per axis [x, y, z] in m/s^2:
+        |u| <= (lambda1 + lambda2) eps1 + k1 eps2 + k2/k3 + sup|xi_d_ddot|
+    (the paper prints k1 eps1; with the saturation of eq. 10 the term is k1 eps2). acc_ref_max is
+    sup|xi_d_ddot| per axis (scalar or 3 values)."""
+    l1, l2 = np.asarray(gains.lambda1), np.asarray(gains.lambda2)
+    k1, k2, k3 = np.asarray(gains.k1), np.asarray(gains.k2), np.asarray(gains.k3)
+    return (l1 + l2) * gains.eps1 + k1 * gains.eps2 + k2 / k3 + np.broadcast_to(
+        np.abs(np.asarray(acc_ref_max, dtype=float)), (3,))
+
+
+class Sfthosmc(PositionLaw):
+    name = "sfthosmc"
+
+    def __init__(self, limits: VehicleLimits, gains: SfthosmcGains | None = None,
+                 xy_margin_frac: float = 0.3):
+        super().__init__(limits, xy_margin_frac)
+        g = gains or SfthosmcGains()
+        self.gains = g
+        self.alpha1 = g.alpha / (2.0 - g.alpha)  # eq. 8
+        self.alpha2 = g.alpha
+        self.l1, self.l2 = np.array(g.lambda1), np.array(g.lambda2)
+        self.k1, self.k2, self.k3 = np.array(g.k1), np.array(g.k2), np.array(g.k3)
+        self.w_bound = self.k2 / self.k3  # |w| <= k2/k3 (Theorem 1)
+        self.reset()
+
+    def reset(self) -> None:
+        # sigma: the integral of eq. 8; w: the super-twisting state of eq. 11, w(0) = 0 satisfies
+        # |w(0)| <= k2/k3.
+        self.sigma = np.zeros(3)
+        self.w = np.zeros(3)
+        self.s = np.zeros(3)
+        self._sigma_rate = np.zeros(3)
+
+    def desired_acceleration(self, state: VehicleState, ref: Reference, dt: float) -> np.ndarray:
+        g = self.gains
+        e1 = np.asarray(state.pos, float) - ref.pos                      # eq. 6
+        e2 = np.asarray(state.vel, float) - ref.vel
+        surf = (self.l1 * sat_sig(e1, self.alpha1, g.eps1)
+                + self.l2 * sat_sig(e2, self.alpha2, g.eps1))            # integrand of eq. 8
+        self.s = e2 + self.sigma                                         # eq. 8
+        u_r = -self.k1 * sat_sig(self.s, 0.5, g.eps2) + self.w           # eq. 10
+        self._sigma_rate = surf
+        return np.asarray(ref.acc, float) - surf + u_r                   # eq. 15
+
+    def after_limits(self, sat_axes: np.ndarray, dt: float) -> None:
+        active = np.ones(3, bool) if self.gains.anti_windup == "none" else ~sat_axes
+        if not self.integration_enabled:
+            active[:] = False
+        # eq. 8 integral, forward Euler at the control rate.
+        self.sigma = np.where(active, self.sigma + self._sigma_rate * dt, self.sigma)
+        # eq. 11 integrated exactly over dt with sign(s) held: w_next is a convex combination of
+        # w and -(k2/k3) sign(s), so |w| <= k2/k3 holds at every step, not just in the limit.
+        decay = np.exp(-self.k3 * dt)
+        w_next = self.w * decay - self.w_bound * np.sign(self.s) * (1.0 - decay)
+        self.w = np.where(active, w_next, self.w)
+
+    def bound(self, acc_ref_max) -> np.ndarray:
+        return eq17_bound(self.gains, acc_ref_max)
