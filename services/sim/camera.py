@@ -1,0 +1,425 @@
+"""The body-fixed camera: geometry, and a fast renderer of the seeded world (services.sim.world).
+
+Frames (see services/common/frames.py for world ENU / body FLU / quaternion convention):
+
+- Camera optical frame (OpenCV): x right in the image, y down in the image, z forward along the
+  optical axis. A world point P projects to pixel (u, v) by
+      p_cam = R_world_cam^T (P - t_world_cam),   [u, v, 1]^T ~ K p_cam   (p_cam z > 0).
+  Pixel centres are at integer coordinates (OpenCV), so the image centre is ((W-1)/2, (H-1)/2);
+  boxes are (x0, y0, x1, y1) in that continuous pixel coordinate. No lens distortion.
+
+- Body FLU -> camera: with mount pitch 0 the optical axis is the body's forward axis, image
+  right is body right (-y) and image down is body down (-z):
+      R_body_cam0 = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]   (columns: cam x, y, z in body axes)
+  A mount pitch p (deg, positive DOWN from forward) rotates the camera about the body y (left)
+  axis by +p (which takes forward toward down):
+      R_body_cam = R_y(p) @ R_body_cam0,   R_y(p) = [[cos p, 0, sin p], [0, 1, 0], [-sin p, 0, cos p]]
+  At the default p = 90 deg (nadir) the optical axis is body down, image right is body right and
+  image UP is body FORWARD. The camera centre sits at mount_offset_m (body FLU) from the body
+  origin.
+- Camera -> world:  R_world_cam = R(q_body_world) @ R_body_cam,
+                    t_world_cam = p_body_world + R(q_body_world) @ mount_offset_m.
+  `camera_to_world()` returns exactly these; `intrinsics()` returns K.
+
+Rendering: the ground is a plane z = 0, so the image is the ground texture warped by a
+homography (one cv2.warpPerspective); a periodic detail texture is warped the same way and
+multiplied on when the ground sample distance is fine; each person/distractor layer is warped
+with the homography of its own plane z = h; then vibration/motion blur, sensor noise and JPEG.
+Limitations: the ground is flat; nothing occludes a person (persons are not placed under trees);
+a standing person's sides are not drawn (only horizontal layers at true heights).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from services.common.frames import euler_to_quat, quat_normalize, quat_to_rotmat
+from services.sim.camera_config import CameraConfig, WorldConfig
+from services.sim.world import Person, World, generate_world
+
+R_BODY_CAM0 = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def mount_rotation(mount_pitch_deg: float) -> np.ndarray:
+    """R_body_cam for a mount pitched `mount_pitch_deg` down from the body's forward axis."""
+    p = math.radians(mount_pitch_deg)
+    c, s = math.cos(p), math.sin(p)
+    r_y = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    return r_y @ R_BODY_CAM0
+
+
+def intrinsics(cfg: CameraConfig) -> np.ndarray:
+    """Pinhole K (3x3) of the output image; square pixels, centred principal point."""
+    f = cfg.fx_px
+    return np.array([[f, 0.0, (cfg.width_px - 1) / 2.0], [0.0, f, (cfg.height_px - 1) / 2.0],
+                     [0.0, 0.0, 1.0]])
+
+
+def camera_to_world(pose_q, pos, mount: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(R_world_cam, t_world_cam) of the camera for body attitude `pose_q` ([w, x, y, z],
+    body FLU -> world ENU) and body position `pos` (ENU, m); `mount` gives mount_pitch_deg and
+    mount_offset_m."""
+    pos = np.asarray(pos, dtype=float).reshape(-1)
+    q = np.asarray(pose_q, dtype=float).reshape(-1)
+    if pos.shape != (3,) or not np.all(np.isfinite(pos)):
+        raise ValueError(f"camera_to_world: position must be 3 finite numbers, got {pos!r}")
+    if q.shape != (4,) or not np.all(np.isfinite(q)):
+        raise ValueError(f"camera_to_world: quaternion must be 4 finite numbers [w,x,y,z], got {q!r}")
+    r_wb = quat_to_rotmat(quat_normalize(q))
+    r_wc = r_wb @ mount_rotation(mount.mount_pitch_deg)
+    t_wc = pos + r_wb @ np.asarray(mount.mount_offset_m, dtype=float)
+    return r_wc, t_wc
+
+
+def project_points(points_world, r_wc, t_wc, k) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 2) and camera-frame depths z (N,) of ENU points (N, 3). Pixels of points
+    with z <= 0 (behind the camera) are meaningless; check the depths."""
+    p = np.atleast_2d(np.asarray(points_world, dtype=float))
+    pc = (p - t_wc) @ r_wc  # == (R_wc^T (P - t))^T
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (pc @ k.T)[:, :2] / z[:, None]
+    return uv, z
+
+
+def ground_homography(r_wc, t_wc, k, plane_z: float = 0.0) -> np.ndarray:
+    """H (3x3): [x, y, 1] on the horizontal plane z = plane_z (ENU) -> homogeneous pixel."""
+    m = np.array([[1.0, 0.0, -t_wc[0]], [0.0, 1.0, -t_wc[1]], [0.0, 0.0, plane_z - t_wc[2]]])
+    return k @ r_wc.T @ m
+
+
+def pixel_rays(u, v, r_wc, k) -> np.ndarray:
+    """Unit ray directions (N, 3) in ENU through pixels (u, v)."""
+    uv1 = np.stack([np.asarray(u, float).ravel(), np.asarray(v, float).ravel(),
+                    np.ones(np.size(u))], axis=1)
+    d = uv1 @ np.linalg.inv(k).T @ r_wc.T
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """The camera at capture: everything geolocation needs."""
+    r_world_cam: np.ndarray
+    t_world_cam: np.ndarray
+    k: np.ndarray
+    width_px: int
+    height_px: int
+
+    def as_dict(self) -> dict:
+        return {"r_world_cam": self.r_world_cam.tolist(), "t_world_cam": self.t_world_cam.tolist(),
+                "k": self.k.tolist(), "width_px": self.width_px, "height_px": self.height_px,
+                "distortion": None}
+
+
+@dataclass(frozen=True)
+class PersonBox:
+    person_id: int
+    box_xyxy_px: tuple[float, float, float, float]  # clipped to the image
+    visible_fraction: float  # clipped box area / unclipped box area
+    person: Person
+
+
+@dataclass
+class RenderedFrame:
+    image: np.ndarray  # (H, W, 3) uint8 BGR
+    pose: CameraPose
+    boxes: list[PersonBox]
+    blur_px: float  # motion + vibration blur length applied
+    stats: dict = field(default_factory=dict)
+
+
+def encode_jpeg(image: np.ndarray, quality: int = 90) -> bytes:
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"encode_jpeg wants an (H, W, 3) uint8 image, got {image.dtype} {image.shape}")
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def _clip_halfplane(poly: list, a: float, b: float, c: float) -> list:
+    """Sutherland-Hodgman: keep the part of polygon `poly` where a u + b v + c >= 0."""
+    out = []
+    n = len(poly)
+    for i in range(n):
+        p, q = poly[i], poly[(i + 1) % n]
+        fp, fq = a * p[0] + b * p[1] + c, a * q[0] + b * q[1] + c
+        if fp >= 0:
+            out.append(p)
+        if (fp >= 0) != (fq >= 0):
+            t = fp / (fp - fq)
+            out.append((p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])))
+    return out
+
+
+def _motion_blur(img: np.ndarray, bu: float, bv: float, sigma: float) -> np.ndarray:
+    """Blur along the image-motion vector (bu, bv) px (mean of sub-pixel shifted copies: an
+    exact box kernel along the segment, far cheaper than a general 2-D filter), then a gaussian
+    of `sigma` px for lens/demosaic softness."""
+    length = math.hypot(bu, bv)
+    n = min(24, int(math.ceil(length)) + 1) if length >= 0.5 else 1
+    if n > 1:
+        acc = np.zeros(img.shape, np.float32)
+        for t in np.linspace(-0.5, 0.5, n):
+            m = np.float32([[1, 0, t * bu], [0, 1, t * bv]])
+            cv2.accumulate(cv2.warpAffine(img, m, (img.shape[1], img.shape[0]),
+                                          borderMode=cv2.BORDER_REPLICATE), acc)
+        img = cv2.convertScaleAbs(acc, alpha=1.0 / n)
+    if sigma > 0.05:
+        k = 2 * int(math.ceil(2.5 * sigma)) + 1
+        img = cv2.GaussianBlur(img, (k, k), sigma)
+    return img
+
+
+class CameraRenderer:
+    """Renders what the body-fixed camera of `cfg` sees of `world`. Deterministic: the same
+    world, config, seed and sequence of render() calls give identical frames."""
+
+    NOISE_PAD = 64
+
+    def __init__(self, cfg: CameraConfig, world: World, seed: int = 0):
+        self.cfg = cfg
+        self.world = world
+        self.k = intrinsics(cfg)
+        self.k_inv = np.linalg.inv(self.k)
+        self.rng = np.random.default_rng([seed, 77])
+        h, w = cfg.height_px, cfg.width_px
+        # A bank of unit gaussians; each frame takes a random window of it (fast, seeded).
+        self._noise = self.rng.standard_normal((h + self.NOISE_PAD, w + self.NOISE_PAD, 3)).astype(np.float32)
+        sig = np.sqrt(cfg.noise_read_dn ** 2 + cfg.noise_shot_gain * np.arange(256, dtype=np.float32))
+        self._sigma_lut = sig.astype(np.float32).reshape(1, 256)
+        self._world_to_tex = world.world_to_texture()
+        self._world_to_det = world.world_to_detail()
+
+    # ------------------------------------------------------------------ geometry
+    def camera_pose(self, pos, q) -> CameraPose:
+        r, t = camera_to_world(q, pos, self.cfg)
+        return CameraPose(r, t, self.k.copy(), self.cfg.width_px, self.cfg.height_px)
+
+    def person_boxes(self, pose: CameraPose) -> list[PersonBox]:
+        """Ground-truth boxes of persons whose silhouette falls (partly) in the image."""
+        w, h = self.cfg.width_px, self.cfg.height_px
+        boxes = []
+        for obj in self.world.objects:
+            if obj.kind != "person":
+                continue
+            pts = np.concatenate([ly.hull_world() for ly in obj.layers if not ly.is_shadow])
+            uv, z = project_points(pts, pose.r_world_cam, pose.t_world_cam, pose.k)
+            if np.any(z <= 0.05):
+                continue
+            # Hull points are texel centres; widen by half a texel's footprint.
+            pad = 0.5 * obj.layers[0].resolution_m * pose.k[0, 0] / float(np.min(z))
+            x0, y0 = uv[:, 0].min() - pad, uv[:, 1].min() - pad
+            x1, y1 = uv[:, 0].max() + pad, uv[:, 1].max() + pad
+            cx0, cy0, cx1, cy1 = max(x0, -0.5), max(y0, -0.5), min(x1, w - 0.5), min(y1, h - 0.5)
+            if cx1 <= cx0 or cy1 <= cy0:
+                continue
+            frac = (cx1 - cx0) * (cy1 - cy0) / ((x1 - x0) * (y1 - y0))
+            boxes.append(PersonBox(obj.ref.id, (float(cx0), float(cy0), float(cx1), float(cy1)),
+                                   float(frac), obj.ref))
+        return boxes
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, pos, q, *, body_rates=(0.0, 0.0, 0.0), velocity=(0.0, 0.0, 0.0)) -> RenderedFrame:
+        """Frame for body position `pos` (ENU m), attitude `q` ([w,x,y,z] body->world), body
+        angular rates (FLU rad/s) and velocity (ENU m/s) during the exposure."""
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        body_rates = np.asarray(body_rates, float).reshape(-1)
+        velocity = np.asarray(velocity, float).reshape(-1)
+        if body_rates.shape != (3,) or velocity.shape != (3,) or not (
+                np.all(np.isfinite(body_rates)) and np.all(np.isfinite(velocity))):
+            raise ValueError(f"render: body_rates and velocity must be 3 finite numbers each, "
+                             f"got {body_rates!r}, {velocity!r}")
+        q = np.asarray(q, float)
+        if cfg.vibration_angle_rms_rad > 0:  # mount jitter: small random rotation of the body
+            e = self.rng.normal(0.0, cfg.vibration_angle_rms_rad, 3)
+            from services.common.frames import quat_multiply
+            q = quat_multiply(quat_normalize(q), euler_to_quat(*e))
+        pose = self.camera_pose(pos, q)
+        r_wc, t_wc = pose.r_world_cam, pose.t_world_cam
+        w, h = cfg.width_px, cfg.height_px
+        if t_wc[2] <= 0.05:
+            raise ValueError(f"render: camera must be above the ground (z > 0.05 m), got z = {t_wc[2]:.3f}")
+
+        h0 = ground_homography(r_wc, t_wc, self.k, 0.0)
+        img_to_world = np.linalg.inv(h0)
+        img = cv2.warpPerspective(self.world.ground, self._world_to_tex @ img_to_world, (w, h),
+                                  flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_REFLECT_101)
+        # Which part of the image sees the ground: ray z-component is linear in (u, v).
+        corners = [(-0.5, -0.5), (w - 0.5, -0.5), (w - 0.5, h - 0.5), (-0.5, h - 0.5)]
+        row = (r_wc @ self.k_inv)[2]  # d_z(u, v) = row . [u, v, 1] (unnormalised)
+        eps = 1e-3 * np.linalg.norm(row)  # ground farther than ~1000 x altitude counts as sky
+        ground_poly = _clip_halfplane(corners, -row[0], -row[1], -row[2] - eps)
+        sky = len(ground_poly) < 4 or any(row[0] * u + row[1] * v + row[2] > -eps for u, v in corners)
+
+        # Ground sample distance at the image centre (m/px), for detail fading and sprite mips.
+        centre_ray = pixel_rays([(w - 1) / 2], [(h - 1) / 2], r_wc, self.k)[0]
+        if centre_ray[2] < -1e-3:
+            rng_c = t_wc[2] / -centre_ray[2]
+            gsd = rng_c / self.k[0, 0] / max(0.2, -centre_ray[2])
+        else:
+            gsd = math.inf
+        res_d = self.world.cfg.detail_resolution_m
+        fade = float(np.clip((0.035 - gsd) / 0.015, 0.0, 1.0)) if math.isfinite(gsd) else 0.0
+        if fade > 0 and not sky:
+            m = self._world_to_det @ img_to_world
+            cu = np.array([[u, v, 1.0] for u, v in corners]) @ m.T
+            cu = cu[:, :2] / cu[:, 2:3]
+            d = self.world.detail.shape[0]
+            shift = -np.floor(cu.min(axis=0) / d) * d  # keep coordinates in range: fast path
+            m = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1.0]]) @ m
+            det = cv2.warpPerspective(self.world.detail, m, (w, h),
+                                      flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                      borderMode=cv2.BORDER_WRAP)
+            if fade < 1.0:
+                det = cv2.addWeighted(det, fade, det, 0.0, 128.0 * (1.0 - fade))
+            img = cv2.multiply(img, cv2.merge([det, det, det]), scale=1.0 / 128.0)
+
+        n_layers = self._composite_objects(img, r_wc, t_wc, gsd)
+
+        if sky:
+            mask = np.full((h, w), 255, np.uint8)
+            if len(ground_poly) >= 3:
+                pts = np.round(np.array(ground_poly) * 16).astype(np.int32)
+                cv2.fillPoly(mask, [pts], 0, cv2.LINE_AA, 4)
+            sky_img = np.empty_like(img)
+            sky_img[:] = cfg.sky_bgr
+            a = cv2.merge([mask, mask, mask])
+            img = cv2.add(cv2.multiply(img, 255 - a, scale=1 / 255.0), cv2.multiply(sky_img, a, scale=1 / 255.0))
+
+        # Blur: image motion during the exposure from body rates (+ vibration) and velocity.
+        rates = body_rates.copy()
+        if cfg.vibration_rate_rms_rad_s > 0:
+            rates = rates + self.rng.normal(0.0, cfg.vibration_rate_rms_rad_s, 3)
+        r_bc = mount_rotation(cfg.mount_pitch_deg)
+        w_cam = r_bc.T @ rates  # camera-frame angular rate
+        v_cam = r_wc.T @ velocity
+        f = self.k[0, 0]
+        depth = t_wc[2] / max(1e-3, -centre_ray[2]) if centre_ray[2] < -1e-3 else math.inf
+        # A static point seen by a camera rotating at w moves at -w x (bearing) in the image;
+        # at the centre (bearing = z) that is f * (-w_y, w_x); translation adds -f v_xy / depth.
+        bu = cfg.exposure_s * f * (-w_cam[1] - (v_cam[0] / depth if math.isfinite(depth) else 0.0))
+        bv = cfg.exposure_s * f * (w_cam[0] - (v_cam[1] / depth if math.isfinite(depth) else 0.0))
+        blen = math.hypot(bu, bv)
+        if blen > cfg.max_blur_px:
+            bu, bv = bu * cfg.max_blur_px / blen, bv * cfg.max_blur_px / blen
+            blen = cfg.max_blur_px
+        img = _motion_blur(img, bu, bv, cfg.optics_blur_sigma_px)
+
+        if cfg.noise_read_dn > 0 or cfg.noise_shot_gain > 0:
+            oy, ox = self.rng.integers(0, self.NOISE_PAD, 2)
+            unit = self._noise[oy:oy + h, ox:ox + w]
+            sigma = cv2.LUT(img, np.repeat(self._sigma_lut[..., None], 3, axis=2))
+            img = cv2.add(img.astype(np.float32), cv2.multiply(unit, sigma), dtype=cv2.CV_8U)
+
+        boxes = self.person_boxes(pose)
+        stats = {"render_ms": (time.perf_counter() - t0) * 1e3, "gsd_m": gsd, "layers": n_layers}
+        return RenderedFrame(img, pose, boxes, blen, stats)
+
+    def _composite_objects(self, img, r_wc, t_wc, gsd) -> int:
+        """Alpha-composite visible object layers: all shadows first, then bodies low to high."""
+        h, w = img.shape[:2]
+        jobs = []
+        for obj in self.world.objects:
+            ref = obj.ref
+            c = np.array([[ref.x, ref.y, 0.0]])
+            uv, z = project_points(c, r_wc, t_wc, self.k)
+            if z[0] <= 0.1:
+                continue
+            rad_px = (obj.radius_m + 2.0) * self.k[0, 0] / z[0]
+            if (uv[0, 0] < -rad_px or uv[0, 0] > w + rad_px or uv[0, 1] < -rad_px
+                    or uv[0, 1] > h + rad_px):
+                continue
+            for ly in obj.layers:
+                jobs.append((0 if ly.is_shadow else 1, ly.height_m, ly))
+        jobs.sort(key=lambda j: (j[0], j[1]))
+        count = 0
+        for _, _, ly in jobs:
+            count += self._draw_layer(img, ly, r_wc, t_wc, gsd)
+        return count
+
+    def _draw_layer(self, img, ly, r_wc, t_wc, gsd) -> int:
+        h, w = img.shape[:2]
+        # Pick the mip whose texel is no finer than about the ground sample distance.
+        level = 0
+        while (level + 1 < len(ly.mips) and math.isfinite(gsd)
+               and ly.resolution_m * 2 ** (level + 1) <= gsd * 1.2):
+            level += 1
+        sprite = ly.mips[level]
+        s = 2 ** level
+        res = ly.resolution_m * s
+        sh, sw = sprite.shape[:2]
+        # Texel (u, v) of this mip -> ENU on the plane z = height.
+        x0 = ly.x0 + (s - 1) / 2.0 * ly.resolution_m
+        y0 = ly.y0 - (s - 1) / 2.0 * ly.resolution_m
+        a = np.array([[res, 0.0, x0], [0.0, -res, y0], [0.0, 0.0, 1.0]])
+        hl = ground_homography(r_wc, t_wc, self.k, ly.height_m) @ a
+        corners = np.array([[-0.5, -0.5, 1], [sw - 0.5, -0.5, 1], [sw - 0.5, sh - 0.5, 1],
+                            [-0.5, sh - 0.5, 1]], float) @ hl.T
+        if np.any(corners[:, 2] <= 1e-6):
+            return 0
+        uv = corners[:, :2] / corners[:, 2:3]
+        u0, v0 = max(0, int(math.floor(uv[:, 0].min()))), max(0, int(math.floor(uv[:, 1].min())))
+        u1, v1 = min(w, int(math.ceil(uv[:, 0].max())) + 1), min(h, int(math.ceil(uv[:, 1].max())) + 1)
+        if u1 <= u0 or v1 <= v0:
+            return 0
+        m = np.array([[1.0, 0, -u0], [0, 1.0, -v0], [0, 0, 1.0]]) @ hl
+        warped = cv2.warpPerspective(sprite, m, (u1 - u0, v1 - v0), flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
+        alpha = warped[..., 3:4].astype(np.float32) * (1.0 / 255.0)
+        roi = img[v0:v1, u0:u1]
+        if ly.is_shadow:
+            roi[:] = (roi * (1.0 - alpha)).astype(np.uint8)
+        else:
+            roi[:] = (roi * (1.0 - alpha) + warped[..., :3] * alpha).astype(np.uint8)
+        return 1
+
+
+def level_pose(x: float, y: float, altitude: float, yaw: float = 0.0, roll: float = 0.0,
+               pitch: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(pos, q) for a body at (x, y, altitude) ENU with ZYX Euler angles (rad): a convenience
+    for training-data generation and tests."""
+    return np.array([x, y, altitude], float), euler_to_quat(roll, pitch, yaw)
+
+
+def bench_camera(n_frames: int = 40, altitude: float = 15.0, world_cfg: WorldConfig | None = None,
+                 camera_cfg: CameraConfig | None = None) -> dict:
+    """Time world generation, render and JPEG encode over a pass across the search area.
+    Returns JSON-able figures (ms)."""
+    cam = camera_cfg or CameraConfig()
+    t0 = time.perf_counter()
+    world = generate_world(world_cfg or WorldConfig())
+    gen_s = time.perf_counter() - t0
+    renderer = CameraRenderer(cam, world, seed=1)
+    x0, y0, x1, y1 = world.cfg.scatter_area_m
+    render_ms, jpeg_ms, sizes, layers = [], [], [], []
+    for i in range(n_frames + 3):
+        frac = i / max(1, n_frames + 2)
+        pos, q = level_pose(x0 + frac * (x1 - x0), (y0 + y1) / 2, altitude, yaw=0.3, roll=0.03)
+        frame = renderer.render(pos, q, body_rates=(0.1, -0.05, 0.02), velocity=(5.0, 0.0, 0.0))
+        t1 = time.perf_counter()
+        data = encode_jpeg(frame.image, cam.jpeg_quality)
+        t2 = time.perf_counter()
+        if i >= 3:  # warm-up frames excluded
+            render_ms.append(frame.stats["render_ms"])
+            jpeg_ms.append((t2 - t1) * 1e3)
+            sizes.append(len(data))
+            layers.append(frame.stats["layers"])
+    total = np.add(render_ms, jpeg_ms)
+    return {
+        "frames": n_frames, "altitude_m": altitude,
+        "resolution": [cam.width_px, cam.height_px],
+        "world_generation_s": round(gen_s, 3),
+        "render_ms": {"median": float(np.median(render_ms)), "p90": float(np.percentile(render_ms, 90))},
+        "jpeg_ms": {"median": float(np.median(jpeg_ms))},
+        "render_plus_jpeg_ms": {"median": float(np.median(total)), "p90": float(np.percentile(total, 90))},
+        "jpeg_kb": {"median": float(np.median(sizes)) / 1024.0},
+        "object_layers_per_frame": {"mean": float(np.mean(layers))},
+        "opencv_threads": cv2.getNumThreads(),
+    }
