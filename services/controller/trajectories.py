@@ -10,7 +10,7 @@ The default shape (`bench_trajectory()`; ENU metres, origin at the take-off poin
                  x = 20 sin(th),  y = 10 sin(2 th),  z = 15 + 3 sin(th)
              with th_dot ramped 0 -> 0.18 rad/s over 5 s (C1 smoothstep, so the acceleration is
              continuous), held, and ramped back to 0 so th ends at exactly 2 pi (back at the
-             centre, at rest). Cruise speed 2.4-5.1 m/s (mean 3.8; a Gerono lemniscate at constant
+             centre, at rest). Cruise speed 2.4-5.1 m/s (mean 3.3; a Gerono lemniscate at constant
              th_dot cannot hold one speed), z varying +-3 m; 39.9 s;
 4. lawnmower at 15 m: legs along x of 30 m, 8 m apart: (0,0) -> (30,0) -> (30,8) -> (0,8)
              -> (0,16) -> (30,16), each leg a quintic rest-to-rest with 4 m/s peak speed, each

@@ -1,0 +1,87 @@
+"""Bench reference, metrics and `sar bench tracking` (short runs)."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from services.controller.bench import run_tracking_bench
+from services.controller.metrics import rdp, tracking_metrics
+from services.controller.trajectories import FigureEight, bench_trajectory
+
+
+def test_bench_trajectory_shape_and_smoothness():
+    tr = bench_trajectory()
+    s = tr.sample(0.002)
+    np.testing.assert_allclose(s["pos"][0], [0, 0, 0], atol=1e-12)
+    assert tr(10.0).pos[2] == pytest.approx(15.0)                      # climbed to 15 m
+    np.testing.assert_allclose(s["pos"][-1], [30.0, 16.0, 15.0], atol=1e-9)
+    # analytic derivatives agree with finite differences; acceleration continuous
+    dt = 0.002
+    np.testing.assert_allclose(np.diff(s["pos"], axis=0) / dt, (s["vel"][1:] + s["vel"][:-1]) / 2, atol=5e-3)
+    np.testing.assert_allclose(np.diff(s["vel"], axis=0) / dt, (s["acc"][1:] + s["acc"][:-1]) / 2, atol=5e-3)
+    assert np.max(np.abs(np.diff(s["acc"], axis=0))) < 0.01
+    fig = np.array([tr.segment_at(t) == "figure8" for t in s["t"]])
+    zf = s["pos"][fig, 2]
+    assert zf.max() - zf.min() > 5.0                                    # altitude variation
+    f8 = FigureEight()
+    cruise = (s["t"] >= 12.0 + f8.ramp_s) & (s["t"] <= 12.0 + f8.ramp_s + f8.cruise_s)
+    speed = np.linalg.norm(s["vel"][cruise], axis=1)
+    assert 3.0 < speed.mean() < 4.5 and speed.max() < 5.5
+    lawn = np.array([tr.segment_at(t) == "lawnmower" for t in s["t"]])
+    np.testing.assert_allclose(s["pos"][lawn, 2], 15.0)
+    with pytest.raises(ValueError):
+        bench_trajectory(legs=0)
+    with pytest.raises(ValueError, match="finite"):
+        tr(math.nan)
+    assert FigureEight().phase(FigureEight().duration)[0] == pytest.approx(2 * math.pi)
+
+
+def test_metrics_on_known_signals():
+    t = np.arange(0, 10, 0.01)
+    ref = np.zeros((len(t), 3))
+    pos = np.tile([0.1, -0.2, 0.0], (len(t), 1))
+    u = np.zeros((len(t), 3))
+    u[::2, 0] = 1.0                                    # square wave of amplitude 1 every step
+    sat = np.zeros(len(t), bool)
+    sat[:100] = True
+    m = tracking_metrics(t, pos, ref, u, sat)
+    np.testing.assert_allclose(m["rmse"], [0.1, 0.2, 0.0])
+    np.testing.assert_allclose(m["ise"], [0.01 * 10, 0.04 * 10, 0.0])
+    np.testing.assert_allclose(m["max_err"], [0.1, 0.2, 0.0])
+    assert m["iadu"][0] == pytest.approx(len(t) - 1) and m["iadu"][1] == 0.0
+    assert m["sat_frac"] == pytest.approx(0.1) and m["u_max"] == 1.0
+    assert rdp([0.447, 0.307, 2.332], [0.136, 0.109, 0.970]) == pytest.approx([69.57, 64.50, 58.40], abs=0.02)
+    with pytest.raises(ValueError, match="matching shapes"):
+        tracking_metrics(t, pos[:-1], ref, u, sat)
+
+
+def test_bench_json_shape_and_eq17_on_every_run():
+    res = run_tracking_bench("outdoor", seeds=1, duration_s=40.0)
+    assert set(res) >= {"scenario", "seeds", "laws", "rdp_rmse", "rdp_ise"}
+    for name in ("sfthosmc", "pid", "smc"):
+        m = res["laws"][name]
+        assert set(m) == {"rmse", "ise", "max_err", "iadu", "sat_frac", "u_max", "u_bound"}
+        assert len(m["rmse"]) == 3 and all(np.isfinite(m["rmse"]))
+    d = res["_detail"]["sfthosmc"]
+    # eq. 17 per axis, worst over the seeds
+    assert np.all(np.array(d["u_max_axis"]) <= np.array(d["u_bound_axis"]))
+    assert res["laws"]["pid"]["u_bound"] is None
+    # the sign law chatters: its command's total variation dwarfs SFTHOSMC's
+    assert np.all(np.array(res["laws"]["smc"]["iadu"]) > 2 * np.array(res["laws"]["sfthosmc"]["iadu"]))
+    json.dumps({k: v for k, v in res.items() if k != "_detail"})
+
+
+def test_bench_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="scenario"):
+        run_tracking_bench("storm", seeds=1)
+    with pytest.raises(ValueError, match="seeds"):
+        run_tracking_bench("nominal", seeds=0)
+    with pytest.raises(ValueError, match="airframe"):
+        run_tracking_bench("nominal", seeds=1, airframe="x500")
+
+
+def test_cli_tracking_json(capsys):
+    from services.common.cli import main
+    assert main(["bench", "tracking", "--scenario", "nominal", "--seeds", "0"]) == 2
+    assert "seeds" in capsys.readouterr().err
