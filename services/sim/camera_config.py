@@ -97,7 +97,7 @@ class WorldConfig(BaseModel):
     detail_resolution_m: float = Field(0.01, gt=0.001, le=0.2,
                                        description="texel size of the tiled detail texture")
     detail_size_px: int = Field(2048, ge=64, le=8192, description="detail texture side")
-    detail_strength: float = Field(0.18, ge=0.0, le=1.0,
+    detail_strength: float = Field(0.3, ge=0.0, le=1.0,
                                    description="relative luminance modulation by the detail")
     sprite_resolution_m: float = Field(0.01, gt=0.001, le=0.1,
                                        description="texel size of person/distractor sprites")

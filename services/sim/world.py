@@ -32,9 +32,9 @@ DISTRACTOR_KINDS = ("rock", "log", "bag")
 
 # BGR palettes: grass (lush), grass (dry), soil, path, tree crown, rock.
 _PALETTES = {
-    "meadow": dict(grass_a=(45, 125, 75), grass_b=(60, 150, 125), soil=(70, 100, 128),
+    "meadow": dict(grass_a=(48, 112, 78), grass_b=(70, 132, 122), soil=(70, 98, 120),
                    path=(105, 135, 160), tree=(38, 80, 42), bush=(40, 95, 60), rock=(135, 140, 145)),
-    "dry": dict(grass_a=(70, 145, 155), grass_b=(95, 170, 190), soil=(90, 120, 150),
+    "dry": dict(grass_a=(70, 130, 140), grass_b=(95, 155, 175), soil=(90, 118, 145),
                 path=(130, 160, 185), tree=(45, 85, 65), bush=(60, 110, 110), rock=(150, 155, 160)),
     "heath": dict(grass_a=(55, 95, 85), grass_b=(80, 90, 112), soil=(55, 75, 95),
                   path=(95, 115, 135), tree=(40, 70, 45), bush=(70, 70, 95), rock=(120, 125, 130)),
@@ -549,9 +549,11 @@ def _make_ground(cfg: WorldConfig, rng, palette) -> tuple[np.ndarray, list[Tree]
             subs.append((x + d * math.cos(a), y + d * math.sin(a), rad * rng.uniform(0.5, 0.75)))
         blobs.append((kind, subs, h, colour))
         L = h * 0.75 * per_m  # crown centre height
+        lo = 0.6 if kind == "tree" else 0.0  # a bush's shadow starts at its base
         for sx, sy, sr in subs:
-            u, v = to_px(sx + sdx * L, sy + sdy * L)
-            cv2.circle(shade, _pt(u, v), int(sr / r * (1 << _SHIFT)), 255, -1, cv2.LINE_AA, _SHIFT)
+            for f in np.linspace(lo, 1.0, 4):
+                u, v = to_px(sx + sdx * L * f, sy + sdy * L * f)
+                cv2.circle(shade, _pt(u, v), int(sr / r * (1 << _SHIFT)), 255, -1, cv2.LINE_AA, _SHIFT)
         if kind == "tree":
             pts = [to_px(x, y), to_px(x + sdx * L, y + sdy * L)]
             cv2.polylines(shade, [_fp(pts)], False, 255, max(1, int(0.25 / r)), cv2.LINE_AA, _SHIFT)
@@ -577,16 +579,36 @@ def _make_ground(cfg: WorldConfig, rng, palette) -> tuple[np.ndarray, list[Tree]
             cv2.circle(ground, _pt(u2, v2), int(sr * 0.55 / r * (1 << _SHIFT)), lit, -1, cv2.LINE_AA, _SHIFT)
     # Mid-frequency clumps (0.2 .. 2 m) as a luminance multiply, made at 1/2 resolution.
     h2, w2 = max(4, H // 2), max(4, W // 2)
-    clump = _fbm((h2, w2), rng, max(cfg.size_m) / 2.0, 3, gain=0.6)
-    clump = np.clip(128 + 128 * 0.16 * clump, 0, 255).astype(np.uint8)
+    clump = (0.6 * _fbm((h2, w2), rng, max(cfg.size_m) / 0.6, 2, gain=0.6)
+             + 0.4 * _fbm((h2, w2), rng, max(cfg.size_m) / 3.0, 2, gain=0.5))
+    clump = np.clip(128 + 128 * 0.09 * clump, 0, 255).astype(np.uint8)
     clump = cv2.resize(clump, (W, H), interpolation=cv2.INTER_LINEAR)
     ground = cv2.multiply(ground, cv2.merge([clump, clump, clump]), scale=cfg.brightness / 128.0)
     return ground, trees
 
 
 def _make_detail(cfg: WorldConfig, rng) -> np.ndarray:
-    n = _periodic_noise(cfg.detail_size_px, rng, cfg.detail_resolution_m, 0.02, 0.4, beta=0.6)
-    return np.clip(128 + 128 * cfg.detail_strength * n / 2.0, 0, 255).astype(np.uint8)
+    """Periodic fine luminance texture: band-limited noise plus short random strokes (grass
+    blades, twigs), folded so that it tiles seamlessly."""
+    size, rd = cfg.detail_size_px, cfg.detail_resolution_m
+    n = _periodic_noise(size, rng, rd, 0.02, 0.4, beta=0.6)
+    pad = int(math.ceil(0.1 / rd)) + 2
+    strokes = np.zeros((2, size + 2 * pad, size + 2 * pad), np.uint8)
+    count = int(size * size * (rd / 0.01) ** 2 * 0.05)
+    for layer in range(2):  # 0: light strokes, 1: dark strokes
+        p0 = rng.uniform(pad, size + pad, (count, 2))
+        ang = rng.uniform(0, np.pi, count)
+        length = rng.uniform(0.02, 0.07, count) / rd
+        p1 = p0 + np.stack([np.cos(ang), np.sin(ang)], axis=1) * length[:, None]
+        lines = _fp(np.stack([p0, p1], axis=1).reshape(-1, 2)).reshape(-1, 2, 2)
+        cv2.polylines(strokes[layer], list(lines), False, 255, 1, cv2.LINE_AA, _SHIFT)
+    folded = strokes[:, pad:pad + size, pad:pad + size].astype(np.float32)
+    for (a, b), (c, d) in [((0, pad), (size, size + pad)), ((size + pad, size + 2 * pad), (pad, 2 * pad))]:
+        folded[:, c - pad:d - pad, :] += strokes[:, a:b, pad:pad + size]
+        folded[:, :, c - pad:d - pad] += strokes[:, pad:pad + size, a:b]
+    folded = np.minimum(folded, 255) / 255.0
+    lum = 0.5 * n / 2.0 + 0.6 * (folded[0] - folded[1])
+    return np.clip(128 + 128 * cfg.detail_strength * lum, 0, 255).astype(np.uint8)
 
 
 def generate_world(cfg: WorldConfig | None = None) -> World:
