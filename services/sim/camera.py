@@ -161,13 +161,18 @@ def _motion_blur(img: np.ndarray, bu: float, bv: float, sigma: float) -> np.ndar
     exact box kernel along the segment, far cheaper than a general 2-D filter), then a gaussian
     of `sigma` px for lens/demosaic softness."""
     length = math.hypot(bu, bv)
-    n = min(24, int(math.ceil(length)) + 1) if length >= 0.5 else 1
+    # Samples 1.5 px apart: bilinear interpolation of each shift fills the gaps.
+    n = min(16, int(math.ceil(length / 1.5)) + 1) if length >= 0.5 else 1
     if n > 1:
-        acc = np.zeros(img.shape, np.float32)
+        acc = None
         for t in np.linspace(-0.5, 0.5, n):
             m = np.float32([[1, 0, t * bu], [0, 1, t * bv]])
-            cv2.accumulate(cv2.warpAffine(img, m, (img.shape[1], img.shape[0]),
-                                          borderMode=cv2.BORDER_REPLICATE), acc)
+            shifted = cv2.warpAffine(img, m, (img.shape[1], img.shape[0]),
+                                     borderMode=cv2.BORDER_REPLICATE)
+            if acc is None:
+                acc = shifted.astype(np.float32)
+            else:
+                cv2.accumulate(shifted, acc)
         img = cv2.convertScaleAbs(acc, alpha=1.0 / n)
     if sigma > 0.05:
         k = 2 * int(math.ceil(2.5 * sigma)) + 1
@@ -194,6 +199,13 @@ class CameraRenderer:
         self._sigma_lut = sig.astype(np.float32).reshape(1, 256)
         self._world_to_tex = world.world_to_texture()
         self._world_to_det = world.world_to_detail()
+        # The detail texture is periodic; a tiled copy wide enough for a whole footprint (up to
+        # ~32 m, beyond which the detail has faded out) keeps warp coordinates in range, where
+        # OpenCV's warp is ~5x faster than its BORDER_WRAP path.
+        period = world.detail.shape[0]
+        reps = 1 + int(math.ceil(32.0 / (period * world.cfg.detail_resolution_m)))
+        self._detail_period = period
+        self._detail_tiled = np.tile(world.detail, (reps, reps))
 
     # ------------------------------------------------------------------ geometry
     def camera_pose(self, pos, q) -> CameraPose:
@@ -207,7 +219,7 @@ class CameraRenderer:
         for obj in self.world.objects:
             if obj.kind != "person":
                 continue
-            pts = np.concatenate([ly.hull_world() for ly in obj.layers if not ly.is_shadow])
+            pts = obj.silhouette_world()
             uv, z = project_points(pts, pose.r_world_cam, pose.t_world_cam, pose.k)
             if np.any(z <= 0.05):
                 continue
@@ -271,17 +283,20 @@ class CameraRenderer:
             m = self._world_to_det @ img_to_world
             cu = np.array([[u, v, 1.0] for u, v in corners]) @ m.T
             cu = cu[:, :2] / cu[:, 2:3]
-            d = self.world.detail.shape[0]
-            shift = -np.floor(cu.min(axis=0) / d) * d  # keep coordinates in range: fast path
+            d = self._detail_period
+            shift = -np.floor(cu.min(axis=0) / d) * d  # footprint starts in the first period
             m = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1.0]]) @ m
-            det = cv2.warpPerspective(self.world.detail, m, (w, h),
-                                      flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            # Nearest is fine for texel <= pixel noise (the optics blur follows) and 2.5x faster.
+            det = cv2.warpPerspective(self._detail_tiled, m, (w, h),
+                                      flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                                       borderMode=cv2.BORDER_WRAP)
             if fade < 1.0:
                 det = cv2.addWeighted(det, fade, det, 0.0, 128.0 * (1.0 - fade))
             img = cv2.multiply(img, cv2.merge([det, det, det]), scale=1.0 / 128.0)
 
+        t_warp = time.perf_counter()
         n_layers = self._composite_objects(img, r_wc, t_wc, gsd)
+        t_obj = time.perf_counter()
 
         if sky:
             mask = np.full((h, w), 255, np.uint8)
@@ -311,15 +326,19 @@ class CameraRenderer:
             bu, bv = bu * cfg.max_blur_px / blen, bv * cfg.max_blur_px / blen
             blen = cfg.max_blur_px
         img = _motion_blur(img, bu, bv, cfg.optics_blur_sigma_px)
+        t_blur = time.perf_counter()
 
         if cfg.noise_read_dn > 0 or cfg.noise_shot_gain > 0:
             oy, ox = self.rng.integers(0, self.NOISE_PAD, 2)
             unit = self._noise[oy:oy + h, ox:ox + w]
             sigma = cv2.LUT(img, np.repeat(self._sigma_lut[..., None], 3, axis=2))
-            img = cv2.add(img.astype(np.float32), cv2.multiply(unit, sigma), dtype=cv2.CV_8U)
+            img = cv2.add(img, cv2.multiply(unit, sigma), dtype=cv2.CV_8U)  # saturating
 
         boxes = self.person_boxes(pose)
-        stats = {"render_ms": (time.perf_counter() - t0) * 1e3, "gsd_m": gsd, "layers": n_layers}
+        t_end = time.perf_counter()
+        stats = {"render_ms": (t_end - t0) * 1e3, "ground_ms": (t_warp - t0) * 1e3,
+                 "objects_ms": (t_obj - t_warp) * 1e3, "blur_ms": (t_blur - t_obj) * 1e3,
+                 "noise_boxes_ms": (t_end - t_blur) * 1e3, "gsd_m": gsd, "layers": n_layers}
         return RenderedFrame(img, pose, boxes, blen, stats)
 
     def _composite_objects(self, img, r_wc, t_wc, gsd) -> int:
@@ -399,6 +418,7 @@ def bench_camera(n_frames: int = 40, altitude: float = 15.0, world_cfg: WorldCon
     renderer = CameraRenderer(cam, world, seed=1)
     x0, y0, x1, y1 = world.cfg.scatter_area_m
     render_ms, jpeg_ms, sizes, layers = [], [], [], []
+    stages: dict[str, list] = {k: [] for k in ("ground_ms", "objects_ms", "blur_ms", "noise_boxes_ms")}
     for i in range(n_frames + 3):
         frac = i / max(1, n_frames + 2)
         pos, q = level_pose(x0 + frac * (x1 - x0), (y0 + y1) / 2, altitude, yaw=0.3, roll=0.03)
@@ -411,12 +431,15 @@ def bench_camera(n_frames: int = 40, altitude: float = 15.0, world_cfg: WorldCon
             jpeg_ms.append((t2 - t1) * 1e3)
             sizes.append(len(data))
             layers.append(frame.stats["layers"])
+            for k in stages:
+                stages[k].append(frame.stats[k])
     total = np.add(render_ms, jpeg_ms)
     return {
         "frames": n_frames, "altitude_m": altitude,
         "resolution": [cam.width_px, cam.height_px],
         "world_generation_s": round(gen_s, 3),
         "render_ms": {"median": float(np.median(render_ms)), "p90": float(np.percentile(render_ms, 90))},
+        "stage_ms_median": {k: round(float(np.median(v)), 2) for k, v in stages.items()},
         "jpeg_ms": {"median": float(np.median(jpeg_ms))},
         "render_plus_jpeg_ms": {"median": float(np.median(total)), "p90": float(np.percentile(total, 90))},
         "jpeg_kb": {"median": float(np.median(sizes)) / 1024.0},

@@ -96,7 +96,8 @@ class WorldConfig(BaseModel):
                     "px, 90 MB); finer structure comes from the detail texture")
     detail_resolution_m: float = Field(0.01, gt=0.001, le=0.2,
                                        description="texel size of the tiled detail texture")
-    detail_size_px: int = Field(2048, ge=64, le=8192, description="detail texture side")
+    detail_size_px: int = Field(1024, ge=64, le=8192,
+                                description="detail texture side (period 10.24 m at 1 cm)")
     detail_strength: float = Field(0.3, ge=0.0, le=1.0,
                                    description="relative luminance modulation by the detail")
     sprite_resolution_m: float = Field(0.01, gt=0.001, le=0.1,

@@ -4,7 +4,7 @@ Multi-resolution, so a 300 x 250 m world fits in memory and a person at 15 m (1.
 still properly sampled:
 - `ground`: a coarse colour texture (default 5 cm/px, north-up: row 0 = north edge) with grass,
   soil patches, paths, tree crowns, bushes and rocks with their shadows.
-- `detail`: a small periodic luminance texture (default 2048 px at 1 cm/px = 20.48 m period)
+- `detail`: a small periodic luminance texture (default 1024 px at 1 cm/px = 10.24 m period)
   that the camera multiplies on top where the ground sample distance is finer than the ground
   texture (grass tufts, pebbles).
 - persons and distractors: high-resolution sprites (default 1 cm/px) in layers at their true
@@ -102,6 +102,13 @@ class WorldObject:
     ref: Person | Distractor
     layers: list[SpriteLayer]
     radius_m: float  # bound on the horizontal extent of all layers around (x, y)
+    _silhouette: np.ndarray | None = None
+
+    def silhouette_world(self) -> np.ndarray:
+        """(N, 3) ENU hull points of all non-shadow layers (cached): the object's extent."""
+        if self._silhouette is None:
+            self._silhouette = np.concatenate([ly.hull_world() for ly in self.layers if not ly.is_shadow])
+        return self._silhouette
 
 
 @dataclass
