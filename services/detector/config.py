@@ -2,8 +2,74 @@
 (services.common.config). Every tunable has a documented default here, none lives in code."""
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+
+class GeolocationConfig(BaseModel):
+    """Error model of the pose at capture, propagated into each detection's ground position."""
+    model_config = ConfigDict(extra="forbid")
+    pos_sigma_m: tuple[float, float, float] = Field(
+        (1.0, 1.0, 0.5), description="1-sigma camera position error, ENU metres (GNSS-like)")
+    att_sigma_rad: tuple[float, float, float] = Field(
+        (0.02, 0.02, 0.05), description="1-sigma attitude error about body x, y, z (roll, "
+                                        "pitch, yaw), radians")
+    time_skew_sigma_s: float = Field(
+        0.02, ge=0.0, description="1-sigma error of the capture time stamp vs the pose stamp")
+    pixel_sigma_px: float = Field(3.0, ge=0.0, description="1-sigma error of the box point")
+    box_point: str = Field(
+        "bottom_centre", description="which point of the box is intersected with the ground: "
+                                     "bottom_centre (feet of a standing person; equals the "
+                                     "centre at nadir for a lying one) | centre")
+    max_range_m: float = Field(200.0, gt=0.0, description="rays meeting the ground farther away "
+                                                          "are dropped (near-horizon boxes)")
+
+    @field_validator("box_point")
+    @classmethod
+    def _box_point(cls, v: str) -> str:
+        if v not in ("bottom_centre", "centre"):
+            raise ValueError(f"box_point must be bottom_centre or centre, got {v!r}")
+        return v
+
+
+class ConfirmationConfig(BaseModel):
+    """Cross-frame association: a person is confirmed by >= min_detections detections within
+    radius_m over >= min_frames distinct frames (issue 5)."""
+    model_config = ConfigDict(extra="forbid")
+    radius_m: float = Field(3.0, gt=0.0)
+    min_detections: int = Field(3, ge=1)
+    min_frames: int = Field(2, ge=1)
+    gate_sigma: float = Field(3.0, gt=0.0, description="Mahalanobis gate (sigmas) on top of the "
+                                                       "radius, for very uncertain detections")
+    track_timeout_s: float = Field(30.0, gt=0.0, description="unconfirmed tracks not seen for "
+                                                             "this long are forgotten")
 
 
 class DetectorConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
+    weights: str = Field("pretrained", description="pretrained | finetuned | PATH (.pt of ours "
+                                                   "or a TF OD API frozen .pb)")
+    cache_dir: str = Field("~/.cache/sar/detector",
+                           description="where `sar detector fetch-weights` keeps the converted "
+                                       "weights (and the original frozen graph)")
+    finetuned_path: str = Field("services/detector/weights/finetuned.pt",
+                                description="fine-tuned weights (relative to the repo root)")
+    score_threshold: float = Field(0.3, ge=0.0, le=1.0)
+    nms_iou: float = Field(0.6, gt=0.0, le=1.0, description="NMS IoU within a tile (the TF "
+                                                             "graph's value)")
+    merge_iou: float = Field(0.5, gt=0.0, le=1.0, description="NMS IoU across tiles, full frame")
+    tiling: bool = True
+    target_person_px: float = Field(30.0, gt=0.0, description="body width wanted at model input")
+    person_width_m: float = Field(0.5, gt=0.0, description="body width used to size tiles")
+    person_length_m: float = Field(1.8, gt=0.0, description="body length: tiles overlap by it "
+                                                            "so a lying person fits in one")
+    tile_overlap_px: int = Field(32, ge=0, description="minimum overlap between neighbouring "
+                                                       "tiles, source pixels")
+    max_tiles: int = Field(64, ge=1, description="cap per frame (low altitude = many tiles)")
+    threads: int = Field(2, ge=1, le=64, description="torch intra-op threads")
+    max_batch: int = Field(8, ge=1, le=256, description="tiles per forward: a frame's tiles go "
+                                                        "through in batches of this many (8 is "
+                                                        "fastest per tile on 2 CPU threads; "
+                                                        "32 thrashes the cache)")
+    crop_margin: float = Field(0.5, ge=0.0, description="crop = box grown by this fraction")
+    geolocation: GeolocationConfig = Field(default_factory=GeolocationConfig)
+    confirmation: ConfirmationConfig = Field(default_factory=ConfirmationConfig)

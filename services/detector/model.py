@@ -115,9 +115,16 @@ class SSDSpec:
 
 
 class TFConv2d(nn.Conv2d):
-    """Conv2d (+ folded BatchNorm bias) + optional ReLU6 with TF 'SAME' padding."""
+    """Conv2d (+ folded BatchNorm bias) + optional ReLU6 with TF 'SAME' padding.
 
-    def __init__(self, spec: ConvSpec):
+    Where SAME padding is asymmetric (pad (b, a), a = b + 1: stride 2 on an even size), an
+    explicit F.pad would copy the whole activation. Instead the kernel is grown by a zero
+    first row/column and the conv padded symmetrically by a: the window then starts b pixels
+    before the output's stride point, exactly as TF's. Output size and values are identical.
+    The plan is made for `plan_hw` (the model's input size); other sizes fall back to F.pad.
+    """
+
+    def __init__(self, spec: ConvSpec, plan_hw: tuple[int, int] | None = None):
         groups = spec.in_ch if spec.depthwise else 1
         super().__init__(spec.in_ch, spec.out_ch, spec.kernel, stride=spec.stride,
                          padding=0, groups=groups, bias=True)
@@ -125,40 +132,56 @@ class TFConv2d(nn.Conv2d):
         self.relu6 = spec.relu6
         self.k = spec.kernel
         self.s = spec.stride
-        if spec.stride == 1 and spec.kernel % 2 == 1:
-            self.padding = (spec.kernel // 2, spec.kernel // 2)  # SAME = symmetric here
-            self._dynamic_pad = False
-        else:
-            self._dynamic_pad = True
+        self.plan_hw = plan_hw
+        self.grow = (0, 0)        # zero rows/cols prepended to the kernel (planned size)
+        self.sym_pad = (0, 0)     # symmetric conv padding (planned size)
+        if plan_hw is not None:
+            (bt, at), (bl, al) = (self.same_pad(plan_hw[0], self.k, self.s),
+                                  self.same_pad(plan_hw[1], self.k, self.s))
+            self.grow = (at - bt, al - bl)
+            self.sym_pad = (at, al)
 
     @staticmethod
     def same_pad(n: int, k: int, s: int) -> tuple[int, int]:
         total = max((math.ceil(n / s) - 1) * s + k - n, 0)
         return total // 2, total - total // 2
 
+    @staticmethod
+    def out_size(n: int, s: int) -> int:
+        return math.ceil(n / s)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self._dynamic_pad:
+        if self.plan_hw is not None and tuple(x.shape[-2:]) == self.plan_hw:
+            w = self.weight
+            if self.grow != (0, 0):
+                w = F.pad(w, (self.grow[1], 0, self.grow[0], 0))
+            y = F.conv2d(x, w, self.bias, self.stride, self.sym_pad, 1, self.groups)
+        else:
             top, bottom = self.same_pad(x.shape[-2], self.k, self.s)
             left, right = self.same_pad(x.shape[-1], self.k, self.s)
             if top or bottom or left or right:
                 x = F.pad(x, (left, right, top, bottom))
-        x = super().forward(x)
-        return F.relu6(x) if self.relu6 else x
+            y = F.conv2d(x, self.weight, self.bias, self.stride, 0, 1, self.groups)
+        return F.relu6(y, inplace=True) if self.relu6 else y
 
 
 class Block(nn.Module):
-    def __init__(self, spec: BlockSpec):
+    def __init__(self, spec: BlockSpec, in_hw: tuple[int, int] | None = None):
         super().__init__()
         self.residual = spec.residual
         self.expansion_index = spec.expansion_index
         self.names = []
         if spec.kind == "conv" and len(spec.convs) != 1:
             raise ValueError(f"block {spec.name!r}: a plain conv block has one conv")
+        hw = in_hw
         for conv in spec.convs:
             # inverted residuals keep TF's expand/depthwise/project names; plain blocks: conv
             name = conv.tf_scope.rsplit("/", 1)[-1] if spec.kind == "inverted_residual" else "conv"
-            self.add_module(name, TFConv2d(conv))
+            self.add_module(name, TFConv2d(conv, hw))
             self.names.append(name)
+            if hw is not None:
+                hw = (TFConv2d.out_size(hw[0], conv.stride), TFConv2d.out_size(hw[1], conv.stride))
+        self.out_hw = hw
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         inp = x
@@ -173,11 +196,11 @@ class Block(nn.Module):
 
 
 class Predictor(nn.Module):
-    def __init__(self, spec: PredictorSpec):
+    def __init__(self, spec: PredictorSpec, in_hw: tuple[int, int] | None = None):
         super().__init__()
         self.num_classes = spec.num_classes
-        self.box_encoding = nn.Sequential(*[TFConv2d(c) for c in spec.box])
-        self.class_predictor = nn.Sequential(*[TFConv2d(c) for c in spec.cls])
+        self.box_encoding = nn.Sequential(*[TFConv2d(c, in_hw) for c in spec.box])
+        self.class_predictor = nn.Sequential(*[TFConv2d(c, in_hw) for c in spec.cls])
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         n = x.shape[0]
@@ -194,14 +217,20 @@ class SSD(nn.Module):
     def __init__(self, spec: SSDSpec):
         super().__init__()
         self.spec = spec
-        self.features = nn.ModuleDict({b.name: Block(b) for b in spec.blocks})
-        self.box_predictors = nn.ModuleList([Predictor(p) for p in spec.predictors])
+        self._anchor_cache: dict[tuple[int, int], torch.Tensor] = {}
+        grids = self.feature_grid_sizes(spec.input_hw)
+        blocks, hw = {}, tuple(spec.input_hw)
+        for b in spec.blocks:
+            blocks[b.name] = Block(b, hw)
+            hw = blocks[b.name].out_hw
+        self.features = nn.ModuleDict(blocks)
+        self.box_predictors = nn.ModuleList([Predictor(p, g)
+                                             for p, g in zip(spec.predictors, grids)])
         names = [b.name for b in spec.blocks]
         for block, which in spec.taps:
             if block not in names:
                 raise ValueError(f"feature map tap {block!r} names no block")
         self._taps = {(b, w): i for i, (b, w) in enumerate(spec.taps)}
-        self._anchor_cache: dict[tuple[int, int], torch.Tensor] = {}
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         feats: list[torch.Tensor | None] = [None] * len(self._taps)
@@ -234,8 +263,7 @@ class SSD(nn.Module):
         sizes: dict[tuple[str, str], tuple[int, int]] = {}
         for b in self.spec.blocks:
             for i, c in enumerate(b.convs):
-                if c.stride > 1:
-                    h, w = math.ceil(h / c.stride), math.ceil(w / c.stride)
+                h, w = TFConv2d.out_size(h, c.stride), TFConv2d.out_size(w, c.stride)
                 if i == b.expansion_index:
                     sizes[(b.name, "expansion")] = (h, w)
             sizes[(b.name, "output")] = (h, w)
