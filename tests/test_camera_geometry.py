@@ -218,3 +218,20 @@ def test_bad_render_inputs_are_rejected(plain_world):
         renderer.render([0, 0, -1.0], [1, 0, 0, 0])
     with pytest.raises(ValueError, match="body_rates"):
         renderer.render([0, 0, 15.0], [1, 0, 0, 0], body_rates=(np.inf, 0, 0))
+
+
+def test_body_camera_keeps_its_rate_and_publishes_metadata(plain_world):
+    from services.sim.camera import BodyCamera
+    cam = BodyCamera(CameraConfig(rate_hz=10.0), plain_world)
+    pos, q = level_pose(0, 0, 15.0)
+    times = [i * 0.01 for i in range(100)]  # a 100 Hz sim loop for 1 s
+    frames = [cam.capture(t, pos, q) for t in times if cam.due(t)]
+    assert [round(f.sim_time, 2) for f in frames] == [round(0.1 * i, 2) for i in range(10)]
+    assert cam.due(1.0) and not cam.due(0.95)
+    late = cam.capture(1.35, pos, q)  # a stalled loop: slots 1.0..1.3 are skipped, not queued
+    assert late.index == 10 and not cam.due(1.39) and cam.due(1.4)
+    meta = late.metadata()
+    assert meta["sim_time"] == 1.35 and meta["width_px"] == 1280 and meta["distortion"] is None
+    assert np.allclose(meta["k"], intrinsics(CameraConfig()))
+    img = cv2.imdecode(np.frombuffer(late.jpeg, np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == (720, 1280, 3)

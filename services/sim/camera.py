@@ -400,6 +400,48 @@ class CameraRenderer:
         return 1
 
 
+@dataclass
+class CapturedFrame:
+    """What the sim publishes for one capture: JPEG bytes plus pose, intrinsics and sim time."""
+    index: int
+    sim_time: float
+    jpeg: bytes
+    pose: CameraPose
+    boxes: list[PersonBox]  # ground truth, for training/evaluation only
+
+    def metadata(self) -> dict:
+        return {"index": self.index, "sim_time": self.sim_time, **self.pose.as_dict(),
+                "gt_persons": [{"id": b.person_id, "box_xyxy_px": list(b.box_xyxy_px),
+                                "visible_fraction": b.visible_fraction} for b in self.boxes]}
+
+
+class BodyCamera:
+    """The camera at its frame rate in sim time: `due(t)` says a frame is owed, `capture()`
+    renders and JPEG-encodes it. Missed slots are skipped (never a backlog)."""
+
+    def __init__(self, cfg: CameraConfig, world: World, seed: int = 0):
+        self.cfg = cfg
+        self.renderer = CameraRenderer(cfg, world, seed)
+        self.period = 1.0 / cfg.rate_hz
+        self.next_time = 0.0
+        self.index = 0
+
+    def due(self, sim_time: float) -> bool:
+        return sim_time >= self.next_time - 1e-9
+
+    def capture(self, sim_time: float, pos, q, body_rates=(0.0, 0.0, 0.0),
+                velocity=(0.0, 0.0, 0.0)) -> CapturedFrame:
+        if not math.isfinite(sim_time):
+            raise ValueError(f"capture: sim_time must be finite, got {sim_time!r}")
+        frame = self.renderer.render(pos, q, body_rates=body_rates, velocity=velocity)
+        out = CapturedFrame(self.index, float(sim_time), encode_jpeg(frame.image, self.cfg.jpeg_quality),
+                            frame.pose, frame.boxes)
+        self.index += 1
+        slots = math.floor((sim_time - self.next_time) / self.period + 1e-9) + 1
+        self.next_time += max(1, slots) * self.period
+        return out
+
+
 def level_pose(x: float, y: float, altitude: float, yaw: float = 0.0, roll: float = 0.0,
                pitch: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(pos, q) for a body at (x, y, altitude) ENU with ZYX Euler angles (rad): a convenience

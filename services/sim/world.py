@@ -385,7 +385,9 @@ class World:
 
     # --- objects
     def _object_rng(self, kind: str, oid: int) -> np.random.Generator:
-        return np.random.default_rng([self.cfg.seed, 1 if kind == "person" else 2, oid])
+        # spawn_key, not [seed, kind, id]: the latter gave correlated first draws for small ids.
+        return np.random.default_rng(np.random.SeedSequence(
+            self.cfg.seed, spawn_key=(1 if kind == "person" else 2, oid)))
 
     def _sun_dirs(self):
         az = math.radians(self.cfg.sun_azimuth_deg)
