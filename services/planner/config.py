@@ -1,9 +1,118 @@
 """Tunables of services/planner: one section (`[planner]`) of the project's one config
-(services.common.config). Every tunable has a documented default here, none lives in code."""
+(services.common.config). Every tunable has a documented default here, none lives in code.
+
+Sub-tables: `[planner.camera]` (the body-fixed camera), `[planner.airframe]` (energy model),
+`[planner.limits]` (trajectory speed/acceleration/jerk limits).
+"""
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class CameraSettings(BaseModel):
+    """Body-fixed camera. Defaults: Raspberry Pi Camera Module v2 (Sony IMX219: 3.68 x 2.76 mm
+    sensor, f = 3.04 mm, 62.2 x 48.8 deg full-sensor FOV) streaming 1280 x 720. The 16:9 output
+    uses the full sensor width and a centred crop of its height (square pixels), so the vertical
+    FOV of the stream is about 37.6 deg, not 48.8."""
+    model_config = ConfigDict(extra="forbid")
+    sensor_width_mm: float = Field(3.68, gt=0)
+    sensor_height_mm: float = Field(2.76, gt=0)
+    focal_length_mm: float = Field(3.04, gt=0)
+    image_width_px: int = Field(1280, gt=0)
+    image_height_px: int = Field(720, gt=0)
+    # Optical axis tilt from straight down towards the body's nose [deg]; 0 = nadir. The camera
+    # is fixed to the body (no gimbal), so the vehicle's own tilt adds to this.
+    mount_pitch_deg: float = Field(0.0, ge=-60.0, le=60.0)
+    # Image width across track (QGC "landscape"): the transect spacing comes from the width.
+    landscape: bool = True
+    frame_rate_hz: float = Field(5.0, gt=0, description="frames the detector sees per second")
+
+
+class AirframeSettings(BaseModel):
+    """Energy model inputs (services.planner.energy): momentum theory with a figure of merit.
+    Defaults: a 1.5 kg 450-mm quadrotor with 10-inch propellers and a 4S 5000 mAh LiPo."""
+    model_config = ConfigDict(extra="forbid")
+    mass_kg: float = Field(1.5, gt=0)
+    rotor_count: int = Field(4, ge=1)
+    rotor_diameter_m: float = Field(0.254, gt=0)
+    figure_of_merit: float = Field(0.6, gt=0, le=1.0, description="hover FM of the rotors")
+    drive_efficiency: float = Field(0.8, gt=0, le=1.0, description="motor x ESC efficiency")
+    drag_area_m2: float = Field(0.04, ge=0, description="C_D * frontal area of the body [m^2]")
+    avionics_power_w: float = Field(12.0, ge=0, description="FC + companion computer + camera")
+    air_density: float = Field(1.225, gt=0, description="kg/m^3")
+    battery_voltage_v: float = Field(14.8, gt=0, description="4S nominal")
+    battery_capacity_mah: float = Field(5000.0, gt=0)
+    usable_fraction: float = Field(0.9, gt=0, le=1.0, description="of nominal energy, to cut-off")
+    reserve_fraction: float = Field(0.2, ge=0, lt=1.0,
+                                    description="of usable energy kept for landing and margin")
+
+
+class TrajectoryLimits(BaseModel):
+    """Limits the reference trajectory honours (services.planner.trajectory)."""
+    model_config = ConfigDict(extra="forbid")
+    search_speed_mps: float = Field(5.0, gt=0, description="along the search lanes")
+    transit_speed_mps: float = Field(6.0, gt=0, description="take-off site <-> area legs")
+    climb_speed_mps: float = Field(2.0, gt=0)
+    descent_speed_mps: float = Field(1.0, gt=0, description="landing descent")
+    max_accel_mps2: float = Field(2.0, gt=0)
+    max_jerk_mps3: float = Field(5.0, gt=0)
+    max_yaw_rate_dps: float = Field(45.0, gt=0)
+    # A corner is rounded by blending the two legs' velocities; the corner speed is chosen so the
+    # rounded path stays within this distance of the polyline corner (keeps the no-fly margin).
+    max_corner_cut_m: float = Field(1.0, gt=0)
+    # Turns sharper than this are flown stop-and-go (a blend would turn back before the corner).
+    max_blend_turn_deg: float = Field(135.0, gt=0, le=179.0)
+    yaw_mode: Literal["grid", "along_track"] = Field(
+        "grid", description="grid: hold the grid-axis yaw over the search (fly alternate lanes "
+        "backwards, no yaw transients); along_track: face the direction of travel")
 
 
 class PlannerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
+    altitude_m: float = Field(15.0, description="search altitude above home [m] (paper: 15 m)")
+    min_altitude_m: float = Field(3.0, gt=0)
+    max_altitude_m: float = Field(120.0, gt=0, description="regulatory ceiling (EU open cat.)")
+    # Side overlap 30 %: keeps the footprint edges covered while the body-fixed camera rolls in
+    # turns and gusts; front overlap only sets QGC's trigger distance (the detector sees frames).
+    side_overlap: float = Field(0.3, ge=0.0, lt=0.95)
+    front_overlap: float = Field(0.5, ge=0.0, lt=0.95)
+    spacing_source: Literal["footprint", "sweep_width"] = Field(
+        "footprint", description="lane spacing from the camera footprint (QGC CameraCalc) or "
+        "from the detector's effective sweep width")
+    sweep_width_m: float = Field(12.0, gt=0, description="detector effective sweep width [m], "
+                                 "used when spacing_source = sweep_width")
+    max_gsd_cm: float = Field(2.5, gt=0, description="coarsest ground sample distance [cm/px] "
+                              "at which a person still counts as imaged")
+    pattern: Literal["parallel", "spiral", "expanding_square"] = "parallel"
+    turnaround_m: float = Field(2.0, ge=0, description="lanes run this far past the area edge")
+    no_fly_margin_m: float = Field(3.0, ge=0, description="clearance kept from no-fly zones")
+    grid_angle_deg: float | None = Field(None, description="fixed lane direction (deg from east, "
+                                         "CCW); None = choose the one minimising path and turns")
+    turn_cost_m: float = Field(10.0, ge=0, description="path-length equivalent of one turn when "
+                               "choosing the grid angle")
+    inspect_altitude_m: float = Field(8.0, description="descend to this over a confirmed person")
+    inspect_hover_s: float = Field(10.0, ge=0)
+    continue_after_find: bool = Field(True, description="RESUME the search after INSPECT (else RTL)")
+    preflight_timeout_s: float = Field(60.0, gt=0)
+    same_person_radius_m: float = Field(10.0, ge=0, description="a confirmed person this close "
+                                        "to one already inspected is the same person")
+    landed_altitude_m: float = Field(0.3, gt=0, description="below this at the end of LAND: DONE")
+    arrive_tolerance_m: float = Field(1.0, gt=0, description="reached-a-point tolerance")
+    fleet_altitude_step_m: float = Field(2.0, ge=0, description="altitude separation per vehicle")
+    coverage_cell_m: float = Field(0.5, gt=0, description="coverage raster cell size")
+    camera: CameraSettings = Field(default_factory=CameraSettings)
+    airframe: AirframeSettings = Field(default_factory=AirframeSettings)
+    limits: TrajectoryLimits = Field(default_factory=TrajectoryLimits)
+
+    @model_validator(mode="after")
+    def _check_altitudes(self):
+        if not self.min_altitude_m < self.max_altitude_m:
+            raise ValueError("planner.min_altitude_m must be below planner.max_altitude_m")
+        for name in ("altitude_m", "inspect_altitude_m"):
+            v = getattr(self, name)
+            if not self.min_altitude_m <= v <= self.max_altitude_m:
+                raise ValueError(f"planner.{name}={v} outside [{self.min_altitude_m}, "
+                                 f"{self.max_altitude_m}] m")
+        return self

@@ -1,0 +1,423 @@
+"""The mission state machine, as a pure class driven by explicit inputs (no clock, no I/O).
+
+    IDLE -start-> PREFLIGHT -(autopilot and services ready)-> TAKEOFF -> TRANSIT -> SEARCH
+    SEARCH -(confirmed person)-> INSPECT (fly over it, descend, hover, report) -> RESUME | RTL
+    RESUME -> SEARCH;  SEARCH -(last lane done)-> RTL -> LAND -> DONE
+    pause: any airborne state but LAND -> HOLD; resume: HOLD -> the paused state,
+           RTL (not aborted, search unfinished) -> RESUME
+    rtl: airborne, not already returning or landing -> RTL;  land: airborne -> LAND (in place)
+    abort: PREFLIGHT -> IDLE; airborne, not returning/landing -> RTL (the mission cannot resume)
+    energy: remaining - cost of the way home <= reserve -> RTL
+An invalid command in the current state is rejected with a reason (CommandResult).
+
+`tick(t, vehicle_state, inputs)` returns a MissionOutput with the Reference to fly (None on the
+ground), progress (lanes done, area covered, time and energy left), transitions, reports.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from services.common.flight import Reference, VehicleState
+from services.planner.coverage import CoverageGrid
+from services.planner.energy import BudgetMonitor
+from services.planner.patterns import SearchPath
+from services.planner.plan import MissionPlan, route_legs, search_yaw
+from services.planner.trajectory import Leg, Trajectory
+
+
+class State(str, Enum):
+    IDLE = "IDLE"
+    PREFLIGHT = "PREFLIGHT"
+    TAKEOFF = "TAKEOFF"
+    TRANSIT = "TRANSIT"
+    SEARCH = "SEARCH"
+    INSPECT = "INSPECT"
+    RESUME = "RESUME"
+    RTL = "RTL"
+    LAND = "LAND"
+    HOLD = "HOLD"
+    DONE = "DONE"
+
+
+COMMANDS = ("start", "pause", "resume", "abort", "rtl", "land")
+GROUND = {State.IDLE, State.PREFLIGHT, State.DONE}
+# Airborne states an operator may interrupt (LAND is committed, RTL only by land/pause).
+INTERRUPTIBLE = {State.TAKEOFF, State.TRANSIT, State.SEARCH, State.INSPECT, State.RESUME,
+                 State.HOLD}
+_KIND_STATE = {"takeoff": State.TAKEOFF, "transit": State.TRANSIT, "search": State.SEARCH,
+               "turn": State.SEARCH, "resume": State.RESUME, "return": State.RTL,
+               "land": State.LAND, "inspect": State.INSPECT, "hover": State.HOLD}
+
+
+@dataclass
+class MissionInputs:
+    """What the adapter feeds each tick. Readiness flags are sticky (None = no news)."""
+    autopilot_ready: bool | None = None
+    services_ready: bool | None = None
+    person_xy: tuple[float, float] | None = None  # a confirmed person's estimated ENU position
+    commands: list[str] = field(default_factory=list)
+    battery_remaining_wh: float | None = None
+
+
+@dataclass
+class CommandResult:
+    command: str
+    accepted: bool
+    reason: str
+    state_before: State
+    state_after: State
+
+
+@dataclass
+class Progress:
+    state: State
+    lanes_done: int
+    lanes_total: int
+    area_covered: float       # fraction of the region imaged at the required GSD
+    covered_m2: float
+    time_left_s: float        # on the current reference (ends landed, except HOLD/INSPECT)
+    energy_used_wh: float
+    energy_left_wh: float     # above the reserve
+
+
+@dataclass
+class MissionOutput:
+    t: float
+    state: State
+    reference: Reference | None
+    progress: Progress
+    command_results: list[CommandResult] = field(default_factory=list)
+    transitions: list[tuple[State, State, str]] = field(default_factory=list)
+    reports: list[dict] = field(default_factory=list)
+
+
+class MissionManager:
+    def __init__(self, plan: MissionPlan):
+        self.plan = plan
+        self.cfg = plan.config
+        self.state = State.IDLE
+        self.t = 0.0
+        self.traj: Trajectory | None = None
+        self.offset = 0.0
+        self.search_rem: SearchPath | None = None  # search still to fly (from the resume point)
+        self.search_leg0 = 0                       # its first leg's index in self.traj
+        self.lanes_total = plan.search.lane_count
+        self.lanes_done: set[int] = set()
+        self.paused_from: State | None = None
+        self.aborted = False
+        self.persons: list[np.ndarray] = []
+        self.inspect_xy: np.ndarray | None = None
+        self.autopilot_ready = False
+        self.services_ready = False
+        self.preflight_t = 0.0
+        self.last_ref: Reference | None = None
+        self.monitor = BudgetMonitor(plan.energy, self.cfg.limits.transit_speed_mps,
+                                     self.cfg.limits.descent_speed_mps)
+        self.coverage = CoverageGrid(plan.area.region, plan.camera, self.cfg.max_gsd_cm,
+                                     max(self.cfg.coverage_cell_m, 1.0))
+        self._next_frame_t = -math.inf
+        self._transitions: list[tuple[State, State, str]] = []
+        self._reports: list[dict] = []
+        self.alt = plan.altitude_m
+        self.yaw = search_yaw(self.cfg, plan.search)
+
+    # --- commands -------------------------------------------------------------------------------
+    def command(self, name: str) -> CommandResult:
+        before = self.state
+        name = (name or "").strip().lower()
+        ok, reason = self._apply(name)
+        return CommandResult(name, ok, reason, before, self.state)
+
+    def _apply(self, name: str) -> tuple[bool, str]:
+        s = self.state
+        if name not in COMMANDS:
+            return False, f"unknown command {name!r} (one of {', '.join(COMMANDS)})"
+        if name == "start":
+            if s not in (State.IDLE, State.DONE):
+                return False, f"a mission is already running (state {s.value})"
+            self._reset_mission()
+            self._go(State.PREFLIGHT, "start")
+            self.preflight_t = self.t
+            return True, "preflight checks"
+        if s in (State.IDLE, State.DONE):
+            return False, f"not flying (state {s.value}); use start"
+        if name == "abort":
+            if s == State.PREFLIGHT:
+                self._go(State.IDLE, "abort")
+                return True, "mission cancelled before take-off"
+            if s in INTERRUPTIBLE:
+                self.aborted = True
+                self._leave_search()
+                self._start_rtl("abort")
+                return True, "mission aborted, returning home"
+            return False, f"already {'returning home' if s == State.RTL else 'landing'}"
+        if s == State.PREFLIGHT:
+            return False, f"{name} is not possible during preflight (only abort)"
+        if name == "pause":
+            if s == State.HOLD:
+                return False, "already paused"
+            if s == State.LAND:
+                return False, "landing cannot be paused"
+            self._leave_search()
+            self.paused_from = s
+            self._set_traj(Trajectory.through(self._here()[None, :], [], self.cfg.limits,
+                                              t0=0.0, initial_velocity=self._vel(),
+                                              initial_yaw=self._yaw()))
+            self._go(State.HOLD, "pause")
+            return True, f"holding (paused {s.value})"
+        if name == "resume":
+            if s == State.HOLD:
+                return self._resume_from(self.paused_from)
+            if s == State.RTL and not self.aborted and self._search_left():
+                self._start_to_search(State.RESUME, "resume")
+                return True, "resuming the search"
+            if s == State.RTL:
+                return False, "the mission was aborted" if self.aborted else "search is complete"
+            return False, f"nothing to resume (state {s.value})"
+        if name == "rtl":
+            if s == State.RTL:
+                return False, "already returning home"
+            if s == State.LAND:
+                return False, "landing in progress"
+            self._leave_search()
+            self._start_rtl("rtl")
+            return True, "returning home"
+        if name == "land":
+            if s == State.LAND:
+                return False, "already landing"
+            self._leave_search()
+            self._start_land("land")
+            return True, "landing here"
+        return False, "unreachable"
+
+    # --- tick ---------------------------------------------------------------------------------
+    def tick(self, t: float, vehicle: VehicleState, inputs: MissionInputs | None = None
+             ) -> MissionOutput:
+        if not math.isfinite(t):
+            raise ValueError(f"tick time must be finite, got {t}")
+        self.t = float(t)
+        inputs = inputs or MissionInputs()
+        results = [self.command(c) for c in inputs.commands]
+        if inputs.autopilot_ready is not None:
+            self.autopilot_ready = bool(inputs.autopilot_ready)
+        if inputs.services_ready is not None:
+            self.services_ready = bool(inputs.services_ready)
+        ref = None
+        if self.state == State.PREFLIGHT:
+            if self.autopilot_ready and self.services_ready:
+                self.search_rem = self.plan.search
+                self.search_leg0 = next(i for i, lg in enumerate(self.plan.legs)
+                                        if lg.kind in ("search", "turn"))
+                self._set_traj(self.plan.trajectory)
+                self._go(State.TAKEOFF, "autopilot and services ready")
+            elif self.t - self.preflight_t > self.cfg.preflight_timeout_s:
+                self._go(State.IDLE, "preflight timeout: autopilot or services not ready")
+        if self.state not in GROUND and self.traj is not None:
+            tau = self.t - self.offset
+            ref = self.traj.sample(tau)
+            self.last_ref = ref
+            self._follow(tau, vehicle, inputs)
+            if self.state not in GROUND and self.traj is not None:
+                ref = self.traj.sample(self.t - self.offset)
+                self.last_ref = ref
+            else:
+                ref = None
+        # Energy and coverage from what the vehicle actually does.
+        self.monitor.update(self.t, vehicle.vel, None if ref is None else ref.acc,
+                            inputs.battery_remaining_wh)
+        if vehicle.pos[2] > 0.5 and self.t >= self._next_frame_t:
+            self.coverage.add_pose(vehicle.pos, vehicle.q)
+            self._next_frame_t = self.t + 1.0 / self.cfg.camera.frame_rate_hz
+        out = MissionOutput(self.t, self.state, ref, self.progress(), results,
+                            self._transitions, self._reports)
+        self._transitions, self._reports = [], []
+        return out
+
+    def _follow(self, tau: float, vehicle: VehicleState, inputs: MissionInputs) -> None:
+        s = self.state
+        traj = self.traj
+        # Lanes completed on this reference.
+        if self.search_rem is not None and s in (State.SEARCH, State.RESUME, State.TRANSIT,
+                                                  State.TAKEOFF, State.RTL, State.LAND):
+            for k, lane in enumerate(self.search_rem.lane_of_leg):
+                i = self.search_leg0 + k
+                if lane >= 0 and i < len(traj.legs) and traj.leg_end_t[i] <= tau:
+                    self.lanes_done.add(lane)
+        # Energy reserve.
+        if s in INTERRUPTIBLE and self.monitor.must_return(vehicle.pos, self.plan.home_xy):
+            self._leave_search()
+            self._start_rtl("energy reserve reached")
+            return
+        if s == State.SEARCH and inputs.person_xy is not None:
+            p = np.asarray(inputs.person_xy, float)[:2]
+            if np.all(np.isfinite(p)) and all(np.linalg.norm(p - q) > self.cfg.same_person_radius_m
+                                              for q in self.persons):
+                self.persons.append(p)
+                self._leave_search()
+                self._start_inspect(p)
+                return
+        if s == State.INSPECT and tau >= traj.duration:
+            self._reports.append({"t": self.t, "person_xy": [float(v) for v in self.inspect_xy],
+                                  "vehicle_pos": [float(v) for v in vehicle.pos],
+                                  "altitude_m": float(vehicle.pos[2])})
+            if self.cfg.continue_after_find and self._search_left():
+                self._start_to_search(State.RESUME, "person reported, resuming")
+            else:
+                self._start_rtl("person reported")
+            return
+        if s in (State.HOLD, State.INSPECT):
+            return
+        if s == State.LAND and tau >= traj.duration:
+            if vehicle.pos[2] <= self.cfg.landed_altitude_m:
+                self.traj = None
+                self._go(State.DONE, "landed")
+            return
+        kind = traj.legs[traj.leg_at(tau)].kind
+        new = _KIND_STATE.get(kind, s)
+        if new != s:
+            reason = {State.RTL: "search complete", State.LAND: "home reached",
+                      State.SEARCH: "search area reached", State.TRANSIT: "take-off altitude "
+                      "reached"}.get(new, kind)
+            if new == State.RTL:
+                self.search_rem = None
+            self._go(new, reason)
+
+    # --- progress -----------------------------------------------------------------------------
+    def progress(self) -> Progress:
+        left = 0.0
+        if self.traj is not None and self.state not in GROUND:
+            left = max(0.0, self.traj.duration - (self.t - self.offset))
+        return Progress(self.state, len(self.lanes_done), self.lanes_total,
+                        self.coverage.fraction, self.coverage.covered_area_m2, left,
+                        self.monitor.used_wh,
+                        self.monitor.remaining_wh - self.monitor.model.reserve_wh)
+
+    # --- helpers ----------------------------------------------------------------------------------
+    def _go(self, new: State, reason: str) -> None:
+        if new != self.state:
+            self._transitions.append((self.state, new, reason))
+            self.state = new
+
+    def _reset_mission(self) -> None:
+        self.lanes_done = set()
+        self.persons = []
+        self.aborted = False
+        self.paused_from = None
+        self.search_rem = None
+        self.traj = None
+        self.coverage.covered[:] = False
+        self.monitor.used_wh = 0.0
+        self.monitor.measured_remaining_wh = None
+
+    def _set_traj(self, traj: Trajectory) -> None:
+        self.traj = traj
+        self.offset = self.t - traj.t_start
+
+    def _here(self) -> np.ndarray:
+        return np.asarray(self.last_ref.pos if self.last_ref is not None else [0, 0, 0], float)
+
+    def _vel(self) -> np.ndarray:
+        return np.asarray(self.last_ref.vel if self.last_ref is not None else [0, 0, 0], float)
+
+    def _yaw(self) -> float:
+        return float(self.last_ref.yaw) if self.last_ref is not None else 0.0
+
+    def _search_left(self) -> bool:
+        return self.search_rem is not None and any(
+            ln >= 0 and ln not in self.lanes_done for ln in self.search_rem.lane_of_leg)
+
+    def _leave_search(self) -> None:
+        """Remember where the search was left: the rest of the current leg onward."""
+        if self.search_rem is None or self.traj is None:
+            return
+        tau = self.t - self.offset
+        i = self.traj.leg_at(tau) - self.search_leg0
+        rem = self.search_rem
+        if i < 0:
+            return  # not in the search yet: keep all of it
+        if i >= len(rem.lane_of_leg):
+            self.search_rem = None
+            return
+        here = self._here()[:2]
+        wps = np.vstack([here, rem.waypoints[i + 1:]])
+        self.search_rem = SearchPath(rem.pattern, wps, list(rem.lane_of_leg[i:]), rem.spacing_m,
+                                     rem.grid_angle_deg)
+        self.search_leg0 = 0
+
+    def _start_to_search(self, state: State, reason: str, first_kind: str = "resume") -> None:
+        pts, legs = route_legs(self.cfg, self.plan.router, self._here(), self.search_rem,
+                               self.alt, self.plan.home_xy, takeoff=False, yaw=self.yaw)
+        k0 = next(i for i, lg in enumerate(legs) if lg.kind in ("search", "turn"))
+        for lg in legs[:k0]:
+            lg.kind = first_kind
+        self.search_leg0 = k0
+        self._set_traj(Trajectory.through(pts, legs, self.cfg.limits, initial_velocity=self._vel(),
+                                          initial_yaw=self._yaw()))
+        self._go(state, reason)
+
+    def _start_rtl(self, reason: str) -> None:
+        here = self._here()
+        home = self.plan.home_xy
+        lim = self.cfg.limits
+        pts = [here]
+        legs = []
+        if here[2] < self.alt - 0.5:
+            pts.append(np.array([here[0], here[1], self.alt]))
+            legs.append(Leg("return", -1, lim.transit_speed_mps, lim.climb_speed_mps, self.yaw))
+        z = max(here[2], self.alt) if len(pts) > 1 else here[2]
+        for p in self.plan.router.route(pts[-1][:2], home)[1:]:
+            pts.append(np.array([p[0], p[1], z]))
+            legs.append(Leg("return", -1, lim.transit_speed_mps, lim.climb_speed_mps, self.yaw))
+        pts.append(np.array([home[0], home[1], 0.0]))
+        legs.append(Leg("land", -1, lim.transit_speed_mps, lim.descent_speed_mps, self.yaw))
+        self._set_traj(Trajectory.through(np.array(pts), legs, lim, initial_velocity=self._vel(),
+                                          initial_yaw=self._yaw()))
+        self._go(State.RTL, reason)
+
+    def _start_land(self, reason: str) -> None:
+        here = self._here()
+        lim = self.cfg.limits
+        self._set_traj(Trajectory.through(
+            np.array([here, [here[0], here[1], 0.0]]),
+            [Leg("land", -1, lim.transit_speed_mps, lim.descent_speed_mps, None)], lim,
+            initial_velocity=self._vel(), initial_yaw=self._yaw()))
+        self._go(State.LAND, reason)
+
+    def _start_inspect(self, p: np.ndarray) -> None:
+        self.inspect_xy = p
+        here = self._here()
+        lim = self.cfg.limits
+        ins = self.cfg.inspect_altitude_m
+        legs = [Leg("inspect", -1, lim.transit_speed_mps, lim.climb_speed_mps, None)]
+        pts = [here]
+        target = self.plan.router.route(here[:2], p)
+        for q in target[1:]:
+            pts.append(np.array([q[0], q[1], here[2]]))
+        legs = legs * (len(pts) - 1)
+        pts.append(np.array([pts[-1][0], pts[-1][1], ins]))
+        legs.append(Leg("inspect", -1, lim.transit_speed_mps, lim.descent_speed_mps, None))
+        self._set_traj(Trajectory.through(np.array(pts), [Leg(**vars(lg)) for lg in legs], lim,
+                                          initial_velocity=self._vel(), initial_yaw=self._yaw(),
+                                          dwell_s={len(pts) - 1: self.cfg.inspect_hover_s}))
+        self._go(State.INSPECT, "confirmed person")
+
+    def _resume_from(self, prev: State | None) -> tuple[bool, str]:
+        if prev in (State.TAKEOFF, State.TRANSIT, State.SEARCH, State.RESUME):
+            if not self._search_left():
+                self._start_rtl("nothing left to search")
+                return True, "search complete, returning home"
+            kind = {State.TAKEOFF: "transit", State.TRANSIT: "transit"}.get(prev, "resume")
+            target = State.TRANSIT if kind == "transit" else State.RESUME
+            self._start_to_search(target, "resume", first_kind=kind)
+            return True, f"resuming ({target.value})"
+        if prev == State.INSPECT:
+            self._start_inspect(self.inspect_xy)
+            return True, "resuming the inspection"
+        if prev == State.RTL:
+            self._start_rtl("resume")
+            return True, "resuming the return home"
+        return False, "nothing to resume"
