@@ -90,3 +90,23 @@ def test_bad_world_config_is_rejected():
         w.add_distractor(1.0, 1.0, "car")
     with pytest.raises(ValueError, match="finite"):
         w.add_person(float("nan"), 1.0)
+
+
+@pytest.mark.parametrize("terrain", ["meadow", "dry", "heath"])
+def test_terrains_render_and_oblique_boxes_stay_in_image(terrain):
+    from services.sim.camera import CameraRenderer, level_pose
+    from services.sim.camera_config import CameraConfig
+    cfg = WorldConfig(size_m=(30.0, 30.0), origin_m=(-15.0, -15.0), scatter_area_m=(-10, -10, 10, 10),
+                      n_persons=2, n_distractors=2, terrain=terrain, seed=4, min_object_spacing_m=2.0,
+                      sun_elevation_deg=25.0)
+    w = generate_world(cfg)
+    assert w.palette["name"] == terrain
+    mean_bgr = w.ground.reshape(-1, 3).mean(axis=0)
+    assert 20 < mean_bgr.mean() < 220
+    # oblique mount at 25 m: renders, boxes stay inside the image
+    cam = CameraConfig(mount_pitch_deg=45.0)
+    frame = CameraRenderer(cam, w).render(*level_pose(0.0, -20.0, 25.0, yaw=math.pi / 2))
+    for b in frame.boxes:
+        x0, y0, x1, y1 = b.box_xyxy_px
+        assert -0.5 <= x0 < x1 <= 1279.5 and -0.5 <= y0 < y1 <= 719.5 and 0 < b.visible_fraction <= 1
+    assert frame.image.std() > 3

@@ -158,6 +158,12 @@ def _jitter(bgr, rng: np.random.Generator, amount: float = 12.0) -> tuple[int, i
     return tuple(int(v) for v in np.clip(c, 0, 255))
 
 
+def _grey_jitter(bgr, rng: np.random.Generator, amount: float = 15.0) -> tuple[int, int, int]:
+    """Brightness-only variation (stones stay grey instead of turning pastel)."""
+    c = np.asarray(bgr, float) * (1 + rng.normal(0, amount / 128.0)) + rng.normal(0, 3, 3)
+    return tuple(int(v) for v in np.clip(c, 0, 255))
+
+
 def _blob_polygon(rng, cx, cy, radius, n=18, roughness=0.25):
     """Irregular closed polygon (float points) around (cx, cy)."""
     ang = np.sort(rng.uniform(0, 2 * np.pi, n))
@@ -323,7 +329,7 @@ def _distractor_layers(rng, kind: str, heading: float, res: float, palette: dict
     rgb, alpha = cv.new()
     if kind == "rock":
         poly = _blob_polygon(rng, 0, 0, rng.uniform(0.22, 0.42), n=14, roughness=0.3)
-        _fill(rgb, alpha, cv, poly, _jitter(palette["rock"], rng, 15))
+        _fill(rgb, alpha, cv, poly, _grey_jitter(palette["rock"], rng))
         h = rng.uniform(0.2, 0.45)
     elif kind == "log":
         length, r = rng.uniform(1.2, 2.0), rng.uniform(0.1, 0.16)
@@ -576,7 +582,7 @@ def _make_ground(cfg: WorldConfig, rng, palette) -> tuple[np.ndarray, list[Tree]
     del shade, keep
     for x, y, rad in rocks:
         poly = [to_px(px, py) for px, py in _blob_polygon(rng, x, y, rad, n=9)]
-        cv2.fillPoly(ground, [_fp(poly)], _jitter(palette["rock"], rng, 18), cv2.LINE_AA, _SHIFT)
+        cv2.fillPoly(ground, [_fp(poly)], _grey_jitter(palette["rock"], rng), cv2.LINE_AA, _SHIFT)
     (lx, ly) = (math.cos(math.radians(cfg.sun_azimuth_deg)), math.sin(math.radians(cfg.sun_azimuth_deg)))
     for kind, subs, h, colour in blobs:
         for sx, sy, sr in subs:
