@@ -66,7 +66,7 @@ class SensorNoiseConfig(BaseModel):
     att_err_yaw_deg: float = Field(1.0, ge=0.0, description="EKF yaw error (1 sigma)")
     att_err_tau_s: float = Field(10.0, gt=0.0)
     # Estimator (per-axis Kalman filter on IMU acceleration + GPS / lidar)
-    est_accel_psd: float = Field(0.5, gt=0.0, description="process noise (m/s^2)^2/Hz")
+    est_accel_psd: float = Field(0.05, gt=0.0, description="process noise (m/s^2)^2/Hz")
 
 
 class WindConfig(BaseModel):

@@ -187,6 +187,8 @@ def advance(x, S, P, C, sp, wind, gbias, qerr, gnoise, n_sub, dt, rate_div):
     xt = np.empty(N_X)
     wcmd = np.empty(4)
     ph = np.empty(4)
+    w_before = np.empty(4)
+    q_before = np.empty(4)
     wmax = P[P_WMAX]
     wmin = P[P_WMIN]
     g = P[P_G]
@@ -223,9 +225,10 @@ def advance(x, S, P, C, sp, wind, gbias, qerr, gnoise, n_sub, dt, rate_div):
         for j in range(N_X):
             xt[j] = x[j] + dt * k3[j]
         deriv(xt, wcmd, wind, P, ph, dt, k4)
-        w_before = np.empty(4)
         for i in range(4):
             w_before[i] = x[13 + i]
+        for j in range(4):
+            q_before[j] = x[6 + j]
         for j in range(N_X):
             x[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
         for i in range(4):
@@ -256,12 +259,16 @@ def advance(x, S, P, C, sp, wind, gbias, qerr, gnoise, n_sub, dt, rate_div):
                     x[j] = 0.0
                 for j in range(10, 13):
                     x[j] = 0.0
-                qw, qx, qy, qz = x[6], x[7], x[8], x[9]
-                yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-                x[6] = math.cos(0.5 * yaw)
-                x[7] = 0.0
-                x[8] = 0.0
-                x[9] = math.sin(0.5 * yaw)
+                if S[S_ONGROUND] > 0.5:  # was resting already: friction holds the heading
+                    for j in range(4):
+                        x[6 + j] = q_before[j]
+                else:  # touchdown: the skids level it, keeping the heading
+                    qw, qx, qy, qz = x[6], x[7], x[8], x[9]
+                    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+                    x[6] = math.cos(0.5 * yaw)
+                    x[7] = 0.0
+                    x[8] = 0.0
+                    x[9] = math.sin(0.5 * yaw)
                 S[S_ONGROUND] = 1.0
                 fwx = 0.0
                 fwy = 0.0
