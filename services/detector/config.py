@@ -17,9 +17,9 @@ class GeolocationConfig(BaseModel):
         0.02, ge=0.0, description="1-sigma error of the capture time stamp vs the pose stamp")
     pixel_sigma_px: float = Field(3.0, ge=0.0, description="1-sigma error of the box point")
     box_point: str = Field(
-        "bottom_centre", description="which point of the box is intersected with the ground: "
-                                     "bottom_centre (feet of a standing person; equals the "
-                                     "centre at nadir for a lying one) | centre")
+        "centre", description="which point of the box is intersected with the ground: centre "
+                              "(nadir camera, lying/sitting persons; see geolocate.py) | "
+                              "bottom_centre (oblique mounts: feet of standing persons)")
     max_range_m: float = Field(200.0, gt=0.0, description="rays meeting the ground farther away "
                                                           "are dropped (near-horizon boxes)")
 
@@ -38,8 +38,6 @@ class ConfirmationConfig(BaseModel):
     radius_m: float = Field(3.0, gt=0.0)
     min_detections: int = Field(3, ge=1)
     min_frames: int = Field(2, ge=1)
-    gate_sigma: float = Field(3.0, gt=0.0, description="Mahalanobis gate (sigmas) on top of the "
-                                                       "radius, for very uncertain detections")
     track_timeout_s: float = Field(30.0, gt=0.0, description="unconfirmed tracks not seen for "
                                                              "this long are forgotten")
 
