@@ -66,11 +66,11 @@ def make_polygon(shell, holes=(), what: str = "polygon") -> Polygon:
         raise ValueError(f"{what} is empty: it needs at least 3 distinct vertices, got "
                          f"{len(distinct)}")
     poly = Polygon(shell, holes)
+    if Polygon(shell).convex_hull.area <= 1e-6:
+        raise ValueError(f"{what} is empty (zero area)")
     if not poly.is_valid:
         raise ValueError(f"{what} is invalid ({explain_validity(poly)}); self-intersecting "
                          "outlines are not accepted")
-    if poly.area <= 1e-6:
-        raise ValueError(f"{what} is empty (zero area)")
     return poly
 
 
@@ -226,14 +226,13 @@ class SearchArea:
 
     def geometry_to_lonlat(self, geom):
         """A shapely ENU geometry -> the same geometry in (lon, lat) degrees."""
-        from shapely.ops import transform
+        import shapely
         h = self.home
 
-        def f(x, y, z=None):
-            lat, lon, _ = pymap3d.enu2geodetic(np.asarray(x), np.asarray(y), 0.0, h.lat, h.lon,
-                                               h.alt)
-            return lon, lat
-        return transform(f, geom)
+        def f(xy):
+            lat, lon, _ = pymap3d.enu2geodetic(xy[:, 0], xy[:, 1], 0.0, h.lat, h.lon, h.alt)
+            return np.column_stack([lon, lat])
+        return shapely.transform(geom, f)
 
     def enu_to_latlon(self, x: float, y: float) -> tuple[float, float]:
         if self.home is None:

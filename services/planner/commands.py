@@ -1,0 +1,180 @@
+"""`sar plan AREA` and `sar bench coverage`."""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+AREAS_DIR = Path(__file__).parent / "areas"
+
+
+def add_commands(sub, bench) -> None:
+    from services.common.cli import add_common_run_args
+    p = sub.add_parser("plan", help="plan a search over an area (GeoJSON or QGC .plan)")
+    p.add_argument("area", help="GeoJSON or QGroundControl .plan file")
+    p.add_argument("--altitude", type=float, help="search altitude [m] (planner.altitude_m)")
+    p.add_argument("--pattern", choices=("parallel", "spiral", "expanding_square"))
+    p.add_argument("--vehicles-split", type=int, default=1, dest="fleet",
+                   help="split over this many vehicles")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--out", help="directory for plan.geojson and plan.png")
+    p.add_argument("--no-energy-check", action="store_true",
+                   help="report the plan even if it exceeds the battery budget")
+    add_common_run_args(p)
+    p.set_defaults(func=cmd_plan)
+    b = bench.add_parser("coverage", help="coverage / length / turns / time / energy per pattern")
+    b.add_argument("--json", action="store_true")
+    add_common_run_args(b)
+    b.set_defaults(func=cmd_bench_coverage)
+
+
+def _cfg(args):
+    from services.common.cli import config_from_args
+    return config_from_args(args).planner
+
+
+def cmd_plan(args) -> int:
+    from services.planner.areas import SearchArea
+    from services.planner.coverage import trajectory_coverage
+    from services.planner.fleet import partition_area
+    from services.planner.plan import build_plan
+    cfg = _cfg(args)
+    area = SearchArea.load(args.area)
+    alt = args.altitude if args.altitude is not None else (area.altitude_hint_m or cfg.altitude_m)
+    pattern = args.pattern or cfg.pattern
+    if args.fleet > 1:
+        fleet = partition_area(area, args.fleet, cfg, altitude_m=alt, pattern=pattern)
+        plans = fleet.plans
+    else:
+        plans = [build_plan(area, cfg, pattern=pattern, altitude_m=alt,
+                            check_energy=not args.no_energy_check)]
+    summaries = []
+    for plan in plans:
+        grid = trajectory_coverage(plan.trajectory, plan.area.region, plan.camera, cfg.max_gsd_cm,
+                                   frame_rate_hz=cfg.camera.frame_rate_hz,
+                                   cell_m=cfg.coverage_cell_m)
+        s = plan.summary()
+        s["coverage"] = round(grid.fraction, 4)
+        summaries.append(s)
+    out = summaries[0] if len(summaries) == 1 else {"vehicles": summaries,
+                                                    "makespan_s": round(fleet.makespan_s, 1)}
+    if args.out:
+        d = Path(args.out)
+        d.mkdir(parents=True, exist_ok=True)
+        gj = plans[0].to_geojson() if len(plans) == 1 else _fleet_geojson(area, plans)
+        (d / "plan.geojson").write_text(json.dumps(gj, indent=1))
+        write_png(area, plans, d / "plan.png")
+        out = dict(out, files=[str(d / "plan.geojson"), str(d / "plan.png")])
+    if args.json:
+        print(json.dumps(out, indent=1))
+    else:
+        for s in summaries:
+            print(f"{s['area']}: {s['pattern']} at {s['altitude_m']:g} m, GSD {s['gsd_cm']:.2f} "
+                  f"cm/px, spacing {s['spacing_m']:.2f} m, {s['lanes']} lanes, {s['turns']} turns,"
+                  f" search {s['search_length_m']:.0f} m (x{s['length_ratio']:.3f} of the lower "
+                  f"bound), flight {s['flight_time_s']:.0f} s, {s['energy_wh']:.1f} of "
+                  f"{s['budget_wh']:.1f} Wh, coverage {100 * s['coverage']:.1f} %")
+        if "files" in out:
+            print("wrote " + ", ".join(out["files"]))
+    return 0
+
+
+def _fleet_geojson(area, plans) -> dict:
+    from shapely import LineString
+    feats = [{"type": "Feature", "properties": {"role": "route", "vehicle": i,
+                                                "altitude_m": p.altitude_m},
+              "geometry": LineString(p.points[:, :2]).__geo_interface__}
+             for i, p in enumerate(plans)]
+    return area.to_geojson(extra_features=feats)
+
+
+def write_png(area, plans, path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from services.planner.areas import as_polygons
+    fig, ax = plt.subplots(figsize=(8, 7))
+    for poly in as_polygons(area.polygon):
+        x, y = poly.exterior.xy
+        ax.fill(x, y, color="#d8ecd0", zorder=0)
+        ax.plot(x, y, color="#3a7d2c", lw=1.5, label="search area")
+    for i, z in enumerate(area.no_fly_zones):
+        x, y = z.exterior.xy
+        ax.fill(x, y, color="#f2b8b5", zorder=1, label="no-fly" if i == 0 else None)
+    colours = ["#1f4e9c", "#c0392b", "#8e44ad", "#d35400", "#16a085", "#2c3e50"]
+    for i, p in enumerate(plans):
+        s = p.trajectory.sample_many(p.trajectory.times(0.5))
+        ax.plot(s["pos"][:, 0], s["pos"][:, 1], color=colours[i % len(colours)], lw=1.0,
+                label=f"vehicle {i} @ {p.altitude_m:g} m" if len(plans) > 1 else
+                f"{p.search.pattern} @ {p.altitude_m:g} m")
+        ax.plot(*p.home_xy, "k^", ms=8)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.set_title(f"{area.name}: {plans[0].search.pattern}")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def bench_areas():
+    """The fixed bench set: name -> (SearchArea, home_xy)."""
+    from services.planner.areas import SearchArea
+    return {
+        "rectangle_200x150": (SearchArea.from_enu(
+            [(0, 0), (200, 0), (200, 150), (0, 150)], name="rectangle_200x150"), (-10.0, -10.0)),
+        "l_shape": (SearchArea.from_enu(
+            [(0, 0), (160, 0), (160, 60), (60, 60), (60, 140), (0, 140)], name="l_shape"),
+            (-10.0, -10.0)),
+        "no_fly_hole": (SearchArea.from_enu(
+            [(0, 0), (180, 0), (180, 120), (0, 120)],
+            holes=[[(70, 40), (110, 40), (110, 80), (70, 80)]], name="no_fly_hole"),
+            (-10.0, -10.0)),
+        "meadow": (SearchArea.from_geojson(AREAS_DIR / "meadow.geojson"), (0.0, 0.0)),
+    }
+
+
+def bench_coverage(cfg) -> dict:
+    from services.planner.coverage import trajectory_coverage
+    from services.planner.fleet import partition_area
+    from services.planner.plan import build_plan
+    out = {"areas": {}, "fleet": {}}
+    for name, (area, home) in bench_areas().items():
+        res = {}
+        for pattern in ("parallel", "spiral", "expanding_square"):
+            plan = build_plan(area, cfg, pattern=pattern, home_xy=home, check_energy=False)
+            a, b = plan.search_window
+            grid = trajectory_coverage(plan.trajectory, area.region, plan.camera, cfg.max_gsd_cm,
+                                       frame_rate_hz=cfg.camera.frame_rate_hz,
+                                       cell_m=cfg.coverage_cell_m)
+            res[pattern] = {"coverage": round(grid.fraction, 4),
+                            "length_ratio": round(plan.search.length_m / plan.lower_bound_m, 4),
+                            "turns": plan.search.turns,
+                            "time_s": round(plan.trajectory.duration, 1),
+                            "energy_wh": round(plan.energy_wh, 2)}
+        out["areas"][name] = res
+    area, home = bench_areas()["rectangle_200x150"]
+    for n in (1, 2, 4):
+        out["fleet"][str(n)] = {"makespan_s": round(partition_area(area, n, cfg,
+                                                                   home_xy=home).makespan_s, 1)}
+    return out
+
+
+def cmd_bench_coverage(args) -> int:
+    cfg = _cfg(args)
+    t0 = time.perf_counter()
+    out = bench_coverage(cfg)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for name, res in out["areas"].items():
+            for pat, r in res.items():
+                print(f"{name:18s} {pat:17s} coverage {100 * r['coverage']:6.2f} %  length x"
+                      f"{r['length_ratio']:.3f}  turns {r['turns']:3d}  {r['time_s']:7.1f} s  "
+                      f"{r['energy_wh']:6.2f} Wh")
+        for n, r in out["fleet"].items():
+            print(f"fleet N={n}: makespan {r['makespan_s']:.1f} s")
+        print(f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    return 0
