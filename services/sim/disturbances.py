@@ -25,6 +25,7 @@ import math
 
 import numpy as np
 
+from services.sim._jit import njit
 from services.sim.config import DisturbanceProfile
 
 FT = 0.3048
@@ -42,46 +43,63 @@ def dryden_scales(h_m: float, w20_m_s: float) -> tuple[float, float, float, floa
     return l_u, l_u, l_w, s_u, s_u, s_w
 
 
+@njit
+def _second_order(z, i, s, n1, n2):
+    """Advance the variance-normalised 2nd-order Dryden state z[i], z[i+1] by s = dt V / L
+    (exact discretisation of 1/(1 + T s)^2 written in unit-variance states:
+    Phi = e^-s [[1 + s, s], [-s, 1 - s]], Q = I - Phi Phi^T); returns the unit-variance output
+    0.5 z1 + (sqrt 3 / 2) z2 of the shaping filter (1 + sqrt3 T s) / (1 + T s)^2."""
+    e = math.exp(-s)
+    z1, z2 = z[i], z[i + 1]
+    a1 = e * ((1.0 + s) * z1 + s * z2)
+    a2 = e * (-s * z1 + (1.0 - s) * z2)
+    e2 = e * e
+    q11 = -math.expm1(-2.0 * s) - e2 * (2.0 * s + 2.0 * s * s)
+    q12 = 2.0 * s * s * e2
+    q22 = -math.expm1(-2.0 * s) - e2 * (2.0 * s * s - 2.0 * s)
+    l11 = math.sqrt(max(q11, 0.0))
+    l21 = q12 / l11 if l11 > 0.0 else 0.0
+    l22 = math.sqrt(max(q22 - l21 * l21, 0.0))
+    z[i] = a1 + l11 * n1
+    z[i + 1] = a2 + l21 * n1 + l22 * n2
+    return 0.5 * z[i] + 0.8660254037844386 * z[i + 1]
+
+
+@njit
+def _dryden_advance(z, n, dt, v, h_m, w20, out):
+    h_ft = min(max(h_m / FT, 10.0), 1000.0)
+    k = 0.177 + 0.000823 * h_ft
+    l_w = h_ft * FT
+    l_u = h_ft / k ** 1.2 * FT
+    s_w = 0.1 * w20
+    s_u = s_w / k ** 0.4
+    a = math.exp(-dt * v / l_u)
+    z[0] = a * z[0] + math.sqrt(max(1.0 - a * a, 0.0)) * n[0]
+    yv = _second_order(z, 1, dt * v / l_u, n[1], n[2])
+    yw = _second_order(z, 3, dt * v / l_w, n[3], n[4])
+    out[0] = s_u * z[0]
+    out[1] = s_u * yv
+    out[2] = s_w * yw
+
+
 class DrydenTurbulence:
     """Dryden gust velocities (u, v, w) [m/s] in the steady-wind frame."""
 
     def __init__(self, rng: np.random.Generator):
-        self._rng = rng
-        # unit-variance states: u (1st order), v and w (2 states each)
-        self._u = rng.standard_normal()
-        self._v = [rng.standard_normal(), rng.standard_normal()]
-        self._w = [rng.standard_normal(), rng.standard_normal()]
-        self.last = (0.0, 0.0, 0.0)
+        from services.sim.sensors import NoiseBank
+        self._bank = NoiseBank(rng, block=1 << 14)
+        # unit-variance states: u (1st order), v and w (2 states each), started stationary
+        self._z = rng.standard_normal(5)
+        self._out = np.zeros(3)
 
-    @staticmethod
-    def _second_order(z, s, n1, n2):
-        """Advance the normalised 2nd-order Dryden state by s = dt V / L; returns the unit-
-        variance output 0.5 z1 + (sqrt 3 / 2) z2."""
-        e = math.exp(-s)
-        z1, z2 = z
-        a1 = e * ((1.0 + s) * z1 + s * z2)
-        a2 = e * (-s * z1 + (1.0 - s) * z2)
-        e2 = e * e
-        q11 = -math.expm1(-2.0 * s) - e2 * (2.0 * s + 2.0 * s * s)
-        q12 = 2.0 * s * s * e2
-        q22 = -math.expm1(-2.0 * s) - e2 * (2.0 * s * s - 2.0 * s)
-        l11 = math.sqrt(max(q11, 0.0))
-        l21 = q12 / l11 if l11 > 0.0 else 0.0
-        l22 = math.sqrt(max(q22 - l21 * l21, 0.0))
-        z[0] = a1 + l11 * n1
-        z[1] = a2 + l21 * n1 + l22 * n2
-        return 0.5 * z[0] + 0.8660254037844386 * z[1]
+    @property
+    def last(self) -> tuple[float, float, float]:
+        return float(self._out[0]), float(self._out[1]), float(self._out[2])
 
     def step(self, dt: float, airspeed_m_s: float, h_m: float, w20_m_s: float
              ) -> tuple[float, float, float]:
         v = max(airspeed_m_s, 1.0)  # hover: the steady wind still carries the field past
-        l_u, l_v, l_w, s_u, s_v, s_w = dryden_scales(h_m, w20_m_s)
-        n = self._rng.standard_normal(5)
-        a = math.exp(-dt * v / l_u)
-        self._u = a * self._u + math.sqrt(max(1.0 - a * a, 0.0)) * n[0]
-        yv = self._second_order(self._v, dt * v / l_v, n[1], n[2])
-        yw = self._second_order(self._w, dt * v / l_w, n[3], n[4])
-        self.last = (s_u * self._u, s_v * yv, s_w * yw)
+        _dryden_advance(self._z, self._bank.take3(2).ravel(), dt, v, h_m, w20_m_s, self._out)
         return self.last
 
 

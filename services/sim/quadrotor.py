@@ -26,6 +26,15 @@ from services.sim.dynamics import (N_S, S_FINST, S_FSUM, S_GYRO, S_NF, S_ONGROUN
 from services.sim.inner_loop import (S_MIXSAT, S_RATESP, S_TAU, S_THR_ALLOC, S_U,
                                      pack_inner_params)
 from services.sim.sensors import SensorSuite
+from services.sim._jit import njit
+
+
+@njit
+def quat_mul_into(a, b, out):
+    out[0] = a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3]
+    out[1] = a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2]
+    out[2] = a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1]
+    out[3] = a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0]
 
 
 class Quadrotor:
@@ -120,6 +129,8 @@ class Quadrotor:
             self._gbias = np.zeros(3)
         self._n_phys = 0
         self._t = 0.0
+        self._qm = np.zeros(4)
+        self._qm_n = -1
         self._sp[:] = (self._x[6], 0.0, 0.0, self._x[9], 0.0, 0.0)
         self.imu_accel = np.array([0.0, 0.0, 9.80665])
         self.touchdowns: list[tuple[float, float]] = []   # (t, speed) of each landing
@@ -194,13 +205,11 @@ class Quadrotor:
         self.imu_accel = sens.accel_meas.copy()
 
     def _measured_q(self) -> np.ndarray:
-        x, e = self._x, self._qerr
-        qw, qx, qy, qz = x[6], x[7], x[8], x[9]
-        ew, ex, ey, ez = e[0], e[1], e[2], e[3]
-        return np.array([qw * ew - qx * ex - qy * ey - qz * ez,
-                         qw * ex + qx * ew + qy * ez - qz * ey,
-                         qw * ey - qx * ez + qy * ew + qz * ex,
-                         qw * ez + qx * ey - qy * ex + qz * ew])
+        """Estimated attitude = true attitude (x) estimate error (cached per physics step)."""
+        if self._qm_n != self._n_phys:
+            quat_mul_into(self._x[6:10], self._qerr, self._qm)
+            self._qm_n = self._n_phys
+        return self._qm
 
     # ---- observation -------------------------------------------------------------------------
     @property
@@ -219,7 +228,7 @@ class Quadrotor:
         if self._sensors is None:
             return self.truth
         s = self._sensors
-        return VehicleState(t=self._t, pos=s.pos, vel=s.vel, q=self._measured_q(),
+        return VehicleState(t=self._t, pos=s.pos, vel=s.vel, q=self._measured_q().copy(),
                             omega=self._S[S_GYRO:S_GYRO + 3].copy())
 
     @property

@@ -25,6 +25,7 @@ import math
 import numpy as np
 
 from services.common.flight import GRAVITY
+from services.sim._jit import njit
 from services.sim.config import SensorNoiseConfig
 
 
@@ -49,37 +50,75 @@ class NoiseBank:
         return out
 
 
-class _AxisKF:
-    """Constant-acceleration-input Kalman filter for one axis: state (p, v)."""
-    __slots__ = ("p", "v", "P00", "P01", "P11")
+# Per-axis (position, velocity) Kalman filters, one row per world axis:
+# [p, v, P00, P01, P11]. Compiled: the estimator runs at 100 Hz inside lockstep benches.
+KF_P, KF_V, KF_P00, KF_P01, KF_P11 = 0, 1, 2, 3, 4
 
-    def __init__(self, p: float, v: float, sp: float, sv: float):
-        self.p, self.v = p, v
-        self.P00, self.P01, self.P11 = sp * sp, 0.0, sv * sv
 
-    def predict(self, a: float, dt: float, q: float):
-        self.p += self.v * dt + 0.5 * a * dt * dt
-        self.v += a * dt
-        P00, P01, P11 = self.P00, self.P01, self.P11
-        self.P00 = P00 + 2 * dt * P01 + dt * dt * P11 + q * dt ** 3 / 3.0
-        self.P01 = P01 + dt * P11 + q * dt * dt / 2.0
-        self.P11 = P11 + q * dt
+@njit
+def kf_predict_imu(kf, f, qm, dt, qpsd, g):
+    """Predict all three axes with the IMU: world acceleration = R(qm) f - g e_z."""
+    qw, qx, qy, qz = qm[0], qm[1], qm[2], qm[3]
+    a0 = (1 - 2 * (qy * qy + qz * qz)) * f[0] + 2 * (qx * qy - qw * qz) * f[1] \
+        + 2 * (qx * qz + qw * qy) * f[2]
+    a1 = 2 * (qx * qy + qw * qz) * f[0] + (1 - 2 * (qx * qx + qz * qz)) * f[1] \
+        + 2 * (qy * qz - qw * qx) * f[2]
+    a2 = 2 * (qx * qz - qw * qy) * f[0] + 2 * (qy * qz + qw * qx) * f[1] \
+        + (1 - 2 * (qx * qx + qy * qy)) * f[2] - g
+    acc = (a0, a1, a2)
+    for i in range(3):
+        a = acc[i]
+        kf[i, 0] += kf[i, 1] * dt + 0.5 * a * dt * dt
+        kf[i, 1] += a * dt
+        p00, p01, p11 = kf[i, 2], kf[i, 3], kf[i, 4]
+        kf[i, 2] = p00 + 2 * dt * p01 + dt * dt * p11 + qpsd * dt ** 3 / 3.0
+        kf[i, 3] = p01 + dt * p11 + qpsd * dt * dt / 2.0
+        kf[i, 4] = p11 + qpsd * dt
 
-    def update_pos(self, innov: float, r: float):
-        s = self.P00 + r
-        k0, k1 = self.P00 / s, self.P01 / s
-        self.p += k0 * innov
-        self.v += k1 * innov
-        P00, P01, P11 = self.P00, self.P01, self.P11
-        self.P00, self.P01, self.P11 = (1 - k0) * P00, (1 - k0) * P01, P11 - k1 * P01
 
-    def update_vel(self, innov: float, r: float):
-        s = self.P11 + r
-        k0, k1 = self.P01 / s, self.P11 / s
-        self.p += k0 * innov
-        self.v += k1 * innov
-        P00, P01, P11 = self.P00, self.P01, self.P11
-        self.P00, self.P01, self.P11 = P00 - k0 * P01, (1 - k1) * P01, (1 - k1) * P11
+@njit
+def kf_update(kf, i, vel, innov, r):
+    """Scalar measurement of axis i's position (vel=False) or velocity (vel=True)."""
+    p00, p01, p11 = kf[i, 2], kf[i, 3], kf[i, 4]
+    if vel:
+        s = p11 + r
+        k0, k1 = p01 / s, p11 / s
+        kf[i, 2], kf[i, 3], kf[i, 4] = p00 - k0 * p01, (1 - k1) * p01, (1 - k1) * p11
+    else:
+        s = p00 + r
+        k0, k1 = p00 / s, p01 / s
+        kf[i, 2], kf[i, 3], kf[i, 4] = (1 - k0) * p00, (1 - k0) * p01, p11 - k1 * p01
+    kf[i, 0] += k0 * innov
+    kf[i, 1] += k1 * innov
+
+
+@njit
+def att_error_step(att_err, sig, a, n, q_err):
+    """Gauss-Markov step of the attitude-estimate error angles, and its quaternion."""
+    b = math.sqrt(1.0 - a * a)
+    for i in range(3):
+        att_err[i] = a * att_err[i] + b * sig[i] * n[i]
+    rx, ry, rz = att_err[0], att_err[1], att_err[2]
+    q_err[0] = math.sqrt(max(0.0, 1.0 - 0.25 * (rx * rx + ry * ry + rz * rz)))
+    q_err[1] = 0.5 * rx
+    q_err[2] = 0.5 * ry
+    q_err[3] = 0.5 * rz
+
+
+@njit
+def lidar_fix(kf, z_true, qt, qm, n, mount, white, frac, rmin, rmax):
+    """One lidar sample: range along body -z to flat ground, noisy; if in range, a height fix
+    of the filter (tilt-compensated with the estimated attitude). Returns the range or -1."""
+    cos_t = max(0.2, 1.0 - 2.0 * (qt[1] * qt[1] + qt[2] * qt[2]))
+    rng = (max(z_true, 0.0) + mount) / cos_t
+    sig = white + frac * rng
+    rng += sig * n
+    if rng < rmin or rng > rmax:
+        return -1.0
+    cos_m = max(0.2, 1.0 - 2.0 * (qm[1] * qm[1] + qm[2] * qm[2]))
+    z = rng * cos_m - mount
+    kf_update(kf, 2, False, z - kf[2, 0], sig * sig)
+    return rng
 
 
 class SensorSuite:
@@ -94,6 +133,9 @@ class SensorSuite:
         self._lidar_rng = np.random.default_rng(lidar_ss)
         self._att_rng = np.random.default_rng(att_ss)
         self.gyro_noise_bank = NoiseBank(np.random.default_rng(imu_ss.spawn(1)[0]))
+        self._accel_bank = NoiseBank(self._imu_rng)
+        self._att_bank = NoiseBank(self._att_rng)
+        self._lidar_bank = NoiseBank(self._lidar_rng)
         self.gyro_bias = self._imu_rng.normal(0.0, cfg.gyro_bias_rad_s, 3)
         self.accel_bias = self._imu_rng.normal(0.0, cfg.accel_bias_m_s2, 3)
         self._att_sig = np.radians([cfg.att_err_tilt_deg, cfg.att_err_tilt_deg, cfg.att_err_yaw_deg])
@@ -116,8 +158,11 @@ class SensorSuite:
         self.q_err[:] = (w, 0.5 * rx, 0.5 * ry, 0.5 * rz)
 
     def init_estimate(self, pos, vel):
-        self.kf = [_AxisKF(float(pos[i]), float(vel[i]), 0.5 if i < 2 else 0.05, 0.1)
-                   for i in range(3)]
+        self.kf = np.zeros((3, 5))
+        self.kf[:, KF_P] = pos
+        self.kf[:, KF_V] = vel
+        self.kf[:, KF_P00] = (0.25, 0.25, 0.0025)
+        self.kf[:, KF_P11] = 0.01
         self._hist.clear()
         self._gps_queue.clear()
 
@@ -127,30 +172,18 @@ class SensorSuite:
     def env_tick(self, dt: float):
         """Advance the attitude-estimate error (before the physics of this env step)."""
         a = math.exp(-dt / self.cfg.att_err_tau_s)
-        b = math.sqrt(1.0 - a * a)
-        n = self._att_rng.standard_normal(3)
-        self.att_err = a * self.att_err + b * self._att_sig * n
-        self._set_qerr()
+        att_error_step(self.att_err, self._att_sig, a, self._att_bank.take3(1)[0], self.q_err)
 
     def estimate(self, t: float, pos, vel, q_true, q_meas, f_body_mean: np.ndarray,
                  n_samples: int, dt: float):
         """One estimator step at time t (end of an env step) given the truth for the sensor
         models, the estimated attitude, and the mean body specific force over the step."""
         cfg = self.cfg
-        noise = self._imu_rng.standard_normal(3) * (cfg.accel_white_m_s2 / math.sqrt(max(n_samples, 1)))
-        f = f_body_mean + self.accel_bias + noise
-        self.accel_meas[:] = f
-        qw, qx, qy, qz = q_meas
-        r00 = 1 - 2 * (qy * qy + qz * qz); r01 = 2 * (qx * qy - qw * qz); r02 = 2 * (qx * qz + qw * qy)
-        r10 = 2 * (qx * qy + qw * qz); r11 = 1 - 2 * (qx * qx + qz * qz); r12 = 2 * (qy * qz - qw * qx)
-        r20 = 2 * (qx * qz - qw * qy); r21 = 2 * (qy * qz + qw * qx); r22 = 1 - 2 * (qx * qx + qy * qy)
-        aw = (r00 * f[0] + r01 * f[1] + r02 * f[2],
-              r10 * f[0] + r11 * f[1] + r12 * f[2],
-              r20 * f[0] + r21 * f[1] + r22 * f[2] - GRAVITY)
+        noise = self._accel_bank.take3(1)[0] * (cfg.accel_white_m_s2 / math.sqrt(max(n_samples, 1)))
+        f = self.accel_meas
+        f[:] = f_body_mean + self.accel_bias + noise
         kf = self.kf
-        qpsd = cfg.est_accel_psd
-        for i in range(3):
-            kf[i].predict(aw[i], dt, qpsd)
+        kf_predict_imu(kf, f, q_meas, dt, cfg.est_accel_psd, GRAVITY)
         # --- GPS: generate fixes at their time of validity, deliver them after the latency
         while t >= self._next_gps_t:
             tv = self._next_gps_t
@@ -166,29 +199,27 @@ class SensorSuite:
             vy = float(vel[1]) + cfg.gps_vel_white_m_s * n[5]
             self._gps_queue.append((tv + cfg.gps_latency_s, tv, px, py, vx, vy))
             self._next_gps_t += gdt
-        self._hist.append((t, kf[0].p, kf[1].p, kf[0].v, kf[1].v))
+        self._hist.append((t, kf[0, 0], kf[1, 0], kf[0, 1], kf[1, 1]))
         while self._gps_queue and self._gps_queue[0][0] <= t + 1e-9:
             _, tv, px, py, vx, vy = self._gps_queue.popleft()
             h = self._lookup(tv)
             r_p = cfg.gps_white_m ** 2 + 1e-4
             r_v = cfg.gps_vel_white_m_s ** 2 + 1e-4
-            kf[0].update_pos(px - h[1], r_p)
-            kf[1].update_pos(py - h[2], r_p)
-            kf[0].update_vel(vx - h[3], r_v)
-            kf[1].update_vel(vy - h[4], r_v)
+            kf_update(kf, 0, False, px - h[1], r_p)
+            kf_update(kf, 1, False, py - h[2], r_p)
+            kf_update(kf, 0, True, vx - h[3], r_v)
+            kf_update(kf, 1, True, vy - h[4], r_v)
             self.last_gps = (tv, px, py)
         # --- lidar: range along body -z to the ground, tilt-compensated
         if t >= self._next_lidar_t:
             self._next_lidar_t += 1.0 / cfg.lidar_rate_hz
             if self._next_lidar_t < t:
                 self._next_lidar_t = t + 1.0 / cfg.lidar_rate_hz
-            cos_tilt_true = max(0.2, 1.0 - 2.0 * (float(q_true[1]) ** 2 + float(q_true[2]) ** 2))
-            rng = (max(float(pos[2]), 0.0) + cfg.lidar_mount_height_m) / cos_tilt_true
-            sig = cfg.lidar_white_m + cfg.lidar_white_frac * rng
-            rng += sig * self._lidar_rng.standard_normal()
-            if cfg.lidar_range_min_m <= rng <= cfg.lidar_range_max_m:
-                z = rng * max(0.2, r22) - cfg.lidar_mount_height_m
-                kf[2].update_pos(z - kf[2].p, sig * sig)
+            r = lidar_fix(kf, float(pos[2]), q_true, q_meas, self._lidar_bank.take3(1)[0, 0],
+                          cfg.lidar_mount_height_m, cfg.lidar_white_m, cfg.lidar_white_frac,
+                          cfg.lidar_range_min_m, cfg.lidar_range_max_m)
+            if r >= 0.0:
+                rng = r
                 self.last_lidar = (t, rng)
 
     def _lookup(self, tv: float):
@@ -203,8 +234,8 @@ class SensorSuite:
 
     @property
     def pos(self) -> np.ndarray:
-        return np.array([self.kf[0].p, self.kf[1].p, self.kf[2].p])
+        return self.kf[:, KF_P].copy()
 
     @property
     def vel(self) -> np.ndarray:
-        return np.array([self.kf[0].v, self.kf[1].v, self.kf[2].v])
+        return self.kf[:, KF_V].copy()
