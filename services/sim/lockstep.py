@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.common.flight import AttitudeThrust, Reference
-from services.common.frames import quat_to_euler
 
 
 @dataclass
@@ -51,6 +50,15 @@ class FlightLog:
 
     def __len__(self) -> int:
         return len(self.t)
+
+
+def _euler_rows(q: np.ndarray) -> np.ndarray:
+    """Vectorised ZYX Euler angles of quaternion rows [w, x, y, z] (same as frames.quat_to_euler)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=1)
 
 
 def _alloc(n: int) -> dict:
@@ -93,6 +101,8 @@ def simulate(quad, law, reference, duration_s: float, control_hz: float = 100.0,
     thr, ecmd, acmd, sat = L["thrust"], L["euler_cmd"], L["acc_cmd"], L["saturated"]
     msat, wind, gnd = L["mixer_saturated"], L["wind"], L["on_ground"]
     x = quad._x  # read-only view of the true state, avoids a VehicleState per row
+    q_true = np.zeros((n, 4))
+    q_cmd = np.zeros((n, 4))
     t0 = quad.t
     for k in range(n):
         t = quad.t
@@ -106,7 +116,7 @@ def simulate(quad, law, reference, duration_s: float, control_hz: float = 100.0,
         t_arr[k] = t
         pos[k] = x[0:3]
         vel[k] = x[3:6]
-        eul[k] = quat_to_euler(x[6:10])
+        q_true[k] = x[6:10]
         mpos[k] = meas.pos
         mvel[k] = meas.vel
         rpos[k] = ref.pos
@@ -114,13 +124,16 @@ def simulate(quad, law, reference, duration_s: float, control_hz: float = 100.0,
         racc[k] = ref.acc
         ryaw[k] = ref.yaw
         thr[k] = sp.thrust_n
-        ecmd[k] = quat_to_euler(sp.q_d)
+        q_cmd[k] = sp.q_d
         acmd[k] = sp.acc_cmd
         sat[k] = sp.saturated
         wind[k] = quad._dist.wind
         gnd[k] = quad.on_ground
         quad.step(sp, dt)
         msat[k] = quad.mixer_saturated
+    eul[:] = _euler_rows(q_true)
+    nq = np.linalg.norm(q_cmd, axis=1, keepdims=True)
+    ecmd[:] = _euler_rows(q_cmd / np.where(nq > 0, nq, 1.0))
     return FlightLog(**L, meta=dict(control_hz=control_hz, physics_hz=quad.physics_hz,
                                     seed=quad.seed, profile=quad.profile_name,
                                     airframe=quad.airframe.name, touchdowns=list(quad.touchdowns)))
