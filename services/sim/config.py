@@ -3,7 +3,9 @@
 
 Disturbance profiles are named presets in `[sim.profiles.<name>]`; `nominal` (no disturbance,
 perfect sensors) and `outdoor` (the issue's outdoor scenario) are built in, and a TOML file may
-add more or change them. `[sim] disturbances = "<name>"` picks the one a run uses.
+add more or change them (a `[sim.profiles.<name>]` table replaces that whole preset: give every
+field that should differ from DisturbanceProfile's defaults, which are the nominal ones).
+`[sim] disturbances = "<name>"` picks the one a run uses.
 """
 from __future__ import annotations
 
