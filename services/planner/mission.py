@@ -55,7 +55,8 @@ _KIND_STATE = {"takeoff": State.TAKEOFF, "transit": State.TRANSIT, "search": Sta
 
 @dataclass
 class MissionInputs:
-    """What the adapter feeds each tick. Readiness flags are sticky (None = no news)."""
+    """What the adapter feeds each tick. Readiness flags are sticky (None = no news) within a
+    mission; `start` clears them, so PREFLIGHT waits for fresh reports."""
     autopilot_ready: bool | None = None
     services_ready: bool | None = None
     person_xy: tuple[float, float] | None = None  # a confirmed person's estimated ENU position
@@ -207,6 +208,10 @@ class MissionManager:
         if inputs.services_ready is not None:
             self.services_ready = bool(inputs.services_ready)
         ref = None
+        # Energy from what the vehicle actually does (a battery reading overrides the estimate).
+        self.monitor.update(self.t, vehicle.vel,
+                            None if self.last_ref is None or self.state in GROUND
+                            else self.last_ref.acc, inputs.battery_remaining_wh)
         if self.state == State.PREFLIGHT:
             if self.autopilot_ready and self.services_ready:
                 self.search_rem = self.plan.search
@@ -226,9 +231,7 @@ class MissionManager:
                 self.last_ref = ref
             else:
                 ref = None
-        # Energy and coverage from what the vehicle actually does.
-        self.monitor.update(self.t, vehicle.vel, None if ref is None else ref.acc,
-                            inputs.battery_remaining_wh)
+        # Coverage from what the vehicle actually does.
         if vehicle.pos[2] > 0.5 and self.t >= self._next_frame_t:
             self.coverage.add_pose(vehicle.pos, vehicle.q)
             self._next_frame_t = self.t + 1.0 / self.cfg.camera.frame_rate_hz
@@ -304,6 +307,8 @@ class MissionManager:
 
     def _reset_mission(self) -> None:
         self.lanes_done = set()
+        # Readiness must be reported afresh for each mission (a check after `start`).
+        self.autopilot_ready = self.services_ready = False
         self.persons = []
         self.aborted = False
         self.paused_from = None
