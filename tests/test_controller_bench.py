@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from services.controller.bench import run_tracking_bench
+from services.controller.config import ControllerConfig
 from services.controller.metrics import rdp, tracking_metrics
 from services.controller.trajectories import FigureEight, bench_trajectory
 
@@ -57,7 +58,20 @@ def test_metrics_on_known_signals():
 
 
 def test_bench_json_shape_and_eq17_on_every_run():
+    # the paper's gains (defaults): eq. 17 must hold on every run whatever the tracking does
     res = run_tracking_bench("outdoor", seeds=1, duration_s=40.0)
+    for name in ("sfthosmc", "pid", "smc"):
+        assert set(res["laws"][name]) == {"rmse", "ise", "max_err", "iadu", "sat_frac", "u_max", "u_bound"}
+    d = res["_detail"]["sfthosmc"]
+    assert np.all(np.array(d["u_max_axis"]) <= np.array(d["u_bound_axis"]))
+
+
+def test_bench_sfthosmc_smooth_against_sign_smc():
+    # time_scale 2: the paper's gains slowed to fit PX4's default inner loop (with the printed
+    # gains the loop limit-cycles on the simulator's PX4-like attitude loop; see sfthosmc.py)
+    cfg = ControllerConfig()
+    cfg.sfthosmc.time_scale = 2.0
+    res = run_tracking_bench("outdoor", seeds=1, duration_s=40.0, cfg=cfg)
     assert set(res) >= {"scenario", "seeds", "laws", "rdp_rmse", "rdp_ise"}
     for name in ("sfthosmc", "pid", "smc"):
         m = res["laws"][name]

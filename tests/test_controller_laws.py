@@ -120,3 +120,23 @@ def test_config_validates_gains():
         ControllerConfig.model_validate({"sfthosmc": {"k1": [1.0, 2.0]}})
     with pytest.raises(ValueError, match="mpc_thr_min"):
         ControllerConfig.model_validate({"pid": {"mpc_thr_min": 0.9, "mpc_thr_max": 0.5}})
+
+
+def test_takeoff_tilt_limit_and_horizontal_integrators_held():
+    """On the skids (below takeoff_alt_m) every law tilts at most MPC_TILTMAX_LND (12 deg) and
+    holds its horizontal integrators."""
+    for name in ("sfthosmc", "pid", "smc"):
+        law = make_law(name, LIM, ControllerConfig())
+        st = VehicleState(pos=np.array([0.0, 0.0, 0.05]))
+        ref = Reference(pos=np.array([3.0, -2.0, 1.0]))
+        for _ in range(50):
+            sp = law.update(st, ref, 0.01)
+        tilt = math.degrees(math.acos(quat_to_rotmat(sp.q_d)[2, 2]))
+        assert tilt <= 12.0 + 1e-6, name
+        if name == "sfthosmc":
+            assert law.sigma[0] == 0.0 and law.w[0] == 0.0 and law.sigma[2] != 0.0
+        if name == "pid":
+            assert law.vel_int[0] == 0.0 and law.vel_int[2] != 0.0
+        # airborne the takeoff limit is gone
+        sp = law.update(VehicleState(pos=np.array([0.0, 0.0, 5.0])), Reference(pos=np.array([30.0, 0, 5.0])), 0.01)
+        assert math.degrees(math.acos(quat_to_rotmat(sp.q_d)[2, 2])) > 15.0, name

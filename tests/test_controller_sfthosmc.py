@@ -107,3 +107,20 @@ def test_anti_windup_freezes_saturated_axes_and_reset_zeroes():
     assert law.sigma[0] != 0.0
     law.reset()
     assert np.all(law.sigma == 0.0) and np.all(law.w == 0.0)
+
+
+def test_finite_time_convergence_on_the_simulator():
+    """2 m offset per horizontal axis and 1 m in z on the 6-DOF simulator with its PX4-like
+    inner loop (nominal profile). time_scale 2: the paper's gains, homogeneously slowed to fit
+    PX4's default attitude loop (with the printed gains hover limit-cycles at about +-0.3 m)."""
+    from services.sim.airframes import f450_jetson
+    from services.sim.lockstep import simulate
+    from services.sim.quadrotor import Quadrotor
+    quad = Quadrotor(f450_jetson(), seed=0, disturbances="nominal")
+    target = np.array([0.0, 0.0, 10.0])
+    quad.reset(target + [2.0, -2.0, 1.0], 0.0, airborne=True)
+    law = Sfthosmc(quad.limits, SfthosmcGains(time_scale=2.0))
+    log = simulate(quad, law, lambda t: Reference(t=t, pos=target), 15.0)
+    err = np.linalg.norm(log.pos - target, axis=1)
+    t_in = _first_entry_and_stay(log.t - log.t[0], err, 0.05)
+    assert t_in < 10.0, f"entered the 5 cm ball for good only at {t_in}"

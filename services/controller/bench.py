@@ -59,8 +59,9 @@ def fly_one(law_name: str, scenario: str, seed: int, airframe: str, cfg: Control
         from services.sim.quadrotor import Quadrotor
         af = getattr(af_mod, airframe)()
         quad = Quadrotor(af, seed=seed, disturbances=scenario)
-        limits = getattr(quad, "limits", None) or af.limits()
-        law = make_law(law_name, limits, cfg)
+        r0 = reference(0.0)
+        quad.reset(r0.pos, r0.yaw)   # the bench reference starts on the ground at the origin
+        law = make_law(law_name, quad.limits, cfg)  # the NOMINAL airframe's limits
         return _log_to_dict(simulate(quad, law, reference, duration_s, control_hz=cfg.control_hz))
     from services.controller.plant import PointMassParams, PointMassQuad, fly
     rng = np.random.default_rng(seed)

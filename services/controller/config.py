@@ -34,6 +34,12 @@ class SfthosmcGains(BaseModel):
     k3: Vec3 = Field(default_factory=lambda: [0.7, 0.7, 0.7], description="eq. 11, leakage of w")
     eps1: float = Field(4.0, gt=0.0, description="saturation level of the surface terms (eq. 8)")
     eps2: float = Field(5.8, gt=0.0, description="saturation level of the reaching term (eq. 10)")
+    # Homogeneous time scaling (1 = the paper's gains as printed). kappa > 1 makes the whole
+    # closed loop kappa times slower with the same shape: for e'' = -l1 sig(e)^a1 - l2 sig(e')^a2
+    # and the reaching law, e(t/kappa) solves the loop with l1/kappa^2, l2 kappa^(alpha-2),
+    # k1 kappa^-1.5, k2 kappa^-3, k3/kappa. Used to fit the law inside an inner loop slower than
+    # the paper's (see services/controller/sfthosmc.py).
+    time_scale: float = Field(1.0, gt=0.0, le=10.0)
     # Anti-windup: "freeze" stops the surface integral and w on the axes whose command the
     # physical limiter cut (and everything on the ground); "none" integrates regardless.
     anti_windup: Literal["freeze", "none"] = "freeze"
@@ -90,6 +96,12 @@ class ControllerConfig(BaseModel):
     # Shared physical limiting (all laws): the vertical axis keeps priority but leaves this
     # fraction of max thrust for horizontal control (PX4's MPC_THR_XY_MARG, same meaning).
     thr_xy_margin: float = Field(0.3, ge=0.0, le=1.0)
+    # Take-off (all laws, as PX4 does before its land detector reports "in air"): below this
+    # measured height the tilt limit is MPC_TILTMAX_LND and the horizontal integrators are held,
+    # so GPS noise on the skids cannot tilt the vehicle into the ground or wind them up (the
+    # vertical integrators run: they lift an unknown payload).
+    takeoff_alt_m: float = Field(0.5, ge=0.0, description="below: on the ground / taking off")
+    tilt_max_takeoff_deg: float = Field(12.0, gt=0.0, lt=90.0, description="PX4 MPC_TILTMAX_LND")
     sfthosmc: SfthosmcGains = Field(default_factory=SfthosmcGains)
     pid: PidGains = Field(default_factory=PidGains)
     smc: SmcGains = Field(default_factory=SmcGains)

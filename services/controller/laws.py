@@ -18,6 +18,7 @@ gravity (F_d is the desired acceleration; the thrust supplies F_d + g e_z).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from abc import ABC, abstractmethod
 
@@ -126,7 +127,8 @@ class PositionLaw(ABC):
 
     name: str = "law"
 
-    def __init__(self, limits: VehicleLimits, xy_margin_frac: float = 0.3):
+    def __init__(self, limits: VehicleLimits, xy_margin_frac: float = 0.3, takeoff_alt_m: float = 0.5,
+                 tilt_max_takeoff_deg: float = 12.0):
         if limits.mass_kg <= 0 or limits.thrust_max_n <= limits.thrust_min_n or limits.thrust_min_n < 0:
             raise ValueError(f"inconsistent vehicle limits {limits!r}")
         if limits.mass_kg * GRAVITY >= limits.thrust_max_n:
@@ -135,6 +137,13 @@ class PositionLaw(ABC):
         self.limits = limits
         self.xy_margin_frac = float(xy_margin_frac)
         self.integration_enabled = True
+        self.takeoff_alt_m = float(takeoff_alt_m)
+        self.limits_takeoff = dataclasses.replace(
+            limits, tilt_max_rad=min(limits.tilt_max_rad, math.radians(tilt_max_takeoff_deg)))
+
+    def taking_off(self, state: VehicleState) -> bool:
+        """On the ground or just above it (measured height below takeoff_alt_m)."""
+        return float(state.pos[2]) < self.takeoff_alt_m
 
     def set_integration_enabled(self, enabled: bool) -> None:
         """Hold (False) or run (True) the law's integrators, for mode changes and while landed."""
@@ -155,9 +164,13 @@ class PositionLaw(ABC):
         check_update_args(state, ref, dt)
         f_d = self.desired_acceleration(state, ref, dt)
         m = self.limits.mass_kg
-        t_lim, sat_xy, sat_z = limit_thrust_vector(m * (f_d + GRAVITY * _EZ), self.limits,
+        low = self.taking_off(state)
+        t_lim, sat_xy, sat_z = limit_thrust_vector(m * (f_d + GRAVITY * _EZ),
+                                                   self.limits_takeoff if low else self.limits,
                                                    self.xy_margin_frac)
-        self.after_limits(np.array([sat_xy, sat_xy, sat_z]), dt)
+        # Taking off, the horizontal integrators are held (GPS noise on the skids must not wind
+        # them up); the vertical ones run, they are what lifts an unknown payload.
+        self.after_limits(np.array([sat_xy or low, sat_xy or low, sat_z]), dt)
         return thrust_vector_to_setpoint(t_lim, ref.yaw, m, yaw_rate_ff=ref.yaw_rate,
                                          acc_cmd=f_d, saturated=sat_xy or sat_z)
 
@@ -166,13 +179,16 @@ def make_law(name: str, limits: VehicleLimits, cfg=None) -> PositionLaw:
     """Build a law by name ("sfthosmc" | "pid" | "smc") with gains from ControllerConfig."""
     from services.controller.config import ControllerConfig
     cfg = cfg or ControllerConfig()
+    common = dict(xy_margin_frac=cfg.thr_xy_margin, takeoff_alt_m=cfg.takeoff_alt_m,
+                  tilt_max_takeoff_deg=cfg.tilt_max_takeoff_deg)
     if name == "sfthosmc":
         from services.controller.sfthosmc import Sfthosmc
-        return Sfthosmc(limits, cfg.sfthosmc, xy_margin_frac=cfg.thr_xy_margin)
+        return Sfthosmc(limits, cfg.sfthosmc, **common)
     if name == "pid":
         from services.controller.px4_pid import Px4PositionControl
-        return Px4PositionControl(limits, cfg.pid)
+        return Px4PositionControl(limits, cfg.pid, takeoff_alt_m=cfg.takeoff_alt_m,
+                                  tilt_max_takeoff_deg=cfg.tilt_max_takeoff_deg)
     if name == "smc":
         from services.controller.smc import SignSmc
-        return SignSmc(limits, cfg.smc, xy_margin_frac=cfg.thr_xy_margin)
+        return SignSmc(limits, cfg.smc, **common)
     raise ValueError(f"unknown law {name!r}; choose one of {', '.join(LAW_NAMES)}")

@@ -66,9 +66,9 @@ def limit_tilt(unit: np.ndarray, max_angle: float) -> np.ndarray:
 class Px4PositionControl(PositionLaw):
     name = "pid"
 
-    def __init__(self, limits: VehicleLimits, gains: PidGains | None = None):
+    def __init__(self, limits: VehicleLimits, gains: PidGains | None = None, **takeoff):
         g = gains or PidGains()
-        super().__init__(limits, g.mpc_thr_xy_marg)
+        super().__init__(limits, g.mpc_thr_xy_marg, **takeoff)
         self.gains = g
         self.kp_pos = np.array([g.mpc_xy_p, g.mpc_xy_p, g.mpc_z_p])
         self.kp_vel = np.array([g.mpc_xy_vel_p_acc, g.mpc_xy_vel_p_acc, g.mpc_z_vel_p_acc])
@@ -78,6 +78,8 @@ class Px4PositionControl(PositionLaw):
         self.thr_max = min(g.mpc_thr_max, 1.0)
         self.thr_min = max(g.mpc_thr_min, limits.thrust_min_n / limits.thrust_max_n, 1e-3)
         self.tilt_max = min(math.radians(g.mpc_tiltmax_air_deg), limits.tilt_max_rad)
+        # PX4 uses MPC_TILTMAX_LND until the land detector reports "in air"
+        self.tilt_max_takeoff = min(self.tilt_max, self.limits_takeoff.tilt_max_rad)
         self.hover_thrust = (g.mpc_thr_hover if g.mpc_thr_hover is not None
                              else limits.mass_kg * GRAVITY / limits.thrust_max_n)
         self.reset()
@@ -110,6 +112,8 @@ class Px4PositionControl(PositionLaw):
         pos = np.asarray(state.pos, float)
         vel = np.asarray(state.vel, float)
         vel_dot = self._velocity_derivative(vel, dt)
+        low = self.taking_off(state)
+        tilt_max = self.tilt_max_takeoff if low else self.tilt_max
 
         # 1. P position control with velocity feed-forward and velocity limits.
         vel_sp_pos = self.kp_pos * (np.asarray(ref.pos, float) - pos)
@@ -127,8 +131,8 @@ class Px4PositionControl(PositionLaw):
         # 3. Acceleration -> normalised thrust vector (PX4's _accelerationControl).
         body_z = np.array([acc_sp[0], acc_sp[1], GRAVITY])
         body_z = body_z / np.linalg.norm(body_z)
-        tilt_hit = body_z[2] < math.cos(self.tilt_max)
-        body_z = limit_tilt(body_z, self.tilt_max)
+        tilt_hit = body_z[2] < math.cos(tilt_max)
+        body_z = limit_tilt(body_z, tilt_max)
         collective = (acc_sp[2] + GRAVITY) * (self.hover_thrust / GRAVITY) / body_z[2]
         floor_hit = collective < self.thr_min
         collective = max(collective, self.thr_min)
@@ -156,7 +160,10 @@ class Px4PositionControl(PositionLaw):
         acc_xy_limited = acc_xy_produced if acc_xy @ acc_xy > acc_xy_produced @ acc_xy_produced else acc_xy
         vel_err[:2] = vel_err[:2] - arw_gain * (acc_xy - acc_xy_limited)
         if self.integration_enabled:
-            self.vel_int = self.vel_int + np.nan_to_num(vel_err) * self.ki_vel * dt
+            vel_err = np.nan_to_num(vel_err)
+            if low:  # taking off: horizontal integrators held (as every law here)
+                vel_err[:2] = 0.0
+            self.vel_int = self.vel_int + vel_err * self.ki_vel * dt
             self.vel_int[2] = math.copysign(min(abs(self.vel_int[2]), GRAVITY), self.vel_int[2])
         self.thr_sp = thr
 

@@ -9,6 +9,18 @@ in shared/paper/CONTROL-NOTES.md. Per axis xi in {x, y, z} (ENU, z up):
     F_d = xi_d_ddot - l1 sat_eps1(sig(e1)^a1) - l2 sat_eps1(sig(e2)^a2) + u_r (eq. 14-15, no d_hat)
 
 F_d then goes through the shared limiter and extraction (services.controller.laws).
+
+Discrete implementation: sigma by forward Euler at the control rate; w by the exact solution of
+eq. 11 over one step with sign(s) held, so |w| <= k2/k3 at every sample. Anti-windup: sigma and
+w are held on the axes the physical limiter cut, on the horizontal axes while taking off, and
+everywhere while `set_integration_enabled(False)` (mode changes, landed).
+
+Finding (measured on services.sim, f450_jetson, PX4 default inner loop): with the printed gains
+(time_scale 1) the loop limit-cycles in hover at about +-0.3 m, 0.9 Hz, the command swinging
++-9 m/s^2 into the tilt limit: the fractional powers give unbounded gain near zero error and
+PX4's attitude loop (MC_ROLL_P 6.5, about 0.15 s) is an unmodelled lag (a point mass with a
+0.02 s attitude lag converges to 0.3 mm with the same gains). `time_scale` (config) slows the
+whole loop homogeneously, keeping its shape; 2 brings the hover cycle to +-1.6 cm.
 """
 from __future__ import annotations
 
@@ -19,13 +31,20 @@ from services.controller.config import SfthosmcGains
 from services.controller.laws import PositionLaw, sat_sig
 
 
+def effective_gains(g: SfthosmcGains) -> tuple[np.ndarray, ...]:
+    """(lambda1, lambda2, k1, k2, k3) after the homogeneous time scaling kappa = g.time_scale:
+    if e(t) solves the closed loop with the printed gains, e(t/kappa) solves it with these."""
+    kap = g.time_scale
+    return (np.array(g.lambda1) / kap**2, np.array(g.lambda2) * kap ** (g.alpha - 2.0),
+            np.array(g.k1) * kap**-1.5, np.array(g.k2) / kap**3, np.array(g.k3) / kap)
+
+
 def eq17_bound(gains: SfthosmcGains, acc_ref_max) -> np.ndarray:
     """Theorem 1 (iii), eq. 17, per axis [x, y, z] in m/s^2:
         |u| <= (lambda1 + lambda2) eps1 + k1 eps2 + k2/k3 + sup|xi_d_ddot|
     (the paper prints k1 eps1; with the saturation of eq. 10 the term is k1 eps2). acc_ref_max is
     sup|xi_d_ddot| per axis (scalar or 3 values)."""
-    l1, l2 = np.asarray(gains.lambda1), np.asarray(gains.lambda2)
-    k1, k2, k3 = np.asarray(gains.k1), np.asarray(gains.k2), np.asarray(gains.k3)
+    l1, l2, k1, k2, k3 = effective_gains(gains)
     return (l1 + l2) * gains.eps1 + k1 * gains.eps2 + k2 / k3 + np.broadcast_to(
         np.abs(np.asarray(acc_ref_max, dtype=float)), (3,))
 
@@ -34,14 +53,13 @@ class Sfthosmc(PositionLaw):
     name = "sfthosmc"
 
     def __init__(self, limits: VehicleLimits, gains: SfthosmcGains | None = None,
-                 xy_margin_frac: float = 0.3):
-        super().__init__(limits, xy_margin_frac)
+                 **common):
+        super().__init__(limits, **common)
         g = gains or SfthosmcGains()
         self.gains = g
         self.alpha1 = g.alpha / (2.0 - g.alpha)  # eq. 8
         self.alpha2 = g.alpha
-        self.l1, self.l2 = np.array(g.lambda1), np.array(g.lambda2)
-        self.k1, self.k2, self.k3 = np.array(g.k1), np.array(g.k2), np.array(g.k3)
+        self.l1, self.l2, self.k1, self.k2, self.k3 = effective_gains(g)
         self.w_bound = self.k2 / self.k3  # |w| <= k2/k3 (Theorem 1)
         self.reset()
 

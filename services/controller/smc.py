@@ -20,8 +20,8 @@ class SignSmc(PositionLaw):
     name = "smc"
 
     def __init__(self, limits: VehicleLimits, gains: SmcGains | None = None,
-                 xy_margin_frac: float = 0.3):
-        super().__init__(limits, xy_margin_frac)
+                 **common):
+        super().__init__(limits, **common)
         self.gains = gains or SmcGains()
         self.c = np.array(self.gains.c)
         self.k = np.array(self.gains.k)
