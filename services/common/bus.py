@@ -1,0 +1,326 @@
+"""The project's one way onto the Zenoh bus.
+
+- `zenoh_config()` / `open_session()` turn the `[bus]` config section into a zenoh session
+  (client, peer or router; explicit endpoints; multicast scouting off unless asked; lease and
+  shared memory set deliberately).
+- `Bus` wraps one session for one service: typed publishers that stamp and number messages and
+  apply the topic's QoS from services.common.topics; typed subscribers whose decode failures are
+  dropped, counted per key and logged at most once per `drop_log_interval_s`, never raised into
+  the service; a liveliness token `sar/<vehicle>/alive/<service>`; and a health message with
+  rx/tx rates and drop counters every `health_period_s`.
+"""
+from __future__ import annotations
+
+import collections
+import itertools
+import json
+import logging
+import os
+import threading
+import time
+from typing import Callable, Generic, TypeVar
+
+import zenoh
+
+from services.common import topics as tp
+from services.common.config import BusConfig, SarConfig
+from services.common.messages import DecodeError, Message, ServiceHealthMsg
+
+log = logging.getLogger("sar.bus")
+M = TypeVar("M", bound=Message)
+
+
+class SimClock:
+    """Sim time = (wall - epoch) * speed. All processes of a run share epoch and speed."""
+
+    def __init__(self, speed: float = 1.0, epoch: float | None = None):
+        self.speed = float(speed)
+        self.epoch = time.time() if not epoch else float(epoch)
+
+    def now(self) -> float:
+        return (time.time() - self.epoch) * self.speed
+
+    def sleep_sim(self, dt_sim: float) -> None:
+        if dt_sim > 0:
+            time.sleep(dt_sim / self.speed)
+
+
+def zenoh_config(bus: BusConfig, mode: str | None = None, listen: list[str] | None = None,
+                 connect: list[str] | None = None) -> zenoh.Config:
+    mode = mode or bus.mode
+    if mode not in ("client", "peer", "router"):
+        raise ValueError(f"bus.mode must be client, peer or router, not {mode!r}")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    connect = bus.connect if connect is None else connect
+    listen = (bus.router_listen if mode == "router" else bus.listen) if listen is None else listen
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(bus.multicast_scouting)))
+    if mode != "client":
+        # gossip would let peers learn each other's addresses outside the configured set
+        conf.insert_json5("scouting/gossip/enabled", json.dumps(mode == "router"))
+    conf.insert_json5("transport/link/tx/lease", json.dumps(int(bus.lease_ms)))
+    conf.insert_json5("transport/link/tx/keep_alive", json.dumps(int(bus.keep_alive)))
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(bus.shared_memory)))
+    if mode == "client":
+        # keep retrying the router forever: a restarted router must be found again
+        conf.insert_json5("connect/timeout_ms", json.dumps(-1))
+    return conf
+
+
+def open_session(bus: BusConfig, **kw) -> zenoh.Session:
+    conf = zenoh_config(bus, **kw)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        endpoints = kw.get("connect") or bus.connect
+        raise ConnectionError(
+            f"could not open a zenoh session to {', '.join(endpoints)}: authentication failed "
+            f"or router unreachable ({exc})") from None
+
+
+class _Counters:
+    """Per-key rx/tx counts and decode-drop totals, shared by a Bus's callbacks."""
+
+    def __init__(self, log_interval_s: float):
+        self.lock = threading.Lock()
+        self.rx = collections.Counter()
+        self.tx = collections.Counter()
+        self.drops = collections.Counter()
+        self._last_drop_log: dict[str, float] = {}
+        self._suppressed = collections.Counter()
+        self.log_interval_s = log_interval_s
+        self._snap_t = time.monotonic()
+        self._snap_rx = collections.Counter()
+        self._snap_tx = collections.Counter()
+
+    def drop(self, key: str, why: str) -> None:
+        now = time.monotonic()
+        with self.lock:
+            self.drops[key] += 1
+            last = self._last_drop_log.get(key, -1e9)
+            if now - last < self.log_interval_s:
+                self._suppressed[key] += 1
+                return
+            self._last_drop_log[key] = now
+            n_sup, self._suppressed[key] = self._suppressed[key], 0
+        more = f" (+{n_sup} more since last report)" if n_sup else ""
+        log.warning("dropped malformed message on %s: %s%s", key, why, more)
+
+    def rates(self) -> tuple[dict, dict]:
+        with self.lock:
+            now = time.monotonic()
+            dt = max(now - self._snap_t, 1e-6)
+            rx = {k: round((v - self._snap_rx[k]) / dt, 2) for k, v in self.rx.items()}
+            tx = {k: round((v - self._snap_tx[k]) / dt, 2) for k, v in self.tx.items()}
+            self._snap_t, self._snap_rx, self._snap_tx = now, self.rx.copy(), self.tx.copy()
+        return rx, tx
+
+
+class TypedPublisher(Generic[M]):
+    def __init__(self, bus: "Bus", key: str, msg_type: type[M], qos: tp.QoS):
+        self.key, self.msg_type, self._bus = key, msg_type, bus
+        self._pub = bus.session.declare_publisher(key, **qos.kwargs())
+        self._seq = itertools.count(1)  # next() is atomic in CPython: no lock needed
+        self._tx = bus.counters.tx
+
+    def put(self, msg: M, stamp: float | None = None) -> None:
+        if not isinstance(msg, self.msg_type):
+            raise TypeError(f"{self.key} carries {self.msg_type.__name__}, not {type(msg).__name__}")
+        msg.seq = next(self._seq)
+        if stamp is not None:
+            msg.stamp = stamp
+        self._pub.put(msg.encode())
+        self._tx[self.key] += 1  # diagnostics only: no lock on the hot path
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class Latest(Generic[M]):
+    """Holds the newest message of a subscription (thread-safe), with its wall receipt time."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.msg: M | None = None
+        self.key: str | None = None
+        self.received_at = 0.0
+        self.updated = threading.Event()
+
+    def set(self, key: str, msg: M) -> None:
+        with self._lock:
+            self.msg, self.key, self.received_at = msg, key, time.monotonic()
+        self.updated.set()
+
+    def get(self) -> M | None:
+        with self._lock:
+            return self.msg
+
+    def age_s(self) -> float:
+        return time.monotonic() - self.received_at if self.msg is not None else float("inf")
+
+
+class Bus:
+    """One service's view of the bus. Use as a context manager or call close()."""
+
+    def __init__(self, cfg: SarConfig, service: str, vehicle: str = tp.FLEET,
+                 clock: SimClock | None = None, session: zenoh.Session | None = None,
+                 liveliness: bool = True, health: bool = True, **session_kw):
+        self.cfg, self.service, self.vehicle = cfg, service, vehicle
+        if vehicle != tp.FLEET:
+            tp.check_vehicle_id(vehicle)
+        self.clock = clock or SimClock(cfg.run.speed, cfg.run.epoch)
+        self._owns_session = session is None
+        self.session = session or open_session(cfg.bus, **session_kw)
+        self.counters = _Counters(cfg.bus.drop_log_interval_s)
+        self.info: dict = {}  # service-specific figures, published in health
+        self._subs: list = []
+        self._pubs: dict[str, TypedPublisher] = {}
+        self._closed = threading.Event()
+        self._started = time.monotonic()
+        self._token = (self.session.liveliness().declare_token(tp.alive_key(vehicle, service))
+                       if liveliness else None)
+        self._health_thread = None
+        if health:
+            self._health_pub = self.session.declare_publisher(
+                tp.health_key(vehicle, service), **tp.HEALTH.kwargs())
+            self._health_thread = threading.Thread(target=self._health_loop, daemon=True,
+                                                   name=f"health-{service}")
+            self._health_thread.start()
+
+    # -------------------------------------------------------------- publish
+    def publisher(self, topic: str = "", vehicle: str | None = None, key: str | None = None,
+                  msg_type: type[M] | None = None, qos: tp.QoS | None = None) -> TypedPublisher:
+        """Publisher for a catalog topic (key and QoS from services.common.topics), or for an
+        explicit key with an explicit type (benches, tests)."""
+        if key is None:
+            t = tp.TOPICS[topic]
+            key = t.key(vehicle or self.vehicle) if t.scope != tp.FLEET else t.key()
+            msg_type, qos = t.msg, t.qos
+        else:
+            if msg_type is None:
+                raise ValueError("an explicit key needs msg_type")
+            qos = qos or tp.qos_for_key(key)
+        if key not in self._pubs:
+            self._pubs[key] = TypedPublisher(self, key, msg_type, qos)
+        return self._pubs[key]
+
+    def publish(self, topic: str, msg: Message, vehicle: str | None = None) -> None:
+        pub = self.publisher(topic, vehicle)
+        pub.put(msg, stamp=msg.stamp if msg.stamp else self.clock.now())
+
+    # -------------------------------------------------------------- subscribe
+    def subscribe(self, key: str, msg_type: type[M], callback: Callable[[str, M], None]):
+        """Decode every sample on `key` (wildcards allowed) as msg_type and call
+        callback(concrete_key, msg) on zenoh's thread. Malformed payloads are dropped and
+        counted; an exception in the callback is logged, never propagated into zenoh."""
+        counters = self.counters
+        rx = counters.rx
+        decode = msg_type.decode
+
+        fixed_key = None if ("*" in key or "$" in key) else key
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            k = fixed_key or str(sample.key_expr)
+            try:
+                msg = decode(sample.payload.to_bytes())
+            except DecodeError as exc:
+                counters.drop(k, str(exc))
+                return
+            rx[k] += 1  # diagnostics only: no lock on the hot path
+            try:
+                callback(k, msg)
+            except Exception:  # a service bug must not kill the zenoh callback thread
+                log.exception("callback for %s failed", k)
+
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._subs.append(sub)
+        return sub
+
+    def subscribe_topic(self, topic: str, callback: Callable[[str, Message], None],
+                        vehicle: str | None = None):
+        t = tp.TOPICS[topic]
+        key = t.key() if t.scope == tp.FLEET else (t.key(vehicle) if vehicle else t.wildcard())
+        return self.subscribe(key, t.msg, callback)
+
+    def latest(self, topic: str, vehicle: str | None = None) -> Latest:
+        holder: Latest = Latest()
+        self.subscribe_topic(topic, holder.set, vehicle or self.vehicle)
+        return holder
+
+    def queue(self, topic: str, maxlen: int, vehicle: str | None = None) -> "DropOldestQueue":
+        """A bounded queue of the newest messages: when full, the oldest is dropped (counted)."""
+        q = DropOldestQueue(maxlen)
+        self.subscribe_topic(topic, q.put, vehicle or self.vehicle)
+        return q
+
+    # -------------------------------------------------------------- health
+    def health(self) -> ServiceHealthMsg:
+        rx, tx = self.counters.rates()
+        with self.counters.lock:
+            drops = dict(self.counters.drops)
+        return ServiceHealthMsg(stamp=self.clock.now(), service=self.service,
+                                vehicle=self.vehicle, pid=os.getpid(),
+                                uptime_s=time.monotonic() - self._started,
+                                rx_hz=rx, tx_hz=tx, drops=drops, info=dict(self.info))
+
+    def _health_loop(self) -> None:
+        period = self.cfg.bus.health_period_s
+        while not self._closed.wait(period):
+            try:
+                self._health_pub.put(self.health().encode())
+            except Exception:  # session closing underneath us
+                if not self._closed.is_set():
+                    log.exception("health publish failed")
+
+    # -------------------------------------------------------------- lifecycle
+    def close(self) -> None:
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        if self._health_thread:
+            self._health_thread.join(timeout=2)
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:
+                pass
+        if self._owns_session:
+            self.session.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class DropOldestQueue:
+    """Bounded FIFO for fast producers (camera frames): never blocks, never grows."""
+
+    def __init__(self, maxlen: int):
+        self._q: collections.deque = collections.deque(maxlen=maxlen)
+        self._cv = threading.Condition()
+        self.dropped = 0
+
+    def put(self, key: str, msg) -> None:
+        with self._cv:
+            if len(self._q) == self._q.maxlen:
+                self.dropped += 1
+            self._q.append((key, msg))
+            self._cv.notify()
+
+    def get(self, timeout: float | None = None):
+        with self._cv:
+            if not self._q and not self._cv.wait_for(lambda: bool(self._q), timeout):
+                return None
+            return self._q.popleft()
+
+    def __len__(self) -> int:
+        return len(self._q)

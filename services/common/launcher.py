@@ -1,0 +1,262 @@
+"""`sar up`: start a Zenoh router and every service as its own OS process, and supervise them.
+
+- Each child runs `python -m <module> --vehicle <id>` in its own process group, with the run's
+  merged config in SAR_CONFIG_JSON (so --config/--set/--speed/--seed/--vehicles reach every
+  service) and PR_SET_PDEATHSIG so it dies with the launcher even if the launcher is SIGKILLed.
+- Output of each child goes to <log_dir>/<run>/<service>-<vehicle>.log; warnings and errors, and
+  the launcher's own events (started, exited, restarting in Xs) go to the console.
+- A child that exits is restarted with exponential backoff (launcher.restart_backoff_s); the
+  backoff resets once it has stayed up restart_reset_after_s.
+- stop(): SIGTERM to every group (services first, router last), SIGKILL after stop_timeout_s.
+Services whose module does not exist yet are simply not started.
+"""
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from services.common import topics as tp
+from services.common.config import SarConfig
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    name: str
+    module: str
+    per_vehicle: bool
+
+    def available(self) -> bool:
+        try:
+            return importlib.util.find_spec(self.module) is not None
+        except ModuleNotFoundError:
+            return False
+
+
+# The stack, in start order. docker-compose.yml mirrors this list (a test keeps them in step).
+SERVICES: list[ServiceSpec] = [
+    ServiceSpec("sim", "services.sim.service", True),
+    ServiceSpec("mavlink_gateway", "services.mavlink_gateway.service", True),
+    ServiceSpec("controller", "services.controller.service", True),
+    ServiceSpec("detector", "services.detector.service", True),
+    ServiceSpec("planner", "services.planner.service", False),
+    ServiceSpec("ground_station", "ground_station.service", False),
+]
+ROUTER = ServiceSpec("router", "services.common.router", False)
+
+
+def _pdeathsig():
+    """Runs in the child before exec: die with the parent; own process group."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def endpoint_host_port(endpoint: str) -> tuple[str, int]:
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    return host.strip("[]"), int(port.split("#")[0])
+
+
+def wait_port(host: str, port: int, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, port), timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False
+
+
+def port_in_use(host: str, port: int) -> bool:
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+            return False
+        except OSError:
+            return True
+
+
+@dataclass
+class Child:
+    spec: ServiceSpec
+    vehicle: str
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    started_at: float = 0.0
+    restarts: int = 0
+    backoff_i: int = 0
+    restart_at: float | None = None
+    reader: threading.Thread | None = None
+    extra_args: list[str] = field(default_factory=list)
+
+    @property
+    def label(self) -> str:
+        return self.spec.name if self.vehicle == tp.FLEET else f"{self.spec.name}[{self.vehicle}]"
+
+
+class Launcher:
+    def __init__(self, cfg: SarConfig, services: list[ServiceSpec] | None = None,
+                 log_dir: str | Path | None = None, console: Callable[[str], None] | None = None,
+                 with_router: bool = True, extra_args: dict[str, list[str]] | None = None):
+        if not cfg.run.epoch:
+            cfg = cfg.model_copy(deep=True)
+            cfg.run.epoch = time.time()
+        self.cfg = cfg
+        self.services = [s for s in (SERVICES if services is None else services) if s.available()]
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        self.log_dir = Path(log_dir or cfg.run.log_dir) / f"run-{stamp}-{os.getpid()}"
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.console = console or (lambda s: print(s, flush=True))
+        self.with_router = with_router
+        self.extra_args = extra_args or {}
+        self.children: list[Child] = []
+        self._lock = threading.Lock()
+        self._stopping = False
+        self.t0 = time.monotonic()
+
+    def say(self, text: str) -> None:
+        self.console(f"[{time.monotonic() - self.t0:7.1f}s] {text}")
+
+    # ------------------------------------------------------------------ start
+    def _env(self, child: Child) -> dict:
+        env = dict(os.environ)
+        env["SAR_CONFIG_JSON"] = self.cfg.model_dump_json()
+        env["SAR_VEHICLE"] = child.vehicle
+        env["PYTHONUNBUFFERED"] = "1"
+        env.pop("SAR_CONFIG", None)  # already merged into SAR_CONFIG_JSON
+        for k in [k for k in env if k.startswith("SAR_") and "__" in k]:
+            env.pop(k)  # env overrides are already merged too; don't apply twice
+        return env
+
+    def _spawn(self, child: Child) -> None:
+        cmd = [sys.executable, "-m", child.spec.module, "--vehicle", child.vehicle,
+               *self.extra_args.get(child.spec.name, [])]
+        logf = open(child.log_path, "ab", buffering=0)
+        child.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                      stdin=subprocess.DEVNULL, env=self._env(child),
+                                      start_new_session=True, preexec_fn=_pdeathsig)
+        child.started_at = time.monotonic()
+        child.restart_at = None
+        child.reader = threading.Thread(target=self._pump, args=(child, child.proc, logf),
+                                        daemon=True)
+        child.reader.start()
+        self.say(f"started {child.label} (pid {child.proc.pid})")
+
+    def _pump(self, child: Child, proc: subprocess.Popen, logf) -> None:
+        """Copy a child's output to its log file; echo warnings and errors to the console."""
+        try:
+            for line in iter(proc.stdout.readline, b""):
+                logf.write(line)
+                text = line.decode(errors="replace").rstrip()
+                if " WARNING " in text or " ERROR " in text or "Traceback" in text:
+                    self.console(f"  {child.label}: {text}")
+        finally:
+            logf.close()
+
+    def start(self) -> None:
+        if self.with_router:
+            host, port = endpoint_host_port(self.cfg.bus.router_listen[0])
+            if port_in_use(host, port):
+                raise RuntimeError(f"router endpoint {host}:{port} is already in use (another "
+                                   f"`sar up`?): stop it or set bus.router_listen")
+            router = Child(ROUTER, tp.FLEET, self.log_dir / "router.log")
+            self.children.append(router)
+            self._spawn(router)
+            if not wait_port(host, port, 15.0):
+                self.stop()
+                raise RuntimeError(f"zenoh router did not listen on {host}:{port} within 15 s; "
+                                   f"see {router.log_path}")
+        vehicles = tp.vehicle_ids(self.cfg.run.vehicles)
+        for spec in self.services:
+            for v in (vehicles if spec.per_vehicle else [tp.FLEET]):
+                child = Child(spec, v, self.log_dir / f"{spec.name}-{v}.log")
+                self.children.append(child)
+                self._spawn(child)
+        self.say(f"logs in {self.log_dir}")
+
+    # ------------------------------------------------------------------ supervise
+    def poll(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if self._stopping:
+                return
+            for child in self.children:
+                if child.proc is None:
+                    continue
+                if child.restart_at is not None:
+                    if now >= child.restart_at:
+                        child.restarts += 1
+                        self._spawn(child)
+                    continue
+                rc = child.proc.poll()
+                if rc is None:
+                    if now - child.started_at > self.cfg.launcher.restart_reset_after_s:
+                        child.backoff_i = 0
+                    continue
+                backoffs = self.cfg.launcher.restart_backoff_s
+                delay = backoffs[min(child.backoff_i, len(backoffs) - 1)]
+                child.backoff_i += 1
+                child.restart_at = now + delay
+                how = f"signal {-rc}" if rc < 0 else f"code {rc}"
+                self.say(f"{child.label} exited ({how}); restarting in {delay:g}s "
+                         f"(restart #{child.restarts + 1}, log {child.log_path})")
+
+    def run(self, stop: threading.Event) -> None:
+        while not stop.wait(0.1):
+            self.poll()
+
+    def child(self, name: str, vehicle: str = tp.FLEET) -> Child:
+        for c in self.children:
+            if c.spec.name == name and c.vehicle == vehicle:
+                return c
+        raise KeyError(f"{name}[{vehicle}] is not part of this run")
+
+    # ------------------------------------------------------------------ stop
+    def stop(self) -> None:
+        with self._lock:
+            self._stopping = True
+        order = [c for c in self.children if c.spec is not ROUTER] + \
+                [c for c in self.children if c.spec is ROUTER]
+        for group in (order[:-1] if self.with_router else order, order[-1:] if self.with_router else []):
+            live = [c for c in group if c.proc and c.proc.poll() is None]
+            for c in live:
+                _signal_group(c.proc, signal.SIGTERM)
+            deadline = time.monotonic() + self.cfg.launcher.stop_timeout_s
+            for c in live:
+                try:
+                    c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    self.say(f"{c.label} ignored SIGTERM; killing")
+                    _signal_group(c.proc, signal.SIGKILL)
+                    c.proc.wait(timeout=5)
+            for c in group:
+                if c.proc:
+                    _signal_group(c.proc, signal.SIGKILL)  # stragglers in the group
+                if c.reader:
+                    c.reader.join(timeout=2)
+        self.say("all services stopped")
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def describe(cfg: SarConfig) -> str:
+    return json.dumps({"vehicles": cfg.run.vehicles, "speed": cfg.run.speed, "seed": cfg.run.seed})

@@ -1,0 +1,41 @@
+"""The run's Zenoh router: a zenoh-python session in router mode on bus.router_listen.
+
+Services connect to it as clients by explicit endpoint. In a container deployment the
+eclipse/zenoh zenohd image plays this role instead (see docker-compose.yml).
+"""
+from __future__ import annotations
+
+import sys
+
+from services.common.bus import open_session
+from services.common.service import setup_logging
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    import signal
+    import threading
+
+    from services.common.cli import add_common_run_args, config_from_args
+
+    p = argparse.ArgumentParser(prog="sar router")
+    p.add_argument("--vehicle", default="fleet", help=argparse.SUPPRESS)
+    p.add_argument("--listen", action="append", help="endpoint to listen on (repeatable)")
+    add_common_run_args(p)
+    args = p.parse_args(argv)
+    log = setup_logging("router", "fleet")
+    cfg = config_from_args(args)
+    listen = args.listen or cfg.bus.router_listen
+    stop = threading.Event()
+    for s in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(s, lambda *_: stop.set())
+    session = open_session(cfg.bus, mode="router", listen=listen, connect=[])
+    log.info("zenoh router %s listening on %s", session.zid(), ", ".join(listen))
+    stop.wait()
+    session.close()
+    log.info("router stopped")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,159 @@
+"""The one catalog of key expressions: every topic on the bus, with its message type and QoS.
+
+Keys: `sar/<vehicle_id>/<topic>` for per-vehicle data, `sar/fleet/<topic>` for fleet-level data.
+Liveliness tokens: `sar/<vehicle_id|fleet>/alive/<service>`.
+
+QoS is chosen per topic and never mixes congestion-control modes within one priority: zenoh
+issue #2584 shows BLOCK and DROP traffic on the same priority stalling each other, so:
+  REAL_TIME        control setpoints               DROP, express  (a late setpoint is useless)
+  INTERACTIVE_HIGH state, reference                DROP, express
+  INTERACTIVE_LOW  mission commands, events        BLOCK          (must not be lost)
+  DATA_HIGH        detections, persons, plans      BLOCK          (a found person is never lost)
+  DATA             mission/autopilot status        DROP           (next one supersedes it)
+  DATA_LOW         camera frames                   DROP           (stale frames are worthless,
+                                                                   and never queue ahead of control)
+  BACKGROUND       health                          DROP
+docs/ARCHITECTURE.md's topic table is generated from TOPICS (`sar topics --markdown`) and a
+test keeps the two equal.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import zenoh
+
+from services.common import messages as m
+
+FLEET = "fleet"
+_VEHICLE_RE = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
+
+
+def check_vehicle_id(vehicle: str) -> str:
+    if not _VEHICLE_RE.match(vehicle or "") or vehicle == FLEET:
+        raise ValueError(f"bad vehicle id {vehicle!r}: lower-case letters/digits/_ , not 'fleet'")
+    return vehicle
+
+
+def vehicle_ids(n: int) -> list[str]:
+    return [f"v{i}" for i in range(n)]
+
+
+@dataclass(frozen=True)
+class QoS:
+    priority: zenoh.Priority
+    congestion: zenoh.CongestionControl
+    express: bool = False
+
+    def kwargs(self) -> dict:
+        return {"priority": self.priority, "congestion_control": self.congestion,
+                "express": self.express}
+
+    def describe(self) -> str:
+        p = str(self.priority).split(".")[-1]
+        c = str(self.congestion).split(".")[-1]
+        return f"{p}/{c}" + ("/express" if self.express else "")
+
+
+CONTROL = QoS(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.DROP, True)
+STATE = QoS(zenoh.Priority.INTERACTIVE_HIGH, zenoh.CongestionControl.DROP, True)
+COMMAND = QoS(zenoh.Priority.INTERACTIVE_LOW, zenoh.CongestionControl.BLOCK)
+RESULT = QoS(zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.BLOCK)
+STATUS = QoS(zenoh.Priority.DATA, zenoh.CongestionControl.DROP)
+BULK = QoS(zenoh.Priority.DATA_LOW, zenoh.CongestionControl.DROP)
+HEALTH = QoS(zenoh.Priority.BACKGROUND, zenoh.CongestionControl.DROP)
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str            # the part after sar/<vehicle>/
+    msg: type            # message class from services.common.messages
+    qos: QoS
+    scope: str           # "vehicle" | "fleet"
+    publisher: str
+    subscribers: str
+    rate: str
+    frame: str
+
+    def key(self, vehicle: str | None = None) -> str:
+        if self.scope == FLEET:
+            return f"sar/{FLEET}/{self.name}"
+        if vehicle is None:
+            raise ValueError(f"topic {self.name} is per vehicle: give a vehicle id")
+        return f"sar/{check_vehicle_id(vehicle)}/{self.name}"
+
+    def wildcard(self) -> str:
+        return f"sar/{FLEET}/{self.name}" if self.scope == FLEET else f"sar/*/{self.name}"
+
+
+TOPICS: dict[str, Topic] = {t.name: t for t in [
+    Topic("state", m.VehicleStateMsg, STATE, "vehicle", "sim | mavlink_gateway",
+          "controller, planner, detector, ground_station", "100 Hz", "ENU / FLU"),
+    Topic("setpoint/attitude", m.AttitudeSetpointMsg, CONTROL, "vehicle", "controller",
+          "mavlink_gateway | sim", "100 Hz", "ENU / FLU"),
+    Topic("reference", m.ReferenceMsg, STATE, "vehicle", "planner", "controller", "50 Hz", "ENU"),
+    Topic("camera/frame", m.CameraFrameMsg, BULK, "vehicle", "sim", "detector", "10 Hz",
+          "optical (x right, y down, z fwd) -> ENU"),
+    Topic("detections", m.DetectionBatchMsg, RESULT, "vehicle", "detector",
+          "ground_station", "per frame", "image px; ENU"),
+    Topic("persons", m.ConfirmedPersonMsg, RESULT, "vehicle", "detector",
+          "planner, ground_station", "on confirmation", "ENU + WGS-84"),
+    Topic("mission/status", m.MissionStatusMsg, STATUS, "vehicle", "planner", "ground_station",
+          "2 Hz", "-"),
+    Topic("mission/plan", m.MissionPlanMsg, RESULT, "vehicle", "planner", "ground_station",
+          "on change", "ENU"),
+    Topic("mission/command", m.MissionCommandMsg, COMMAND, "fleet", "ground_station",
+          "planner, mavlink_gateway", "on demand", "-"),
+    Topic("events", m.EventMsg, COMMAND, "fleet", "every service", "ground_station",
+          "on demand", "-"),
+    Topic("autopilot/command", m.AutopilotCommandMsg, COMMAND, "vehicle", "planner, ground_station",
+          "mavlink_gateway", "on demand", "-"),
+    Topic("autopilot/ack", m.CommandAckMsg, COMMAND, "vehicle", "mavlink_gateway",
+          "planner, ground_station", "on demand", "-"),
+    Topic("autopilot/status", m.AutopilotStatusMsg, STATUS, "vehicle", "mavlink_gateway | sim",
+          "planner, ground_station", "2 Hz", "WGS-84 home"),
+]}
+
+
+def health_key(vehicle: str, service: str) -> str:
+    return f"sar/{vehicle}/health/{service}"
+
+
+def alive_key(vehicle: str, service: str) -> str:
+    return f"sar/{vehicle}/alive/{service}"
+
+
+HEALTH_WILDCARD = "sar/*/health/*"
+ALIVE_WILDCARD = "sar/*/alive/*"
+
+
+def topic_for_key(key: str) -> Topic | None:
+    """The catalog entry a concrete key belongs to (None for health/bench/unknown keys)."""
+    parts = key.split("/", 2)
+    if len(parts) < 3 or parts[0] != "sar":
+        return None
+    t = TOPICS.get(parts[2])
+    if t is None or (t.scope == FLEET) != (parts[1] == FLEET):
+        return None
+    return t
+
+
+def qos_for_key(key: str) -> QoS:
+    if "/health/" in key:
+        return HEALTH
+    t = topic_for_key(key)
+    return t.qos if t else STATUS
+
+
+def markdown_table() -> str:
+    rows = ["| key | message | publisher | subscribers | rate | QoS | frame |",
+            "|---|---|---|---|---|---|---|"]
+    for t in TOPICS.values():
+        key = t.wildcard().replace("/*/", "/<vehicle>/")
+        rows.append(f"| `{key}` | {t.msg.TYPE} | {t.publisher} | {t.subscribers} | {t.rate} | "
+                    f"{t.qos.describe()} | {t.frame} |")
+    rows.append(f"| `sar/<vehicle>/health/<service>` | ServiceHealth | bus layer of every service"
+                f" | sar status, ground_station | 1 Hz | {HEALTH.describe()} | - |")
+    rows.append("| `sar/<vehicle>/alive/<service>` | liveliness token | every service | "
+                "sar status, launcher, planner | lease 1 s | - | - |")
+    return "\n".join(rows)
