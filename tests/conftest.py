@@ -1,0 +1,89 @@
+"""Shared test fixtures: free loopback ports, a real Zenoh router process, configs pointing at it.
+
+Every test that opens sockets gets its own ports (bound and released by the OS), so tests never
+clash with each other or with a `sar up` running on the same machine.
+"""
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from services.common.config import SarConfig, load_config  # noqa: E402
+from services.common.launcher import wait_port  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bus_config(endpoint: str, **overrides) -> SarConfig:
+    """A config whose services connect to (and whose router listens on) `endpoint`."""
+    sets = [f'bus.connect=["{endpoint}"]', f'bus.router_listen=["{endpoint}"]']
+    sets += [f"{k}={v}" for k, v in overrides.items()]
+    return load_config(overrides=sets, env={})
+
+
+class RouterProcess:
+    """A real `sar router` in its own process, on its own port."""
+
+    def __init__(self, port: int | None = None):
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> "RouterProcess":
+        env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "services.common.router", "--listen", self.endpoint],
+            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        if not wait_port("127.0.0.1", self.port, 15):
+            self.stop()
+            raise RuntimeError("router did not start")
+        return self
+
+    def stop(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+@pytest.fixture
+def router():
+    r = RouterProcess().start()
+    yield r
+    r.stop()
+
+
+@pytest.fixture
+def cfg(router) -> SarConfig:
+    return bus_config(router.endpoint)
+
+
+def wait_until(pred, timeout: float = 5.0, step: float = 0.02) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(step)
+    return False
