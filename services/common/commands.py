@@ -35,9 +35,10 @@ def _wait_for_signal() -> threading.Event:
 
 # ------------------------------------------------------------------------------------ up
 def cmd_up(args) -> int:
-    from services.common.launcher import Launcher
+    from services.common.launcher import Launcher, stack_services
     cfg = config_from_args(args)
-    launcher = Launcher(cfg)
+    only = [x for x in (args.only or "").split(",") if x]
+    launcher = Launcher(cfg, services=stack_services(cfg, only or None))
     stop = _wait_for_signal()
     names = ", ".join(s.name for s in launcher.services) or "none yet"
     print(f"sar up: {cfg.run.vehicles} vehicle(s), speed x{cfg.run.speed:g}, seed {cfg.run.seed};"
@@ -235,6 +236,7 @@ def add_commands(sub, bench) -> None:
     p = sub.add_parser("up", help="start the router and every service; supervise them")
     add_common_run_args(p)
     p.add_argument("--duration", type=float, help="stop after this many wall seconds")
+    p.add_argument("--only", help="comma-separated services to start (default: all)")
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("router", help="run a zenoh router (what `sar up` starts first)")

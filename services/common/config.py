@@ -63,6 +63,9 @@ class LauncherConfig(BaseModel):
     restart_backoff_s: list[float] = Field(default_factory=lambda: [0.5, 1.0, 2.0, 4.0, 8.0])
     restart_reset_after_s: float = 30.0  # a service up this long gets its backoff reset
     stop_timeout_s: float = 5.0  # SIGTERM grace before SIGKILL
+    # Your own services, started beside the stack's: "name=python.module" (per vehicle) or
+    # "name=python.module:fleet" (one process for the fleet).
+    extra_services: list[str] = Field(default_factory=list)
 
 
 class SarConfig(BaseModel):

@@ -55,6 +55,24 @@ SERVICES: list[ServiceSpec] = [
 ROUTER = ServiceSpec("router", "services.common.router", False)
 
 
+def stack_services(cfg: SarConfig, only: list[str] | None = None) -> list[ServiceSpec]:
+    """The stack's services plus launcher.extra_services, optionally restricted to `only`."""
+    specs = list(SERVICES)
+    for item in cfg.launcher.extra_services:
+        name, sep, module = item.partition("=")
+        if not sep or not name or not module:
+            raise ValueError(f"launcher.extra_services entry {item!r}: expected name=module")
+        module, _, scope = module.partition(":")
+        specs.append(ServiceSpec(name.strip(), module.strip(), scope.strip() != "fleet"))
+    if only:
+        known = {s.name for s in specs}
+        unknown = set(only) - known
+        if unknown:
+            raise ValueError(f"unknown service(s) {sorted(unknown)}; known: {sorted(known)}")
+        specs = [s for s in specs if s.name in only]
+    return specs
+
+
 def _pdeathsig():
     """Runs in the child before exec: die with the parent; own process group."""
     try:
@@ -116,7 +134,8 @@ class Launcher:
             cfg = cfg.model_copy(deep=True)
             cfg.run.epoch = time.time()
         self.cfg = cfg
-        self.services = [s for s in (SERVICES if services is None else services) if s.available()]
+        self.services = [s for s in (stack_services(cfg) if services is None else services)
+                         if s.available()]
         stamp = time.strftime("%Y%m%d-%H%M%S")
         self.log_dir = Path(log_dir or cfg.run.log_dir) / f"run-{stamp}-{os.getpid()}"
         self.log_dir.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,25 @@
+"""A minimal real service for foundation tests: subscribes `state`, counts, publishes nothing.
+
+It runs through the same service_main as every stack service (bus, liveliness, health, signals).
+`--crash-after S` makes it exit with code 7 after S seconds (to test the launcher's restarts).
+"""
+import sys
+import time
+
+from services.common.service import service_main
+
+
+def run(ctx):
+    seen = []
+    ctx.bus.subscribe_topic("state", lambda k, m: seen.append(m.seq), vehicle=ctx.vehicle)
+    crash_after = float(ctx.argv[ctx.argv.index("--crash-after") + 1]) if "--crash-after" in ctx.argv else None
+    t0 = time.monotonic()
+    while not ctx.stopping.wait(0.05):
+        ctx.bus.info["states_seen"] = len(seen)
+        if crash_after is not None and time.monotonic() - t0 > crash_after:
+            ctx.log.error("crashing on purpose")
+            sys.exit(7)
+
+
+if __name__ == "__main__":
+    sys.exit(service_main("probe", run))
