@@ -429,3 +429,15 @@ class BenchPingMsg(Message):
     q: list[float] = field(default_factory=_q)
     omega: list[float] = field(default_factory=_v3)
     blob: bytes = b""
+
+
+# ---------------------------------------------------------------------------- sim ground truth
+
+@message("WorldTruth")
+class WorldTruthMsg(Message):
+    """The simulated world's persons (for the demo's scoring only; no service may use it to
+    search). Published by the sim on start and answered on request (zenoh get)."""
+    world_seed: int = 0
+    person_ids: list[int] = field(default_factory=list)
+    persons: list[list[float]] = field(default_factory=list)   # [[x, y, z], ...] m ENU
+    poses: list[str] = field(default_factory=list)             # standing | sitting | lying

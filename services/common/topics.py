@@ -112,6 +112,12 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
           "planner, ground_station", "on demand", "-"),
     Topic("autopilot/status", m.AutopilotStatusMsg, STATUS, "vehicle", "mavlink_gateway | sim",
           "planner, ground_station", "2 Hz", "WGS-84 home"),
+    # Simulator ground truth, for metrics and scoring only: no controller, planner or detector
+    # may subscribe to these (they would see what a real vehicle cannot).
+    Topic("truth", m.VehicleStateMsg, STATUS, "vehicle", "sim", "benches, demo scoring (never "
+          "controllers)", "50 Hz", "ENU / FLU"),
+    Topic("world/truth", m.WorldTruthMsg, RESULT, "fleet", "sim", "demo scoring only",
+          "on start + zenoh get", "ENU"),
 ]}
 
 
