@@ -58,8 +58,11 @@ def test_metrics_on_known_signals():
 
 
 def test_bench_json_shape_and_eq17_on_every_run():
-    # the paper's gains (defaults): eq. 17 must hold on every run whatever the tracking does
-    res = run_tracking_bench("outdoor", seeds=1, duration_s=40.0)
+    # the paper's printed gains (time_scale 1, which limit-cycles on the sim): eq. 17 must hold
+    # on every run whatever the tracking does
+    cfg = ControllerConfig()
+    cfg.sfthosmc.time_scale = 1.0
+    res = run_tracking_bench("outdoor", seeds=1, duration_s=40.0, cfg=cfg)
     for name in ("sfthosmc", "pid", "smc"):
         assert set(res["laws"][name]) == {"rmse", "ise", "max_err", "iadu", "sat_frac", "u_max", "u_bound"}
     d = res["_detail"]["sfthosmc"]
@@ -67,10 +70,10 @@ def test_bench_json_shape_and_eq17_on_every_run():
 
 
 def test_bench_sfthosmc_smooth_against_sign_smc():
-    # time_scale 2: the paper's gains slowed to fit PX4's default inner loop (with the printed
-    # gains the loop limit-cycles on the simulator's PX4-like attitude loop; see sfthosmc.py)
+    # the default time_scale 2: the paper's gains slowed to fit PX4's default inner loop (with
+    # the printed gains the loop limit-cycles on the simulator's PX4-like attitude loop)
     cfg = ControllerConfig()
-    cfg.sfthosmc.time_scale = 2.0
+    assert cfg.sfthosmc.time_scale == 2.0
     res = run_tracking_bench("outdoor", seeds=1, duration_s=40.0, cfg=cfg)
     assert set(res) >= {"scenario", "seeds", "laws", "rdp_rmse", "rdp_ise"}
     for name in ("sfthosmc", "pid", "smc"):

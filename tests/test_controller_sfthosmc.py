@@ -13,7 +13,7 @@ LIM = VehicleLimits(mass_kg=1.5, thrust_max_n=34.0, thrust_min_n=4.08, tilt_max_
 
 
 def test_alpha_is_the_one_exponent_parameter():
-    law = Sfthosmc(LIM, SfthosmcGains(alpha=0.78))
+    law = Sfthosmc(LIM, SfthosmcGains(alpha=0.78, time_scale=1.0))  # printed gains
     assert law.alpha1 == pytest.approx(0.78 / 1.22)
     assert law.alpha2 == pytest.approx(0.78)
     np.testing.assert_allclose(law.w_bound, 6.4 / 0.7)
@@ -35,7 +35,7 @@ def test_w_stays_within_k2_over_k3():
 
 
 def test_eq17_bound_formula():
-    g = SfthosmcGains()
+    g = SfthosmcGains(time_scale=1.0)  # the paper's printed gains
     b = eq17_bound(g, [1.0, 2.0, 0.5])
     assert b[0] == pytest.approx((7.5 + 3.2) * 4 + 3.65 * 5.8 + 6.4 / 0.7 + 1.0)
     assert b[2] == pytest.approx((4 + 1.7) * 4 + 3.65 * 5.8 + 6.4 / 0.7 + 0.5)
@@ -50,8 +50,9 @@ def _first_entry_and_stay(t, err_norm, radius):
 
 def test_finite_time_convergence_double_integrator_with_disturbance():
     """xi_ddot = F_d + d (eq. 4 with the virtual control applied exactly), 2 m offset per axis,
-    a constant lumped disturbance well inside what w can cancel (|d| < k2/k3)."""
-    law = Sfthosmc(LIM)
+    a constant lumped disturbance well inside what w can cancel (|d| < k2/k3). The paper's
+    printed gains (time_scale 1): on an ideal plant they converge without limit-cycling."""
+    law = Sfthosmc(LIM, SfthosmcGains(time_scale=1.0))
     dt = 0.01
     p = np.array([2.0, -2.0, 12.0])
     v = np.zeros(3)
@@ -73,10 +74,10 @@ def test_finite_time_convergence_double_integrator_with_disturbance():
 
 def test_finite_time_convergence_on_lagged_quadrotor():
     """The full law (limiter + extraction) on the point-mass quadrotor with attitude and thrust
-    lag, drag, +15 % unmodelled mass, and a 4 m/s wind."""
+    lag, drag, +15 % unmodelled mass, and a 4 m/s wind (printed gains, time_scale 1)."""
     v = PointMassQuad(PointMassParams(mass_kg=1.5, thrust_max_n=34.0, mass_factor=1.15,
                                       wind_mps=(4.0, -2.0, 0.0)))
-    law = Sfthosmc(v.limits)
+    law = Sfthosmc(v.limits, SfthosmcGains(time_scale=1.0))
     target = np.array([0.0, 0.0, 10.0])
     v.reset(target + [2.0, 0.0, 0.0])
     v.thrust = 1.15 * 1.5 * GRAVITY
@@ -91,7 +92,8 @@ def test_finite_time_convergence_on_lagged_quadrotor():
 
 
 def test_anti_windup_freezes_saturated_axes_and_reset_zeroes():
-    law = Sfthosmc(LIM)
+    # printed gains (time_scale 1): 200 m away they saturate x from the first step
+    law = Sfthosmc(LIM, SfthosmcGains(time_scale=1.0))
     far = Reference(pos=np.array([200.0, 0.0, 10.0]))
     st = VehicleState(pos=np.array([0.0, 0.0, 10.0]))
     for _ in range(100):

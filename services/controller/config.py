@@ -23,7 +23,9 @@ def _positive3(name: str, v: list[float], allow_zero: bool = False) -> list[floa
 
 
 class SfthosmcGains(BaseModel):
-    """SFTHOSMC gains, defaults = the paper's flight gains (Section 4; CONTROL-NOTES)."""
+    """SFTHOSMC gains: the paper's flight gains (Section 4; CONTROL-NOTES) as printed, applied
+    through the homogeneous `time_scale` (default 2: the printed gains slowed twofold to fit
+    PX4's attitude loop; 1 = the paper's literal gains)."""
     model_config = ConfigDict(extra="forbid")
     # The one exponent parameter: alpha1 = alpha/(2-alpha) (eq. 8), alpha2 = alpha.
     alpha: float = Field(0.78, gt=0.0, lt=1.0)
@@ -34,12 +36,16 @@ class SfthosmcGains(BaseModel):
     k3: Vec3 = Field(default_factory=lambda: [0.7, 0.7, 0.7], description="eq. 11, leakage of w")
     eps1: float = Field(4.0, gt=0.0, description="saturation level of the surface terms (eq. 8)")
     eps2: float = Field(5.8, gt=0.0, description="saturation level of the reaching term (eq. 10)")
-    # Homogeneous time scaling (1 = the paper's gains as printed). kappa > 1 makes the whole
-    # closed loop kappa times slower with the same shape: for e'' = -l1 sig(e)^a1 - l2 sig(e')^a2
-    # and the reaching law, e(t/kappa) solves the loop with l1/kappa^2, l2 kappa^(alpha-2),
-    # k1 kappa^-1.5, k2 kappa^-3, k3/kappa. Used to fit the law inside an inner loop slower than
-    # the paper's (see services/controller/sfthosmc.py).
-    time_scale: float = Field(1.0, gt=0.0, le=10.0)
+    # Homogeneous time scaling kappa. kappa > 1 makes the whole closed loop kappa times slower
+    # with the same shape: for e'' = -l1 sig(e)^a1 - l2 sig(e')^a2 and the reaching law,
+    # e(t/kappa) solves the loop with l1/kappa^2, l2 kappa^(alpha-2), k1 kappa^-1.5, k2 kappa^-3,
+    # k3/kappa. Default 2, not the paper's 1: with the printed gains (time_scale = 1, still
+    # selectable: `--set controller.sfthosmc.time_scale=1`) the loop limit-cycles in hover at
+    # about +-0.3 m behind PX4's default attitude loop (MC_ROLL_P 6.5, ~0.15 s lag, unmodelled
+    # by the law); at 2 the cycle shrinks to +-1.6 cm and SFTHOSMC beats the PX4-PID replica on
+    # every axis of `sar bench tracking --scenario outdoor --seeds 5`
+    # (see services/controller/sfthosmc.py).
+    time_scale: float = Field(2.0, gt=0.0, le=10.0)
     # Anti-windup: "freeze" stops the surface integral and w on the axes whose command the
     # physical limiter cut (and everything on the ground); "none" integrates regardless.
     anti_windup: Literal["freeze", "none"] = "freeze"
