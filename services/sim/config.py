@@ -12,6 +12,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from services.sim.camera_config import CameraConfig, WorldConfig
+from services.sim.px4_config import Px4SitlConfig
 
 
 class InnerLoopConfig(BaseModel):
@@ -146,6 +147,7 @@ class SimConfig(BaseModel):
     thr_min: float = Field(0.12, ge=0.0, lt=1.0, description="MPC_THR_MIN (VehicleLimits)")
     tilt_max_deg: float = Field(45.0, gt=0.0, lt=90.0, description="MPC_TILTMAX_AIR")
     camera: CameraConfig = Field(default_factory=CameraConfig)
+    px4: Px4SitlConfig = Field(default_factory=Px4SitlConfig, description="PX4-like autopilot of the MAVLink endpoint")
     world: WorldConfig = Field(default_factory=WorldConfig)
 
     @model_validator(mode="after")
