@@ -108,6 +108,14 @@ class ControllerConfig(BaseModel):
     # vertical integrators run: they lift an unknown payload).
     takeoff_alt_m: float = Field(0.5, ge=0.0, description="below: on the ground / taking off")
     tilt_max_takeoff_deg: float = Field(12.0, gt=0.0, lt=90.0, description="PX4 MPC_TILTMAX_LND")
+    # ---- the service (services/controller/service.py), all in sim seconds ----
+    # State older than this: integrators reset, nothing published (the autopilot's own
+    # failsafe applies). No reference, or one older than reference_timeout_s: nothing published.
+    state_timeout_s: float = Field(0.5, gt=0.0)
+    reference_timeout_s: float = Field(1.0, gt=0.0)
+    # The 50 Hz reference is extrapolated (pos + vel dt + acc dt^2/2) to the state's stamp,
+    # at most this far, so a 100 Hz loop does not fly a staircase.
+    reference_extrapolate_max_s: float = Field(0.1, ge=0.0)
     sfthosmc: SfthosmcGains = Field(default_factory=SfthosmcGains)
     pid: PidGains = Field(default_factory=PidGains)
     smc: SmcGains = Field(default_factory=SmcGains)

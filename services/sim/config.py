@@ -9,6 +9,8 @@ field that should differ from DisturbanceProfile's defaults, which are the nomin
 """
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from services.sim.camera_config import CameraConfig, WorldConfig
@@ -149,6 +151,25 @@ class SimConfig(BaseModel):
     camera: CameraConfig = Field(default_factory=CameraConfig)
     px4: Px4SitlConfig = Field(default_factory=Px4SitlConfig, description="PX4-like autopilot of the MAVLink endpoint")
     world: WorldConfig = Field(default_factory=WorldConfig)
+    # ---- the service (services/sim/service.py) ----
+    # "mavlink": the PX4-like MAVLink endpoint (services/sim/mavlink_endpoint.py) decides each
+    # control tick's setpoint (the paper's chain: controller -> Zenoh -> gateway -> MAVLink);
+    # "zenoh": setpoints straight from the bus, the sim publishes `state` itself and runs the
+    # setpoint-loss failsafe; "camera_only": no physics, the camera renders from the `state` an
+    # external autopilot's gateway publishes.
+    link: Literal["mavlink", "zenoh", "camera_only"] = "mavlink"
+    home_offset_m: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="ENU start of vehicle v0 in the world frame; z must be 0")
+    vehicle_spacing_m: float = Field(3.0, ge=0.0, description="vehicle i starts i * this in +x")
+    truth_pub_hz: float = Field(50.0, gt=0.0, description="`truth` publication rate (sim time)")
+    status_pub_hz: float = Field(2.0, gt=0.0, description="zenoh link: autopilot/status rate")
+    camera_enabled: bool = Field(True, description="render and publish camera/frame")
+    # Real time x speed: physics catches up after a stall, but never by more than this (sim
+    # seconds); beyond it the lag is dropped and counted as an overrun (health info).
+    max_lag_s: float = Field(0.25, gt=0.0)
+    # camera_only: PX4 reports local position from its own home, i.e. vehicle i's start point;
+    # add the start point to get the world pose the camera renders from.
+    external_state_from_home: bool = True
 
     @model_validator(mode="after")
     def _check(self):
@@ -160,6 +181,9 @@ class SimConfig(BaseModel):
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ValueError(f"physics_hz ({self.physics_hz}) must be a whole multiple of "
                              f"env_hz ({self.env_hz})")
+        if self.home_offset_m[2] != 0.0:
+            raise ValueError(f"sim.home_offset_m z must be 0 (vehicles start on the ground), "
+                             f"got {self.home_offset_m}")
         for name in ("nominal", "outdoor"):
             self.profiles.setdefault(name, _default_profiles()[name])
         if self.disturbances not in self.profiles:
