@@ -128,7 +128,21 @@ def _is_zombie_free(pid: int) -> bool:
         return True
 
 
+def _shm_in_use() -> set[str]:
+    used = set()
+    for fd_dir in [f"/proc/{p}/fd" for p in os.listdir("/proc") if p.isdigit()]:
+        try:
+            for fd in os.listdir(fd_dir):
+                target = os.readlink(f"{fd_dir}/{fd}")
+                if target.startswith("/dev/shm/"):
+                    used.add(os.path.basename(target))
+        except OSError:
+            continue
+    return used
+
+
 def test_sar_up_ctrl_c_leaves_no_child(tmp_path):
+    shm_before = set(os.listdir("/dev/shm"))
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), SUPPORT])
@@ -157,7 +171,9 @@ def test_sar_up_ctrl_c_leaves_no_child(tmp_path):
     assert "all services stopped" in rest
     for pid in pids:
         assert wait_until(lambda: not os.path.exists(f"/proc/{pid}"), 5), f"pid {pid} left behind"
-    assert not [f for f in os.listdir("/dev/shm") if "zenoh" in f.lower()]
+    # no shared-memory segment of ours is left (other processes on this machine may own some)
+    leftovers = set(os.listdir("/dev/shm")) - shm_before - _shm_in_use()
+    assert not leftovers
 
 
 def test_record_then_replay_reproduces_the_sequence(cfg, tmp_path):
