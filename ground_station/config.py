@@ -1,10 +1,58 @@
-"""Tunables of the ground station: the `[ground_station]` section of the one config."""
+"""Tunables of the ground station: the `[ground_station]` section of the one config.
+
+Auth: bearer tokens with a role (viewer < operator). Tokens come from `tokens` (here, in TOML,
+or SAR_GROUND_STATION__TOKENS) and from `tokens_file` (lines `role subject sha256:<hex>` or
+`role subject <token>`, written by `sar gs token`). With `dev_tokens = true` (the default, for a
+ground station bound to 127.0.0.1) two well-known tokens also work: `dev-viewer` and
+`dev-operator`. Turn them off (`--set ground_station.dev_tokens=false`) on any shared network.
+"""
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+DEV_TOKENS = {"dev-viewer": ("viewer", "dev-viewer"), "dev-operator": ("operator", "dev-operator")}
+
+
+class TokenEntry(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    token: str = Field(min_length=8, description="the bearer secret, or sha256:<hex> of it")
+    role: Literal["viewer", "operator"] = "viewer"
+    subject: str = Field(min_length=1, max_length=64, description="who: shown in the audit log")
 
 
 class GroundStationConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     host: str = "127.0.0.1"
-    port: int = 8000
+    port: int = Field(8000, ge=0, le=65535)
+    # --- persistence
+    db_path: str = Field("logs/ground_station.sqlite3",
+                         description="SQLite database (WAL); relative paths from the cwd")
+    # FULL: every acknowledged write is fsynced before the API answers (survives power loss,
+    # not only kill -9). NORMAL is faster and still survives a killed process.
+    db_synchronous: Literal["FULL", "NORMAL"] = "FULL"
+    db_max_bytes: int = Field(0, ge=0, description="cap on the database size (0 = no cap); "
+                              "at the cap writes fail with 503 like a full disk")
+    db_retry_s: float = Field(5.0, gt=0, description="retry opening an unusable database")
+    track_sample_s: float = Field(1.0, gt=0, description="stored track: one point per this")
+    track_min_move_m: float = Field(0.5, ge=0, description="...and only after moving this far")
+    ingest_batch_s: float = Field(0.05, gt=0, description="bus data committed at least this often")
+    # --- live stream
+    stream_rate_hz: float = Field(10.0, gt=0, le=50, description="telemetry per vehicle to clients")
+    client_queue_len: int = Field(256, ge=8, description="messages queued per stream client; "
+                                  "a client whose queue overflows is dropped")
+    client_send_timeout_s: float = Field(2.0, gt=0, description="a send blocked this long drops "
+                                         "the client")
+    # --- auth, HTTP
+    tokens: list[TokenEntry] = Field(default_factory=list)
+    tokens_file: str = ""
+    dev_tokens: bool = True
+    cors_origins: list[str] = Field(default_factory=lambda: ["http://127.0.0.1:8000",
+                                                             "http://localhost:8000"])
+    max_upload_bytes: int = Field(2_000_000, gt=0, description="largest accepted request body")
+    max_detections_per_batch: int = Field(50, gt=0, description="more in one frame are dropped")
+    # --- geodesy fallback (when no autopilot reports a home and no mission has one)
+    home_lat: float | None = None
+    home_lon: float | None = None
+    home_alt: float = 0.0

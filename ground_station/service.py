@@ -1,0 +1,54 @@
+"""The ground station service: `python -m ground_station.service` (fleet-level; the launcher
+starts it so). Opens the bus, then serves the API, stream and page with uvicorn in-process on
+ground_station.host:port until SIGTERM/SIGINT."""
+from __future__ import annotations
+
+import sys
+import threading
+
+import uvicorn
+
+from ground_station.api import create_app
+from ground_station.station import GroundStation
+from services.common.service import ServiceContext, service_main
+
+
+def serve(ctx: ServiceContext) -> None:
+    gs_cfg = ctx.cfg.ground_station
+    station = GroundStation(ctx.cfg, ctx.bus, ctx.clock)
+    try:
+        app = create_app(station)
+    except ValueError as exc:  # bad tokens file etc.: say so, do not loop
+        ctx.log.error("%s", exc)
+        station.close()
+        raise SystemExit(2) from None
+    server = uvicorn.Server(uvicorn.Config(app, host=gs_cfg.host, port=gs_cfg.port,
+                                           log_level="warning", access_log=False,
+                                           lifespan="on", ws="auto"))
+    # uvicorn in a thread: it installs no signal handlers there, service_main's own
+    # SIGTERM/SIGINT handling sets ctx.stopping and we stop the server from here.
+    thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
+    thread.start()
+    while not server.started and thread.is_alive():
+        thread.join(0.05)
+    if not server.started:
+        ctx.log.error("could not serve on %s:%d (port in use?)", gs_cfg.host, gs_cfg.port)
+        station.close()
+        raise SystemExit(4)
+    port = server.servers[0].sockets[0].getsockname()[1] if server.servers else gs_cfg.port
+    ctx.bus.info["url"] = f"http://{gs_cfg.host}:{port}/"
+    ctx.log.info("ground station on http://%s:%d/ (db %s)", gs_cfg.host, port, gs_cfg.db_path)
+    print(f"GROUND_STATION_URL http://{gs_cfg.host}:{port}/", flush=True)
+    while not ctx.stopping.wait(0.2) and thread.is_alive():
+        ctx.bus.info.update(station.stats())
+    server.should_exit = True
+    thread.join(10)
+    station.close()
+
+
+def run(ctx: ServiceContext) -> None:
+    serve(ctx)
+
+
+if __name__ == "__main__":
+    sys.exit(service_main("ground_station", run, fleet_level=True))
