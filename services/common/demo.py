@@ -1,0 +1,467 @@
+"""`sar demo` (what `make run` runs) and `sar bench mission`.
+
+The demo starts the whole stack as processes (router, sim, mavlink_gateway, controller, detector,
+planner, ground_station: the paper's chain, through MAVLink), creates the default mission through
+the ground station's HTTP API (a 200 x 150 m area; the sim's seeded world hides persons and
+distractors in it), starts it, shows progress, and when every vehicle is DONE writes a mission
+report (HTML + PNGs) and exits 0 only if every person was found within `match_radius_m`.
+
+Scoring uses the sim's ground truth (`world/truth`, `truth`), which no service may see.
+"""
+from __future__ import annotations
+
+import html
+import json
+import math
+import statistics
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from services.common import messages as m
+from services.common import topics as tp
+from services.common.cli import add_common_run_args, config_from_args
+from services.common.config import SarConfig
+
+MATCH_RADIUS_M = 3.0
+DEMO_AREA_ENU = [[0.0, 0.0], [200.0, 0.0], [200.0, 150.0], [0.0, 150.0], [0.0, 0.0]]
+DEMO_DEFAULTS = [
+    # the demo's world: 3 hidden persons and distractors inside the 200 x 150 m area
+    "sim.world.n_persons=3",
+    "sim.world.n_distractors=12",
+]
+
+
+@dataclass
+class MissionRecord:
+    """Everything the demo heard on the bus, for progress and the report."""
+    status: dict[str, m.MissionStatusMsg] = field(default_factory=dict)
+    states_seen: dict[str, set] = field(default_factory=dict)
+    truth: dict[str, list[tuple[float, float, float, float]]] = field(default_factory=dict)
+    reference: dict[str, list[tuple[float, float, float, float, str]]] = field(default_factory=dict)
+    persons: dict[str, m.ConfirmedPersonMsg] = field(default_factory=dict)
+    plans: dict[str, m.MissionPlanMsg] = field(default_factory=dict)
+    world: m.WorldTruthMsg | None = None
+    events: list[m.EventMsg] = field(default_factory=list)
+    n_detections: int = 0
+    search_started: dict[str, float] = field(default_factory=dict)
+    coverage_t: list[tuple[float, float]] = field(default_factory=list)
+
+
+class MissionMonitor:
+    """Subscribes to what the report needs; thread-safe snapshot for the progress line."""
+
+    def __init__(self, cfg: SarConfig):
+        from services.common.bus import Bus
+        self.bus = Bus(cfg, "demo", tp.FLEET, liveliness=False, health=False)
+        self.rec = MissionRecord()
+        self.lock = threading.Lock()
+        self._last_truth: dict[str, float] = {}
+        b = self.bus
+        b.subscribe_topic("mission/status", self._on_status)
+        b.subscribe_topic("persons", self._on_person)
+        b.subscribe_topic("truth", self._on_truth)
+        b.subscribe_topic("reference", self._on_reference)
+        b.subscribe_topic("mission/plan", self._on_plan)
+        b.subscribe_topic("world/truth", self._on_world)
+        b.subscribe_topic("events", lambda k, e: self._with(lambda r: r.events.append(e)))
+        b.subscribe_topic("detections", self._on_detections)
+
+    def _with(self, fn):
+        with self.lock:
+            fn(self.rec)
+
+    @staticmethod
+    def _vehicle(key: str) -> str:
+        return key.split("/")[1]
+
+    def _on_status(self, key, s: m.MissionStatusMsg):
+        v = self._vehicle(key)
+        with self.lock:
+            self.rec.status[v] = s
+            self.rec.states_seen.setdefault(v, set()).add(s.state)
+            if s.state == "SEARCH" and v not in self.rec.search_started:
+                self.rec.search_started[v] = s.stamp
+            self.rec.coverage_t.append((s.stamp, s.coverage))
+
+    def _on_person(self, key, p: m.ConfirmedPersonMsg):
+        with self.lock:
+            self.rec.persons[f"{self._vehicle(key)}/{p.person_id}"] = p
+
+    def _on_truth(self, key, s: m.VehicleStateMsg):
+        v = self._vehicle(key)
+        if s.stamp - self._last_truth.get(v, -1e9) < 0.1:  # 10 Hz is plenty for the report
+            return
+        self._last_truth[v] = s.stamp
+        with self.lock:
+            self.rec.truth.setdefault(v, []).append((s.stamp, *s.pos))
+
+    def _on_reference(self, key, r: m.ReferenceMsg):
+        v = self._vehicle(key)
+        with self.lock:
+            self.rec.reference.setdefault(v, []).append((r.stamp, *r.pos, r.mode))
+
+    def _on_plan(self, key, p: m.MissionPlanMsg):
+        with self.lock:
+            self.rec.plans[self._vehicle(key)] = p
+
+    def _on_world(self, key, w: m.WorldTruthMsg):
+        with self.lock:
+            self.rec.world = w
+
+    def _on_detections(self, key, d: m.DetectionBatchMsg):
+        with self.lock:
+            self.rec.n_detections += len(d.detections)
+
+    def request_world(self) -> None:
+        """The sim answers a get on world/truth (it also publishes it once on start)."""
+        try:
+            for reply in self.bus.session.get(tp.TOPICS["world/truth"].key(), timeout=3.0):
+                if reply.ok is not None:
+                    self._on_world("", m.WorldTruthMsg.decode(reply.ok.payload.to_bytes()))
+        except Exception:
+            pass
+
+    def close(self):
+        self.bus.close()
+
+
+# ---------------------------------------------------------------------------------- scoring
+def score(rec: MissionRecord, radius_m: float = MATCH_RADIUS_M) -> dict:
+    """Match confirmed persons to ground truth (greedy nearest, one-to-one, within radius)."""
+    truth = [tuple(p[:2]) for p in (rec.world.persons if rec.world else [])]
+    found = list(rec.persons.values())
+    pairs = sorted(((math.dist(t, f.world_pos[:2]), i, j) for i, t in enumerate(truth)
+                    for j, f in enumerate(found)), key=lambda x: x[0])
+    used_t, used_f, matches = set(), set(), []
+    for d, i, j in pairs:
+        if d <= radius_m and i not in used_t and j not in used_f:
+            used_t.add(i)
+            used_f.add(j)
+            matches.append((i, j, d))
+    # a confirmed report near no person at all is a false alarm; a second report of a found
+    # person is a duplicate, not a false alarm
+    false_alarms = [f for j, f in enumerate(found) if j not in used_f and
+                    all(math.dist(t, f.world_pos[:2]) > radius_m for t in truth)]
+    t0 = min(rec.search_started.values()) if rec.search_started else 0.0
+    per_person = []
+    for i, t in enumerate(truth):
+        match = next(((j, d) for ii, j, d in matches if ii == i), None)
+        per_person.append({
+            "truth_xy": [round(t[0], 2), round(t[1], 2)],
+            "found": match is not None,
+            "error_m": round(match[1], 2) if match else None,
+            "time_to_find_s": round(found[match[0]].first_seen - t0, 1) if match else None,
+            "reported_xy": [round(x, 2) for x in found[match[0]].world_pos[:2]] if match else None,
+        })
+    return {"persons": len(truth), "found": len(matches), "per_person": per_person,
+            "false_alarms": len(false_alarms), "confirmed_reports": len(found),
+            "geo_err_m": [round(d, 2) for _, _, d in matches]}
+
+
+def tracking_rmse(rec: MissionRecord) -> list[float] | None:
+    """Per-axis RMSE of the true position against the reference while tracking (all vehicles)."""
+    errs = []
+    for v, tr in rec.truth.items():
+        ref = [r for r in rec.reference.get(v, []) if r[4] == "track"]
+        if len(ref) < 2 or not tr:
+            continue
+        rt = np.array([r[0] for r in ref])
+        rp = np.array([r[1:4] for r in ref], dtype=float)
+        for t, x, y, z in tr:
+            k = np.searchsorted(rt, t)
+            if 0 < k < len(rt) and rt[k] - rt[k - 1] < 0.5:  # inside a tracking stretch
+                a = (t - rt[k - 1]) / max(rt[k] - rt[k - 1], 1e-9)
+                errs.append(np.array([x, y, z]) - (rp[k - 1] + a * (rp[k] - rp[k - 1])))
+    if not errs:
+        return None
+    e = np.array(errs)
+    return [round(float(x), 3) for x in np.sqrt((e ** 2).mean(axis=0))]
+
+
+# ---------------------------------------------------------------------------------- report
+def write_report(rec: MissionRecord, summary: dict, out_dir: Path) -> Path:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(8, 6.5))
+    for v, plan in sorted(rec.plans.items()):
+        if plan.area:
+            a = np.array(plan.area)
+            ax.fill(a[:, 0], a[:, 1], alpha=0.08, color="tab:blue")
+            ax.plot(a[:, 0], a[:, 1], color="tab:blue", lw=1)
+        if plan.path:
+            p = np.array(plan.path)
+            ax.plot(p[:, 0], p[:, 1], ":", lw=0.6, color="grey")
+    for v, tr in sorted(rec.truth.items()):
+        t = np.array(tr)
+        ax.plot(t[:, 1], t[:, 2], lw=1.2, label=f"{v} flown")
+    if rec.world:
+        w = np.array(rec.world.persons or np.zeros((0, 3)))
+        if len(w):
+            ax.scatter(w[:, 0], w[:, 1], marker="*", s=160, c="red", label="person (truth)",
+                       zorder=5)
+            for x, y in w[:, :2]:
+                ax.add_patch(plt.Circle((x, y), MATCH_RADIUS_M, fill=False, color="red", lw=0.6))
+    if rec.persons:
+        f = np.array([p.world_pos[:2] for p in rec.persons.values()])
+        ax.scatter(f[:, 0], f[:, 1], marker="x", s=80, c="black", label="confirmed", zorder=6)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("flown path over the search area")
+    fig.tight_layout()
+    fig.savefig(out_dir / "path.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 3))
+    if rec.coverage_t:
+        c = np.array(sorted(rec.coverage_t))
+        ax.plot(c[:, 0], 100 * c[:, 1])
+    ax.set_xlabel("sim time [s]")
+    ax.set_ylabel("area covered [%]")
+    ax.set_ylim(0, 101)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_dir / "coverage.png", dpi=110)
+    plt.close(fig)
+
+    crops = []
+    for i, (pid, p) in enumerate(sorted(rec.persons.items())):
+        if p.crop_jpeg:
+            name = f"person_{i}.jpg"
+            (out_dir / name).write_bytes(p.crop_jpeg)
+            crops.append((pid, p, name))
+
+    rows = "".join(
+        f"<tr><td>{i}</td><td>{pp['truth_xy']}</td><td>{'yes' if pp['found'] else '<b>NO</b>'}</td>"
+        f"<td>{pp['reported_xy'] or '-'}</td><td>{pp['error_m'] if pp['error_m'] is not None else '-'}</td>"
+        f"<td>{pp['time_to_find_s'] if pp['time_to_find_s'] is not None else '-'}</td></tr>"
+        for i, pp in enumerate(summary["per_person"]))
+    crop_html = "".join(
+        f"<figure><img src='{name}' height=120><figcaption>{html.escape(pid)}: "
+        f"({p.world_pos[0]:.1f}, {p.world_pos[1]:.1f}) m, lat {p.lat:.6f} lon {p.lon:.6f}, "
+        f"score {p.score:.2f}, {p.n_detections} detections / {p.n_frames} frames</figcaption></figure>"
+        for pid, p, name in crops)
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>SAR mission report</title>
+<style>body{{font-family:sans-serif;max-width:960px;margin:2em auto}}td,th{{padding:2px 8px;border-bottom:1px solid #ddd}}
+figure{{display:inline-block;margin:4px}}.ok{{color:green}}.bad{{color:#b00}}</style></head><body>
+<h1>SAR mission report</h1>
+<p class="{'ok' if summary['success'] else 'bad'}"><b>{summary['found']} of {summary['persons']} persons found
+within {MATCH_RADIUS_M:g} m</b>; confirmed false alarms: {summary['false_alarms']};
+vehicles: {summary['vehicles']}; seed {summary['seed']}; speed x{summary['speed']:g};
+mission sim time {summary['mission_time_s']} s, wall {summary['wall_s']} s.</p>
+<p>Coverage {summary['coverage_pct']} %; tracking RMSE (x, y, z) {summary['rmse_m']} m
+(true position against the reference while tracking); per-frame detections heard: {summary['detections']}.</p>
+<h2>Persons</h2><table><tr><th>#</th><th>truth (E, N) m</th><th>found</th><th>reported</th>
+<th>error m</th><th>time to find s</th></tr>{rows}</table>
+<h2>Flown path</h2><img src="path.png" width=760>
+<h2>Coverage</h2><img src="coverage.png" width=640>
+<h2>Confirmed persons</h2>{crop_html or '<p>none</p>'}
+<h2>Summary (JSON)</h2><pre>{html.escape(json.dumps(summary, indent=1))}</pre>
+</body></html>"""
+    path = out_dir / "report.html"
+    path.write_text(page)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    return path
+
+
+# ---------------------------------------------------------------------------------- the run
+def _progress_line(rec: MissionRecord, vehicles: list[str], t0: float) -> str:
+    parts = []
+    for v in vehicles:
+        s = rec.status.get(v)
+        if s is None:
+            parts.append(f"{v}: starting")
+            continue
+        n, total = s.lanes_done, max(s.lanes_total, 1)
+        bar = "#" * int(20 * n / total) + "-" * (20 - int(20 * n / total))
+        parts.append(f"{v} {s.state:8} [{bar}] {n}/{s.lanes_total} lanes {100 * s.coverage:5.1f}%")
+    sim_t = max((s.stamp for s in rec.status.values()), default=0.0)
+    return (f"sim {sim_t:6.0f}s wall {time.monotonic() - t0:5.0f}s | " + " | ".join(parts)
+            + f" | persons found: {len(rec.persons)}")
+
+
+def _wait_http(url: str, timeout_s: float) -> bool:
+    import httpx
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(url, timeout=1.0).status_code < 500:
+                return True
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.3)
+    return False
+
+
+def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = False,
+                say=print) -> dict:
+    """Start the stack, fly the default mission through the ground station's API, score it."""
+    import httpx
+
+    from services.common.launcher import Launcher
+
+    wall0 = time.monotonic()
+    console = (lambda s: None) if quiet else (lambda s: say(s))
+    launcher = Launcher(cfg, console=console)
+    vehicles = tp.vehicle_ids(cfg.run.vehicles)
+    monitor = None
+    try:
+        launcher.start()
+        monitor = MissionMonitor(cfg)
+        gs = cfg.ground_station
+        base = f"http://{gs.host}:{gs.port}"
+        say(f"ground station: {base}/  (token for commands: dev-operator)")
+        if not _wait_http(f"{base}/api/v1/health", 60):
+            raise RuntimeError("the ground station did not come up within 60 s")
+        headers = {"Authorization": "Bearer dev-operator"}
+        spec = {"name": f"demo-seed{cfg.run.seed}",
+                "area": {"type": "Polygon", "coordinates": [DEMO_AREA_ENU], "frame": "enu"},
+                "altitude_m": 15.0, "vehicles": vehicles}
+        r = httpx.post(f"{base}/api/v1/missions", json=spec, headers=headers, timeout=30)
+        if r.status_code >= 300:
+            raise RuntimeError(f"mission creation refused: {r.status_code} {r.text[:300]}")
+        body = r.json()
+        mission_id = body.get("id") or body.get("mission_id")
+        # the planner waits in PREFLIGHT for its vehicles' autopilots and services
+        r = httpx.post(f"{base}/api/v1/missions/{mission_id}/start", headers=headers, timeout=30)
+        if r.status_code >= 300:
+            raise RuntimeError(f"mission start refused: {r.status_code} {r.text[:300]}")
+        say(f"mission {mission_id} started: {len(vehicles)} vehicle(s), 200 x 150 m at 15 m")
+        tty = sys.stdout.isatty()
+        last_print = 0.0
+        deadline = wall0 + timeout_s
+        while time.monotonic() < deadline:
+            time.sleep(0.5)
+            with monitor.lock:
+                done = all(monitor.rec.status.get(v) is not None and
+                           monitor.rec.status[v].state in ("DONE", "ABORTED", "FAILED")
+                           for v in vehicles)
+                line = _progress_line(monitor.rec, vehicles, wall0)
+            if not quiet and (tty or time.monotonic() - last_print > 10):
+                print(("\r" + line[:200]) if tty else line, end="" if tty else "\n", flush=True)
+                last_print = time.monotonic()
+            launcher.poll()
+            if done:
+                break
+        if not quiet and tty:
+            print()
+        timed_out = not done
+        if monitor.rec.world is None:
+            monitor.request_world()
+    finally:
+        if monitor is not None:
+            monitor.close()
+        launcher.stop()
+    rec = monitor.rec
+    summary = score(rec)
+    final = list(rec.status.values())
+    summary.update({
+        "vehicles": cfg.run.vehicles, "seed": cfg.run.seed, "speed": cfg.run.speed,
+        "timed_out": timed_out,
+        "states": {v: s.state for v, s in rec.status.items()},
+        "coverage_pct": round(100 * statistics.mean([s.coverage for s in final]), 1) if final else 0.0,
+        "mission_time_s": round(max((s.stamp for s in final), default=0.0)
+                                - min(rec.search_started.values(), default=0.0), 1),
+        "wall_s": round(time.monotonic() - wall0, 1),
+        "rmse_m": tracking_rmse(rec), "detections": rec.n_detections,
+        "logs": str(launcher.log_dir),
+    })
+    summary["success"] = (not timed_out and summary["persons"] > 0
+                          and summary["found"] == summary["persons"])
+    summary["report"] = str(write_report(rec, summary, out_dir))
+    return summary
+
+
+def demo_config(args) -> SarConfig:
+    args.set = DEMO_DEFAULTS + list(args.set or [])
+    if args.realtime:
+        args.speed = 1.0
+    elif args.speed is None:
+        args.speed = 4.0
+    cfg = config_from_args(args)
+    if args.seed is not None:
+        cfg.sim.world.seed = cfg.run.seed
+    return cfg
+
+
+def cmd_demo(args) -> int:
+    cfg = demo_config(args)
+    out = Path(args.out or f"runs/demo-seed{cfg.run.seed}-v{cfg.run.vehicles}")
+    print(f"sar demo: {cfg.run.vehicles} vehicle(s), seed {cfg.run.seed}, speed x{cfg.run.speed:g}"
+          f" (--realtime for x1); report in {out}/", flush=True)
+    try:
+        s = run_mission(cfg, out, args.timeout)
+    except RuntimeError as exc:
+        print(f"sar demo: {exc}", file=sys.stderr)
+        return 1
+    print(f"found {s['found']} of {s['persons']} persons within {MATCH_RADIUS_M:g} m "
+          f"(errors {s['geo_err_m']} m), false alarms {s['false_alarms']}, coverage "
+          f"{s['coverage_pct']} %, tracking RMSE {s['rmse_m']} m, wall {s['wall_s']} s")
+    for i, p in enumerate(s["per_person"]):
+        print(f"  person {i} at {p['truth_xy']}: " + (
+            f"found at {p['reported_xy']} ({p['error_m']} m) after {p['time_to_find_s']} s"
+            if p["found"] else "NOT FOUND"))
+    print(f"report: {s['report']}")
+    return 0 if s["success"] else 1
+
+
+def cmd_bench_mission(args) -> int:
+    fleets = [int(x) for x in args.fleets.split(",")]
+    out: dict = {"vehicles": {}}
+    for n in fleets:
+        runs = []
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
+            args.vehicles, args.seed = n, seed
+            cfg = demo_config(args)
+            s = run_mission(cfg, Path(f"runs/bench-mission/v{n}-seed{seed}"), args.timeout,
+                            quiet=True, say=lambda *_: None)
+            runs.append(s)
+            print(f"vehicles {n} seed {seed}: found {s['found']}/{s['persons']}, "
+                  f"fa {s['false_alarms']}, wall {s['wall_s']} s", file=sys.stderr)
+        ttf = [p["time_to_find_s"] for s in runs for p in s["per_person"] if p["found"]]
+        errs = [e for s in runs for e in s["geo_err_m"]]
+        rmses = [s["rmse_m"] for s in runs if s["rmse_m"]]
+        out["vehicles"][str(n)] = {
+            "runs": len(runs),
+            "found_frac": round(sum(s["found"] for s in runs) / max(1, sum(s["persons"] for s in runs)), 3),
+            "time_to_find_s": {"median": round(statistics.median(ttf), 1) if ttf else None},
+            "false_alarms": sum(s["false_alarms"] for s in runs),
+            "geo_err_m": {"median": round(statistics.median(errs), 2) if errs else None},
+            "coverage": round(statistics.mean(s["coverage_pct"] for s in runs) / 100, 3),
+            "rmse_m": [round(statistics.mean(r[i] for r in rmses), 3) for i in range(3)] if rmses else None,
+        }
+    if len(fleets) > 1:
+        a, b = out["vehicles"][str(fleets[0])], out["vehicles"][str(fleets[-1])]
+        if a["time_to_find_s"]["median"] and b["time_to_find_s"]["median"]:
+            out["fleet_speedup_time_to_find"] = round(
+                a["time_to_find_s"]["median"] / b["time_to_find_s"]["median"], 2)
+    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
+    return 0
+
+
+def add_commands(sub, bench) -> None:
+    p = sub.add_parser("demo", help="fly a full simulated SAR mission and write a report")
+    add_common_run_args(p)
+    p.add_argument("--realtime", action="store_true", help="fly at x1 (default: --speed 4)")
+    p.add_argument("--timeout", type=float, default=600.0, help="wall-clock limit [s]")
+    p.add_argument("--out", help="report folder (default runs/demo-seed<S>-v<N>)")
+    p.set_defaults(func=cmd_demo)
+
+    p = bench.add_parser("mission", help="demo missions over seeds, 1 and 3 vehicles")
+    add_common_run_args(p)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--fleets", default="1,3", help="comma-separated fleet sizes")
+    p.add_argument("--realtime", action="store_true")
+    p.add_argument("--timeout", type=float, default=900.0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench_mission)
