@@ -1,0 +1,407 @@
+"""The sim's PX4-compatible MAVLink endpoint: the simulated vehicle speaks MAVLink 2 over UDP the
+way PX4 SITL does, so the gateway (or MAVSDK, QGroundControl, MAVProxy) cannot tell it from PX4.
+
+    ep = SimMavlinkEndpoint(quad, cfg, vehicle_index)
+    sp = ep.step(t_sim, dt)      # each control tick: receive (non-blocking), mode logic,
+    quad.step(sp, dt)            # due telemetry; sp goes to the PX4-like inner loop
+    ep.close()
+
+Links, as PX4 SITL's: the onboard link binds host:(autopilot_port + i) (14580 + i) and sends to
+host:(gateway_port + i) (14540 + i); the ground link binds host:(gcs_bind_port + i) (18570 + i)
+and sends to host:(gcs_port + i) (14550 + i), which QGroundControl / MAVProxy listen on. Like PX4,
+a link answers whoever last sent it a valid message. Both links take commands.
+System id system_id + i, component 1 (MAV_COMP_ID_AUTOPILOT1), MAV_AUTOPILOT_PX4.
+
+Telemetry uses the sim's MEASURED state (what PX4's estimator would report). Local NED origin
+(the EKF origin) is the vehicle's position when the endpoint starts; HOME_POSITION is set there
+and again at arming, as PX4 does. GLOBAL_POSITION_INT / HOME_POSITION lat/lon come from the
+world's origin [sim.px4] home_lat/home_lon/home_alt_m (the ENU world origin). The clock
+(time_boot_ms, TIMESYNC) is sim time. Mode logic: services.sim.px4_autopilot.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import socket
+import time
+
+import numpy as np
+
+from services.common.flight import AttitudeThrust
+from services.common.frames import quat_to_euler
+from services.mavlink_gateway import convert, px4
+from services.mavlink_gateway.link import (FrameStats, mavlink, new_parser, parse_datagram,
+                                           setup_signing, signing_key_bytes)
+from services.sim.px4_autopilot import (FORCE_MAGIC, LANDED_ON_GROUND, RESULT_ACCEPTED,
+                                        RESULT_DENIED, RESULT_UNSUPPORTED, Px4LikeAutopilot)
+
+log = logging.getLogger("sar.sim.mavlink")
+
+TELEMETRY = ("ATTITUDE_QUATERNION", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
+             "HOME_POSITION", "SYS_STATUS", "BATTERY_STATUS", "EXTENDED_SYS_STATE", "SYSTEM_TIME")
+_MSG_ID = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in TELEMETRY + (
+    "HEARTBEAT", "AUTOPILOT_VERSION", "STATUSTEXT")}
+_NAME_BY_ID = {v: k for k, v in _MSG_ID.items()}
+# SYS_STATUS sensor bits reported present/enabled/healthy (MAVSDK's health checks read them)
+_SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+            | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+            | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+            | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+            | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+            | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY)
+_CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+
+
+class _Link:
+    def __init__(self, name: str, bind: tuple[str, int], remote: tuple[str, int], sysid: int,
+                 key: bytes | None, link_id: int, stats: FrameStats):
+        self.name, self.remote = name, remote
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind(bind)
+        except OSError as exc:
+            self.sock.close()
+            raise OSError(f"sim MAVLink endpoint: cannot bind {name} link to {bind[0]}:{bind[1]}: "
+                          f"{exc}") from None
+        self.sock.setblocking(False)
+        self.mav = new_parser(sysid, mavlink.MAV_COMP_ID_AUTOPILOT1)
+        self.stats = stats
+        setup_signing(self.mav, key, link_id, stats)
+        self.send_errors = 0
+
+    def send(self, msg) -> None:
+        try:
+            self.sock.sendto(msg.pack(self.mav), self.remote)
+        except OSError:
+            self.send_errors += 1   # nobody listening (ICMP refused) is normal for UDP
+
+
+class SimMavlinkEndpoint:
+    def __init__(self, quad, cfg, vehicle_index: int = 0, *, gcs_link: bool = True,
+                 record_setpoints: bool = False):
+        if not isinstance(vehicle_index, int) or vehicle_index < 0:
+            raise ValueError(f"vehicle_index must be an int >= 0, got {vehicle_index!r}")
+        g = cfg.mavlink_gateway
+        self.cfg, self.quad, self.index = cfg, quad, vehicle_index
+        self.sysid = g.system_id + vehicle_index
+        self.speed = cfg.run.speed
+        self.px4cfg = cfg.sim.px4
+        self.ap = Px4LikeAutopilot(quad, cfg.sim)
+        self.stats = FrameStats()
+        key = signing_key_bytes(g.signing_key)
+        i = vehicle_index
+        self.links = [_Link("onboard", (g.host, g.autopilot_port + i), (g.host, g.gateway_port + i),
+                            self.sysid, key, 0, self.stats)]
+        if gcs_link:
+            try:
+                self.links.append(_Link("gcs", (g.host, g.gcs_bind_port + i),
+                                        (g.host, g.gcs_port + i), self.sysid, key, 1, self.stats))
+            except OSError:
+                self.close()
+                raise
+        # telemetry intervals [sim s] (0 / inf = off), from [mavlink_gateway.rates]
+        rates = g.rates.as_dict()
+        self.default_interval = {n: (1.0 / rates[n] if rates.get(n, 0) > 0 else math.inf)
+                                 for n in TELEMETRY}
+        self.default_interval["HEARTBEAT"] = 1.0
+        self.interval = dict(self.default_interval)
+        self.next_due = {n: 0.0 for n in self.interval}
+        self._t = 0.0
+        self._t_wall = time.monotonic()
+        self._origin_world = np.asarray(quad.measured().pos, dtype=float).copy()
+        self._home_world = self._origin_world.copy()
+        self._requested: collections.deque = collections.deque(maxlen=32)   # one-shot messages
+        self.counters = collections.Counter()
+        self.record_setpoints = record_setpoints
+        self.setpoint_log: list[tuple[float, int]] = []    # (wall recv, time_boot_ms) if recorded
+        self.sent_state_wall: dict[int, float] = {}         # time_boot_ms -> wall, if recorded
+        self._closed = False
+
+    # ------------------------------------------------------------------ the tick
+    def step(self, t_sim: float, dt: float) -> AttitudeThrust:
+        """Process incoming MAVLink, run the autopilot's logic for this tick, send due telemetry,
+        and return the setpoint for the inner loop."""
+        self._t, self._t_wall = float(t_sim), time.monotonic()
+        for link in self.links:
+            self._receive(link)
+        was_armed = self.ap.armed
+        sp = self.ap.update(self._t, dt)
+        if self.ap.armed and not was_armed:
+            self._set_home()
+        self._send_telemetry()
+        return sp
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for link in self.links:
+            link.sock.close()
+
+    def now_sim(self) -> float:
+        """Sim time now, between ticks (for TIMESYNC)."""
+        return self._t + (time.monotonic() - self._t_wall) * self.speed
+
+    def info(self) -> dict:
+        d = self.stats.snapshot()
+        d.update(self.counters)
+        d.update(mode=self.ap.mode, armed=self.ap.armed, failsafe=self.ap.failsafe)
+        return d
+
+    # ------------------------------------------------------------------ receive
+    def _receive(self, link: _Link, max_datagrams: int = 2000) -> None:
+        for _ in range(max_datagrams):
+            try:
+                data, addr = link.sock.recvfrom(65535)
+            except BlockingIOError:
+                return
+            except OSError:
+                return   # ICMP errors surface here on Linux: ignore
+            msgs = parse_datagram(link.mav, data, self.stats)
+            if msgs:
+                link.remote = addr   # like PX4: answer whoever talks to us
+            for m in msgs:
+                try:
+                    self._handle(link, m)
+                except Exception as exc:   # a hostile but well-formed message must not kill the sim
+                    self.counters["handler_errors"] += 1
+                    log.debug("handling %s failed: %s", m.get_type(), exc)
+
+    def _for_us(self, target_system: int) -> bool:
+        return target_system in (0, self.sysid)
+
+    def _handle(self, link: _Link, m) -> None:
+        kind = m.get_type()
+        t = self.now_sim()
+        if kind == "SET_ATTITUDE_TARGET":
+            if not self._for_us(m.target_system):
+                return
+            self.counters["attitude_setpoints"] += 1
+            if self.record_setpoints:
+                self.setpoint_log.append((time.monotonic(), int(m.time_boot_ms)))
+            if m.type_mask & px4.ATT_IGNORE_ATTITUDE:
+                self.counters["rate_setpoints_ignored"] += 1
+                return
+            q, thrust_n, yaw_rate = convert.attitude_target_from_mavlink(
+                list(m.q), m.thrust if math.isfinite(m.thrust) else math.nan,
+                m.body_yaw_rate if not (m.type_mask & px4.ATT_IGNORE_YAW_RATE) else 0.0,
+                self.ap.thrust_max_n)
+            self.ap.attitude_setpoint(self._t, q, thrust_n, yaw_rate)
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            if not self._for_us(m.target_system):
+                return
+            if m.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
+                self.counters["position_setpoints_bad_frame"] += 1
+                return
+            self.counters["position_setpoints"] += 1
+            parts = convert.position_target_from_ned(
+                m.type_mask, self._local_to_home_ned([m.x, m.y, m.z]), [m.vx, m.vy, m.vz],
+                [m.afx, m.afy, m.afz], m.yaw, m.yaw_rate)
+            if parts["pos"] is not None:
+                parts["pos"] = parts["pos"] + self._home_world
+            self.ap.position_setpoint(self._t, parts)
+        elif kind in ("COMMAND_LONG", "COMMAND_INT"):
+            if not self._for_us(m.target_system):
+                return
+            if kind == "COMMAND_INT":
+                p = [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z]
+            else:
+                p = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+            result, why = self._command(link, m.command, p)
+            if why:
+                self.ap.text(4 if result else 6, why)
+            link.send(mavlink.MAVLink_command_ack_message(
+                m.command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+            self.counters["commands"] += 1
+        elif kind == "PARAM_REQUEST_READ":
+            if not self._for_us(m.target_system):
+                return
+            self._param_request(link, px4.param_id_str(m.param_id), m.param_index)
+        elif kind == "PARAM_REQUEST_LIST":
+            if self._for_us(m.target_system):
+                for i in range(len(self.ap.params)):
+                    self._param_request(link, "", i)
+        elif kind == "TIMESYNC":
+            if m.tc1 == 0:   # a request: answer with our clock
+                link.send(mavlink.MAVLink_timesync_message(int(self.now_sim() * 1e9), m.ts1))
+        elif kind == "HEARTBEAT":
+            self.counters[f"heartbeats_{link.name}"] += 1
+
+    # ------------------------------------------------------------------ commands
+    def _command(self, link: _Link, cmd: int, p: list[float]) -> tuple[int, str]:
+        ap, t = self.ap, self._t
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            return ap.command_arm(t, p[0] > 0.5, force=abs(p[1] - FORCE_MAGIC) < 0.5)
+        if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+            alt_rel = p[6] - self._home_alt_amsl() if math.isfinite(p[6]) else math.nan
+            return ap.command_takeoff(t, alt_rel)
+        if cmd == mavlink.MAV_CMD_NAV_LAND:
+            return ap.command_land(t)
+        if cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return ap.command_rtl(t)
+        if cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            if not (int(p[0]) & px4.BASE_CUSTOM):
+                return RESULT_UNSUPPORTED, "DO_SET_MODE needs MAV_MODE_FLAG_CUSTOM_MODE_ENABLED"
+            return ap.request_mode(t, int(p[1]), int(p[2]))
+        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            name = _NAME_BY_ID.get(int(p[0]))
+            if name is None or name not in self.interval:
+                return RESULT_UNSUPPORTED, f"message {int(p[0])} not streamed by this sim"
+            us = p[1]
+            self.interval[name] = (self.default_interval[name] if us == 0 else
+                                   math.inf if us < 0 else max(us * 1e-6, 0.002))
+            self.next_due[name] = self._t
+            return RESULT_ACCEPTED, ""
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            name = _NAME_BY_ID.get(int(p[0]))
+            if name is None and int(p[0]) != mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+                return RESULT_UNSUPPORTED, f"message {int(p[0])} cannot be requested here"
+            self._requested.append((link, int(p[0])))
+            return RESULT_ACCEPTED, ""
+        if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._requested.append((link, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
+            return RESULT_ACCEPTED, ""
+        return RESULT_UNSUPPORTED, ""
+
+    def _param_request(self, link: _Link, name: str, index: int) -> None:
+        names = list(self.ap.params)
+        if not name:
+            if not (0 <= index < len(names)):
+                return
+            name = names[index]
+        if name not in self.ap.params:
+            self.counters["unknown_param_requests"] += 1
+            return   # PX4 stays silent on an unknown parameter
+        ptype = (mavlink.MAV_PARAM_TYPE_INT32 if name in self.ap.int_params
+                 else mavlink.MAV_PARAM_TYPE_REAL32)
+        value = self.ap.params[name]
+        if ptype == mavlink.MAV_PARAM_TYPE_INT32:   # PX4 sends ints bytewise in the float field
+            import struct
+            value = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        link.send(mavlink.MAVLink_param_value_message(name.encode(), value, ptype, len(names),
+                                                      names.index(name)))
+
+    # ------------------------------------------------------------------ frames
+    def _home_alt_amsl(self) -> float:
+        return self.px4cfg.home_alt_m + float(self._home_world[2])
+
+    def _local_to_home_ned(self, local_ned) -> np.ndarray:
+        """A local-NED position setpoint (EKF origin) -> NED from home."""
+        home_local = convert.state_to_ned(self._home_world - self._origin_world, np.zeros(3),
+                                          [1.0, 0, 0, 0], np.zeros(3))[0]
+        return np.asarray(local_ned, dtype=float) - home_local
+
+    def _set_home(self) -> None:
+        self._home_world = np.asarray(self.quad.measured().pos, dtype=float).copy()
+        self._requested.append((None, _MSG_ID["HOME_POSITION"]))
+
+    # ------------------------------------------------------------------ telemetry
+    def _send_all(self, msg) -> None:
+        for link in self.links:
+            link.send(msg)
+
+    def _send_telemetry(self) -> None:
+        t = self._t
+        budget = self.px4cfg.max_messages_per_step
+        for name, interval in self.interval.items():
+            if not math.isfinite(interval):
+                continue
+            due = self.next_due[name]
+            n = 0
+            while due <= t and n < budget:
+                self._send_all(self._build(name))
+                self.counters["telemetry_sent"] += 1
+                due += interval
+                n += 1
+            if due <= t:   # far behind (a pause): do not burst to catch up
+                due = t + interval
+            self.next_due[name] = due
+        while self._requested:
+            link, msg_id = self._requested.popleft()
+            name = _NAME_BY_ID.get(msg_id)
+            msg = self._build(name) if name else None
+            if msg is not None:
+                (link.send(msg) if link is not None else self._send_all(msg))
+        while self.ap.statustexts:
+            sev, text = self.ap.statustexts.popleft()
+            self._send_all(mavlink.MAVLink_statustext_message(sev, text.encode()[:50]))
+
+    def _build(self, name: str):
+        t, ap = self._t, self.ap
+        tb = int(t * 1000) & 0xFFFFFFFF
+        s = self.quad.measured()
+        if name == "HEARTBEAT":
+            base = px4.BASE_CUSTOM | (px4.BASE_ARMED if ap.armed else 0)
+            base |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+            if ap.mode in ("OFFBOARD", "HOLD", "TAKEOFF", "LAND", "RTL"):
+                base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+            status = (mavlink.MAV_STATE_CRITICAL if ap.failsafe else
+                      mavlink.MAV_STATE_ACTIVE if ap.armed else mavlink.MAV_STATE_STANDBY)
+            return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR,
+                                                     mavlink.MAV_AUTOPILOT_PX4, base,
+                                                     ap.custom_mode, status, 3)
+        if name == "AUTOPILOT_VERSION":
+            return mavlink.MAVLink_autopilot_version_message(
+                _CAPABILITIES, 0x010E0000, 0, 0, 0, b"\0" * 8, b"\0" * 8, b"\0" * 8, 0, 0,
+                1000 + self.sysid)
+        pos_n, vel_n, q_n, w_n = convert.state_to_ned(s.pos - self._origin_world, s.vel, s.q,
+                                                      s.omega)
+        if name == "ATTITUDE_QUATERNION":
+            return mavlink.MAVLink_attitude_quaternion_message(tb, *[float(v) for v in q_n],
+                                                               *[float(v) for v in w_n])
+        if name == "ATTITUDE":
+            from services.common.frames import quat_to_euler as q2e
+            r, p, y = q2e(q_n)
+            return mavlink.MAVLink_attitude_message(tb, r, p, y, *[float(v) for v in w_n])
+        if name == "LOCAL_POSITION_NED":
+            if self.record_setpoints:
+                self.sent_state_wall[tb] = time.monotonic()
+            return mavlink.MAVLink_local_position_ned_message(tb, *[float(v) for v in pos_n],
+                                                              *[float(v) for v in vel_n])
+        if name == "GLOBAL_POSITION_INT":
+            lat, lon, alt = self._geodetic(s.pos)
+            hdg = (math.degrees(-quat_to_euler(s.q)[2] + math.pi / 2)) % 360.0
+            rel = float(s.pos[2] - self._home_world[2])
+            return mavlink.MAVLink_global_position_int_message(
+                tb, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+                int(round(rel * 1000)), *[int(round(float(v) * 100)) for v in vel_n],
+                int(round(hdg * 100)) % 36000)
+        if name == "HOME_POSITION":
+            lat, lon, alt = self._geodetic(self._home_world)
+            h = convert.state_to_ned(self._home_world - self._origin_world, np.zeros(3),
+                                     [1.0, 0, 0, 0], np.zeros(3))[0]
+            return mavlink.MAVLink_home_position_message(
+                int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+                float(h[0]), float(h[1]), float(h[2]), [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                int(t * 1e6))
+        if name == "SYS_STATUS":
+            v = ap.battery_voltage()
+            return mavlink.MAVLink_sys_status_message(
+                _SENSORS, _SENSORS, _SENSORS, 250, int(v * 1000), int(ap.battery_current() * 100),
+                int(round(ap.battery_frac() * 100)), 0, 0, 0, 0, 0, 0)
+        if name == "BATTERY_STATUS":
+            v = ap.battery_voltage()
+            cell = int(v / self.px4cfg.battery_cells * 1000)
+            cells = [cell] * self.px4cfg.battery_cells + [65535] * (10 - self.px4cfg.battery_cells)
+            used_mah = int((self.px4cfg.battery_capacity_wh - ap.battery_wh) / 11.1 * 1000)
+            return mavlink.MAVLink_battery_status_message(
+                0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 2500, cells,
+                int(ap.battery_current() * 100), used_mah, -1, int(round(ap.battery_frac() * 100)))
+        if name == "EXTENDED_SYS_STATE":
+            return mavlink.MAVLink_extended_sys_state_message(
+                mavlink.MAV_VTOL_STATE_MC, ap.landed_state())
+        if name == "SYSTEM_TIME":
+            return mavlink.MAVLink_system_time_message(int(time.time() * 1e6), tb)
+        raise ValueError(f"no builder for telemetry message {name}")
+
+    def _geodetic(self, pos_world) -> tuple[float, float, float]:
+        c = self.px4cfg
+        return convert.enu_to_geodetic(pos_world, c.home_lat, c.home_lon, c.home_alt_m)
+
+
+__all__ = ["SimMavlinkEndpoint", "LANDED_ON_GROUND", "RESULT_DENIED"]
