@@ -2,7 +2,8 @@
 (services.common.config). Every tunable has a documented default here, none lives in code.
 
 Sub-tables: `[planner.camera]` (the body-fixed camera), `[planner.airframe]` (energy model),
-`[planner.limits]` (trajectory speed/acceleration/jerk limits).
+`[planner.limits]` (trajectory speed/acceleration/jerk limits), `[planner.service]` (the
+service's rates, readiness and autopilot sequencing).
 """
 from __future__ import annotations
 
@@ -69,6 +70,39 @@ class TrajectoryLimits(BaseModel):
         "backwards, no yaw transients); along_track: face the direction of travel")
 
 
+class PlannerServiceSettings(BaseModel):
+    """The planner service (services/planner/service.py): rates, readiness, autopilot
+    sequencing, vehicle-loss detection. Times are sim seconds unless they say wall."""
+    model_config = ConfigDict(extra="forbid")
+    tick_hz: float = Field(50.0, gt=0, description="mission manager ticks and reference "
+                           "samples per sim second, per vehicle")
+    max_tick_wall_hz: float = Field(200.0, gt=0, description="cap on ticks per wall second "
+                                    "(at high speed factors the reference is sampled sparser)")
+    status_hz: float = Field(2.0, gt=0, description="mission/status per sim second")
+    max_status_wall_hz: float = Field(10.0, gt=0)
+    vehicle_services: list[str] = Field(
+        default_factory=lambda: ["mavlink_gateway", "sim"],
+        description="a vehicle is alive while any of these liveliness tokens is up")
+    required_services: list[str] = Field(
+        default_factory=lambda: ["controller"],
+        description="services that must be alive (besides the vehicle) before take-off")
+    loss_timeout_wall_s: float = Field(2.0, gt=0, description="vehicle tokens gone (or its "
+                                       "autopilot disconnected) this long [wall s]: lost")
+    status_timeout_wall_s: float = Field(3.0, gt=0, description="autopilot/status older than "
+                                         "this [wall s] does not count as connected")
+    offboard_stream_s: float = Field(1.5, ge=0, description="stream the ground reference this "
+                                     "long before asking for OFFBOARD (PX4 needs > 1 s)")
+    ack_timeout_wall_s: float = Field(5.0, gt=0, description="no autopilot/ack this long "
+                                      "[wall s]: the command counts as refused")
+    command_retry_s: float = Field(1.0, ge=0, description="wait before resending a refused "
+                                   "offboard / arm / disarm")
+    max_command_attempts: int = Field(5, ge=1)
+    disarm_timeout_s: float = Field(10.0, gt=0, description="still armed this long after "
+                                    "landing (land sent): send disarm")
+    use_battery_reading: bool = Field(True, description="the autopilot's battery fraction "
+                                      "overrides the energy model's estimate when reported")
+
+
 class PlannerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     altitude_m: float = Field(15.0, description="search altitude above home [m] (paper: 15 m)")
@@ -105,6 +139,7 @@ class PlannerConfig(BaseModel):
     camera: CameraSettings = Field(default_factory=CameraSettings)
     airframe: AirframeSettings = Field(default_factory=AirframeSettings)
     limits: TrajectoryLimits = Field(default_factory=TrajectoryLimits)
+    service: PlannerServiceSettings = Field(default_factory=PlannerServiceSettings)
 
     @model_validator(mode="after")
     def _check_altitudes(self):

@@ -105,7 +105,8 @@ class MissionManager:
         self.traj: Trajectory | None = None
         self.offset = 0.0
         self.search_rem: SearchPath | None = None  # search still to fly (from the resume point)
-        self.search_leg0 = 0                       # its first leg's index in self.traj
+        self.search_leg0: int | None = None        # its first leg's index in self.traj
+                                                   # (None: self.traj does not fly it)
         self.lanes_total = plan.search.lane_count
         self.lanes_done: set[int] = set()
         self.paused_from: State | None = None
@@ -215,9 +216,8 @@ class MissionManager:
         if self.state == State.PREFLIGHT:
             if self.autopilot_ready and self.services_ready:
                 self.search_rem = self.plan.search
-                self.search_leg0 = next(i for i, lg in enumerate(self.plan.legs)
-                                        if lg.kind in ("search", "turn"))
-                self._set_traj(self.plan.trajectory)
+                self._set_traj(self.plan.trajectory, next(
+                    i for i, lg in enumerate(self.plan.legs) if lg.kind in ("search", "turn")))
                 self._go(State.TAKEOFF, "autopilot and services ready")
             elif self.t - self.preflight_t > self.cfg.preflight_timeout_s:
                 self._go(State.IDLE, "preflight timeout: autopilot or services not ready")
@@ -243,9 +243,10 @@ class MissionManager:
     def _follow(self, tau: float, vehicle: VehicleState, inputs: MissionInputs) -> None:
         s = self.state
         traj = self.traj
-        # Lanes completed on this reference.
-        if self.search_rem is not None and s in (State.SEARCH, State.RESUME, State.TRANSIT,
-                                                  State.TAKEOFF, State.RTL, State.LAND):
+        # Lanes completed on this reference (only one that flies the search: a return or a
+        # landing cut short mid-lane must not count the lane's remaining legs as flown).
+        if self.search_rem is not None and self.search_leg0 is not None and s in (
+                State.SEARCH, State.RESUME, State.TRANSIT, State.TAKEOFF, State.RTL, State.LAND):
             for k, lane in enumerate(self.search_rem.lane_of_leg):
                 i = self.search_leg0 + k
                 if lane >= 0 and i < len(traj.legs) and traj.leg_end_t[i] <= tau:
@@ -299,6 +300,67 @@ class MissionManager:
                         self.monitor.used_wh,
                         self.monitor.remaining_wh - self.monitor.model.reserve_wh)
 
+    # --- multi-vehicle ---------------------------------------------------------------------------
+    def remaining_search(self) -> SearchPath | None:
+        """What this vehicle has still to search, from where its reference is now (the whole
+        planned search before take-off; None when nothing is left). Changes nothing."""
+        if self.state in (State.IDLE, State.PREFLIGHT) and self.search_rem is None \
+                and not self.lanes_done:
+            return self.plan.search
+        rem = self._search_from_here()
+        if rem is None or not any(ln >= 0 and ln not in self.lanes_done
+                                  for ln in rem.lane_of_leg):
+            return None
+        return rem
+
+    def replace_search(self, search: SearchPath | None, reason: str) -> bool:
+        """Fly `search` (e.g. its own unflown lanes joined with a lost vehicle's, from
+        fleet.reassign_lanes) instead of what was left of the own search; None drops the rest
+        of the search (its lanes went to other vehicles). Returns False, changing nothing, when
+        the vehicle cannot take it: on the ground, landing, or its mission was aborted."""
+        s = self.state
+        if s in GROUND or s == State.LAND or self.aborted:
+            return False
+        if search is None:
+            if s in (State.HOLD, State.INSPECT):
+                self.search_rem = None
+            elif self.search_rem is not None:
+                self._leave_search()
+                self.search_rem = None
+                if s in (State.TAKEOFF, State.TRANSIT, State.SEARCH, State.RESUME):
+                    self._start_rtl(reason)
+            self.lanes_total = len(self.lanes_done)
+            return True
+        if not search.lane_of_leg or len(search.waypoints) != len(search.lane_of_leg) + 1:
+            raise ValueError("replace_search: a search path needs one more waypoint than legs")
+        self.lanes_total = len(self.lanes_done | {ln for ln in search.lane_of_leg if ln >= 0})
+        if s in (State.HOLD, State.INSPECT):
+            # Taken up when the pause or the inspection ends.
+            self.search_rem = search
+            if s == State.HOLD and self.paused_from == State.RTL:
+                self.paused_from = State.RESUME
+            return True
+        self.search_rem = search
+        if s in (State.TAKEOFF, State.TRANSIT):
+            self._start_to_search(State.TRANSIT, reason, first_kind="transit")
+        else:  # SEARCH, RESUME, or RTL after finishing its own part
+            self._start_to_search(State.RESUME, reason)
+        return True
+
+    def return_from(self, pos, reason: str) -> bool:
+        """Fly home from `pos` (ENU), dropping the rest of the search: for a vehicle whose
+        reference went stale (lost and back). False on the ground."""
+        if self.state in GROUND:
+            return False
+        p = np.asarray(pos, float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"return_from: position must be a finite (x, y, z), got {pos!r}")
+        self.last_ref = Reference(t=self.t, pos=p.copy(), yaw=self._yaw())
+        self.search_rem = None
+        self.aborted = True  # its lanes went to others: it cannot resume them
+        self._start_rtl(reason)
+        return True
+
     # --- helpers ----------------------------------------------------------------------------------
     def _go(self, new: State, reason: str) -> None:
         if new != self.state:
@@ -318,9 +380,12 @@ class MissionManager:
         self.monitor.used_wh = 0.0
         self.monitor.measured_remaining_wh = None
 
-    def _set_traj(self, traj: Trajectory) -> None:
+    def _set_traj(self, traj: Trajectory, search_leg0: int | None = None) -> None:
+        """Fly `traj` from now; search_leg0: index of its first search leg (None: it does not
+        fly the remaining search)."""
         self.traj = traj
         self.offset = self.t - traj.t_start
+        self.search_leg0 = search_leg0
 
     def _here(self) -> np.ndarray:
         return np.asarray(self.last_ref.pos if self.last_ref is not None else [0, 0, 0], float)
@@ -335,23 +400,23 @@ class MissionManager:
         return self.search_rem is not None and any(
             ln >= 0 and ln not in self.lanes_done for ln in self.search_rem.lane_of_leg)
 
-    def _leave_search(self) -> None:
-        """Remember where the search was left: the rest of the current leg onward."""
-        if self.search_rem is None or self.traj is None:
-            return
-        tau = self.t - self.offset
-        i = self.traj.leg_at(tau) - self.search_leg0
+    def _search_from_here(self) -> SearchPath | None:
+        """What is left of the search: the rest of the current leg onward (pure)."""
         rem = self.search_rem
+        if rem is None or self.traj is None or self.search_leg0 is None:
+            return rem  # not flying it now: what was left when it was left
+        i = self.traj.leg_at(self.t - self.offset) - self.search_leg0
         if i < 0:
-            return  # not in the search yet: keep all of it
+            return rem  # not in the search yet: all of it
         if i >= len(rem.lane_of_leg):
-            self.search_rem = None
-            return
-        here = self._here()[:2]
-        wps = np.vstack([here, rem.waypoints[i + 1:]])
-        self.search_rem = SearchPath(rem.pattern, wps, list(rem.lane_of_leg[i:]), rem.spacing_m,
-                                     rem.grid_angle_deg)
-        self.search_leg0 = 0
+            return None
+        wps = np.vstack([self._here()[:2], rem.waypoints[i + 1:]])
+        return SearchPath(rem.pattern, wps, list(rem.lane_of_leg[i:]), rem.spacing_m,
+                          rem.grid_angle_deg)
+
+    def _leave_search(self) -> None:
+        """Remember where the search was left (a new trajectory is set right after)."""
+        self.search_rem = self._search_from_here()
 
     def _start_to_search(self, state: State, reason: str, first_kind: str = "resume") -> None:
         pts, legs = route_legs(self.cfg, self.plan.router, self._here(), self.search_rem,
@@ -359,9 +424,8 @@ class MissionManager:
         k0 = next(i for i, lg in enumerate(legs) if lg.kind in ("search", "turn"))
         for lg in legs[:k0]:
             lg.kind = first_kind
-        self.search_leg0 = k0
         self._set_traj(Trajectory.through(pts, legs, self.cfg.limits, initial_velocity=self._vel(),
-                                          initial_yaw=self._yaw()))
+                                          initial_yaw=self._yaw()), k0)
         self._go(state, reason)
 
     def _start_rtl(self, reason: str) -> None:

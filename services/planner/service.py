@@ -1,0 +1,716 @@
+"""The planner service: one fleet-level process that turns mission commands into flown searches.
+
+    sar/fleet/mission/command --load/start--> plan (service_mission) -> one MissionManager per
+    vehicle, ticked at planner.service.tick_hz sim time, fed with the vehicle's state,
+    autopilot status, liveliness and confirmed persons; out: reference (per vehicle),
+    mission/plan, mission/status (2 Hz), autopilot/command, events (sar/fleet/events).
+
+Every command is answered by an Event with its command_id (accepted, or refused with the
+reason). Autopilot sequencing (stream -> OFFBOARD -> arm; land -> disarm) is in
+service_autopilot; mission args parsing and the fleet split in service_mission. When a vehicle
+is lost (its liveliness tokens gone, or its autopilot disconnected, for loss_timeout_wall_s) or
+ends its flight early with lanes left, its unflown lanes go to the vehicles still searching
+(fleet.reassign_lanes) and they get new plans. State is kept in memory only: a restarted
+planner starts with no mission. The contract is in services/planner/README.md.
+
+Frames: the mission frame is ENU around the mission home (args.home, else the first vehicle's
+autopilot home, else the area's own). Each vehicle's state/reference are in its own ENU frame
+around its autopilot home; the offset between the two comes from the geodetic homes (zero when
+either is unknown, e.g. for a crs_enu area).
+"""
+from __future__ import annotations
+
+import collections
+import math
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from services.common import topics as tp
+from services.common.flight import VehicleState
+from services.common.messages import (AutopilotCommandMsg, AutopilotStatusMsg, CommandAckMsg,
+                                      ConfirmedPersonMsg, EventMsg, MissionCommandMsg,
+                                      MissionPlanMsg, MissionStatusMsg, ReferenceMsg,
+                                      VehicleStateMsg)
+from services.common.service import ServiceContext, service_main
+from services.planner.areas import GeoPoint
+from services.planner.camera import Camera
+from services.planner.coverage import CoverageGrid
+from services.planner.fleet import reassign_lanes
+from services.planner.mission import COMMANDS, GROUND, MissionInputs, MissionManager, State
+from services.planner.patterns import NoFlyRouter, SearchPath
+from services.planner.plan import MissionPlan
+from services.planner.service_autopilot import ArmSequence, LandSequence, Request
+from services.planner.service_mission import (MissionSpec, parse_vehicles, geodetic_offset,
+                                              parse_mission, plan_vehicles)
+
+SERVICE_COMMANDS = ("load", *COMMANDS)
+ALIASES = {"hold": "pause"}
+# States in which a vehicle can take over another's lanes.
+TAKERS = {State.TAKEOFF, State.TRANSIT, State.SEARCH, State.RESUME, State.INSPECT, State.HOLD}
+
+
+def _yaw_of(q) -> float:
+    w, x, y, z = q
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+@dataclass
+class Slot:
+    """One vehicle's part of the current mission."""
+    vehicle: str
+    plan: MissionPlan
+    mm: MissionManager
+    offset: np.ndarray                      # mission frame = vehicle frame + offset (x, y)
+    arm: ArmSequence | None = None
+    land: LandSequence | None = None
+    started: bool = False
+    finished: bool = False
+    dropped: bool = False                   # its unflown lanes were handed over
+    lost: bool = False
+    seen_alive: bool = False
+    seen_connected: bool = False
+    back_noted: bool = False
+    pending_persons: list = field(default_factory=list)
+    persons_found: int = 0
+    last_mode: str = ""
+    next_frame_t: float = -math.inf
+    detail: str = ""
+
+
+@dataclass
+class Mission:
+    mission_id: str
+    spec: MissionSpec
+    slots: dict[str, Slot]
+    coverage: CoverageGrid
+    router: NoFlyRouter
+    fleet_recalled: bool = False
+    complete: bool = False
+    persons: list = field(default_factory=list)   # (xy, vehicle, person_id)
+
+    @property
+    def vehicles(self) -> list[str]:
+        return list(self.slots)
+
+    @property
+    def active(self) -> bool:
+        return any(s.started and not s.finished for s in self.slots.values())
+
+
+class PlannerService:
+    def __init__(self, ctx: ServiceContext):
+        self.ctx = ctx
+        self.bus = ctx.bus
+        self.cfg = ctx.cfg.planner
+        self.s = self.cfg.service
+        self.log = ctx.log
+        self.run_vehicles = tp.vehicle_ids(ctx.cfg.run.vehicles)
+        self.lock = threading.Lock()
+        self.states: dict[str, tuple[VehicleStateMsg, float]] = {}
+        self.status: dict[str, tuple[AutopilotStatusMsg, float]] = {}
+        self.alive: dict[str, set[str]] = collections.defaultdict(set)
+        self.gone_since: dict[str, float] = {}
+        self.disconnected_since: dict[str, float] = {}
+        self.commands: queue.Queue = queue.Queue()
+        self.acks: queue.Queue = queue.Queue()
+        self.persons_in: queue.Queue = queue.Queue()
+        self.mission: Mission | None = None
+        self._subscribe()
+
+    # ------------------------------------------------------------------ inputs (zenoh threads)
+    def _subscribe(self) -> None:
+        b = self.bus
+        b.subscribe_topic("mission/command", lambda k, m: self.commands.put(m))
+        b.subscribe_topic("state", self._on_state)
+        b.subscribe_topic("autopilot/status", self._on_status)
+        b.subscribe_topic("autopilot/ack", lambda k, m: self.acks.put((_vehicle_of(k), m)))
+        b.subscribe_topic("persons", lambda k, m: self.persons_in.put((_vehicle_of(k), m)))
+        self._live_sub = b.session.liveliness().declare_subscriber(
+            tp.ALIVE_WILDCARD, self._on_alive, history=True)
+
+    def _on_state(self, key: str, msg: VehicleStateMsg) -> None:
+        with self.lock:
+            self.states[_vehicle_of(key)] = (msg, time.monotonic())
+
+    def _on_status(self, key: str, msg: AutopilotStatusMsg) -> None:
+        v = _vehicle_of(key)
+        now = time.monotonic()
+        with self.lock:
+            self.status[v] = (msg, now)
+            if msg.connected:
+                self.disconnected_since.pop(v, None)
+            else:
+                self.disconnected_since.setdefault(v, now)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        parts = str(sample.key_expr).split("/")
+        if len(parts) != 4 or parts[1] == tp.FLEET:
+            return
+        v, svc = parts[1], parts[3]
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.alive[v].discard(svc)
+            else:
+                self.alive[v].add(svc)
+            if any(x in self.alive[v] for x in self.s.vehicle_services):
+                self.gone_since.pop(v, None)
+            else:
+                self.gone_since.setdefault(v, time.monotonic())
+
+    # ------------------------------------------------------------------ helpers
+    def event(self, text: str, level: str = "info", command_id: str = "",
+              accepted: bool = True) -> None:
+        getattr(self.log, {"warning": "warning", "error": "error", "alert": "warning"}.get(
+            level, "info"))("%s%s", text, f" [{command_id}]" if command_id else "")
+        self.bus.publish("events", EventMsg(stamp=self.ctx.clock.now(), level=level,
+                                            source="planner", text=text, command_id=command_id,
+                                            accepted=accepted))
+
+    def _vehicle_alive(self, v: str) -> bool:
+        with self.lock:
+            return any(x in self.alive[v] for x in self.s.vehicle_services)
+
+    def _services_ok(self, v: str) -> bool:
+        with self.lock:
+            up = set(self.alive[v])
+        return any(x in up for x in self.s.vehicle_services) and \
+            all(x in up for x in self.s.required_services)
+
+    def _status(self, v: str) -> AutopilotStatusMsg | None:
+        with self.lock:
+            item = self.status.get(v)
+        if item is None or time.monotonic() - item[1] > self.s.status_timeout_wall_s:
+            return None
+        return item[0]
+
+    def _state(self, v: str) -> VehicleStateMsg | None:
+        with self.lock:
+            item = self.states.get(v)
+        return item[0] if item else None
+
+    def _home_of(self, v: str) -> GeoPoint | None:
+        st = self._status(v)
+        if st is None or not (math.isfinite(st.home_lat) and math.isfinite(st.home_lon)):
+            return None
+        return GeoPoint(st.home_lat, st.home_lon,
+                        st.home_alt if math.isfinite(st.home_alt) else 0.0)
+
+    def send_autopilot(self, v: str, req: Request) -> None:
+        self.bus.publish("autopilot/command", AutopilotCommandMsg(
+            stamp=self.ctx.clock.now(), command=req.command, command_id=req.command_id,
+            issued_by="planner"), vehicle=v)
+
+    # ------------------------------------------------------------------ commands
+    def handle_command(self, cmd: MissionCommandMsg) -> None:
+        name = ALIASES.get(cmd.command.strip().lower(), cmd.command.strip().lower())
+        cid = cmd.command_id
+        try:
+            if name not in SERVICE_COMMANDS:
+                raise ValueError(f"unknown command {cmd.command!r} (one of "
+                                 f"{', '.join(SERVICE_COMMANDS)})")
+            if cmd.vehicle and cmd.vehicle != tp.FLEET:
+                tp.check_vehicle_id(cmd.vehicle)
+            if name == "load":
+                text = self.cmd_load(cmd)
+            elif name == "start":
+                text = self.cmd_start(cmd)
+            else:
+                text = self.cmd_flight(name, cmd)
+        except ValueError as exc:
+            self.event(f"{cmd.command or '(empty)'} refused: {exc}", "warning", cid, False)
+            return
+        except Exception as exc:  # a planner bug must not take the service down
+            self.log.exception("command %s failed", name)
+            self.event(f"{name} refused: internal error ({exc.__class__.__name__}: {exc})",
+                       "error", cid, False)
+            return
+        self.event(text, "info", cid, True)
+
+    def _targets(self, cmd: MissionCommandMsg) -> list[str]:
+        if cmd.vehicle and cmd.vehicle != tp.FLEET:
+            return [cmd.vehicle]
+        return []
+
+    def cmd_load(self, cmd: MissionCommandMsg, starting: bool = False) -> str:
+        m = self.mission
+        if m is not None and m.active:
+            raise ValueError(f"mission {m.mission_id!r} is running ("
+                             + ", ".join(f"{v} {s.mm.state.value}" for v, s in m.slots.items())
+                             + "); abort it first")
+        if not cmd.args:
+            raise ValueError("load needs the mission definition in args (area, ...)")
+        targets = self._targets(cmd)
+        asked = parse_vehicles(cmd.args["vehicles"]) if "vehicles" in cmd.args else None
+        vehicles = asked or targets or self._auto_vehicles()
+        # A lat/lon area without a home of its own is anchored at the first vehicle's
+        # autopilot home (then that vehicle's frame is the mission frame).
+        spec = parse_mission(cmd.args, self.cfg, fallback_home=self._home_of(vehicles[0]))
+        mission_id = cmd.mission_id or f"mission-{int(time.time())}"
+        self.mission = self._make_mission(mission_id, spec, vehicles)
+        self.publish_plans()
+        m = self.mission
+        lanes = sum(s.plan.search.lane_count for s in m.slots.values())
+        e = max(s.plan.energy_wh for s in m.slots.values())
+        return (f"mission {mission_id!r} {'planned' if starting else 'loaded'}: "
+                f"{spec.area.name}, {spec.area.region.area:.0f} m2, {len(m.slots)} vehicle(s) "
+                f"({', '.join(m.vehicles)}), {lanes} lanes, {spec.cfg.pattern}, "
+                f"{m.slots[m.vehicles[0]].plan.altitude_m:g} m, max {e:.1f} Wh per vehicle")
+
+    def _auto_vehicles(self) -> list[str]:
+        alive = [v for v in self.run_vehicles if self._vehicle_alive(v)]
+        return alive or list(self.run_vehicles)
+
+    def _make_mission(self, mission_id: str, spec: MissionSpec, vehicles: list[str]) -> Mission:
+        offsets, starts = {}, {}
+        for v in vehicles:
+            offsets[v] = geodetic_offset(self._home_of(v), spec.area.home)
+            st = self._state(v)
+            if st is not None:
+                starts[v] = np.asarray(st.pos[:2], float) + offsets[v]
+            elif np.any(offsets[v]):
+                starts[v] = offsets[v]
+        plans = plan_vehicles(spec, vehicles, starts)
+        slots = {v: Slot(v, p, MissionManager(p), offsets[v]) for v, p in plans.items()}
+        grid = CoverageGrid(spec.area.region, Camera.from_settings(spec.cfg.camera),
+                            spec.cfg.max_gsd_cm, max(spec.cfg.coverage_cell_m, 0.5))
+        router = NoFlyRouter(spec.area.no_fly_zones, spec.cfg.no_fly_margin_m)
+        return Mission(mission_id, spec, slots, grid, router)
+
+    def cmd_start(self, cmd: MissionCommandMsg) -> str:
+        m = self.mission
+        head = ""
+        if cmd.args:
+            head = self.cmd_load(cmd, starting=True) + "; "
+            m = self.mission
+        elif m is None:
+            raise ValueError("no mission loaded: send load first, or start with the mission "
+                             "definition in args")
+        elif cmd.mission_id and cmd.mission_id != m.mission_id:
+            raise ValueError(f"mission {cmd.mission_id!r} is not loaded (loaded: "
+                             f"{m.mission_id!r})")
+        elif m.active:
+            raise ValueError(f"mission {m.mission_id!r} is already running")
+        else:
+            # Re-plan from where the vehicles stand now (and restart a finished mission).
+            m = self.mission = self._make_mission(m.mission_id, m.spec, m.vehicles)
+            self.publish_plans()
+        targets = self._targets(cmd) or m.vehicles
+        for v in targets:
+            if v not in m.slots:
+                raise ValueError(f"{v} is not in mission {m.mission_id!r} ({', '.join(m.vehicles)})")
+        out = []
+        for v in targets:
+            slot = m.slots[v]
+            res = slot.mm.command("start")
+            if res.accepted:
+                slot.started = True
+                slot.arm = ArmSequence(v, self.s)
+            out.append(f"{v}: {res.reason}" if res.accepted else f"{v}: refused ({res.reason})")
+        return head + f"mission {m.mission_id!r} started: " + "; ".join(out)
+
+    def cmd_flight(self, name: str, cmd: MissionCommandMsg) -> str:
+        m = self.mission
+        if m is None:
+            raise ValueError(f"no mission loaded: nothing to {name}")
+        if cmd.mission_id and cmd.mission_id != m.mission_id:
+            raise ValueError(f"mission {cmd.mission_id!r} is not the current one "
+                             f"({m.mission_id!r})")
+        targets = self._targets(cmd) or m.vehicles
+        for v in targets:
+            if v not in m.slots:
+                raise ValueError(f"{v} is not in mission {m.mission_id!r} ({', '.join(m.vehicles)})")
+        results, any_ok = [], False
+        for v in targets:
+            slot = m.slots[v]
+            if slot.lost:
+                results.append(f"{v}: lost")
+                continue
+            res = slot.mm.command(name)
+            any_ok |= res.accepted
+            results.append(f"{v}: {res.reason}" if res.accepted else f"{v}: {res.reason}")
+            if res.accepted:
+                self._after_operator_command(slot, name)
+        if not any_ok:
+            raise ValueError("; ".join(results))
+        fleet_wide = not self._targets(cmd)
+        if fleet_wide and name in ("rtl", "abort", "land"):
+            m.fleet_recalled = True
+        elif fleet_wide and name == "resume":
+            m.fleet_recalled = False
+        return f"{name}: " + "; ".join(results)
+
+    def _after_operator_command(self, slot: Slot, name: str) -> None:
+        """An operator command moved an airborne vehicle: if the pilot or a failsafe took it out
+        of OFFBOARD, ask for OFFBOARD again (only now, on the operator's word)."""
+        if slot.mm.state in GROUND or slot.arm is None or not slot.arm.ready:
+            return
+        st = self._status(slot.vehicle)
+        if st is not None and st.mode and "OFFBOARD" not in st.mode.upper():
+            from services.planner.service_autopilot import new_command_id
+            self.send_autopilot(slot.vehicle, Request("offboard",
+                                                      new_command_id(slot.vehicle, "offboard")))
+
+    # ------------------------------------------------------------------ plans
+    def publish_plans(self, only: list[str] | None = None) -> None:
+        m = self.mission
+        if m is None:
+            return
+        home = m.spec.area.home
+        for v, slot in m.slots.items():
+            if only is not None and v not in only:
+                continue
+            p = slot.plan
+            pts = slot.mm.traj.points if (slot.mm.traj is not None and slot.mm.state not in GROUND) \
+                else p.points
+            msg = MissionPlanMsg(
+                stamp=self.ctx.clock.now(), mission_id=m.mission_id, altitude_m=p.altitude_m,
+                spacing_m=p.spacing_m, speed_mps=p.config.limits.search_speed_mps,
+                path=[[float(c) for c in q] for q in np.asarray(pts)],
+                area=[[float(x), float(y)] for x, y in p.area.polygon.exterior.coords],
+                no_fly=[[[float(x), float(y)] for x, y in z.exterior.coords]
+                        for z in p.area.no_fly_zones],
+                home_lat=home.lat if home else math.nan, home_lon=home.lon if home else math.nan,
+                lanes=slot.mm.lanes_total)
+            self.bus.publish("mission/plan", msg, vehicle=v)
+
+    # ------------------------------------------------------------------ tick
+    def tick(self) -> None:
+        m = self.mission
+        if m is None:
+            return
+        t = self.ctx.clock.now()
+        wall = time.monotonic()
+        self._drain_acks(m, t)
+        self._drain_persons(m)
+        for v, slot in m.slots.items():
+            try:
+                self._tick_vehicle(m, slot, t, wall)
+            except Exception:
+                self.log.exception("tick of %s failed", v)
+        if m.active is False and not m.complete and any(s.started for s in m.slots.values()):
+            m.complete = True
+            lanes = {v: f"{len(s.mm.lanes_done)}/{s.mm.lanes_total}" for v, s in m.slots.items()}
+            self.event(f"mission {m.mission_id!r} complete: coverage {m.coverage.fraction:.1%}, "
+                       f"{len(m.persons)} person(s) found, lanes {lanes}"
+                       + "".join(f", {v} lost" for v, s in m.slots.items() if s.lost))
+        self.bus.info = {"mission_id": m.mission_id, "coverage": round(m.coverage.fraction, 4),
+                         "states": {v: self.display_state(s) for v, s in m.slots.items()}}
+
+    def _drain_acks(self, m: Mission, t: float) -> None:
+        while True:
+            try:
+                v, ack = self.acks.get_nowait()
+            except queue.Empty:
+                return
+            slot = m.slots.get(v)
+            if slot is None:
+                continue
+            for seq in (slot.arm, slot.land):
+                if seq is not None:
+                    seq.on_ack(ack.command_id, ack.accepted, ack.result, t)
+            if not ack.accepted and ack.command_id.startswith("planner-"):
+                self.log.info("%s: %s refused: %s", v, ack.command, ack.result)
+
+    def _drain_persons(self, m: Mission) -> None:
+        while True:
+            try:
+                v, p = self.persons_in.get_nowait()
+            except queue.Empty:
+                return
+            slot = m.slots.get(v)
+            if slot is None or not all(math.isfinite(c) for c in p.world_pos[:2]):
+                continue
+            xy = np.asarray(p.world_pos[:2], float) + slot.offset
+            r = m.spec.cfg.same_person_radius_m
+            if any(np.linalg.norm(xy - q) <= r for q, _, _ in m.persons):
+                continue  # the same person, already reported (by this or another vehicle)
+            m.persons.append((xy, v, p.person_id))
+            slot.persons_found += 1
+            where = f" ({p.lat:.6f}, {p.lon:.6f})" if math.isfinite(p.lat) else ""
+            self.event(f"person {p.person_id or '?'} found by {v} at ENU ({xy[0]:.1f}, "
+                       f"{xy[1]:.1f}) m{where}, {p.n_detections} detections in {p.n_frames} "
+                       "frames", "alert")
+            if not slot.lost and slot.mm.state not in GROUND:
+                slot.pending_persons.append(xy)
+
+    def _check_lost(self, m: Mission, slot: Slot, wall: float) -> None:
+        v = slot.vehicle
+        with self.lock:
+            gone = self.gone_since.get(v)
+            disc = self.disconnected_since.get(v)
+            alive = any(x in self.alive[v] for x in self.s.vehicle_services)
+        st = self._status(v)
+        if alive:
+            slot.seen_alive = True
+        if st is not None and st.connected:
+            slot.seen_connected = True
+        if slot.lost:
+            if alive and st is not None and st.connected and not slot.back_noted:
+                slot.back_noted = True
+                self._recover(slot, st)
+            return
+        if not slot.started or slot.finished:
+            return
+        why = None
+        if slot.seen_alive and not alive and gone is not None \
+                and wall - gone > self.s.loss_timeout_wall_s:
+            why = f"liveliness gone for {wall - gone:.1f} s"
+        elif slot.seen_connected and disc is not None and \
+                wall - disc > self.s.loss_timeout_wall_s:
+            why = f"autopilot disconnected for {wall - disc:.1f} s"
+        if why is None:
+            return
+        slot.lost = True
+        slot.detail = f"lost: {why}"
+        self.event(f"{v} lost ({why}) in {slot.mm.state.value}", "warning")
+        self._drop_out(m, slot, "was lost")
+
+    def _recover(self, slot: Slot, st: AutopilotStatusMsg) -> None:
+        """A lost vehicle is back: its lanes went to others, so bring it home from where it
+        is (its old reference is stale), or leave it if it is already on the ground."""
+        v = slot.vehicle
+        vs = self._state(v)
+        if st.landed and not st.armed or vs is None:
+            self.event(f"{v} is back, on the ground; it stays out of this mission", "warning")
+            slot.finished = True
+            return
+        pos = np.array([vs.pos[0] + slot.offset[0], vs.pos[1] + slot.offset[1], vs.pos[2]])
+        if slot.mm.return_from(pos, "back after being lost"):
+            slot.lost = False
+            self.event(f"{v} is back; its lanes were reassigned: returning home", "warning")
+        else:
+            slot.finished = True
+
+    def _drop_out(self, m: Mission, slot: Slot, why: str) -> None:
+        """Hand this vehicle's unflown lanes to the vehicles still searching."""
+        slot.dropped = True
+        v = slot.vehicle
+        orphan = slot.mm.remaining_search()
+        if orphan is None:
+            return
+        n_orphan = len({ln for ln in orphan.lane_of_leg if ln >= 0} - slot.mm.lanes_done)
+        takers = [u for u, s in m.slots.items() if u != v and not s.dropped and not s.lost
+                  and s.started and not s.mm.aborted and
+                  (s.mm.state in TAKERS or (s.mm.state == State.RTL and s.mm.search_rem is None))]
+        if not takers or m.fleet_recalled:
+            slot.mm.replace_search(None, f"{v} {why}")
+            self.event(f"{v} {why} with {n_orphan} lane(s) unflown: no vehicle can take them",
+                       "warning")
+            return
+        order = m.vehicles
+        idx = {u: order.index(u) for u in [v, *takers]}
+        searches, done, positions = {}, {}, {}
+        for u in takers:
+            su = m.slots[u]
+            here = self._mission_pos(su)
+            positions[idx[u]] = here[:2]
+            searches[idx[u]] = su.mm.remaining_search() or SearchPath(
+                su.plan.search.pattern, np.atleast_2d(here[:2]), [], su.plan.spacing_m)
+            done[idx[u]] = set(su.mm.lanes_done)
+        searches[idx[v]] = orphan
+        done[idx[v]] = set(slot.mm.lanes_done)
+        positions[idx[v]] = self._mission_pos(slot)[:2]
+        new = reassign_lanes(searches, done, idx[v], positions, m.router)
+        base = 1000 * (idx[v] + 1)
+        orphan_ids = {ln for ln in orphan.lane_of_leg if ln >= 0}
+        given = []
+        for u in takers:
+            path = new.get(idx[u])
+            if path is None:
+                continue
+            taken = sorted(ln - base for ln in path.lane_of_leg if ln >= base and
+                           (ln - base) in orphan_ids)
+            if not taken:
+                continue
+            if m.slots[u].mm.replace_search(path, f"took over {v}'s lanes"):
+                given.append(f"{u} takes {len(taken)} lane(s) {taken}")
+        slot.mm.replace_search(None, f"{v} {why}")
+        if given:
+            self.publish_plans([u for u in takers])
+            self.event(f"{v} {why}: its {n_orphan} unflown lane(s) reassigned: "
+                       + "; ".join(given), "warning")
+        else:
+            self.event(f"{v} {why} with {n_orphan} lane(s) unflown: no vehicle could take them",
+                       "warning")
+
+    def _mission_pos(self, slot: Slot) -> np.ndarray:
+        if slot.mm.last_ref is not None and slot.mm.state not in GROUND:
+            return np.asarray(slot.mm.last_ref.pos, float)
+        vs = self._state(slot.vehicle)
+        if vs is not None:
+            return np.array([vs.pos[0] + slot.offset[0], vs.pos[1] + slot.offset[1], vs.pos[2]])
+        return np.array([*slot.plan.home_xy, 0.0])
+
+    def _tick_vehicle(self, m: Mission, slot: Slot, t: float, wall: float) -> None:
+        v, mm = slot.vehicle, slot.mm
+        self._check_lost(m, slot, wall)
+        if slot.lost or slot.finished or not slot.started:
+            return
+        vs_msg = self._state(v)
+        st = self._status(v)
+        connected = st is not None and st.connected
+        armed = vs_msg.armed if vs_msg is not None else (st.armed if st else None)
+        if st is not None:
+            armed = st.armed if vs_msg is None else (vs_msg.armed or st.armed)
+        if vs_msg is not None:
+            off = slot.offset
+            vs = VehicleState(t=t, pos=np.array([vs_msg.pos[0] + off[0], vs_msg.pos[1] + off[1],
+                                                 vs_msg.pos[2]]),
+                              vel=np.asarray(vs_msg.vel, float), q=np.asarray(vs_msg.q, float))
+        else:
+            vs = VehicleState(t=t, pos=np.array([*slot.plan.home_xy, 0.0]))
+        inputs = MissionInputs(services_ready=self._services_ok(v))
+        if st is not None and self.s.use_battery_reading and math.isfinite(st.battery_frac):
+            inputs.battery_remaining_wh = float(st.battery_frac) * slot.plan.energy.usable_wh
+        # PREFLIGHT: stream, OFFBOARD, arm (service_autopilot).
+        if mm.state == State.PREFLIGHT and slot.arm is not None:
+            req = slot.arm.step(t, wall, connected=connected,
+                                services_ok=bool(inputs.services_ready),
+                                mode=st.mode if st else "", armed=bool(armed))
+            if req:
+                self.send_autopilot(v, req)
+            slot.detail = slot.arm.describe()
+            if slot.arm.failed:
+                mm.command("abort")
+            inputs.autopilot_ready = slot.arm.ready
+        # Autopilot left OFFBOARD under an airborne mission (pilot or failsafe): hold.
+        mode = st.mode if st else slot.last_mode
+        if mm.state not in GROUND and slot.arm is not None and slot.arm.ready and mode:
+            if "OFFBOARD" in slot.last_mode.upper() and "OFFBOARD" not in mode.upper():
+                self.event(f"{v}: autopilot left OFFBOARD (now {mode}"
+                           f"{', failsafe ' + st.failsafe if st and st.failsafe else ''}); "
+                           "the mission holds until resumed", "warning")
+                if mm.state not in (State.HOLD, State.LAND, State.RTL):
+                    mm.command("pause")
+        if mode:
+            slot.last_mode = mode
+        if slot.pending_persons and mm.state == State.SEARCH:
+            inputs.person_xy = tuple(slot.pending_persons.pop(0))
+        out = mm.tick(t, vs, inputs)
+        for a, b, reason in out.transitions:
+            self.event(f"{v}: {a.value} -> {b.value} ({reason})",
+                       "warning" if b == State.RTL and "energy" in reason else "info")
+            if b in (State.TAKEOFF,):
+                slot.detail = ""
+        if slot.arm is not None and slot.arm.notes:
+            for note in slot.arm.notes:
+                self.event(f"{v}: {note}", "error" if slot.arm.failed else "info")
+            slot.arm.notes.clear()
+        for rep in out.reports:
+            self.event(f"{v}: person at ENU ({rep['person_xy'][0]:.1f}, {rep['person_xy'][1]:.1f})"
+                       f" m inspected from {rep['altitude_m']:.1f} m", "alert")
+        # Reference out (vehicle frame).
+        off = slot.offset
+        if out.reference is not None:
+            r = out.reference
+            self._publish_ref(v, [r.pos[0] - off[0], r.pos[1] - off[1], r.pos[2]], r.vel, r.acc,
+                              r.yaw, r.yaw_rate, "hold" if mm.state == State.HOLD else "track", t)
+        elif (mm.state == State.PREFLIGHT and slot.arm is not None and slot.arm.streaming) or \
+                (mm.state == State.DONE and not (slot.land and slot.land.disarmed)):
+            p = vs_msg.pos if vs_msg is not None else [*(slot.plan.home_xy - off), 0.0]
+            yaw = _yaw_of(vs_msg.q) if vs_msg is not None else 0.0
+            self._publish_ref(v, [p[0], p[1], min(p[2], 0.0) if mm.state == State.DONE else p[2]],
+                              [0.0] * 3, [0.0] * 3, yaw, 0.0, "hold", t)
+        # Fleet coverage from the flown poses.
+        if vs.pos[2] > 0.5 and t >= slot.next_frame_t:
+            m.coverage.add_pose(vs.pos, vs.q)
+            slot.next_frame_t = t + 1.0 / m.spec.cfg.camera.frame_rate_hz
+        # Landing finished: PX4 land + disarm.
+        if mm.state == State.DONE:
+            if slot.land is None:
+                slot.land = LandSequence(v, self.s, t)
+            req = slot.land.step(t, wall, armed=armed)
+            if req:
+                self.send_autopilot(v, req)
+            if slot.land.disarmed:
+                slot.finished = True
+                slot.detail = "landed and disarmed"
+                self.event(f"{v}: landed and disarmed; mission done for this vehicle")
+            elif slot.land.failed:
+                slot.detail = "landed, disarm refused"
+        elif mm.state == State.IDLE:
+            slot.finished = True  # preflight failed / aborted / timed out
+        # Returned early (energy, operator rtl/land/abort of this vehicle, preflight failure)
+        # with lanes left: the others take them.
+        if not slot.dropped and not m.fleet_recalled and \
+                (mm.state in (State.RTL, State.LAND, State.DONE, State.IDLE)) and \
+                mm.remaining_search() is not None:
+            self._drop_out(m, slot, f"ended its search early ({mm.state.value})")
+
+    def _publish_ref(self, v, pos, vel, acc, yaw, yaw_rate, mode, t) -> None:
+        self.bus.publish("reference", ReferenceMsg(
+            stamp=t, pos=[float(x) for x in pos], vel=[float(x) for x in vel],
+            acc=[float(x) for x in acc], yaw=float(yaw), yaw_rate=float(yaw_rate), mode=mode),
+            vehicle=v)
+
+    # ------------------------------------------------------------------ status
+    def display_state(self, slot: Slot) -> str:
+        if slot.mm.state == State.DONE and not slot.finished:
+            return State.LAND.value  # touched down, not yet disarmed
+        return slot.mm.state.value
+
+    def publish_status(self) -> None:
+        m = self.mission
+        t = self.ctx.clock.now()
+        if m is None:
+            for v in self.run_vehicles:
+                self.bus.publish("mission/status", MissionStatusMsg(
+                    stamp=t, state=State.IDLE.value, detail="no mission loaded"), vehicle=v)
+            return
+        for v, slot in m.slots.items():
+            p = slot.mm.progress()
+            detail = slot.detail
+            if slot.dropped and not slot.lost:
+                detail = (detail + "; " if detail else "") + "lanes handed over"
+            self.bus.publish("mission/status", MissionStatusMsg(
+                stamp=t, mission_id=m.mission_id, state=self.display_state(slot),
+                lanes_done=p.lanes_done, lanes_total=p.lanes_total,
+                coverage=float(m.coverage.fraction), time_left_s=float(p.time_left_s),
+                energy_left_wh=float(p.energy_left_wh), persons_found=slot.persons_found,
+                detail=detail), vehicle=v)
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> None:
+        speed = self.ctx.clock.speed
+        tick_dt = max(1.0 / (self.s.tick_hz * speed), 1.0 / self.s.max_tick_wall_hz)
+        status_dt = max(1.0 / (self.s.status_hz * speed), 1.0 / self.s.max_status_wall_hz)
+        next_status = time.monotonic()
+        self.log.info("planner up: vehicles %s, tick every %.1f ms wall (%.1f Hz sim)",
+                      ", ".join(self.run_vehicles), tick_dt * 1e3, 1.0 / (tick_dt * speed))
+        try:
+            while not self.ctx.stopping.is_set():
+                t0 = time.monotonic()
+                while True:
+                    try:
+                        cmd = self.commands.get_nowait()
+                    except queue.Empty:
+                        break
+                    self.handle_command(cmd)
+                self.tick()
+                if t0 >= next_status:
+                    self.publish_status()
+                    next_status = t0 + status_dt
+                self.ctx.stopping.wait(max(0.0, tick_dt - (time.monotonic() - t0)))
+        finally:
+            try:
+                self._live_sub.undeclare()
+            except Exception:
+                pass
+
+
+def _vehicle_of(key: str) -> str:
+    parts = key.split("/")
+    return parts[1] if len(parts) > 1 else ""
+
+
+def run(ctx: ServiceContext) -> None:
+    PlannerService(ctx).run()
+
+
+if __name__ == "__main__":
+    raise SystemExit(service_main("planner", run, fleet_level=True))
