@@ -605,13 +605,13 @@ class Gateway:
         need = self.cfg.offboard_prestream_s
         deadline = time.monotonic() + self._scaled(need + self.cfg.command_timeout_s)
         while time.monotonic() < deadline and not self._stop.is_set():
-            if not self.controller_alive():
-                return "refused: controller silent, no setpoint stream to enter OFFBOARD with"
             if self.thrust_model is None and self._sp and self._sp[0] == "attitude":
                 return "refused: MPC_THR_HOVER unknown, attitude setpoints withheld"
-            if self.stream_age_s() >= need:
+            if self.controller_alive() and self.stream_age_s() >= need:
                 return ""
             time.sleep(0.01)
+        if not self.controller_alive():
+            return "refused: controller silent, no setpoint stream to enter OFFBOARD with"
         return f"refused: setpoint stream not running for {need:g} s"
 
 
