@@ -46,7 +46,9 @@ class SimClock:
 
 
 def zenoh_config(bus: BusConfig, mode: str | None = None, listen: list[str] | None = None,
-                 connect: list[str] | None = None) -> zenoh.Config:
+                 connect: list[str] | None = None, user: str | None = None) -> zenoh.Config:
+    """`user`: the login name under a userpass/acl security profile when bus.security.user
+    is empty (Bus passes its service name)."""
     mode = mode or bus.mode
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"bus.mode must be client, peer or router, not {mode!r}")
@@ -64,8 +66,16 @@ def zenoh_config(bus: BusConfig, mode: str | None = None, listen: list[str] | No
     conf.insert_json5("transport/link/tx/keep_alive", json.dumps(int(bus.keep_alive)))
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(bus.shared_memory)))
     if mode == "client":
-        # keep retrying the router forever: a restarted router must be found again
-        conf.insert_json5("connect/timeout_ms", json.dumps(-1))
+        # Bounded first connect: a wrong password or certificate shows up only as a timeout,
+        # which must end in an error. A session that did open still reconnects to a restarted
+        # router (zenoh's client keeps retrying after a lost link; tested in tests/test_security_*).
+        conf.insert_json5("connect/timeout_ms", json.dumps(int(bus.connect_timeout_ms)))
+    sec = bus.security
+    if sec.profile != "none":
+        from services.common.security import apply_security, check_endpoints
+        check_endpoints(sec, list(connect), "connect")
+        check_endpoints(sec, list(listen), "listen")
+        apply_security(conf, sec, mode, user)
     return conf
 
 
@@ -172,7 +182,7 @@ class Bus:
             tp.check_vehicle_id(vehicle)
         self.clock = clock or SimClock(cfg.run.speed, cfg.run.epoch)
         self._owns_session = session is None
-        self.session = session or open_session(cfg.bus, **session_kw)
+        self.session = session or open_session(cfg.bus, **{"user": service, **session_kw})
         self.counters = _Counters(cfg.bus.drop_log_interval_s)
         self.info: dict = {}  # service-specific figures, published in health
         self._subs: list = []

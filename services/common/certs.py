@@ -1,4 +1,9 @@
-"""`sar certs`: development certificates for Zenoh TLS / mutual TLS.
+"""Deployment commands: `sar certs` (development certificates and credentials),
+`sar security router-config` (zenohd configs of the security profiles) and
+`sar health-check SERVICE` (the docker-compose healthcheck: is the service's liveliness token
+visible through the router?).
+
+`sar certs`: development certificates for Zenoh TLS / mutual TLS.
 
 Makes one self-signed CA and, signed by it, a router (server) certificate and a client
 certificate, each with subject-alternative names for 127.0.0.1, ::1, localhost and the compose
@@ -120,10 +125,67 @@ def make_dev_certs(out_dir: str | os.PathLike, hosts: list[str] | tuple[str, ...
 
 def cmd_certs(args) -> int:
     import json
+    from services.common.security import make_dev_credentials
     hosts = list(DEFAULT_HOSTS) + [h for h in (args.host or []) if h not in DEFAULT_HOSTS]
     paths = make_dev_certs(args.out, hosts, args.days, force=args.force)
-    print(json.dumps({"out": args.out, "hosts": hosts, "files": paths}, indent=1))
+    report = {"out": args.out, "hosts": hosts, "files": paths}
+    if args.credentials:
+        users = make_dev_credentials(args.credentials, force=args.force)
+        report["credentials"] = {"file": args.credentials, "users": sorted(users)}
+    print(json.dumps(report, indent=1))
     return 0
+
+
+def cmd_router_config(args) -> int:
+    from services.common.security import PROFILES, router_config_text, write_router_configs
+    if args.out:
+        for p in write_router_configs(args.out):
+            print(p)
+        return 0
+    if args.profile not in PROFILES:
+        raise ValueError(f"unknown profile {args.profile!r}: one of {', '.join(PROFILES)}")
+    print(router_config_text(args.profile), end="")
+    return 0
+
+
+def health_check(cfg, service: str, vehicle: str, timeout_s: float = 2.0) -> dict:
+    """Ask the router for the service's liveliness token (a real query through the bus)."""
+    import time
+    from services.common import topics as tp
+    from services.common.bus import open_session
+    key = tp.alive_key(vehicle, service)
+    t0 = time.monotonic()
+    session = open_session(cfg.bus, mode="client", user=service)
+    try:
+        replies = list(session.liveliness().get(key, timeout=timeout_s))
+    finally:
+        session.close()
+    alive = any(r.ok is not None and str(r.ok.key_expr) == key for r in replies)
+    return {"service": service, "vehicle": vehicle, "key": key, "alive": alive,
+            "router": cfg.bus.connect, "elapsed_s": round(time.monotonic() - t0, 3)}
+
+
+def cmd_health_check(args) -> int:
+    import json
+    import sys
+    from services.common import topics as tp
+    from services.common.cli import config_from_args
+    from services.common.launcher import SERVICES
+    spec = {s.name: s for s in SERVICES}.get(args.service)
+    if spec is None:
+        raise ValueError(f"unknown service {args.service!r}: one of "
+                         f"{', '.join(s.name for s in SERVICES)}")
+    import os
+    vehicle = (args.vehicle or os.environ.get("SAR_VEHICLE") or "v0") if spec.per_vehicle \
+        else tp.FLEET
+    cfg = config_from_args(args)
+    try:
+        result = health_check(cfg, args.service, vehicle, args.timeout)
+    except ConnectionError as exc:
+        print(json.dumps({"service": args.service, "alive": False, "error": str(exc)}))
+        return 3
+    print(json.dumps(result), file=sys.stdout)
+    return 0 if result["alive"] else 1
 
 
 def add_commands(sub, bench) -> None:
@@ -134,4 +196,25 @@ def add_commands(sub, bench) -> None:
                         "localhost and zenoh are always included)")
     p.add_argument("--days", type=int, default=365, help="validity in days")
     p.add_argument("--force", action="store_true", help="replace existing files")
+    p.add_argument("--credentials", default="deploy/secrets/users.txt",
+                   help="also write random dev passwords for every service and `operator` "
+                        "here (user:password lines; '' to skip; default %(default)s)")
     p.set_defaults(func=cmd_certs)
+
+    p = sub.add_parser("security", help="zenoh security profiles")
+    ssub = p.add_subparsers(dest="security_cmd", required=True)
+    q = ssub.add_parser("router-config", help="print the zenohd config of a profile, or write "
+                        "all of them with --out")
+    q.add_argument("--profile", default="acl", help="none | tls | mtls | userpass | acl")
+    q.add_argument("--out", help="write router-<profile>.json5 for every profile here")
+    q.set_defaults(func=cmd_router_config)
+
+    from services.common.cli import add_common_run_args
+    p = sub.add_parser("health-check", help="exit 0 when SERVICE's liveliness token is "
+                       "visible through the router (docker-compose healthcheck)")
+    p.add_argument("service")
+    p.add_argument("--vehicle", default=None, help="vehicle id of a per-vehicle service "
+                   "(default $SAR_VEHICLE or v0)")
+    p.add_argument("--timeout", type=float, default=2.0, help="liveliness query timeout, s")
+    add_common_run_args(p)
+    p.set_defaults(func=cmd_health_check)

@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "services.mavlink_gateway.commands",  # bench mavlink
     "ground_station.commands",       # ground station helpers
     "services.common.demo",          # demo, bench mission
+    "services.common.certs",         # certs, security router-config, health-check
 ]
 
 

@@ -22,6 +22,7 @@ from services.controller.config import ControllerConfig
 from services.detector.config import DetectorConfig
 from services.mavlink_gateway.config import GatewayConfig
 from services.planner.config import PlannerConfig
+from services.common.security import SecurityConfig
 from services.sim.config import SimConfig
 
 
@@ -44,6 +45,11 @@ class BusConfig(BaseModel):
     shared_memory: bool = False
     drop_log_interval_s: float = 1.0
     health_period_s: float = 1.0
+    # A client's first connect gives up after this long (a refused login looks like a timeout
+    # to zenoh, so it must end); once open, a session still reconnects to a restarted router.
+    connect_timeout_ms: int = Field(5000, ge=100, description="first-connect timeout (client)")
+    # TLS / mTLS / user-password / ACL profiles: services/common/security.py, docs/DEPLOYMENT.md
+    security: SecurityConfig = Field(default_factory=SecurityConfig)
 
 
 class RunConfig(BaseModel):

@@ -1,0 +1,308 @@
+"""Zenoh security profiles with real sessions over loopback: TLS with `sar certs` certificates,
+mutual TLS, user/password login, and the catalog-derived ACL shipped in deploy/zenoh/.
+
+Each refused connection costs bus.connect_timeout_ms (set to 1.5 s here): zenoh reports a
+refused login or certificate only as a connect timeout.
+"""
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+
+import pytest
+from cryptography import x509
+
+from conftest import REPO, free_port, wait_until
+from services.common import security
+from services.common.bus import Bus, open_session
+from services.common.certs import make_dev_certs
+from services.common.config import load_config
+from services.common.messages import DetectionBatchMsg, MissionCommandMsg
+
+TIMEOUT_MS = 1500
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("certs")
+    make_dev_certs(out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def creds(tmp_path_factory) -> tuple[Path, dict]:
+    path = tmp_path_factory.mktemp("secrets") / "users.txt"
+    users = security.make_dev_credentials(path)
+    return path, users
+
+
+def sec_config(endpoint: str, profile: str, certs_dir: Path | None = None,
+               credentials: Path | None = None, **sec):
+    sets = [f'bus.connect=["{endpoint}"]', f'bus.router_listen=["{endpoint}"]',
+            f"bus.connect_timeout_ms={TIMEOUT_MS}", f'bus.security.profile="{profile}"']
+    if certs_dir:
+        sets.append(f'bus.security.certs_dir="{certs_dir}"')
+    if credentials:
+        sets.append(f'bus.security.credentials_file="{credentials}"')
+    sets += [f'bus.security.{k}={json.dumps(v)}' for k, v in sec.items()]
+    return load_config(overrides=sets, env={})
+
+
+def open_router(cfg):
+    return open_session(cfg.bus, mode="router", listen=cfg.bus.router_listen, connect=[])
+
+
+def pubsub_works(a, b, key="sar/v0/probe") -> bool:
+    got = []
+    sub = b.declare_subscriber(key, lambda s: got.append(s.payload.to_bytes()))
+    time.sleep(0.2)
+    ok = wait_until(lambda: (a.put(key, b"x"), bool(got))[1], timeout=3, step=0.1)
+    sub.undeclare()
+    return ok
+
+
+# ------------------------------------------------------------------------------ certificates
+def test_dev_certs_chain_and_names(certs, tmp_path):
+    ca = x509.load_pem_x509_certificate((certs / "ca.pem").read_bytes())
+    for name in ("router.pem", "client.pem"):
+        leaf = x509.load_pem_x509_certificate((certs / name).read_bytes())
+        leaf.verify_directly_issued_by(ca)  # raises if not signed by the CA
+        san = leaf.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        assert "zenoh" in san.get_values_for_type(x509.DNSName)
+        assert "localhost" in san.get_values_for_type(x509.DNSName)
+        assert {str(ip) for ip in san.get_values_for_type(x509.IPAddress)} >= {"127.0.0.1"}
+    assert (certs / "router-key.pem").stat().st_mode & 0o077 == 0  # keys private to the owner
+    with pytest.raises(ValueError, match="already holds"):
+        make_dev_certs(certs)
+    with pytest.raises(ValueError, match="at least 1 day"):
+        make_dev_certs(tmp_path, days=0)
+
+
+def test_sar_certs_command(tmp_path):
+    from services.common.cli import main
+    out, cred = tmp_path / "c", tmp_path / "s" / "users.txt"
+    assert main(["certs", "--out", str(out), "--credentials", str(cred)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        ["ca.pem", "ca-key.pem", "router.pem", "router-key.pem", "client.pem", "client-key.pem"])
+    users = security.read_credentials(cred)
+    assert {"detector", "planner", "ground_station", "operator"} <= set(users)
+    assert len(set(users.values())) == len(users)  # every service has its own password
+
+
+# ------------------------------------------------------------------------------ TLS / mTLS
+def test_tls_with_generated_certificates(certs):
+    ep = f"tls/127.0.0.1:{free_port()}"
+    cfg = sec_config(ep, "tls", certs)
+    router = open_router(cfg)
+    try:
+        a = open_session(cfg.bus, mode="client")
+        b = open_session(cfg.bus, mode="client")
+        assert pubsub_works(a, b)
+        # a client that does not trust the CA (another CA) is refused, with the project's error
+        other = certs.parent / "other-ca"
+        make_dev_certs(other)
+        bad = sec_config(ep, "tls", other)
+        t0 = time.monotonic()
+        with pytest.raises(ConnectionError, match=re.escape(ep) + ".*authentication failed or "
+                           "router unreachable"):
+            open_session(bad.bus, mode="client")
+        assert time.monotonic() - t0 < TIMEOUT_MS / 1000 + 3
+        a.close()
+        b.close()
+    finally:
+        router.close()
+
+
+def test_mtls_rejects_client_without_certificate(certs):
+    ep = f"tls/127.0.0.1:{free_port()}"
+    cfg = sec_config(ep, "mtls", certs)
+    router = open_router(cfg)
+    try:
+        a = open_session(cfg.bus, mode="client")
+        b = open_session(cfg.bus, mode="client")
+        assert pubsub_works(a, b)
+        a.close()
+        b.close()
+        no_cert = sec_config(ep, "tls", certs)  # trusts the router but presents no certificate
+        with pytest.raises(ConnectionError, match="authentication failed or router unreachable"):
+            open_session(no_cert.bus, mode="client")
+    finally:
+        router.close()
+
+
+def test_tls_profile_needs_tls_endpoints(certs):
+    cfg = sec_config("tcp/127.0.0.1:7447", "tls", certs)
+    with pytest.raises(ValueError, match="is not tls/HOST:PORT"):
+        open_session(cfg.bus, mode="client")
+    cfg = sec_config("tls/127.0.0.1:7447", "tls", certs / "missing")
+    with pytest.raises(ValueError, match="CA .* not found.*sar certs"):
+        open_session(cfg.bus, mode="client")
+
+
+# ------------------------------------------------------------------------------ user/password
+def test_userpass_refuses_client_without_credentials(creds, tmp_path):
+    path, users = creds
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(sec_config(ep, "userpass", credentials=path))
+    try:
+        ok = Bus(sec_config(ep, "userpass", credentials=path), "planner", health=False)
+        ok.close()
+        # no credentials at all: a session without the profile
+        plain = load_config(overrides=[f'bus.connect=["{ep}"]',
+                                       f"bus.connect_timeout_ms={TIMEOUT_MS}"], env={})
+        t0 = time.monotonic()
+        with pytest.raises(ConnectionError) as err:
+            open_session(plain.bus, mode="client")
+        assert "authentication failed or router unreachable" in str(err.value)
+        assert ep in str(err.value)
+        assert time.monotonic() - t0 < TIMEOUT_MS / 1000 + 3  # ends, does not retry forever
+        # a wrong password
+        wrong = sec_config(ep, "userpass", credentials=path, user="planner", password="nope")
+        with pytest.raises(ConnectionError, match="authentication failed"):
+            open_session(wrong.bus, mode="client")
+        # a user the dictionary does not know is caught before connecting
+        with pytest.raises(ValueError, match="no password for user 'stranger'"):
+            open_session(sec_config(ep, "userpass", credentials=path, user="stranger").bus,
+                         mode="client")
+    finally:
+        router.close()
+
+
+def test_service_exits_with_auth_error_message(creds):
+    """A real service process given no password exits (code 3) and logs the project's error."""
+    import os
+    import subprocess
+    import sys
+    path, _ = creds
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(sec_config(ep, "userpass", credentials=path))
+    try:
+        child_cfg = load_config(overrides=[f'bus.connect=["{ep}"]',
+                                           f"bus.connect_timeout_ms={TIMEOUT_MS}"], env={})
+        code = ("import sys; from services.common.service import service_main; "
+                "sys.exit(service_main('detector', lambda ctx: None, argv=['--vehicle','v0']))")
+        env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
+        env["SAR_CONFIG_JSON"] = child_cfg.model_dump_json()
+        t0 = time.monotonic()
+        proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env,
+                              capture_output=True, text=True, timeout=30)
+        assert proc.returncode == 3, proc.stderr
+        assert "authentication failed or router unreachable" in proc.stderr
+        assert ep in proc.stderr
+        assert time.monotonic() - t0 < 15
+    finally:
+        router.close()
+
+
+# ------------------------------------------------------------------------------ ACL
+def shipped_router_config(profile: str, certs: Path | None, credentials: Path | None,
+                          endpoint: str) -> dict:
+    """deploy/zenoh/router-<profile>.json5 (what zenohd runs in docker-compose) with its
+    container paths pointed at this test's files and its listen endpoint at a free port."""
+    text = (REPO / "deploy" / "zenoh" / f"router-{profile}.json5").read_text()
+    conf = json.loads("\n".join(line for line in text.splitlines()
+                                if not line.lstrip().startswith("//")))
+    conf["listen"]["endpoints"] = [endpoint]
+    conf.pop("plugins", None)  # the REST plugin is zenohd's (container healthcheck)
+    tr = conf["transport"]
+    if credentials and "auth" in tr:
+        tr["auth"]["usrpwd"]["dictionary_file"] = str(credentials)
+    if certs and "tls" in tr["link"]:
+        for k, v in tr["link"]["tls"].items():
+            if isinstance(v, str):
+                tr["link"]["tls"][k] = v.replace(security.CONTAINER_CERTS, str(certs))
+    return conf
+
+
+def open_router_from(conf: dict):
+    import zenoh
+    c = zenoh.Config()
+    for key, value in conf.items():
+        c.insert_json5(key, json.dumps(value))
+    c.insert_json5("connect/endpoints", "[]")
+    return zenoh.open(c)
+
+
+def test_acl_denies_detector_commands_allows_its_detections(creds):
+    path, _ = creds
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router_from(shipped_router_config("acl", None, path, ep))
+    cfg = sec_config(ep, "acl", credentials=path)
+    buses = []
+    try:
+        detector = Bus(cfg, "detector", "v0")
+        planner = Bus(cfg, "planner", "fleet")
+        gs = Bus(cfg, "ground_station", "fleet")
+        buses += [detector, planner, gs]
+        got: dict[str, list] = {"detections": [], "commands": []}
+        gs.subscribe_topic("detections", lambda k, m: got["detections"].append(m))
+        planner.subscribe_topic("mission/command", lambda k, m: got["commands"].append(m))
+        time.sleep(0.3)
+
+        # allowed: the detector publishes detections (catalog publisher)
+        assert wait_until(lambda: (detector.publish("detections", DetectionBatchMsg(frame_id=7)),
+                                   bool(got["detections"]))[1], timeout=3, step=0.1)
+        # denied: the detector publishing a mission command never reaches the planner
+        for _ in range(10):
+            detector.publish("mission/command", MissionCommandMsg(command="abort",
+                                                                  issued_by="detector"))
+        time.sleep(0.5)
+        assert got["commands"] == []
+        # allowed: the ground station's command does
+        gs.publish("mission/command", MissionCommandMsg(command="start", issued_by="gs"))
+        assert wait_until(lambda: bool(got["commands"]), timeout=3)
+        assert [c.issued_by for c in got["commands"]] == ["gs"]
+        # presence still works through the ACL: the health-check query sees the detector
+        from services.common.certs import health_check
+        hc = health_check(cfg, "detector", "v0")
+        assert hc["alive"] is True
+        assert health_check(cfg, "controller", "v0")["alive"] is False
+    finally:
+        for b in buses:
+            b.close()
+        router.close()
+
+
+def test_acl_rules_follow_the_catalog():
+    acl = security.acl_rules()
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert "sar/fleet/mission/command" in rules["publish-ground_station"]["key_exprs"]
+    assert "sar/*/autopilot/command" in rules["publish-planner"]["key_exprs"]
+    assert "sar/*/detections" in rules["publish-detector"]["key_exprs"]
+    command_keys = {"sar/fleet/mission/command", "sar/*/autopilot/command"}
+    for svc in ("sim", "mavlink_gateway", "controller", "detector"):
+        assert not command_keys & set(rules[f"publish-{svc}"]["key_exprs"]), svc
+    assert acl["default_permission"] == "deny"
+
+
+def test_shipped_router_configs_match_generator():
+    for profile in security.PROFILES:
+        shipped = (REPO / "deploy" / "zenoh" / f"router-{profile}.json5").read_text()
+        assert shipped == security.router_config_text(profile), (
+            f"deploy/zenoh/router-{profile}.json5 is stale: run "
+            f"`sar security router-config --out deploy/zenoh`")
+
+
+def test_client_reconnects_after_router_restart():
+    """The bounded first-connect timeout must not cost reconnection to a restarted router."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cfg = load_config(overrides=[f'bus.connect=["{ep}"]', f'bus.router_listen=["{ep}"]',
+                                 f"bus.connect_timeout_ms={TIMEOUT_MS}"], env={})
+    router = open_router(cfg)
+    a = open_session(cfg.bus, mode="client")
+    b = open_session(cfg.bus, mode="client")
+    try:
+        assert pubsub_works(a, b)
+        router.close()
+        time.sleep(TIMEOUT_MS / 1000 + 1.0)  # longer than the first-connect timeout
+        router = open_router(cfg)
+        got = []
+        b.declare_subscriber("sar/v0/after", lambda s: got.append(1))
+        assert wait_until(lambda: (a.put("sar/v0/after", b"x"), bool(got))[1], timeout=12,
+                          step=0.2)
+    finally:
+        a.close()
+        b.close()
+        router.close()
