@@ -10,7 +10,7 @@ const MAX_TRACK = 20000;
 const S = window.gsState = {
   token: "", role: "", vehicles: {}, order: [], tracks: {}, footprints: {}, detections: [],
   detIds: new Set(), persons: {}, plans: {}, preview: null, missions: [], home: null,
-  view: { cx: 0, cy: 0, scale: 2, fitted: false }, ws: null, wsOpen: false, alerted: new Set(),
+  view: { cx: 0, cy: 0, scale: 2, fitted: false, auto: true }, ws: null, wsOpen: false, alerted: new Set(),
   stateMsgs: 0, lastCommand: null,
 };
 const $ = (id) => document.getElementById(id);
@@ -152,10 +152,14 @@ function renderLinks() {
       `${l ? fmt(l.state_age_s * 1000, 0) + " ms" : "-"}${l && l.mode ? " " + esc(l.mode) : ""}</span>`;
   }).join("");
 }
-let lastVehRender = 0;
+let lastVehRender = 0, vehTimer = null;
 function renderVehicles() {
+  // at most 5 renders a second, and always one after the last update
   const now = performance.now();
-  if (now - lastVehRender < 200) return;
+  if (now - lastVehRender < 200) {
+    if (!vehTimer) vehTimer = setTimeout(() => { vehTimer = null; renderVehicles(); }, 200);
+    return;
+  }
   lastVehRender = now;
   $("vehicles").innerHTML = S.order.map((v) => {
     const o = S.vehicles[v], t = o.state, l = o.link, mi = o.mission;
@@ -321,6 +325,8 @@ function fit() {
   for (const p of Object.values(S.plans)) pts.push(...(p.area || []));
   for (const v of S.order) { const t = S.vehicles[v].state; if (t) pts.push(t.pos); }
   for (const d of S.detections) pts.push(d.world_pos);
+  for (const p of Object.values(S.persons)) pts.push(p.world_pos);
+  for (const v of S.order) for (const p of (S.tracks[v] || []).slice(-2000)) pts.push(p);
   if (!pts.length) return;
   let [x0, y0, x1, y1] = [Infinity, Infinity, -Infinity, -Infinity];
   for (const p of pts) { x0 = Math.min(x0, p[0]); x1 = Math.max(x1, p[0]); y0 = Math.min(y0, p[1]); y1 = Math.max(y1, p[1]); }
@@ -362,7 +368,10 @@ function drawArea(area, noFly, lanes) {
     poly(lanes, false); ctx.stroke(); ctx.setLineDash([]);
   }
 }
+let lastAutoFit = 0;
 function draw() {
+  // keep everything in view until the operator pans or zooms (double-click: fit again)
+  if (S.view.auto && performance.now() - lastAutoFit > 1000) { lastAutoFit = performance.now(); fit(); }
   ctx.clearRect(0, 0, W(), H());
   grid();
   if (S.preview) drawArea(S.preview.area, [...(S.preview.no_fly || []), ...(S.preview.holes || [])], S.preview.search);
@@ -407,7 +416,7 @@ function draw() {
 }
 function mapEvents() {
   let drag = null;
-  canvas.addEventListener("mousedown", (e) => { drag = [e.clientX, e.clientY, S.view.cx, S.view.cy]; });
+  canvas.addEventListener("mousedown", (e) => { S.view.auto = false; drag = [e.clientX, e.clientY, S.view.cx, S.view.cy]; });
   window.addEventListener("mouseup", () => { drag = null; });
   canvas.addEventListener("mousemove", (e) => {
     const r = canvas.getBoundingClientRect();
@@ -415,8 +424,8 @@ function mapEvents() {
     $("cursor").textContent = `E ${fmt(x)} m, N ${fmt(y)} m`;
     if (drag) { S.view.cx = drag[2] - (e.clientX - drag[0]) / S.view.scale; S.view.cy = drag[3] + (e.clientY - drag[1]) / S.view.scale; }
   });
-  canvas.addEventListener("wheel", (e) => { e.preventDefault(); S.view.scale *= e.deltaY < 0 ? 1.2 : 1 / 1.2; }, { passive: false });
-  canvas.addEventListener("dblclick", () => fit());
+  canvas.addEventListener("wheel", (e) => { e.preventDefault(); S.view.auto = false; S.view.scale *= e.deltaY < 0 ? 1.2 : 1 / 1.2; }, { passive: false });
+  canvas.addEventListener("dblclick", () => { S.view.auto = true; fit(); });
 }
 
 // ------------------------------------------------------------------ start
