@@ -24,7 +24,7 @@ test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q -m "not slow"
 
 test-all: $(STAMP)
-	$(VENV)/bin/python -m pytest -q
+	SAR_FUZZ_EXAMPLES=2000 $(VENV)/bin/python -m pytest -q
 
 clean:
 	rm -rf $(VENV) logs runs .pytest_cache
