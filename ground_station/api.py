@@ -334,8 +334,10 @@ def create_app(station: GroundStation) -> FastAPI:
                    min_score: float | None = Query(None, ge=0, le=1),
                    review: Literal["unreviewed", "confirmed", "rejected"] | None = None,
                    since: float | None = Query(None, description="sim time [s]"),
-                   until: float | None = None, after_id: int | None = Query(None, ge=0),
-                   limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0),
+                   until: float | None = None,
+                   after_id: int | None = Query(None, ge=0, le=2**62),
+                   limit: int = Query(100, ge=1, le=1000),
+                   offset: int = Query(0, ge=0, le=10**9),
                    p: Principal = Depends(principal)):
         """Stored detections, newest first."""
         return station.store.list_detections(vehicle, min_score, review, since, until,
@@ -397,7 +399,7 @@ def create_app(station: GroundStation) -> FastAPI:
 
     # ------------------------------------------------------------------ events, tracks
     @app.get(f"{API}/events", tags=["events"])
-    def events(after_id: int | None = Query(None, ge=0),
+    def events(after_id: int | None = Query(None, ge=0, le=2**62),
                level: Literal["debug", "info", "warning", "error", "alert"] | None = None,
                actor: str | None = Query(None, max_length=64),
                limit: int = Query(200, ge=1, le=5000), p: Principal = Depends(principal)):

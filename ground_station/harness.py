@@ -97,3 +97,20 @@ def gs_config(base: SarConfig, db_path: str | Path, port: int | None = None,
                                                "db_path": str(db_path), **gs_overrides})
     cfg.ground_station = gs
     return cfg
+
+
+class RouterProc(Proc):
+    """A zenoh router (services.common.router) listening on its own loopback port."""
+
+    def __init__(self, cfg: SarConfig, port: int | None = None):
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        super().__init__(["-m", "services.common.router", "--listen", self.endpoint], cfg)
+
+    def start(self, timeout: float = 15.0):
+        super().start()
+        from services.common.launcher import wait_port
+        if not wait_port("127.0.0.1", self.port, timeout):
+            self.stop()
+            raise RuntimeError("router did not start")
+        return self
