@@ -1,0 +1,55 @@
+# The sar-stack image: every service of services/common/launcher.py SERVICES runs from it, one
+# container each (docker-compose.yml). Build from the repository root:
+#     docker build -f docker/Dockerfile -t sar-stack .
+#
+# torch: the CPU wheel from PyTorch's own CPU index (the default PyPI torch pulls multi-GB CUDA
+# libraries that a CPU-only field laptop or companion computer never uses). Fetched at build time
+# on the machine that runs `docker build`; override TORCH_INDEX for a mirror.
+FROM python:3.11-slim
+
+ARG TORCH_VERSION=2.13.0
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+# 1 = convert the pretrained detector weights into the image at build time (set-up, never at
+# run time: services/detector/README.md)
+ARG FETCH_DETECTOR_WEIGHTS=1
+
+ENV PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    SAR_DETECTOR__CACHE_DIR=/opt/sar/cache/detector
+
+# libglib2.0-0: OpenCV's headless wheel still links GLib
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends libglib2.0-0 \
+ && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /app
+RUN pip install --index-url "${TORCH_INDEX}" "torch==${TORCH_VERSION}"
+
+# dependencies first (cached while only the code changes), then the project itself
+COPY pyproject.toml README.md ./
+RUN mkdir -p services ground_station && touch services/__init__.py ground_station/__init__.py \
+ && pip install . && pip uninstall -y sar-stack && rm -rf services ground_station build
+COPY services ./services
+COPY ground_station ./ground_station
+COPY deploy/zenoh ./deploy/zenoh
+RUN pip install --no-deps -e . && sar --help >/dev/null
+
+RUN if [ "${FETCH_DETECTOR_WEIGHTS}" = "1" ]; then sar detector fetch-weights; fi
+
+COPY docker/entrypoint.sh /usr/local/bin/sar-entrypoint
+RUN chmod 0755 /usr/local/bin/sar-entrypoint \
+ && useradd --system --uid 10001 --home-dir /data sar \
+ && mkdir -p /data/logs /data/gs /data/run \
+ && chown -R sar /data /opt/sar
+USER sar
+VOLUME ["/data"]
+
+# The container's bus endpoint and shared-memory setting (docker-compose.yml sets them too):
+# zenoh shared memory cannot cross container boundaries.
+ENV SAR_BUS__CONNECT='["tcp/zenoh:7447"]' \
+    SAR_BUS__SHARED_MEMORY=false \
+    SAR_RUN__LOG_DIR=/data/logs
+
+ENTRYPOINT ["sar-entrypoint"]
+CMD ["sar", "--help"]

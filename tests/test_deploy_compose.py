@@ -1,0 +1,163 @@
+"""docker-compose.yml without a Docker engine: validated by the static Docker Compose v2 binary
+that PyPI's compose-go ships (called directly: its Python wrapper always exits 0), and kept in
+step with services/common/launcher.py SERVICES (names, modules, vehicles) and the one config."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO
+from services.common import topics as tp
+from services.common.config import load_config
+from services.common.launcher import SERVICES
+from services.common.security import PROFILES
+
+INFRA = {"zenoh", "run-epoch"}  # compose services that are not launcher services
+PROFILE_SETS = {"default": None, "sim": "sim", "px4": "px4", "fleet": "sim,fleet"}
+
+
+def compose_binary() -> Path:
+    spec = importlib.util.find_spec("compose")
+    assert spec and spec.submodule_search_locations, "compose-go is not installed (dev deps)"
+    path = Path(list(spec.submodule_search_locations)[0]) / "docker-compose"
+    assert path.is_file() and os.access(path, os.X_OK), path
+    return path
+
+
+def compose(*args: str, profiles: str | None = None, **env_over) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith(("COMPOSE_", "SAR_", "DOCKER_", "GS_", "PX4_", "ZENOH_"))}
+    if profiles is not None:
+        env["COMPOSE_PROFILES"] = profiles
+    env.update(env_over)
+    return subprocess.run([str(compose_binary()), "--project-directory", str(REPO),
+                           "-f", str(REPO / "docker-compose.yml"), *args],
+                          capture_output=True, text=True, env=env, timeout=60)
+
+
+def model(profiles: str | None = None, **env) -> dict:
+    r = compose("config", "--format", "json", profiles=profiles, **env)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+@pytest.mark.parametrize("name", list(PROFILE_SETS))
+def test_compose_config_is_valid(name):
+    r = compose("config", "-q", profiles=PROFILE_SETS[name])
+    assert r.returncode == 0, r.stderr
+
+
+def test_compose_binary_rejects_a_broken_file(tmp_path):
+    """The validation can fail: a reference to an undefined service is an error."""
+    bad = tmp_path / "docker-compose.yml"
+    bad.write_text("services:\n  a:\n    image: x\n    depends_on: [nope]\n")
+    r = subprocess.run([str(compose_binary()), "-f", str(bad), "config", "-q"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "nope" in r.stderr
+
+
+def sar_services(m: dict) -> dict[tuple[str, str], tuple[str, dict]]:
+    out = {}
+    for name, svc in m["services"].items():
+        labels = svc.get("labels") or {}
+        if "sar.service" not in labels:
+            assert name in INFRA, f"compose service {name} is neither infrastructure nor " \
+                                  f"labelled with sar.service"
+            continue
+        key = (labels["sar.service"], labels["sar.vehicle"])
+        assert key not in out, f"{key} twice in one profile set ({name})"
+        out[key] = (name, svc)
+    return out
+
+
+@pytest.mark.parametrize("name", ["default", "px4", "fleet"])
+def test_compose_matches_launcher_services(name):
+    m = model(PROFILE_SETS[name])
+    found = sar_services(m)
+    vehicles = tp.vehicle_ids(3 if name == "fleet" else 1)
+    expected = {(s.name, v) for s in SERVICES for v in (vehicles if s.per_vehicle else [tp.FLEET])}
+    assert set(found) == expected
+    modules = {s.name: s.module for s in SERVICES}
+    for (svc, vehicle), (cname, c) in found.items():
+        # the same command the launcher runs (python -m <module> --vehicle <id>)
+        assert c["command"] == ["python", "-m", modules[svc], "--vehicle", vehicle], cname
+        assert c["environment"].get("SAR_VEHICLE", vehicle) == vehicle, cname
+
+
+@pytest.mark.parametrize("name", ["default", "px4", "fleet"])
+def test_compose_services_are_deployable(name):
+    m = model(PROFILE_SETS[name])
+    for (svc, vehicle), (cname, c) in sar_services(m).items():
+        env = c["environment"]
+        assert json.loads(env["SAR_BUS__CONNECT"]) == ["tcp/zenoh:7447"], cname
+        assert env["SAR_BUS__SHARED_MEMORY"] == "false", cname
+        # the container's environment is a valid config (no misspelt SAR_<SECTION>__<FIELD>)
+        cfg = load_config(env={k: v for k, v in env.items() if k.startswith("SAR_")})
+        assert cfg.bus.shared_memory is False
+        # healthcheck: the service's liveliness token through the router, not `true`
+        test = c["healthcheck"]["test"]
+        assert test[:4] == ["CMD", "sar", "health-check", svc], cname
+        if vehicle != tp.FLEET:
+            assert test[4:6] == ["--vehicle", vehicle], cname
+        assert c["restart"] == "unless-stopped", cname
+        deps = c["depends_on"]
+        assert deps["zenoh"]["condition"] == "service_healthy", cname
+        assert deps["run-epoch"]["condition"] == "service_completed_successfully", cname
+        assert any(v["target"] == "/data/logs" for v in c["volumes"]), cname
+    router = m["services"]["zenoh"]
+    assert "health-check" not in json.dumps(router["healthcheck"]["test"])
+    assert "/@/" in " ".join(router["healthcheck"]["test"])  # an admin-space query
+
+
+def test_compose_profiles_specifics():
+    sim = model("sim")["services"]
+    assert sim["mavlink-gateway"]["network_mode"] == "service:sim"
+    gs = sim["ground-station"]
+    assert {p["target"] for p in gs["ports"]} == {8000}
+    assert any(v["target"] == "/data/gs" for v in gs["volumes"])
+    assert gs["environment"]["SAR_GROUND_STATION__DB_PATH"].startswith("/data/gs/")
+    px4 = model("px4")["services"]
+    assert px4["sim-px4"]["environment"]["SAR_SIM__LINK"] == "camera_only"
+    gw = px4["mavlink-gateway-px4"]
+    assert gw["environment"]["SAR_MAVLINK_GATEWAY__CONNECTION"].startswith("udpin:")
+    assert {(p["target"], p["protocol"]) for p in gw["ports"]} == {(14540, "udp")}
+    fleet = model("sim,fleet", SAR_VEHICLES="3")["services"]
+    assert fleet["planner"]["environment"]["SAR_RUN__VEHICLES"] == "3"
+
+
+@pytest.mark.parametrize("profile", PROFILES)
+def test_router_config_per_security_profile(profile):
+    m = model("sim", SAR_SECURITY=profile, SAR_BUS_PROTO="tls" if "tls" in profile else "tcp")
+    router = m["services"]["zenoh"]
+    cfg_path = router["command"][router["command"].index("-c") + 1]
+    mounted = {v["target"]: v["source"] for v in router["volumes"]}
+    host_file = Path(mounted["/etc/zenoh"]) / Path(cfg_path).name
+    assert host_file.is_file(), host_file
+    assert host_file.parent.resolve() == (REPO / "deploy" / "zenoh").resolve()
+    sim = m["services"]["sim"]["environment"]
+    assert sim["SAR_BUS__SECURITY__PROFILE"] == profile
+
+
+def test_zenoh_image_pinned_to_the_python_zenoh_line():
+    from importlib.metadata import version
+    m = model("sim")
+    image = m["services"]["zenoh"]["image"]
+    match = re.fullmatch(r"eclipse/zenoh:(\d+)\.(\d+)\.(\d+)", image)
+    assert match, f"router image {image!r} is not pinned to a release"
+    major, minor = version("eclipse-zenoh").split(".")[:2]
+    assert match.group(1, 2) == (major, minor)
+
+
+def test_dockerfile_base_and_torch_pin():
+    text = (REPO / "docker" / "Dockerfile").read_text()
+    assert re.search(r"^FROM python:3\.11-slim$", text, re.M)
+    pin = re.search(r'"torch==([^"]+)"', (REPO / "pyproject.toml").read_text()).group(1)
+    assert f"ARG TORCH_VERSION={pin}" in text
+    entry = REPO / "docker" / "entrypoint.sh"
+    assert entry.is_file() and os.access(entry, os.X_OK)
