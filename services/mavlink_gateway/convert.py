@@ -133,7 +133,7 @@ def position_target_from_ned(type_mask: int, xyz, v, a, yaw: float, yaw_rate: fl
         if type_mask & bits:
             return None
         arr = np.asarray(vals, dtype=float)
-        if not np.all(np.isfinite(arr)):
+        if arr.shape != (3,) or not np.all(np.isfinite(arr)):
             return None
         return frames.ned_to_enu(arr)
     out = {"pos": part(xyz, px4.MASK_IGNORE_POS), "vel": part(v, px4.MASK_IGNORE_VEL),

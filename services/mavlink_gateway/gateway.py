@@ -52,6 +52,15 @@ def connection_string(cfg: GatewayConfig, vehicle_index: int) -> str:
     return f"udpin:{cfg.host}:{cfg.gateway_port + vehicle_index}"
 
 
+# telemetry that must be finite to be used (a NaN position would reach every controller)
+_FINITE_FIELDS = {
+    "ATTITUDE_QUATERNION": ("q1", "q2", "q3", "q4", "rollspeed", "pitchspeed", "yawspeed"),
+    "ATTITUDE": ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"),
+    "LOCAL_POSITION_NED": ("x", "y", "z", "vx", "vy", "vz"),
+    "HOME_POSITION": ("x", "y", "z"),
+}
+
+
 @dataclass
 class _Telemetry:
     armed: bool = False
@@ -128,6 +137,7 @@ class Gateway:
         except Exception as exc:
             raise ConnectionError(f"cannot open MAVLink connection {self.conn_str!r}: {exc}") from None
         self._datagram = self.conn_str.startswith(("udp", "udpin", "udpout", "udpbcast"))
+        self._udp_server = bool(getattr(self.conn, "udp_server", False))
         self.conn.mav.robust_parsing = True
         setup_signing(self.conn.mav, signing_key_bytes(self.cfg.signing_key),
                       self.cfg.signing_link_id, self.stats)
@@ -187,7 +197,15 @@ class Gateway:
                     r, _, _ = select.select([fd], [], [], 0.1)
                     if not r:
                         continue
-                data = self.conn.recv()
+                addr = None
+                if self._udp_server:
+                    # read the socket ourselves: mavutil would point its replies at whoever sent
+                    # the last datagram, junk included; we follow only the autopilot
+                    data, addr = self.conn.port.recvfrom(65535)
+                else:
+                    data = self.conn.recv()
+            except BlockingIOError:
+                continue
             except Exception as exc:
                 log.debug("receive failed: %s", exc)
                 time.sleep(0.05)
@@ -196,7 +214,14 @@ class Gateway:
                 if fd is None:
                     time.sleep(0.005)
                 continue
-            for m in parse_datagram(self.conn.mav, data, self.stats, datagram=self._datagram):
+            msgs = parse_datagram(self.conn.mav, data, self.stats, datagram=self._datagram)
+            if addr is not None and any(m.get_srcSystem() == self.target_system
+                                        and m.get_type() == "HEARTBEAT" for m in msgs):
+                if self.conn.clients != {addr}:
+                    self.conn.clients_last_alive[addr] = time.time()
+                    self.conn.clients = {addr}   # replies go to the autopilot alone
+                self.conn.clients_last_alive[addr] = time.time()
+            for m in msgs:
                 try:
                     self._handle(m)
                 except Exception:
@@ -207,6 +232,9 @@ class Gateway:
         kind = m.get_type()
         src = m.get_srcSystem()
         if src != self.target_system:
+            return
+        if kind in _FINITE_FIELDS and not all(math.isfinite(getattr(m, f)) for f in _FINITE_FIELDS[kind]):
+            self.stats.bad("non-finite telemetry")
             return
         tel = self.tel
         if kind == "HEARTBEAT":
@@ -223,6 +251,9 @@ class Gateway:
             with self._cv:
                 self._cv.notify_all()
         elif kind == "ATTITUDE_QUATERNION":
+            if abs(math.sqrt(m.q1 ** 2 + m.q2 ** 2 + m.q3 ** 2 + m.q4 ** 2) - 1.0) > 0.1:
+                self.stats.bad("non-unit attitude quaternion")
+                return
             tel.q = convert.attitude_to_enu_flu([m.q1, m.q2, m.q3, m.q4])
             tel.omega = convert.rates_to_flu([m.rollspeed, m.pitchspeed, m.yawspeed])
             tel.att_quat_t = time.monotonic()

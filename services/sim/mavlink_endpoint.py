@@ -8,8 +8,10 @@ way PX4 SITL does, so the gateway (or MAVSDK, QGroundControl, MAVProxy) cannot t
 
 Links, as PX4 SITL's: the onboard link binds host:(autopilot_port + i) (14580 + i) and sends to
 host:(gateway_port + i) (14540 + i); the ground link binds host:(gcs_bind_port + i) (18570 + i)
-and sends to host:(gcs_port + i) (14550 + i), which QGroundControl / MAVProxy listen on. Like PX4,
-a link answers whoever last sent it a valid message. Both links take commands.
+and sends to host:(gcs_port + i) (14550 + i), which QGroundControl / MAVProxy listen on. A link
+streams to its configured port and also to the last other address that sent it a HEARTBEAT
+(a client on another port, e.g. MAVSDK); a spoofed HEARTBEAT can add a listener, never take
+the configured one away. Both links take commands.
 System id system_id + i, component 1 (MAV_COMP_ID_AUTOPILOT1), MAV_AUTOPILOT_PX4.
 
 Telemetry uses the sim's MEASURED state (what PX4's estimator would report). Local NED origin
@@ -61,6 +63,7 @@ class _Link:
     def __init__(self, name: str, bind: tuple[str, int], remote: tuple[str, int], sysid: int,
                  key: bytes | None, link_id: int, stats: FrameStats):
         self.name, self.remote = name, remote
+        self.peer: tuple[str, int] | None = None   # learned from a HEARTBEAT on another address
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.bind(bind)
@@ -75,10 +78,14 @@ class _Link:
         self.send_errors = 0
 
     def send(self, msg) -> None:
-        try:
-            self.sock.sendto(msg.pack(self.mav), self.remote)
-        except OSError:
-            self.send_errors += 1   # nobody listening (ICMP refused) is normal for UDP
+        buf = msg.pack(self.mav)
+        for addr in (self.remote, self.peer):
+            if addr is None:
+                continue
+            try:
+                self.sock.sendto(buf, addr)
+            except OSError:
+                self.send_errors += 1   # nobody listening (ICMP refused) is normal for UDP
 
 
 class SimMavlinkEndpoint:
@@ -163,8 +170,8 @@ class SimMavlinkEndpoint:
             except OSError:
                 return   # ICMP errors surface here on Linux: ignore
             msgs = parse_datagram(link.mav, data, self.stats)
-            if msgs:
-                link.remote = addr   # like PX4: answer whoever talks to us
+            if addr != link.remote and any(m.get_type() == "HEARTBEAT" for m in msgs):
+                link.peer = addr   # a client on another port (MAVSDK): stream to it as well
             for m in msgs:
                 try:
                     self._handle(link, m)
