@@ -63,3 +63,14 @@ def test_fuzz_100k_frames_cli():
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["still_linked"]
     assert res["endpoint"]["bad_frames"] > 30000 and res["gateway"]["bad_frames"] > 30000
+
+
+def test_service_chain_over_zenoh():
+    """The gateway SERVICE (own process) between the sim endpoint and a controller on Zenoh:
+    states go out as VehicleState, setpoints come back as SET_ATTITUDE_TARGET (the bench's
+    chain, briefly; figures are checked by `sar bench mavlink`, not here)."""
+    from services.mavlink_gateway.bench import run_bench
+    res = run_bench(duration_s=2.0, warmup_s=0.5)
+    assert res["setpoint_hz"] > 20
+    assert res["loop_latency_ms"]["median"] is not None and res["loop_latency_ms"]["median"] > 0
+    assert res["telemetry_msg_s"] > 300
