@@ -36,6 +36,11 @@ def _wait_for_signal() -> threading.Event:
 # ------------------------------------------------------------------------------------ up
 def cmd_up(args) -> int:
     from services.common.launcher import Launcher, stack_services
+    if args.autopilot:
+        # fly a real PX4 (SITL or hardware): the gateway talks to it, the sim only renders the
+        # camera from the gateway's state
+        args.set = list(args.set or []) + [f'mavlink_gateway.connection="{args.autopilot}"',
+                                           'sim.link="camera_only"']
     cfg = config_from_args(args)
     only = [x for x in (args.only or "").split(",") if x]
     launcher = Launcher(cfg, services=stack_services(cfg, only or None))
@@ -237,6 +242,8 @@ def add_commands(sub, bench) -> None:
     add_common_run_args(p)
     p.add_argument("--duration", type=float, help="stop after this many wall seconds")
     p.add_argument("--only", help="comma-separated services to start (default: all)")
+    p.add_argument("--autopilot", metavar="CONNECTION",
+                   help="pymavlink connection of a real PX4, e.g. udpin:0.0.0.0:14540")
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("router", help="run a zenoh router (what `sar up` starts first)")
