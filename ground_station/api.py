@@ -454,13 +454,19 @@ def create_app(station: GroundStation) -> FastAPI:
         async def watch_close():
             with contextlib.suppress(Exception):
                 while True:
-                    if (await ws.receive())["type"] == "websocket.disconnect":
+                    msg = await ws.receive()
+                    if msg["type"] == "websocket.disconnect":
+                        # 1011: no pong (keepalive timeout); 1005/1006: connection lost
+                        # without a close frame (e.g. TCP_USER_TIMEOUT on a stalled reader)
+                        if msg.get("code") in (1005, 1006, 1011):
+                            client.dropped = f"connection lost (code {msg.get('code')})"
+                        client.wake.set()
                         return
         closer = asyncio.create_task(watch_close())
         try:
             while not client.dropped:
                 batch = await client.next_batch()
-                if closer.done():
+                if closer.done() or client.dropped:
                     break
                 for text in batch:
                     await asyncio.wait_for(ws.send_text(text), gs_cfg.client_send_timeout_s)
@@ -470,8 +476,9 @@ def create_app(station: GroundStation) -> FastAPI:
                     await asyncio.wait_for(ws.close(code=1013, reason=client.dropped[:120]), 1.0)
         except asyncio.TimeoutError:
             client.dropped = f"send blocked > {gs_cfg.client_send_timeout_s:g} s"
-        except (WebSocketDisconnect, RuntimeError, OSError):
-            pass
+        except (WebSocketDisconnect, RuntimeError, OSError) as exc:
+            if not closer.done():
+                client.dropped = client.dropped or f"send failed ({type(exc).__name__})"
         finally:
             closer.cancel()
             station.remove_client(client)

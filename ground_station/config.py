@@ -44,6 +44,15 @@ class GroundStationConfig(BaseModel):
                                   "a client whose queue overflows is dropped")
     client_send_timeout_s: float = Field(2.0, gt=0, description="a send blocked this long drops "
                                          "the client")
+    # A client that stops reading stops answering WebSocket pings: it is dropped after
+    # interval + timeout, whatever its socket buffers still hold.
+    ws_ping_interval_s: float = Field(5.0, gt=0)
+    ws_ping_timeout_s: float = Field(5.0, gt=0)
+    # Kernel-level bounds on a client that stops reading (set on the listening socket, inherited
+    # by every connection): a small send buffer makes its backlog visible quickly, and
+    # TCP_USER_TIMEOUT aborts a connection whose data stays unsent (zero window) this long.
+    socket_sndbuf_bytes: int = Field(65536, ge=0, description="0 = OS default (autotuned)")
+    tcp_user_timeout_s: float = Field(10.0, ge=0, description="0 = OS default")
     # --- auth, HTTP
     tokens: list[TokenEntry] = Field(default_factory=list)
     tokens_file: str = ""

@@ -3,6 +3,7 @@ starts it so). Opens the bus, then serves the API, stream and page with uvicorn 
 ground_station.host:port until SIGTERM/SIGINT."""
 from __future__ import annotations
 
+import socket
 import sys
 import threading
 
@@ -13,8 +14,28 @@ from ground_station.station import GroundStation
 from services.common.service import ServiceContext, service_main
 
 
+def listening_socket(gs_cfg) -> socket.socket:
+    """The server socket, with the per-connection bounds of the config (see config.py)."""
+    family = socket.AF_INET6 if ":" in gs_cfg.host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    if gs_cfg.socket_sndbuf_bytes:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, gs_cfg.socket_sndbuf_bytes)
+    if gs_cfg.tcp_user_timeout_s and hasattr(socket, "TCP_USER_TIMEOUT"):
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_USER_TIMEOUT,
+                        int(gs_cfg.tcp_user_timeout_s * 1000))
+    sock.bind((gs_cfg.host, gs_cfg.port))
+    sock.set_inheritable(True)
+    return sock
+
+
 def serve(ctx: ServiceContext) -> None:
     gs_cfg = ctx.cfg.ground_station
+    try:
+        sock = listening_socket(gs_cfg)
+    except OSError as exc:
+        ctx.log.error("cannot listen on %s:%d: %s", gs_cfg.host, gs_cfg.port, exc)
+        raise SystemExit(4) from None
     station = GroundStation(ctx.cfg, ctx.bus, ctx.clock)
     try:
         app = create_app(station)
@@ -24,10 +45,13 @@ def serve(ctx: ServiceContext) -> None:
         raise SystemExit(2) from None
     server = uvicorn.Server(uvicorn.Config(app, host=gs_cfg.host, port=gs_cfg.port,
                                            log_level="warning", access_log=False,
-                                           lifespan="on", ws="auto"))
+                                           lifespan="on", ws="auto",
+                                           ws_ping_interval=gs_cfg.ws_ping_interval_s,
+                                           ws_ping_timeout=gs_cfg.ws_ping_timeout_s))
     # uvicorn in a thread: it installs no signal handlers there, service_main's own
     # SIGTERM/SIGINT handling sets ctx.stopping and we stop the server from here.
-    thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="uvicorn",
+                              daemon=True)
     thread.start()
     while not server.started and thread.is_alive():
         thread.join(0.05)
