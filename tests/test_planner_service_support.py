@@ -23,7 +23,9 @@ SMALL_AREA = {"type": "Polygon",
 
 def run_config(router, vehicles: int = 1, **sets):
     over = {"run.speed": SPEED, "run.epoch": time.time(), "run.vehicles": vehicles,
-            "planner.inspect_hover_s": 3.0, **sets}
+            "planner.inspect_hover_s": 3.0,
+            # a loaded 2-core machine can take seconds to start a process: don't time out
+            "planner.preflight_timeout_s": 300.0, **sets}
     return bus_config(router.endpoint, **over)
 
 

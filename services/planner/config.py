@@ -88,6 +88,9 @@ class PlannerServiceSettings(BaseModel):
         description="services that must be alive (besides the vehicle) before take-off")
     loss_timeout_wall_s: float = Field(2.0, gt=0, description="vehicle tokens gone (or its "
                                        "autopilot disconnected) this long [wall s]: lost")
+    state_stale_wall_s: float = Field(0.25, gt=0, description="no vehicle state this long "
+                                      "[wall s] (or its tokens gone): its mission clock stops "
+                                      "(no lane counts as flown, the reference waits)")
     status_timeout_wall_s: float = Field(3.0, gt=0, description="autopilot/status older than "
                                          "this [wall s] does not count as connected")
     offboard_stream_s: float = Field(1.5, ge=0, description="stream the ground reference this "

@@ -126,6 +126,7 @@ class MissionManager:
         self._reports: list[dict] = []
         self.alt = plan.altitude_m
         self.yaw = search_yaw(self.cfg, plan.search)
+        self.lane_yaw: dict[int, float] = {}  # taken-over lanes along another grid axis
 
     # --- commands -------------------------------------------------------------------------------
     def command(self, name: str) -> CommandResult:
@@ -313,6 +314,21 @@ class MissionManager:
             return None
         return rem
 
+    def _lane_yaws(self, search: SearchPath) -> dict[int, float]:
+        """Grid-axis yaw of each lane not along this vehicle's own grid axis (yaw_mode grid)."""
+        if self.yaw is None:
+            return {}
+        out = {}
+        for i, ln in enumerate(search.lane_of_leg):
+            d = search.waypoints[i + 1] - search.waypoints[i]
+            if ln < 0 or math.hypot(d[0], d[1]) < 1e-6:
+                continue
+            axis = math.atan2(d[1], d[0]) % math.pi
+            off = abs((axis - self.yaw + math.pi / 2) % math.pi - math.pi / 2)
+            if off > math.radians(5.0):
+                out[ln] = axis
+        return out
+
     def replace_search(self, search: SearchPath | None, reason: str) -> bool:
         """Fly `search` (e.g. its own unflown lanes joined with a lost vehicle's, from
         fleet.reassign_lanes) instead of what was left of the own search; None drops the rest
@@ -334,6 +350,7 @@ class MissionManager:
         if not search.lane_of_leg or len(search.waypoints) != len(search.lane_of_leg) + 1:
             raise ValueError("replace_search: a search path needs one more waypoint than legs")
         self.lanes_total = len(self.lanes_done | {ln for ln in search.lane_of_leg if ln >= 0})
+        self.lane_yaw = self._lane_yaws(search)
         if s in (State.HOLD, State.INSPECT):
             # Taken up when the pause or the inspection ends.
             self.search_rem = search
@@ -346,6 +363,12 @@ class MissionManager:
         else:  # SEARCH, RESUME, or RTL after finishing its own part
             self._start_to_search(State.RESUME, reason)
         return True
+
+    def delay(self, dt: float) -> None:
+        """Shift the current reference dt seconds later: the vehicle stalled (its state stopped
+        coming) and must go on from where it was, not from where the clock got to."""
+        if math.isfinite(dt) and dt > 0:
+            self.offset += dt
 
     def return_from(self, pos, reason: str) -> bool:
         """Fly home from `pos` (ENU), dropping the rest of the search: for a vehicle whose
@@ -373,6 +396,7 @@ class MissionManager:
         self.autopilot_ready = self.services_ready = False
         self.persons = []
         self.aborted = False
+        self.lane_yaw = {}
         self.paused_from = None
         self.search_rem = None
         self.traj = None
@@ -424,6 +448,17 @@ class MissionManager:
         k0 = next(i for i, lg in enumerate(legs) if lg.kind in ("search", "turn"))
         for lg in legs[:k0]:
             lg.kind = first_kind
+        if self.lane_yaw:
+            # Lanes taken over from another vehicle keep their own grid axis (the landscape
+            # image stays across track); a turn takes the yaw of the lane after it.
+            nxt = None
+            for i in range(len(self.search_rem.lane_of_leg) - 1, -1, -1):
+                ln = self.search_rem.lane_of_leg[i]
+                if ln >= 0:
+                    nxt = ln
+                y = self.lane_yaw.get(nxt) if nxt is not None else None
+                if y is not None and k0 + i < len(legs):
+                    legs[k0 + i].yaw = y
         self._set_traj(Trajectory.through(pts, legs, self.cfg.limits, initial_velocity=self._vel(),
                                           initial_yaw=self._yaw()), k0)
         self._go(state, reason)

@@ -79,6 +79,7 @@ class Slot:
     persons_found: int = 0
     last_mode: str = ""
     next_frame_t: float = -math.inf
+    frozen_at: float | None = None          # sim time its mission clock stopped (stalled)
     detail: str = ""
 
 
@@ -99,7 +100,7 @@ class Mission:
 
     @property
     def active(self) -> bool:
-        return any(s.started and not s.finished for s in self.slots.values())
+        return any(s.started and not s.finished and not s.lost for s in self.slots.values())
 
 
 class PlannerService:
@@ -553,6 +554,20 @@ class PlannerService:
             return
         vs_msg = self._state(v)
         st = self._status(v)
+        # A stalled vehicle (state silent, or its tokens gone) stops its mission clock: lanes
+        # are counted from the reference's time, and must not be while nobody flies them.
+        with self.lock:
+            age = wall - self.states[v][1] if v in self.states else math.inf
+        if mm.state not in GROUND and (age > self.s.state_stale_wall_s
+                                       or not self._vehicle_alive(v)):
+            if slot.frozen_at is None:
+                slot.frozen_at = t
+                self.log.info("%s stalled (state %.2f s old): mission clock stopped", v, age)
+            return
+        if slot.frozen_at is not None:
+            mm.delay(t - slot.frozen_at)
+            self.log.info("%s moving again after %.1f s sim", v, t - slot.frozen_at)
+            slot.frozen_at = None
         connected = st is not None and st.connected
         armed = vs_msg.armed if vs_msg is not None else (st.armed if st else None)
         if st is not None:

@@ -158,6 +158,7 @@ def plan_vehicles(spec: MissionSpec, vehicles: list[str],
         raise ValueError("no vehicle to fly the mission")
     starts = starts or {}
     cfg, area = spec.cfg, spec.area
+    _quick_energy_check(spec, len(vehicles))
     first = starts.get(vehicles[0], np.zeros(2))
     if len(vehicles) == 1:
         plans = [build_plan(area, cfg, home_xy=first, check_energy=False)]
@@ -174,3 +175,24 @@ def plan_vehicles(spec: MissionSpec, vehicles: list[str],
         p.energy.check_budget(p.energy_wh, f"{v}'s part of {area.name} "
                               f"({p.search.lane_count} lanes)")
     return dict(zip(vehicles, plans))
+
+
+def _quick_energy_check(spec: MissionSpec, n: int) -> None:
+    """Refuse at once an area whose search alone (its lower bound: area / spacing, flown at
+    search speed, shared by n vehicles) exceeds the battery budget, before planning it (a
+    huge area takes long to plan)."""
+    from services.planner.camera import Camera
+    from services.planner.energy import EnergyBudgetError, EnergyModel
+    from services.planner.plan import check_altitude, lane_spacing
+    cfg = spec.cfg
+    alt = check_altitude(cfg.altitude_m, cfg)
+    spacing = lane_spacing(cfg, Camera.from_settings(cfg.camera), alt)
+    model = EnergyModel(cfg.airframe)
+    speed = cfg.limits.search_speed_mps
+    length = spec.area.region.area / spacing / n
+    e_wh = model.cruise_power_w(speed) * length / speed / 3600.0
+    if e_wh > model.budget_wh:
+        raise EnergyBudgetError(
+            f"{spec.area.name}: searching {spec.area.region.area:.0f} m2 at {spacing:.1f} m "
+            f"spacing needs at least {e_wh:.0f} Wh per vehicle ({n} vehicle(s)) but the battery "
+            f"allows {model.budget_wh:.1f} Wh; split it into sorties or use more vehicles")

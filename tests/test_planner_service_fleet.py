@@ -1,0 +1,61 @@
+"""Two point-mass vehicles under one planner service (real processes, real router): the area is
+split between them; SIGKILLing one mid-search hands its unflown lanes to the other, which
+flies them, and the mission completes with the whole area covered."""
+from __future__ import annotations
+
+import threading
+
+from conftest import wait_until
+from services.common.messages import VehicleStateMsg
+from test_planner_service_support import SMALL_AREA, Observer, Proc, run_config
+
+PLANNER = "services.planner.service"
+VEHICLE = "services.planner.service_pointmass"
+
+
+def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_path):
+    cfg = run_config(router, vehicles=2)
+    planner = Proc(cfg, PLANNER, "v0", tmp_path)
+    v0 = Proc(cfg, VEHICLE, "v0", tmp_path, "--start=0,-5")
+    v1 = Proc(cfg, VEHICLE, "v1", tmp_path, "--start=4,-5")
+    obs = Observer(cfg)
+    seen, lock = set(), threading.Lock()
+
+    def on_state(key, msg: VehicleStateMsg):
+        with lock:
+            seen.add(key.split("/")[1])
+    obs.bus.subscribe_topic("state", on_state)
+    try:
+        assert wait_until(lambda: obs.last_status("v0") is not None and len(seen) == 2, 20), \
+            planner.log()
+        ans = obs.answer(obs.send("start", area=SMALL_AREA, crs_enu=True))
+        assert ans is not None and ans.accepted and "2 vehicle(s) (v0, v1)" in ans.text, \
+            obs.texts()
+        plans = {v: obs.plans[v][0] for v in ("v0", "v1")}
+        assert plans["v1"].altitude_m > plans["v0"].altitude_m  # altitude separation
+        total = plans["v0"].lanes + plans["v1"].lanes
+        # Kill v1 once it has flown one lane and has more to fly.
+        assert wait_until(lambda: (s := obs.last_status("v1")) is not None
+                          and s.state == "SEARCH" and 1 <= s.lanes_done < s.lanes_total, 40), \
+            (obs.texts(), planner.log())
+        v1_done = obs.last_status("v1").lanes_done
+        v1.kill()
+        assert wait_until(lambda: obs.has_text("v1 lost"), 10), obs.texts()
+        assert wait_until(lambda: obs.has_text("reassigned", "v0 takes"), 5), obs.texts()
+        assert obs.wait_state("v0", "DONE", 90), (obs.texts(), planner.log())
+        assert wait_until(lambda: obs.has_text("mission 'm1' complete"), 10), obs.texts()
+    finally:
+        for p in (planner, v0, v1):
+            p.stop()
+        obs.close()
+    s0, s1 = obs.last_status("v0"), obs.last_status("v1")
+    # v1's count stopped when it died (at most one lane finished between status and kill);
+    # v0 flew its own lanes and every lane v1 had left.
+    assert v1_done <= s1.lanes_done <= v1_done + 1, s1
+    assert s0.lanes_total == total - s1.lanes_done and s0.lanes_done == s0.lanes_total, s0
+    assert s0.coverage >= 0.95, s0
+    assert len(obs.plans["v0"]) >= 2  # a new plan was published for v0
+    done = [t for t in obs.texts() if "complete" in t][-1]
+    assert "v1 lost" in done
+    print(f"fleet: v1 killed after {v1_done} lane(s); v0 flew {s0.lanes_done} lanes; "
+          f"coverage {s0.coverage:.3f}; {done}")

@@ -1,0 +1,138 @@
+"""The planner service over a real router, against the point-mass stand-in vehicle (real
+processes): a whole mission with a confirmed person, and every kind of refused command."""
+from __future__ import annotations
+
+import math
+import threading
+
+from conftest import wait_until
+from services.common.messages import ConfirmedPersonMsg, ServiceHealthMsg
+from test_planner_service_support import SMALL_AREA, Observer, Proc, run_config
+
+PLANNER = "services.planner.service"
+VEHICLE = "services.planner.service_pointmass"
+
+
+class Recorder:
+    def __init__(self, obs: Observer, topic: str, vehicle: str):
+        self.items, self.lock = [], threading.Lock()
+        obs.bus.subscribe_topic(topic, self._add, vehicle=vehicle)
+
+    def _add(self, key, msg):
+        with self.lock:
+            self.items.append(msg)
+
+    def snapshot(self):
+        with self.lock:
+            return list(self.items)
+
+
+def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path):
+    cfg = run_config(router)
+    procs = [Proc(cfg, PLANNER, "v0", tmp_path),
+             Proc(cfg, VEHICLE, "v0", tmp_path, "--refuse-arm", "1", "--start=-5,-5")]
+    obs = Observer(cfg)
+    refs = Recorder(obs, "reference", "v0")
+    ap_cmds = Recorder(obs, "autopilot/command", "v0")
+    states = Recorder(obs, "state", "v0")
+    try:
+        assert wait_until(lambda: obs.last_status("v0") is not None and states.snapshot(), 30), \
+            (procs[0].log(), procs[1].log())
+        cid = obs.send("start", area=SMALL_AREA, crs_enu=True, altitude_m=15.0)
+        ans = obs.answer(cid)
+        assert ans is not None and ans.accepted, obs.texts()
+        assert "4 lanes" in ans.text
+        assert obs.wait_state("v0", "SEARCH", 40), (obs.texts(), procs[0].log())
+        # A second start while flying is refused, with the reason.
+        again = obs.answer(obs.send("start"))
+        assert again is not None and not again.accepted and "already running" in again.text
+        # The detector confirms a person: the vehicle inspects it, then resumes.
+        obs.bus.publish("persons", ConfirmedPersonMsg(
+            person_id="p1", world_pos=[30.0, 20.0, 0.0], n_detections=4, n_frames=3,
+            score=0.9), vehicle="v0")
+        assert obs.wait_state("v0", "INSPECT", 10), obs.texts()
+        assert obs.wait_state("v0", "DONE", 90), (obs.texts(), procs[0].log())
+        assert wait_until(lambda: obs.has_text("mission 'm1' complete"), 10), obs.texts()
+    finally:
+        for p in procs:
+            p.stop()
+        obs.close()
+    seen = obs.states_seen("v0")
+    order = ["PREFLIGHT", "TAKEOFF", "TRANSIT", "SEARCH", "INSPECT", "RESUME", "SEARCH", "RTL",
+             "LAND", "DONE"]
+    it = iter(seen)
+    assert all(s in it for s in order), seen  # in this order (2 Hz status may skip none here)
+    texts = obs.texts()
+    assert any("arm refused" in t and "retrying" in t for t in texts), texts
+    assert any("person p1 found by v0" in t for t in texts), texts
+    assert any("inspected from" in t for t in texts), texts
+    assert any("INSPECT -> RESUME" in t for t in texts), texts
+    assert any("landed and disarmed" in t for t in texts), texts
+    final = obs.last_status("v0")
+    assert final.lanes_done == final.lanes_total == 4
+    assert final.persons_found == 1
+    assert final.coverage >= 0.95, final
+    plan = obs.plans["v0"][0]
+    assert plan.lanes == 4 and len(plan.path) > 8 and plan.altitude_m == 15.0
+    # PX4 order: setpoints stream before OFFBOARD is asked for; arm after; land at the end.
+    cmds = [c.command for c in ap_cmds.snapshot()]
+    assert cmds[:3] == ["offboard", "arm", "arm"], cmds
+    assert "land" in cmds[3:], cmds
+    r = refs.snapshot()
+    first_offboard_stamp = ap_cmds.snapshot()[0].stamp
+    assert r[0].stamp < first_offboard_stamp - 1.0 and r[0].mode == "hold"
+    track = [m for m in r if m.mode == "track"]
+    assert max(m.pos[2] for m in track) >= 14.5
+    assert all(math.isfinite(c) for m in track for c in m.pos)
+    span = track[-1].stamp - track[0].stamp
+    print(f"reference: {len(track)} track samples over {span:.1f} s sim "
+          f"({len(track) / span:.1f} Hz sim); states {seen}; coverage {final.coverage:.3f}")
+
+
+def test_commands_refused_with_reasons(router, tmp_path):
+    # No vehicle here: keep PREFLIGHT from timing out while the commands are sent.
+    cfg = run_config(router, **{"planner.preflight_timeout_s": 1e5})
+    planner = Proc(cfg, PLANNER, "v0", tmp_path)
+    obs = Observer(cfg)
+    health = []
+    obs.bus.subscribe("sar/fleet/health/planner", ServiceHealthMsg, lambda k, m: health.append(m))
+    try:
+        assert wait_until(lambda: obs.last_status("v0") is not None, 20), planner.log()
+        # Garbage on the command key is dropped by the bus layer (counted), never answered.
+        obs.bus.session.put("sar/fleet/mission/command", b"\x93not a command")
+
+        def refused(command, *parts, **kw):
+            e = obs.answer(obs.send(command, **kw))
+            assert e is not None, (command, obs.texts())
+            assert not e.accepted and all(p in e.text for p in parts), (command, e.text)
+            return e.text
+
+        refused("resume", "no mission loaded")
+        refused("fly", "unknown command 'fly'")
+        refused("load", "needs the mission definition")
+        refused("load", "self-intersecting", crs_enu=True, area={
+            "type": "Polygon", "coordinates": [[[0, 0], [50, 50], [50, 0], [0, 50], [0, 0]]]})
+        refused("load", "altitude", "outside", area=SMALL_AREA, crs_enu=True, altitude_m=500.0)
+        refused("load", "unknown mission argument", "colour", area=SMALL_AREA, crs_enu=True,
+                colour="red")
+        refused("load", "latitude", area={"type": "Polygon", "coordinates": [
+            [[8.0, 95.0], [8.001, 95.0], [8.001, 95.001], [8.0, 95.0]]]})
+        refused("load", "battery", crs_enu=True, area={"type": "Polygon", "coordinates": [
+            [[0, 0], [3000, 0], [3000, 3000], [0, 3000], [0, 0]]]})
+        ok = obs.answer(obs.send("load", area=SMALL_AREA, crs_enu=True))
+        assert ok is not None and ok.accepted, obs.texts()
+        refused("pause", "not flying")
+        refused("start", "not loaded", mission_id="other")
+        refused("rtl", "v7 is not in mission", vehicle="v7")
+        st = obs.answer(obs.send("start"))
+        assert st is not None and st.accepted, obs.texts()
+        refused("land", "preflight")
+        refused("load", "is running", area=SMALL_AREA, crs_enu=True)
+        ab = obs.answer(obs.send("abort"))
+        assert ab is not None and ab.accepted and "cancelled" in ab.text
+        assert wait_until(lambda: any(h.drops.get("sar/fleet/mission/command") for h in health),
+                          5), health[-1:] if health else "no health"
+    finally:
+        planner.stop()
+        obs.close()
+    assert planner.p.returncode == 0, planner.log()
