@@ -322,7 +322,10 @@ class ConfirmedPersonMsg(Message):
 
 @message("MissionCommand")
 class MissionCommandMsg(Message):
-    """Operator / ground-station command to the planner (or the gateway for rtl/land/hold)."""
+    """Operator / ground-station command to the planner (or the gateway for rtl/land/hold).
+    For load/start, args carries the mission definition (area GeoJSON, altitude_m,
+    side_overlap, front_overlap, speed_mps, pattern, camera, vehicles, home; None = planner
+    config): the contract is in ground_station/README.md."""
     command: str = ""        # start | pause | resume | abort | rtl | land | hold | load
     mission_id: str = ""
     vehicle: str = ""        # "" = whole fleet
