@@ -80,7 +80,7 @@ def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path
     assert "land" in cmds[3:], cmds
     r = refs.snapshot()
     first_offboard_stamp = ap_cmds.snapshot()[0].stamp
-    assert r[0].stamp < first_offboard_stamp - 1.0 and r[0].mode == "hold"
+    assert r[0].stamp < first_offboard_stamp - 1.0 and r[0].mode == "idle"
     track = [m for m in r if m.mode == "track"]
     assert max(m.pos[2] for m in track) >= 14.5
     assert all(math.isfinite(c) for m in track for c in m.pos)

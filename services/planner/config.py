@@ -95,7 +95,7 @@ class PlannerServiceSettings(BaseModel):
                                          "this [wall s] does not count as connected")
     offboard_stream_s: float = Field(1.5, ge=0, description="stream the ground reference this "
                                      "long before asking for OFFBOARD (PX4 needs > 1 s)")
-    ack_timeout_wall_s: float = Field(5.0, gt=0, description="no autopilot/ack this long "
+    ack_timeout_wall_s: float = Field(10.0, gt=0, description="no autopilot/ack this long "
                                       "[wall s]: the command counts as refused")
     command_retry_s: float = Field(1.0, ge=0, description="wait before resending a refused "
                                    "offboard / arm / disarm")

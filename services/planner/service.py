@@ -382,12 +382,12 @@ class PlannerService:
     # ------------------------------------------------------------------ tick
     def tick(self) -> None:
         m = self.mission
-        if m is None:
-            return
         t = self.ctx.clock.now()
         wall = time.monotonic()
         self._drain_acks(m, t)
         self._drain_persons(m)
+        if m is None:
+            return
         for v, slot in m.slots.items():
             try:
                 self._tick_vehicle(m, slot, t, wall)
@@ -402,13 +402,13 @@ class PlannerService:
         self.bus.info = {"mission_id": m.mission_id, "coverage": round(m.coverage.fraction, 4),
                          "states": {v: self.display_state(s) for v, s in m.slots.items()}}
 
-    def _drain_acks(self, m: Mission, t: float) -> None:
+    def _drain_acks(self, m: Mission | None, t: float) -> None:
         while True:
             try:
                 v, ack = self.acks.get_nowait()
             except queue.Empty:
                 return
-            slot = m.slots.get(v)
+            slot = m.slots.get(v) if m is not None else None
             if slot is None:
                 continue
             for seq in (slot.arm, slot.land):
@@ -417,13 +417,13 @@ class PlannerService:
             if not ack.accepted and ack.command_id.startswith("planner-"):
                 self.log.info("%s: %s refused: %s", v, ack.command, ack.result)
 
-    def _drain_persons(self, m: Mission) -> None:
+    def _drain_persons(self, m: Mission | None) -> None:
         while True:
             try:
                 v, p = self.persons_in.get_nowait()
             except queue.Empty:
                 return
-            slot = m.slots.get(v)
+            slot = m.slots.get(v) if m is not None else None
             if slot is None or not all(math.isfinite(c) for c in p.world_pos[:2]):
                 continue
             xy = np.asarray(p.world_pos[:2], float) + slot.offset
@@ -630,7 +630,7 @@ class PlannerService:
             p = vs_msg.pos if vs_msg is not None else [*(slot.plan.home_xy - off), 0.0]
             yaw = _yaw_of(vs_msg.q) if vs_msg is not None else 0.0
             self._publish_ref(v, [p[0], p[1], min(p[2], 0.0) if mm.state == State.DONE else p[2]],
-                              [0.0] * 3, [0.0] * 3, yaw, 0.0, "hold", t)
+                              [0.0] * 3, [0.0] * 3, yaw, 0.0, "idle", t)
         # Fleet coverage from the flown poses.
         if vs.pos[2] > 0.5 and t >= slot.next_frame_t:
             m.coverage.add_pose(vs.pos, vs.q)
