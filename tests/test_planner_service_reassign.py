@@ -156,3 +156,21 @@ def test_mission_args_applied_and_latlon_home():
     assert spec.area.home.lat == 46.9999
     x0, y0, _, _ = spec.area.polygon.bounds
     assert 5 < x0 < 10 and 8 < y0 < 14  # 0.0001 deg east/north of home
+
+
+def test_ground_station_args_form():
+    """The ground station's form (ground_station/README.md): nulls mean the config's value,
+    home as a map, side/front overlap, camera fields, [] vehicles = the fleet."""
+    area = {"type": "Polygon", "coordinates": [[[8.5, 47.0], [8.5008, 47.0], [8.5008, 47.0005],
+                                                [8.5, 47.0005], [8.5, 47.0]]]}
+    base = PlannerConfig()
+    spec = parse_mission({"mission_id": "m-1", "name": "meadow", "area": area,
+                          "altitude_m": None, "side_overlap": 0.35, "front_overlap": None,
+                          "speed_mps": 4.0, "pattern": None, "camera": {"focal_length_mm": 3.5},
+                          "vehicles": [], "home": {"lat": 47.0, "lon": 8.5, "alt": 400.0}}, base)
+    assert spec.cfg.altitude_m == base.altitude_m and spec.cfg.side_overlap == 0.35
+    assert spec.cfg.front_overlap == base.front_overlap and spec.cfg.pattern == base.pattern
+    assert spec.cfg.camera.focal_length_mm == 3.5 and spec.vehicles is None
+    assert spec.area.home.alt == 400.0 and spec.area.name == "meadow"
+    with pytest.raises(ValueError, match="mission settings invalid"):
+        parse_mission({"area": area, "camera": {"lens": 3}}, base)

@@ -246,12 +246,13 @@ class PlannerService:
         if not cmd.args:
             raise ValueError("load needs the mission definition in args (area, ...)")
         targets = self._targets(cmd)
-        asked = parse_vehicles(cmd.args["vehicles"]) if "vehicles" in cmd.args else None
+        asked = parse_vehicles(cmd.args["vehicles"]) if cmd.args.get("vehicles") else None
         vehicles = asked or targets or self._auto_vehicles()
         # A lat/lon area without a home of its own is anchored at the first vehicle's
         # autopilot home (then that vehicle's frame is the mission frame).
         spec = parse_mission(cmd.args, self.cfg, fallback_home=self._home_of(vehicles[0]))
-        mission_id = cmd.mission_id or f"mission-{int(time.time())}"
+        mission_id = cmd.mission_id or str(cmd.args.get("mission_id") or "") or \
+            f"mission-{int(time.time())}"
         self.mission = self._make_mission(mission_id, spec, vehicles)
         self.publish_plans()
         m = self.mission

@@ -4,9 +4,12 @@ services/planner/README.md.
 
     args = {"area": GeoJSON,            # Polygon / Feature / FeatureCollection (areas.py rules)
             "crs_enu": bool,            # area coordinates are local ENU metres (default false)
-            "home": [lat, lon(, alt)],  # geodetic ENU origin of the mission (optional)
-            "altitude_m", "overlap", "speed_mps", "pattern", "grid_angle_deg",
-            "inspect_altitude_m", "continue_after_find", "vehicles": [ids] | n, "name"}
+            "home": [lat, lon(, alt)] | {"lat", "lon", "alt"},  # mission ENU origin
+            "altitude_m", "overlap" | "side_overlap", "front_overlap", "speed_mps", "pattern",
+            "grid_angle_deg", "inspect_altitude_m", "continue_after_find",
+            "camera": {planner.camera fields}, "vehicles": [ids] | n, "name", "mission_id"}
+A null value (or an empty vehicles list) means "the planner's own config value" (the ground
+station's contract, ground_station/README.md).
 """
 from __future__ import annotations
 
@@ -27,13 +30,16 @@ from services.planner.plan import MissionPlan, build_plan
 _CFG_ARGS = {
     "altitude_m": (("altitude_m",), float),
     "overlap": (("side_overlap",), float),
+    "side_overlap": (("side_overlap",), float),
+    "front_overlap": (("front_overlap",), float),
     "speed_mps": (("limits", "search_speed_mps"), float),
     "pattern": (("pattern",), str),
     "grid_angle_deg": (("grid_angle_deg",), float),
     "inspect_altitude_m": (("inspect_altitude_m",), float),
     "continue_after_find": (("continue_after_find",), bool),
 }
-KNOWN_ARGS = sorted({"area", "crs_enu", "home", "vehicles", "name", *_CFG_ARGS})
+KNOWN_ARGS = sorted({"area", "crs_enu", "home", "vehicles", "name", "mission_id", "camera",
+                     *_CFG_ARGS})
 
 
 @dataclass
@@ -46,8 +52,11 @@ class MissionSpec:
 
 
 def parse_home(value, what: str = "home") -> GeoPoint:
+    if isinstance(value, dict) and {"lat", "lon"} <= set(value):
+        value = [value["lat"], value["lon"], value.get("alt") or 0.0]
     if not isinstance(value, (list, tuple)) or len(value) not in (2, 3):
-        raise ValueError(f"{what} must be [lat, lon] or [lat, lon, alt], got {value!r}")
+        raise ValueError(f"{what} must be [lat, lon], [lat, lon, alt] or "
+                         f"{{lat, lon, alt}}, got {value!r}")
     try:
         lat, lon = float(value[0]), float(value[1])
         alt = float(value[2]) if len(value) == 3 else 0.0
@@ -89,6 +98,9 @@ def parse_mission(args: dict, base: PlannerConfig, fallback_home: GeoPoint | Non
     autopilot home); without one, the area's own home point or first vertex is used."""
     if not isinstance(args, dict):
         raise ValueError("mission args must be a map")
+    args = {k: v for k, v in args.items() if v is not None}
+    if args.get("vehicles") == []:
+        del args["vehicles"]
     unknown = sorted(set(args) - set(KNOWN_ARGS))
     if unknown:
         raise ValueError(f"unknown mission argument(s) {', '.join(unknown)} "
@@ -128,6 +140,11 @@ def parse_mission(args: dict, base: PlannerConfig, fallback_home: GeoPoint | Non
         for p in path[:-1]:
             node = node[p]
         node[path[-1]] = typ(v)
+    if "camera" in args:
+        if not isinstance(args["camera"], dict):
+            raise ValueError(f"camera must be a map of planner.camera fields, got "
+                             f"{args['camera']!r}")
+        tree["camera"] = {**tree["camera"], **args["camera"]}
     try:
         cfg = PlannerConfig.model_validate(tree)
     except Exception as exc:  # pydantic ValidationError: keep only its first lines
