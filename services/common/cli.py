@@ -17,12 +17,14 @@ COMMAND_MODULES = [
     "services.common.bench_bus",     # bench bus
     "services.sim.commands",         # bench sim
     "services.controller.commands",  # bench tracking
+    "services.controller.bench_distributed",  # bench distributed
     "services.planner.commands",     # plan, bench coverage
     "services.detector.commands",    # detect, detector finetune, bench detector
     "services.mavlink_gateway.commands",  # bench mavlink
     "ground_station.commands",       # ground station helpers
     "services.common.demo",          # demo, bench mission
     "services.common.certs",         # certs, security router-config, health-check
+    "services.common.bench_fleet",   # bench fleet
 ]
 
 
