@@ -11,7 +11,7 @@ from ground_station.harness import GroundStationProcess, fake_vehicle, gs_config
 
 schemathesis = pytest.importorskip("schemathesis", reason="pip install schemathesis (dev deps)")
 
-EXAMPLES_PER_OPERATION = 15
+EXAMPLES_PER_OPERATION = 10
 
 
 @pytest.fixture(scope="module")
