@@ -306,3 +306,21 @@ def test_client_reconnects_after_router_restart():
         a.close()
         b.close()
         router.close()
+
+
+def test_userpass_over_tls(certs, creds):
+    path, _ = creds
+    ep = f"tls/127.0.0.1:{free_port()}"
+    cfg = sec_config(ep, "userpass", certs, path, tls=True)
+    router = open_router(cfg)
+    try:
+        a = Bus(cfg, "planner", health=False, liveliness=False)
+        b = Bus(cfg, "ground_station", health=False, liveliness=False)
+        assert pubsub_works(a.session, b.session)
+        a.close()
+        b.close()
+        tls_only = sec_config(ep, "tls", certs)  # right CA, no login
+        with pytest.raises(ConnectionError, match="authentication failed"):
+            open_session(tls_only.bus, mode="client")
+    finally:
+        router.close()
