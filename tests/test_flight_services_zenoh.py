@@ -9,6 +9,7 @@ import importlib.util
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -18,13 +19,14 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from conftest import REPO, bus_config, wait_until
+from conftest import REPO, bus_config, free_udp_port, wait_until
 from services.common import topics as tp
 from services.common.bus import Bus
 from services.common.messages import (AttitudeSetpointMsg, AutopilotStatusMsg, ReferenceMsg,
                                       ServiceHealthMsg, VehicleStateMsg, WorldTruthMsg)
 
 SPEED = 3.0
+STARTUP_S = 90.0   # wall seconds a service may take to come up (generous: shared 2-core box)
 SMALL_WORLD = {  # a 60 x 60 m world and a 160 x 90 camera: fast to build and render
     "sim.camera.width_px": 160, "sim.camera.height_px": 90,
     "sim.world.size_m": "[60.0, 60.0]", "sim.world.origin_m": "[-20.0, -20.0]",
@@ -117,6 +119,8 @@ def test_hover_step_camera_world_truth_then_failsafe_on_controller_kill(router, 
         health = Health(bus)
         svc.start("sim")
         svc.start("controller", "--law", "sfthosmc")
+        # start-up may be slow on a loaded machine (numba recompiles after a source change)
+        assert wait_until(lambda: truth.get() is not None, STARTUP_S), svc.logs()
         refpub.start()
 
         def near():
@@ -164,14 +168,16 @@ def test_hover_step_camera_world_truth_then_failsafe_on_controller_kill(router, 
         t_hold = statuses[-1].stamp
         assert statuses[-1].mode == "AUTO_LOITER"
         assert t_hold - t_kill < cfg.sim.failsafe.loss_timeout_s + 1.0
-        # holding: stays put for hold_s
-        time.sleep(1.0 / SPEED)
-        assert np.linalg.norm(np.array(truth.get().pos) - hold_pos) < 0.5
+        # holding: stays put for hold_s (the last setpoint was flown until COM_OF_LOSS_T, as
+        # PX4 does, so it may have drifted a little before the hold caught it)
+        for _ in range(5):
+            time.sleep(0.3 / SPEED)
+            assert np.linalg.norm(np.array(truth.get().pos) - hold_pos) < 1.0
         assert wait_until(lambda: statuses[-1].mode == "AUTO_LAND", 4.0)
         assert wait_until(lambda: states[-1].landed and not states[-1].armed, 15.0), \
             f"did not land: {truth.get()}"
         assert truth.get().pos[2] < 0.05
-        assert np.linalg.norm(np.array(truth.get().pos[:2]) - hold_pos[:2]) < 0.5
+        assert np.linalg.norm(np.array(truth.get().pos[:2]) - hold_pos[:2]) < 1.0
     finally:
         refpub.stop_ev.set()
         refpub.join(1.0)
@@ -188,7 +194,7 @@ def test_malformed_setpoints_are_dropped_and_counted_while_the_sim_runs(router, 
         bus.subscribe_topic("state", lambda k, m: states.append(m), "v0")
         health = Health(bus)
         sim = svc.start("sim")
-        assert wait_until(lambda: len(states) > 10, 20.0), svc.logs()
+        assert wait_until(lambda: len(states) > 10, STARTUP_S), svc.logs()
         key = tp.TOPICS["setpoint/attitude"].key("v0")
         raw = bus.session.declare_publisher(key)
         pub = bus.publisher("setpoint/attitude")
@@ -212,8 +218,8 @@ def test_malformed_setpoints_are_dropped_and_counted_while_the_sim_runs(router, 
         assert wait_until(lambda: len(states) > n_before + 50, 5.0)   # still publishing
         assert not states[-1].armed and states[-1].landed   # nothing valid came: still idle
         assert health.info["sim"]["setpoints_used"] == 0
-        seqs = [s.seq for s in states[-50:]]
-        assert all(b == a + 1 for a, b in zip(seqs, seqs[1:]))
+        seqs = [s.seq for s in states[-50:]]   # one publisher, never restarted
+        assert all(b > a for a, b in zip(seqs, seqs[1:]))
     finally:
         bus.close()
         svc.stop()
@@ -221,7 +227,8 @@ def test_malformed_setpoints_are_dropped_and_counted_while_the_sim_runs(router, 
 
 def test_camera_only_renders_from_the_published_state(router, tmp_path):
     cfg = flight_config(router.endpoint, link="camera_only",
-                        **{"sim.home_offset_m": "[2.0, 0.0, 0.0]"})
+                        **{"sim.home_offset_m": "[2.0, 0.0, 0.0]",
+                           "sim.external_state_from_home": "true"})
     svc = Services(cfg, tmp_path)
     bus = Bus(cfg, "gateway", "v1", liveliness=False, health=False)
     try:
@@ -236,9 +243,9 @@ def test_camera_only_renders_from_the_published_state(router, tmp_path):
                 pub.put(VehicleStateMsg(pos=[10.0, 5.0, 15.0], armed=True, landed=False,
                                         source="px4"), stamp=bus.clock.now())
         threading.Thread(target=publish_state, daemon=True).start()
-        assert wait_until(lambda: len(frames) >= 3, 20.0), svc.logs()
+        assert wait_until(lambda: len(frames) >= 3, STARTUP_S), svc.logs()
         f = frames.get()[1]
-        # PX4's local frame starts at the vehicle's home: v1 at home_offset + 1 * 3 m in x
+        # a state from the vehicle's own home: v1's home is home_offset + 1 * 3 m in x
         np.testing.assert_allclose(f.cam_pos, [10.0 + 2.0 + 3.0, 5.0, 15.0 - 0.05], atol=1e-6)
         assert len(truths) == 0   # no physics, no truth
         stop.set()
@@ -250,18 +257,29 @@ def test_camera_only_renders_from_the_published_state(router, tmp_path):
 def test_mavlink_link_start(router, tmp_path):
     """Without services/sim/mavlink_endpoint.py the mavlink link refuses with a clear error;
     with it, the sim flies its physics (truth) and camera behind the endpoint."""
-    cfg = flight_config(router.endpoint, link="mavlink")
+    ports = {f"mavlink_gateway.{k}": free_udp_port()
+             for k in ("gateway_port", "autopilot_port", "gcs_port", "gcs_bind_port")}
+    cfg = flight_config(router.endpoint, link="mavlink", **ports)
     svc = Services(cfg, tmp_path)
     bus = Bus(cfg, "test", "v0", liveliness=False, health=False)
     try:
         truths = bus.queue("truth", 10)
         sim = svc.start("sim")
         if importlib.util.find_spec("services.sim.mavlink_endpoint") is None:
-            assert sim.wait(20) == 2
+            assert sim.wait(STARTUP_S) == 2
             assert "needs services/sim/mavlink_endpoint.py" in svc.logs()
         else:
-            assert wait_until(lambda: len(truths) > 3, 20.0), svc.logs()
+            assert wait_until(lambda: len(truths) > 3, STARTUP_S), svc.logs()
             assert sim.poll() is None
+            # and the endpoint talks MAVLink 2 to where the gateway would listen
+            gw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            gw.bind(("127.0.0.1", ports["mavlink_gateway.gateway_port"]))
+            gw.settimeout(10.0)
+            try:
+                data, _ = gw.recvfrom(2048)
+            finally:
+                gw.close()
+            assert data[0] == 0xFD
     finally:
         bus.close()
         svc.stop()

@@ -167,9 +167,10 @@ class SimConfig(BaseModel):
     # Real time x speed: physics catches up after a stall, but never by more than this (sim
     # seconds); beyond it the lag is dropped and counted as an overrun (health info).
     max_lag_s: float = Field(0.25, gt=0.0)
-    # camera_only: PX4 reports local position from its own home, i.e. vehicle i's start point;
-    # add the start point to get the world pose the camera renders from.
-    external_state_from_home: bool = True
+    # camera_only: the gateway's `state` is in the world ENU frame (it places PX4's home
+    # through sim.px4 home_lat/lon); true = the state is from the vehicle's own home instead,
+    # so add vehicle i's start point to get the world pose the camera renders from.
+    external_state_from_home: bool = False
 
     @model_validator(mode="after")
     def _check(self):

@@ -22,7 +22,10 @@ thread of its own (frames are skipped, never queued, when rendering cannot keep 
 world's persons on `world/truth` once on start and on request (zenoh get on its key).
 
 Vehicle i starts on the ground at sim.home_offset_m + i * sim.vehicle_spacing_m in +x; positions
-on the bus are in the run's world ENU frame (the frame of services/sim/world.py).
+on the bus are in the run's world ENU frame (the frame of services/sim/world.py). Its
+disturbances and sensors are seeded with run.seed + 1000 i (v0 = the in-process bench's vehicle).
+Physics starts at run sim time 0 if the run's epoch is still ahead (benches use this to align
+the physics' time with the run's), else at once.
 """
 from __future__ import annotations
 
@@ -95,7 +98,7 @@ class WorldAndCamera:
         ctx.bus.info["world_persons"] = len(self.world.persons)
         if self.worker is not None:
             self.worker.camera = BodyCamera(ctx.cfg.sim.camera, self.world,
-                                            seed=int(ctx.cfg.run.seed) * 1000 + vehicle_index(ctx.vehicle))
+                                            seed=int(ctx.cfg.run.seed) + 1000 * vehicle_index(ctx.vehicle))
         self.ready.set()
         self._truth_pub.put(world_truth_msg(self.world, ctx.clock.now()), stamp=ctx.clock.now())
         ctx.log.info("world ready (%d persons, %.1f s)", len(self.world.persons),
@@ -219,7 +222,10 @@ class MavlinkLink:
                 "sim.link = 'mavlink' needs services/sim/mavlink_endpoint.py (SimMavlinkEndpoint), "
                 "which is not in this tree: set sim.link = 'zenoh' to take setpoints from the bus"
             ) from None
-        self.ep = SimMavlinkEndpoint(quad, ctx.cfg, vehicle_index(ctx.vehicle))
+        try:
+            self.ep = SimMavlinkEndpoint(quad, ctx.cfg, vehicle_index(ctx.vehicle))
+        except OSError as exc:   # a port taken (another sim of the same vehicle?)
+            raise RuntimeError(f"{exc}: set mavlink_gateway ports or stop the other run") from None
         self.quad = quad
         self.armed = True   # the endpoint owns arming; truth reports it as armed
 
@@ -246,7 +252,8 @@ def _run_physics(ctx: ServiceContext, wc: WorldAndCamera) -> None:
     from services.sim.quadrotor import Quadrotor
     sim = ctx.cfg.sim
     index = vehicle_index(ctx.vehicle)
-    quad = Quadrotor(sim.airframe, sim, seed=int(ctx.cfg.run.seed) * 1000 + index)
+    # v0 flies exactly the in-process bench's vehicle for the same run.seed
+    quad = Quadrotor(sim.airframe, sim, seed=int(ctx.cfg.run.seed) + 1000 * index)
     start = start_position(sim, index)
     # one throwaway step first: the physics kernel compiles on first use (a second or so),
     # which would otherwise be the loop's first overrun
@@ -261,7 +268,9 @@ def _run_physics(ctx: ServiceContext, wc: WorldAndCamera) -> None:
         raise ValueError(f"sim.control_hz {sim.control_hz} must divide sim.physics_hz "
                          f"{quad.physics_hz}")
     clock = ctx.clock
-    pacer = RealTimePacer(clock.now(), dt, sim.max_lag_s)
+    # Physics starts at run sim time 0 when the run's epoch lies ahead (a bench sets it so:
+    # then the physics' own time is the run's sim time), else right away.
+    pacer = RealTimePacer(max(0.0, clock.now()), dt, sim.max_lag_s)
     t_base0 = pacer.t_base
     state_div = RateDivider(sim.state_pub_hz, t_base0)
     truth_div = RateDivider(sim.truth_pub_hz, t_base0)
