@@ -35,7 +35,8 @@ COPY ground_station ./ground_station
 COPY deploy/zenoh ./deploy/zenoh
 RUN pip install --no-deps -e . && sar --help >/dev/null
 
-RUN if [ "${FETCH_DETECTOR_WEIGHTS}" = "1" ]; then sar detector fetch-weights; fi
+RUN mkdir -p /opt/sar/cache/detector \
+ && if [ "${FETCH_DETECTOR_WEIGHTS}" = "1" ]; then sar detector fetch-weights; fi
 
 COPY docker/entrypoint.sh /usr/local/bin/sar-entrypoint
 RUN chmod 0755 /usr/local/bin/sar-entrypoint \

@@ -161,3 +161,25 @@ def test_dockerfile_base_and_torch_pin():
     assert f"ARG TORCH_VERSION={pin}" in text
     entry = REPO / "docker" / "entrypoint.sh"
     assert entry.is_file() and os.access(entry, os.X_OK)
+
+
+def test_entrypoint_shares_the_run_epoch(tmp_path):
+    """docker/entrypoint.sh exports the epoch run-epoch wrote, unless one is set explicitly."""
+    entry = REPO / "docker" / "entrypoint.sh"
+    epoch = tmp_path / "epoch"
+    epoch.write_text("1765700000.25")
+    env = {"PATH": os.environ["PATH"], "SAR_EPOCH_FILE": str(epoch)}
+    show = ["sh", "-c", 'echo "$SAR_RUN__EPOCH"']
+    r = subprocess.run(["sh", str(entry), *show], env=env, capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.strip() == "1765700000.25"
+    r = subprocess.run(["sh", str(entry), *show], env={**env, "SAR_RUN__EPOCH": "5"},
+                       capture_output=True, text=True)
+    assert r.stdout.strip() == "5"
+    cfg = load_config(env={"SAR_RUN__EPOCH": "1765700000.25"})
+    assert cfg.run.epoch == 1765700000.25
+    # the compose one-shot writes exactly that file, where the services mount it
+    m = model("sim")
+    cmd = m["services"]["run-epoch"]["command"]
+    assert "/data/run/epoch" in " ".join(cmd)
+    for name in ("sim", "planner"):
+        assert any(v["target"] == "/data/run" for v in m["services"][name]["volumes"])
