@@ -56,11 +56,13 @@ def test_core_resets_integrators_on_mode_changes_but_not_on_lift_off():
     assert core.tick(_state(), 0.0, _ref("hold"), 0.0).reset   # track -> hold
     assert np.linalg.norm(core.law.sigma) < 0.05 * wound  # fresh: one step's worth only
     assert core.tick(_state(), 0.0, _ref("track"), 0.0).reset  # hold -> track
-    # touch-down resets; lift-off does not (the z integrator lifts the payload)
-    core.tick(_state(z=0.0, landed=True), 0.0, _ref(), 0.0)
+    # touch-down after a flight resets; lift-off does not (the z integrator lifts the
+    # payload), nor does the landed flag flickering as the skids leave the ground
+    assert core.tick(_state(z=0.0, landed=True), 0.0, _ref(), 0.0).reset
     assert not core.tick(_state(z=0.0, landed=True), 0.0, _ref(), 0.0).reset
-    core.tick(_state(z=0.0, landed=True), 0.0, _ref(), 0.0)
-    assert not core.tick(_state(z=0.1, landed=False), 0.0, _ref(), 0.0).reset
+    for z, landed in ((0.02, False), (0.0, True), (0.05, False), (0.0, True), (0.3, False),
+                      (0.8, False), (2.0, False)):
+        assert not core.tick(_state(z=z, landed=landed), 0.0, _ref(), 0.0).reset, (z, landed)
     assert core.tick(_state(z=0.0, landed=True), 0.0, _ref(), 0.0).reset
     # disarmed: reset, and held at zero while disarmed
     assert core.tick(_state(armed=False, landed=True, z=0.0), 0.0, _ref(), 0.0).reset

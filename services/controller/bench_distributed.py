@@ -24,13 +24,14 @@ import argparse
 import json
 import math
 import socket
+import sys
 import tempfile
 import threading
 import time
 
 import numpy as np
 
-LEAD_S = 8.0   # wall seconds between launch and sim time 0 (imports, numba, world generation)
+LEAD_S = 12.0  # wall seconds between launch and sim time 0 (imports, numba loading: ~7 s loaded)
 
 
 def _free_port() -> int:
@@ -49,7 +50,7 @@ def in_process_rmse(cfg, law: str, scenario: str, seed: int, duration_s: float) 
 
 
 def distributed_flight(cfg, law: str, scenario: str, seed: int, duration_s: float, speed: float,
-                       log_dir: str | None = None) -> dict:
+                       log_dir: str | None = None, lead_s: float = LEAD_S) -> dict:
     """Fly the services; returns rmse, samples and both services' last health info."""
     from services.common.bus import Bus
     from services.common.launcher import Launcher, ServiceSpec
@@ -67,7 +68,7 @@ def distributed_flight(cfg, law: str, scenario: str, seed: int, duration_s: floa
     run_cfg.sim.disturbances = scenario
     run_cfg.sim.camera_enabled = False
     run_cfg.sim.truth_pub_hz = run_cfg.controller.control_hz
-    run_cfg.run.epoch = time.time() + LEAD_S   # sim time 0 = LEAD_S from now
+    run_cfg.run.epoch = time.time() + lead_s   # sim time 0 = lead_s from now
     specs = [ServiceSpec("sim", "services.sim.service", True),
              ServiceSpec("controller", "services.controller.service", True)]
     ref = bench_trajectory()
@@ -106,6 +107,11 @@ def distributed_flight(cfg, law: str, scenario: str, seed: int, duration_s: floa
         if bus is not None:
             bus.close()
         launcher.stop()
+    t_base = health.get("sim", {}).get("t_base")
+    if t_base is None or abs(t_base) > 1e-6:
+        raise RuntimeError(f"the sim's physics did not start at sim time 0 (t_base {t_base}): "
+                           f"start-up took longer than --lead {lead_s:g} s; raise it (logs in "
+                           f"{launcher.log_dir})")
     samples = [(t, p) for t, p in truth if 0.0 <= t < duration_s]
     if len(samples) < 10:
         raise RuntimeError(f"the services produced {len(samples)} truth samples in the bench "
@@ -118,11 +124,12 @@ def distributed_flight(cfg, law: str, scenario: str, seed: int, duration_s: floa
     return {"rmse": rmse.tolist(), "samples": len(samples),
             "coverage": round(len(samples) / expected, 3),
             "controller": health.get("controller", {}), "sim": health.get("sim", {}),
-            "logs": str(launcher.log_dir)}
+            "logs": str(launcher.log_dir), "_series": {"t": ts, "err": pos - refs}}
 
 
 def run_distributed_bench(cfg, law: str = "sfthosmc", scenario: str = "outdoor", seed: int = 0,
-                          duration_s: float = 60.0, speed: float = 1.0) -> dict:
+                          duration_s: float = 60.0, speed: float = 1.0,
+                          lead_s: float = LEAD_S) -> dict:
     from services.controller.bench import SCENARIOS
     from services.controller.laws import LAW_NAMES
     from services.controller.trajectories import bench_trajectory
@@ -137,7 +144,10 @@ def run_distributed_bench(cfg, law: str = "sfthosmc", scenario: str = "outdoor",
     if not (math.isfinite(speed) and 0.1 <= speed <= 20.0):
         raise ValueError(f"--speed must be within 0.1..20, got {speed}")
     rmse_in = in_process_rmse(cfg, law, scenario, seed, duration_s)
-    dist = distributed_flight(cfg, law, scenario, seed, duration_s, speed)
+    if not (math.isfinite(lead_s) and 1.0 <= lead_s <= 120.0):
+        raise ValueError(f"--lead must be within 1..120 s, got {lead_s}")
+    dist = distributed_flight(cfg, law, scenario, seed, duration_s, speed, lead_s=lead_s)
+    dist.pop("_series")
     rmse_d = np.array(dist["rmse"])
     ratio = rmse_d / rmse_in
     r3 = float(np.linalg.norm(rmse_d) / np.linalg.norm(rmse_in))
@@ -150,8 +160,12 @@ def run_distributed_bench(cfg, law: str = "sfthosmc", scenario: str = "outdoor",
 def _cmd(args: argparse.Namespace) -> int:
     from services.common.cli import config_from_args
     cfg = config_from_args(args)
-    res = run_distributed_bench(cfg, args.law, args.scenario, cfg.run.seed, args.duration,
-                                cfg.run.speed if args.speed is not None else 1.0)
+    try:
+        res = run_distributed_bench(cfg, args.law, args.scenario, cfg.run.seed, args.duration,
+                                    cfg.run.speed if args.speed is not None else 1.0, args.lead)
+    except RuntimeError as exc:   # the services did not come up / fly: say so, no traceback
+        print(f"sar bench distributed: {exc}", file=sys.stderr)
+        return 1
     if args.json:
         print(json.dumps(res))
     else:
@@ -175,6 +189,8 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--scenario", choices=["nominal", "outdoor"], default="outdoor")
     p.add_argument("--duration", type=float, default=60.0, help="sim seconds of the bench "
                                                                 "trajectory to fly")
+    p.add_argument("--lead", type=float, default=LEAD_S, help="wall seconds the services get "
+                                                              "to start before sim time 0")
     p.add_argument("--json", action="store_true")
     add_common_run_args(p)   # --speed (default 1 = real time), --seed, --set
     p.set_defaults(func=_cmd)

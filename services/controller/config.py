@@ -116,6 +116,9 @@ class ControllerConfig(BaseModel):
     # The 50 Hz reference is extrapolated (pos + vel dt + acc dt^2/2) to the state's stamp,
     # at most this far, so a 100 Hz loop does not fly a staircase.
     reference_extrapolate_max_s: float = Field(0.1, ge=0.0)
+    # Run each control tick when a new state arrives (at most control_hz) rather than on a
+    # free-running timer: up to one period less latency (the in-process lockstep has none).
+    sync_to_state: bool = True
     sfthosmc: SfthosmcGains = Field(default_factory=SfthosmcGains)
     pid: PidGains = Field(default_factory=PidGains)
     smc: SmcGains = Field(default_factory=SmcGains)

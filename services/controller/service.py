@@ -5,14 +5,18 @@
 Subscribes its vehicle's `state` (VehicleState) and `reference` (Reference), runs the law
 (services.controller.laws.make_law; default controller.law) at controller.control_hz in SIM time
 (ctx.clock: at run.speed X it runs X times faster in wall time) and publishes
-`setpoint/attitude` with ref_stamp = the stamp of the state it answers.
+`setpoint/attitude` with ref_stamp = the stamp of the state it answers. With
+controller.sync_to_state (default) each tick runs as soon as a new state arrives (at most
+control_hz; a timer keeps the rate when states stop), so the setpoint answers the newest state
+without waiting up to a period; otherwise a free-running timer.
 
 `ControlCore` holds everything but the bus, so it can be driven directly:
 - no reference yet, or none for controller.reference_timeout_s: nothing is published (the
   autopilot's own failsafe / hold applies);
 - state older than controller.state_timeout_s: integrators reset, nothing published;
 - integrators reset on every mode change: reference.mode switching between idle / hold /
-  track, the vehicle disarming, and touch-down; while disarmed they are held at zero;
+  track, the vehicle disarming, and touch-down after a flight (not lift-off: the vertical
+  integrators lift the payload); while disarmed they are held at zero;
 - mode "idle": on the ground, an idle setpoint (thrust floor, level, present yaw) keeps the
   stream alive without lifting off; airborne, nothing (the autopilot holds and lands);
 - the 50 Hz reference is extrapolated to the state's stamp (pos + vel dt + acc dt^2/2, |dt| <=
@@ -83,6 +87,7 @@ class ControlCore:
         self.limits = limits
         self.dt = 1.0 / ctrl_cfg.control_hz
         self._phase: tuple | None = None
+        self._flew = False   # airborne above takeoff_alt_m since the last touch-down
         self.resets = 0
         self.invalid = 0
         self.last_reason = ""
@@ -112,12 +117,21 @@ class ControlCore:
             self._phase = ("invalid",)
             return Decision(None, "invalid", reset)
         # A change of reference mode, disarming or touch-down is a mode change: fresh
-        # integrators. Lift-off is not (the vertical integrators are lifting the payload).
-        vehicle = "disarmed" if not state.armed else ("landed" if state.landed else "air")
+        # integrators. Lift-off is not (the vertical integrators are lifting the payload), and
+        # touch-down counts only after a flight above takeoff_alt_m: the landed flag flickers
+        # as the skids leave the ground, and a reset there would drop the payload's integral.
+        if not state.armed:
+            vehicle, self._flew = "disarmed", False
+        else:
+            if state.landed and self._flew:
+                self._flew = False                                   # touch-down
+            elif not state.landed and state.pos[2] > cfg.takeoff_alt_m:
+                self._flew = True
+            vehicle = "air" if self._flew else "ground"
         phase = (ref.mode, vehicle)
         reset = False
         if phase != self._phase:
-            lift_off = self._phase == (ref.mode, "landed") and vehicle == "air"
+            lift_off = self._phase == (ref.mode, "ground") and vehicle == "air"
             if not lift_off:
                 reset = self._reset()
             self._phase = phase
@@ -173,15 +187,35 @@ def run(ctx: ServiceContext) -> None:
     last_mode = None
     ctx.log.info("law %s at %g Hz (sim), speed x%g", law_name, cfg.controller.control_hz,
                  clock.speed)
+    sync = cfg.controller.sync_to_state
+    last_tick = -math.inf
     while not ctx.stopping.is_set():
         now = clock.now()
-        if now < next_t:
-            ctx.stopping.wait(min((next_t - now) / clock.speed, 0.05))
-            continue
-        if now - next_t > 5 * dt:   # fell behind (stall): skip, don't burst
-            overruns += 1
-            next_t = now
-        next_t += dt
+        if sync:
+            # Tick on each new state (as PX4's position loop runs on each new estimate), no
+            # closer than 0.9 periods (a faster state stream is thinned to control_hz); the
+            # timer ticks only when states stop (1.5 periods), to notice staleness.
+            fresh = state.updated.is_set()
+            due = last_tick + (0.9 if fresh else 1.5) * dt
+            if now < due:
+                wait = min((due - now) / clock.speed, 0.05)
+                if fresh:
+                    ctx.stopping.wait(wait)
+                else:
+                    state.updated.wait(wait)   # wakes at once when a state arrives
+                continue
+            state.updated.clear()
+            if now - last_tick > 5 * dt and last_tick > -math.inf:
+                overruns += 1
+            last_tick = now
+        else:
+            if now < next_t:
+                ctx.stopping.wait(min((next_t - now) / clock.speed, 0.05))
+                continue
+            if now - next_t > 5 * dt:   # fell behind (stall): skip, don't burst
+                overruns += 1
+                next_t = now
+            next_t += dt
         ticks += 1
         d = core.tick(state.get(), state.age_s() * clock.speed, ref.get(),
                       ref.age_s() * clock.speed)

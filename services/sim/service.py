@@ -17,9 +17,10 @@ sim.link picks where the setpoints come from:
 - "camera_only": no physics; the camera renders from the `state` that an external autopilot's
   gateway publishes (a real PX4, SITL or hardware).
 Always (with physics): `truth` (the true state, for metrics only) at sim.truth_pub_hz.
-Always: `camera/frame` at sim.camera.rate_hz in sim time, rendered from the TRUE pose on a
-thread of its own (frames are skipped, never queued, when rendering cannot keep up), and the
-world's persons on `world/truth` once on start and on request (zenoh get on its key).
+With sim.camera_enabled (default): `camera/frame` at sim.camera.rate_hz in sim time, rendered
+from the TRUE pose on a thread of its own (frames are skipped, never queued, when rendering
+cannot keep up), and the world's persons on `world/truth` once the world is built and on
+request (zenoh get on its key).
 
 Vehicle i starts on the ground at sim.home_offset_m + i * sim.vehicle_spacing_m in +x; positions
 on the bus are in the run's world ENU frame (the frame of services/sim/world.py). Its
@@ -80,7 +81,10 @@ class WorldAndCamera:
         self._truth_pub = ctx.bus.publisher("world/truth")
         key = tp.TOPICS["world/truth"].key()
         self._queryable = ctx.bus.session.declare_queryable(key, self._on_query)
-        threading.Thread(target=self._build, daemon=True, name="world").start()
+        # The world is the camera's: without a camera (benches) its seconds of CPU would only
+        # compete with the physics loop for the GIL.
+        if sim.camera_enabled:
+            threading.Thread(target=self._build, daemon=True, name="world").start()
 
     def _build(self) -> None:
         from services.sim.camera import BodyCamera
@@ -280,6 +284,7 @@ def _run_physics(ctx: ServiceContext, wc: WorldAndCamera) -> None:
     ticks = 0
     busy_wall = 0.0
     w0 = time.monotonic()
+    t_win = quad.t
     ctx.log.info("physics up: %s at %s, link %s, %g Hz ticks, speed x%g", sim.airframe,
                  start.tolist(), sim.link, sim.control_hz, clock.speed)
     try:
@@ -310,15 +315,20 @@ def _run_physics(ctx: ServiceContext, wc: WorldAndCamera) -> None:
                     wc.offer(PoseSnapshot(t, tr.pos, tr.q, tr.omega, tr.vel), missed)
             busy_wall += time.perf_counter() - tb
             if info_div.due(pacer.t_base + quad.t):
-                wall = max(time.monotonic() - w0, 1e-6)
+                # figures over the window since the last report
+                w_now = time.monotonic()
+                wall = max(w_now - w0, 1e-6)
+                rtf = (quad.t - t_win) / wall
                 ctx.bus.info.update(
-                    link=sim.link, sim_t=round(quad.t, 3), tick_hz_sim=round(ticks / wall / clock.speed, 1),
-                    rtf=round(quad.t / wall, 3), busy_frac=round(busy_wall / wall, 3),
+                    link=sim.link, sim_t=round(quad.t, 3), t_base=round(pacer.t_base, 4),
+                    tick_hz_sim=round(ticks / (wall * clock.speed), 1),
+                    rtf=round(rtf, 3), busy_frac=round(busy_wall / wall, 3),
                     lag_ms=round((clock.now() - pacer.t_base - quad.t) * 1e3, 1),
                     max_lag_ms=round(pacer.max_lag_seen_s * 1e3, 1), overruns=pacer.overruns,
                     dropped_s=round(pacer.dropped_s, 3), on_ground=quad.on_ground,
                     **link.info(), **wc.stats())
                 pacer.max_lag_seen_s = 0.0
+                w0, t_win, ticks, busy_wall = w_now, quad.t, 0, 0.0
     finally:
         link.close()
 

@@ -1,0 +1,42 @@
+"""Issue 3's distributed check: the sim and controller SERVICES as separate processes over a real
+Zenoh router give the same tracking RMSE as the in-process lockstep flight on the same seed
+(within 20 % per axis). `sar bench distributed` prints the figures."""
+import json
+
+import pytest
+
+from services.common.config import SarConfig
+from services.controller.bench_distributed import run_distributed_bench
+
+
+def _check(res):
+    assert res["distributed"]["coverage"] > 0.9, res["distributed"]
+    for a, b in zip(res["in_process"]["rmse"], res["distributed"]["rmse"]):
+        assert b == pytest.approx(a, rel=0.2), res
+    assert res["within_20pct"]
+    assert res["distributed"]["controller"]["law"] == "sfthosmc"
+
+
+def test_distributed_matches_in_process_at_4x():
+    # 20 s of the bench trajectory (climb, hover, start of the figure-8) in the outdoor
+    # scenario (wind, gusts, sensor noise, +15 % mass) at 4x real time
+    res = run_distributed_bench(SarConfig(), "sfthosmc", "outdoor", seed=1, duration_s=20.0,
+                                speed=4.0, lead_s=10.0)
+    _check(res)
+    json.dumps(res)
+
+
+@pytest.mark.slow
+def test_distributed_matches_in_process_in_real_time():
+    res = run_distributed_bench(SarConfig(), "sfthosmc", "outdoor", seed=0, duration_s=40.0,
+                                speed=1.0)
+    _check(res)
+
+
+def test_distributed_bench_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="law"):
+        run_distributed_bench(SarConfig(), "lqr")
+    with pytest.raises(ValueError, match="scenario"):
+        run_distributed_bench(SarConfig(), "pid", "storm")
+    with pytest.raises(ValueError, match="duration"):
+        run_distributed_bench(SarConfig(), "pid", "outdoor", duration_s=1e4)
