@@ -6,7 +6,7 @@ import math
 import threading
 
 from conftest import wait_until
-from services.common.messages import ConfirmedPersonMsg, ServiceHealthMsg
+from services.common.messages import AutopilotCommandMsg, ConfirmedPersonMsg, ServiceHealthMsg
 from test_planner_service_support import SMALL_AREA, Observer, Proc, run_config
 
 PLANNER = "services.planner.service"
@@ -51,6 +51,15 @@ def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path
             person_id="p1", world_pos=[30.0, 20.0, 0.0], n_detections=4, n_frames=3,
             score=0.9), vehicle="v0")
         assert obs.wait_state("v0", "INSPECT", 10), obs.texts()
+        assert wait_until(lambda: obs.has_text("INSPECT -> RESUME"), 30), obs.texts()
+        # The ground station's hold: to the autopilot (leaves OFFBOARD) and to the planner.
+        obs.bus.publish("autopilot/command", AutopilotCommandMsg(
+            command="hold", command_id="gs-hold", issued_by="test"), vehicle="v0")
+        obs.send("hold")
+        assert obs.wait_state("v0", "HOLD", 10), obs.texts()
+        assert wait_until(lambda: obs.has_text("autopilot left OFFBOARD"), 10), obs.texts()
+        res = obs.answer(obs.send("resume"))
+        assert res is not None and res.accepted, obs.texts()
         assert obs.wait_state("v0", "DONE", 90), (obs.texts(), procs[0].log())
         assert wait_until(lambda: obs.has_text("mission 'm1' complete"), 10), obs.texts()
     finally:
@@ -58,11 +67,13 @@ def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path
             p.stop()
         obs.close()
     seen = obs.states_seen("v0")
-    order = ["PREFLIGHT", "TAKEOFF", "TRANSIT", "SEARCH", "INSPECT", "RESUME", "SEARCH", "RTL",
-             "LAND", "DONE"]
-    it = iter(seen)
-    assert all(s in it for s in order), seen  # in this order (2 Hz status may skip none here)
+    order = ["PREFLIGHT", "TAKEOFF", "TRANSIT", "SEARCH", "INSPECT", "RESUME", "HOLD", "LAND",
+             "DONE"]
     texts = obs.texts()
+    moves = [t.split(" -> ")[1].split()[0] for t in texts if t.startswith("v0: ") and " -> " in t]
+    it = iter(moves)
+    assert all(s in it for s in order), " ".join(moves)  # transitions in this order
+    assert seen[-1] == "DONE" and "SEARCH" in seen and "HOLD" in seen, seen
     assert any("arm refused" in t and "retrying" in t for t in texts), texts
     assert any("person p1 found by v0" in t for t in texts), texts
     assert any("inspected from" in t for t in texts), texts
@@ -77,7 +88,10 @@ def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path
     # PX4 order: setpoints stream before OFFBOARD is asked for; arm after; land at the end.
     cmds = [c.command for c in ap_cmds.snapshot()]
     assert cmds[:3] == ["offboard", "arm", "arm"], cmds
-    assert "land" in cmds[3:], cmds
+    # resume after the autopilot's hold asks for OFFBOARD again (hold itself did not)
+    i_hold = cmds.index("hold")
+    assert cmds[i_hold + 1] == "offboard", cmds
+    assert "land" in cmds[i_hold + 2:], cmds
     r = refs.snapshot()
     first_offboard_stamp = ap_cmds.snapshot()[0].stamp
     assert r[0].stamp < first_offboard_stamp - 1.0 and r[0].mode == "idle"

@@ -334,7 +334,7 @@ class PlannerService:
                 continue
             res = slot.mm.command(name)
             any_ok |= res.accepted
-            results.append(f"{v}: {res.reason}" if res.accepted else f"{v}: {res.reason}")
+            results.append(f"{v}: {res.reason}")
             if res.accepted:
                 self._after_operator_command(slot, name)
         if not any_ok:
@@ -347,9 +347,12 @@ class PlannerService:
         return f"{name}: " + "; ".join(results)
 
     def _after_operator_command(self, slot: Slot, name: str) -> None:
-        """An operator command moved an airborne vehicle: if the pilot or a failsafe took it out
-        of OFFBOARD, ask for OFFBOARD again (only now, on the operator's word)."""
-        if slot.mm.state in GROUND or slot.arm is None or not slot.arm.ready:
+        """The operator resumed an airborne vehicle: if the pilot, a failsafe or the gateway
+        (rtl/land/hold go to the autopilot too) took it out of OFFBOARD, ask for OFFBOARD again,
+        only now, on the operator's word. Never after rtl/land/pause: those the autopilot may
+        be flying itself, and the planner follows instead of fighting it."""
+        if name != "resume" or slot.mm.state in GROUND or slot.arm is None or \
+                not slot.arm.ready:
             return
         st = self._status(slot.vehicle)
         if st is not None and st.mode and "OFFBOARD" not in st.mode.upper():
