@@ -5,6 +5,9 @@ from __future__ import annotations
 import math
 import threading
 
+import numpy as np
+import pymap3d
+
 from conftest import wait_until
 from services.common.messages import AutopilotCommandMsg, ConfirmedPersonMsg, ServiceHealthMsg
 from test_planner_service_support import SMALL_AREA, Observer, Proc, run_config
@@ -133,6 +136,24 @@ def test_commands_refused_with_reasons(router, tmp_path):
             [[8.0, 95.0], [8.001, 95.0], [8.001, 95.001], [8.0, 95.0]]]})
         refused("load", "battery", crs_enu=True, area={"type": "Polygon", "coordinates": [
             [[0, 0], [3000, 0], [3000, 3000], [0, 3000], [0, 0]]]})
+        # A lat/lon area with a home of its own: the plan comes back in the world frame
+        # (origin sim.px4 home), whatever the mission's home.
+        o = cfg.sim.px4
+        corners = [(o.home_lat + 0.0009, o.home_lon + 0.0013), (o.home_lat + 0.0009, o.home_lon
+                   + 0.0020), (o.home_lat + 0.0013, o.home_lon + 0.0020),
+                   (o.home_lat + 0.0013, o.home_lon + 0.0013)]
+        ring = [[lon, lat] for lat, lon in corners + corners[:1]]
+        n_plans = len(obs.plans["v0"])
+        ok = obs.answer(obs.send("load", mission_id="geo", area={"type": "Polygon",
+                                 "coordinates": [ring]}, home=[o.home_lat + 0.0005,
+                                                                o.home_lon + 0.0005]))
+        assert ok is not None and ok.accepted, obs.texts()
+        assert wait_until(lambda: len(obs.plans["v0"]) > n_plans, 5)
+        got = np.array(obs.plans["v0"][-1].area)
+        want = np.array([pymap3d.geodetic2enu(lat, lon, o.home_alt_m, o.home_lat, o.home_lon,
+                                              o.home_alt_m)[:2] for lat, lon in corners])
+        assert all(np.min(np.linalg.norm(got - w, axis=1)) < 0.5 for w in want), (got, want)
+        assert obs.plans["v0"][-1].home_lat == o.home_lat
         ok = obs.answer(obs.send("load", area=SMALL_AREA, crs_enu=True))
         assert ok is not None and ok.accepted, obs.texts()
         refused("pause", "not flying")

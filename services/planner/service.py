@@ -13,10 +13,11 @@ ends its flight early with lanes left, its unflown lanes go to the vehicles stil
 (fleet.reassign_lanes) and they get new plans. State is kept in memory only: a restarted
 planner starts with no mission. The contract is in services/planner/README.md.
 
-Frames: the mission frame is ENU around the mission home (args.home, else the first vehicle's
-autopilot home, else the area's own). Each vehicle's state/reference are in its own ENU frame
-around its autopilot home; the offset between the two comes from the geodetic homes (zero when
-either is unknown, e.g. for a crs_enu area).
+Frames: everything on the bus (state, reference, mission/plan) is in the run's world ENU frame,
+whose origin is [sim.px4] home_lat/home_lon/home_alt_m (the sim's and the gateway's origin).
+Internally a mission is planned in ENU around its own home (args.home, else the area's home
+point, else the world origin); the two differ by a fixed offset (zero for an ENU area without a
+home: its metres are world-frame metres).
 """
 from __future__ import annotations
 
@@ -111,6 +112,8 @@ class PlannerService:
         self.s = self.cfg.service
         self.log = ctx.log
         self.run_vehicles = tp.vehicle_ids(ctx.cfg.run.vehicles)
+        px4 = ctx.cfg.sim.px4
+        self.world_origin = GeoPoint(px4.home_lat, px4.home_lon, px4.home_alt_m)
         self.lock = threading.Lock()
         self.states: dict[str, tuple[VehicleStateMsg, float]] = {}
         self.status: dict[str, tuple[AutopilotStatusMsg, float]] = {}
@@ -194,13 +197,6 @@ class PlannerService:
             item = self.states.get(v)
         return item[0] if item else None
 
-    def _home_of(self, v: str) -> GeoPoint | None:
-        st = self._status(v)
-        if st is None or not (math.isfinite(st.home_lat) and math.isfinite(st.home_lon)):
-            return None
-        return GeoPoint(st.home_lat, st.home_lon,
-                        st.home_alt if math.isfinite(st.home_alt) else 0.0)
-
     def send_autopilot(self, v: str, req: Request) -> None:
         self.bus.publish("autopilot/command", AutopilotCommandMsg(
             stamp=self.ctx.clock.now(), command=req.command, command_id=req.command_id,
@@ -248,9 +244,8 @@ class PlannerService:
         targets = self._targets(cmd)
         asked = parse_vehicles(cmd.args["vehicles"]) if cmd.args.get("vehicles") else None
         vehicles = asked or targets or self._auto_vehicles()
-        # A lat/lon area without a home of its own is anchored at the first vehicle's
-        # autopilot home (then that vehicle's frame is the mission frame).
-        spec = parse_mission(cmd.args, self.cfg, fallback_home=self._home_of(vehicles[0]))
+        # A lat/lon area without a home of its own is planned around the world origin.
+        spec = parse_mission(cmd.args, self.cfg, fallback_home=self.world_origin)
         mission_id = cmd.mission_id or str(cmd.args.get("mission_id") or "") or \
             f"mission-{int(time.time())}"
         self.mission = self._make_mission(mission_id, spec, vehicles)
@@ -270,7 +265,8 @@ class PlannerService:
     def _make_mission(self, mission_id: str, spec: MissionSpec, vehicles: list[str]) -> Mission:
         offsets, starts = {}, {}
         for v in vehicles:
-            offsets[v] = geodetic_offset(self._home_of(v), spec.area.home)
+            # mission frame = world frame + offset (an ENU area without home: world metres)
+            offsets[v] = geodetic_offset(self.world_origin, spec.area.home)
             st = self._state(v)
             if st is not None:
                 starts[v] = np.asarray(st.pos[:2], float) + offsets[v]
@@ -365,22 +361,22 @@ class PlannerService:
         m = self.mission
         if m is None:
             return
-        home = m.spec.area.home
+        home = self.world_origin
         for v, slot in m.slots.items():
             if only is not None and v not in only:
                 continue
             p = slot.plan
             pts = slot.mm.traj.points if (slot.mm.traj is not None and slot.mm.state not in GROUND) \
                 else p.points
+            ox, oy = (float(c) for c in slot.offset)  # mission frame -> world frame
             msg = MissionPlanMsg(
                 stamp=self.ctx.clock.now(), mission_id=m.mission_id, altitude_m=p.altitude_m,
                 spacing_m=p.spacing_m, speed_mps=p.config.limits.search_speed_mps,
-                path=[[float(c) for c in q] for q in np.asarray(pts)],
-                area=[[float(x), float(y)] for x, y in p.area.polygon.exterior.coords],
-                no_fly=[[[float(x), float(y)] for x, y in z.exterior.coords]
+                path=[[float(q[0]) - ox, float(q[1]) - oy, float(q[2])] for q in np.asarray(pts)],
+                area=[[float(x) - ox, float(y) - oy] for x, y in p.area.polygon.exterior.coords],
+                no_fly=[[[float(x) - ox, float(y) - oy] for x, y in z.exterior.coords]
                         for z in p.area.no_fly_zones],
-                home_lat=home.lat if home else math.nan, home_lon=home.lon if home else math.nan,
-                lanes=slot.mm.lanes_total)
+                home_lat=home.lat, home_lon=home.lon, lanes=slot.mm.lanes_total)
             self.bus.publish("mission/plan", msg, vehicle=v)
 
     # ------------------------------------------------------------------ tick
