@@ -1,4 +1,4 @@
-"""`sar detect`, `sar detector fetch-weights`, `sar bench detector-latency`."""
+"""`sar detect`, `sar detector fetch-weights | finetune`, `sar bench detector | detector-latency`."""
 from __future__ import annotations
 
 import argparse
@@ -61,6 +61,35 @@ def cmd_fetch_weights(args) -> int:
     return 0
 
 
+def cmd_finetune(args) -> int:
+    import time
+    from pathlib import Path
+    from services.detector.convert import save_weights
+    from services.detector.train import finetune
+    from services.detector.weights import REPO_ROOT, resolve_weights
+    from services.detector.convert import load_model
+    cfg = _cfg(args)
+    start = args.start or "pretrained"
+    model = load_model(resolve_weights(start, cfg.cache_dir, cfg.finetuned_path))
+    out = Path(args.out or cfg.finetuned_path).expanduser()
+    if not out.is_absolute():
+        out = REPO_ROOT / out
+    log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+    t0 = time.monotonic()
+    summary = finetune(model, cfg, n_frames=args.frames, epochs=args.epochs, batch=args.batch,
+                       lr=args.lr, freeze_through=args.freeze_through, seed=args.train_seed,
+                       log=log)
+    sd = {k: (v.half() if args.fp16 and v.is_floating_point() else v)
+          for k, v in model.state_dict().items()}
+    summary.update(start=start, tile_person_px=cfg.target_person_px,
+                   wall_s=round(time.monotonic() - t0, 1), torch_threads=cfg.threads)
+    save_weights(model.spec, sd, out, source=f"sar detector finetune from {start}",
+                 finetune=summary)
+    log(f"saved {out} ({out.stat().st_size / 1e6:.1f} MB) after {summary['wall_s']:.0f} s")
+    print(json.dumps(summary))
+    return 0
+
+
 def bench_tile_latency(detector, n: int = 50, batch: int = 8) -> dict:
     """Median wall time of the network on 300x300 tiles: one tile per forward, and per tile in
     forwards of `batch` tiles (how a frame's tiles go through)."""
@@ -118,6 +147,71 @@ def cmd_bench_latency(args) -> int:
     return 0
 
 
+def cmd_bench_detector(args) -> int:
+    """Held-out synthetic scenes: accuracy per altitude for pretrained and fine-tuned weights,
+    per-tile latency and the service's frames/s at the default tiling (15 m)."""
+    from services.detector.detect import PersonDetector
+    from services.detector.evaluate import AP_MIN_SCORE, eval_frames, evaluate
+    from services.detector.pipeline import FramePipeline
+    from services.detector.synth import camera_message
+    from services.detector.weights import load_detector
+    cfg = _cfg(args)
+    log = (lambda m: print(m, file=sys.stderr, flush=True)) if not args.json else (lambda m: None)
+    altitudes = [float(a) for a in args.altitudes]
+    t0 = time.monotonic()
+    frames = eval_frames(args.scenes, altitudes, args.frames_per_altitude)
+    log(f"rendered {sum(len(v) for v in frames.values())} held-out frames in "
+        f"{time.monotonic() - t0:.0f} s")
+    eval_cfg = cfg.model_copy(update={"score_threshold": min(AP_MIN_SCORE, cfg.score_threshold)})
+    out = {"altitudes": {}}
+    details = {}
+    models = {}
+    for name in args.weights:
+        models[name] = load_detector(name, cfg.cache_dir, cfg.finetuned_path)
+    for alt in altitudes:
+        key = f"{alt:g}"
+        out["altitudes"][key] = {}
+        for name, model in models.items():
+            r = evaluate(PersonDetector(model, eval_cfg), frames[alt], cfg.score_threshold)
+            out["altitudes"][key][name] = {k: r[k] for k in ("precision", "recall", "ap50",
+                                                            "fa_per_km2")}
+            details[f"{key}/{name}"] = {k: r[k] for k in ("persons", "frames", "false_alarms")}
+            log(f"{key} m {name}: {r}")
+    default = cfg.weights if cfg.weights in models else next(iter(models))
+    det = PersonDetector(models[default], cfg)
+    out["tile_ms"] = {"median": bench_tile_latency(det, n=args.n)["median"]}
+    alt_fps = 15.0 if 15.0 in frames else altitudes[0]
+    pipe = FramePipeline(det, cfg)
+    msgs = [camera_message(lf, i, 0.1 * i) for i, lf in enumerate(frames[alt_fps])]
+    pipe.process(msgs[0])
+    ts = []
+    for m in msgs:
+        t = time.perf_counter(); pipe.process(m); ts.append(time.perf_counter() - t)
+    out["fps"] = round(1.0 / statistics.median(ts), 2)
+    if args.details:
+        out["details"] = {"counts": details, "fps_weights": default, "fps_altitude_m": alt_fps,
+                          "tiles_at_fps_altitude": len(det.plan(
+                              frames[alt_fps][0].image_rgb.shape[:2],
+                              frames[alt_fps][0].k[0, 0] * cfg.person_width_m
+                              / frames[alt_fps][0].altitude_m)),
+                          "score_threshold": cfg.score_threshold, "scenes": args.scenes,
+                          "frames_per_altitude_per_scene": args.frames_per_altitude,
+                          "threads": cfg.threads, "wall_s": round(time.monotonic() - t0, 1)}
+    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
+    return 0
+
+
+def cmd_bench_camera(args) -> int:
+    """The sim camera's cost: world generation, render and JPEG (services.sim.camera)."""
+    from services.common.cli import config_from_args
+    from services.sim.camera import bench_camera
+    sim = config_from_args(args).sim
+    out = bench_camera(n_frames=args.frames, altitude=args.altitude, world_cfg=sim.world,
+                       camera_cfg=sim.camera)
+    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
+    return 0
+
+
 def add_commands(sub, bench) -> None:
     from services.common.cli import add_common_run_args
 
@@ -145,6 +239,42 @@ def add_commands(sub, bench) -> None:
     f.add_argument("--force", action="store_true", help="download and convert again")
     add_common_run_args(f)
     f.set_defaults(func=cmd_fetch_weights)
+
+    t = dsub.add_parser("finetune", help="fine-tune the SSDLite on frames rendered by the sim "
+                        "(domain randomised, training seeds only), on the CPU")
+    t.add_argument("--frames", type=int, default=500, help="training frames to render")
+    t.add_argument("--epochs", type=int, default=4)
+    t.add_argument("--batch", type=int, default=16)
+    t.add_argument("--lr", type=float, default=3e-4)
+    t.add_argument("--freeze-through", default="expanded_conv_5",
+                   help="last frozen backbone block (its output is cached)")
+    t.add_argument("--train-seed", type=int, default=0,
+                   help="selects the training scene seeds (disjoint from the evaluation's)")
+    t.add_argument("--start", help="weights to start from (default: pretrained)")
+    t.add_argument("--out", help="default: detector.finetuned_path")
+    t.add_argument("--fp16", action="store_true", help="store the weights as float16")
+    add_common_run_args(t)
+    t.set_defaults(func=cmd_finetune)
+
+    b = bench.add_parser("detector", help="held-out synthetic scenes: precision, recall, AP@0.5, "
+                         "false alarms/km^2 per altitude and weights; tile latency; frames/s")
+    b.add_argument("--scenes", type=int, default=4, help="held-out scenes (seeds from 900000)")
+    b.add_argument("--frames-per-altitude", type=int, default=4, help="per scene and altitude")
+    b.add_argument("--altitudes", nargs="+", type=float, default=[10.0, 15.0, 20.0])
+    b.add_argument("--weights", nargs="+", default=["pretrained", "finetuned"])
+    b.add_argument("--n", type=int, default=50, help="timed single-tile forwards")
+    b.add_argument("--details", action="store_true", help="add counts and settings")
+    b.add_argument("--json", action="store_true")
+    add_common_run_args(b)
+    b.set_defaults(func=cmd_bench_detector)
+
+    b = bench.add_parser("camera", help="sim camera: world generation, render + JPEG per frame "
+                         "(1280 x 720 by default, sim.camera / sim.world config)")
+    b.add_argument("--frames", type=int, default=40)
+    b.add_argument("--altitude", type=float, default=15.0)
+    b.add_argument("--json", action="store_true")
+    add_common_run_args(b)
+    b.set_defaults(func=cmd_bench_camera)
 
     b = bench.add_parser("detector-latency", help="per-tile latency and tiled frames/s")
     b.add_argument("--weights")

@@ -1,0 +1,107 @@
+"""Held-out evaluation of person detection on synthetic frames (`sar bench detector`).
+
+Scenes: seeds EVAL_SEED_BASE + i on the EVAL_TERRAIN palette (services.detector.synth), never
+used in training. Per frame the detector runs exactly as the service runs it (tiling from the
+altitude and K). Scoring, per altitude:
+- a detection is a true positive when it overlaps a not-yet-matched ground-truth person with
+  IoU >= 0.5 (greedy in score order, VOC style); one overlapping a person cut by the frame edge
+  (visible < synth.MIN_VISIBLE) with IoU >= 0.5 is ignored (neither TP nor FP); else it is a
+  false alarm;
+- precision and recall at the operating threshold `detector.score_threshold`;
+- AP@0.5: area under the all-point interpolated precision/recall curve of all detections
+  scored >= 0.05;
+- false alarms per km^2: false alarms at the operating threshold / ground area imaged.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from services.detector.boxes import box_iou
+from services.detector.detect import PersonDetector
+from services.detector.synth import (EVAL_SEED_BASE, EVAL_TERRAIN, LabelledFrame,
+                                     frame_person_px, render_frames)
+
+AP_MIN_SCORE = 0.05
+
+
+def eval_frames(n_scenes: int, altitudes=(10.0, 15.0, 20.0), per_altitude: int = 4,
+                seed_base: int = EVAL_SEED_BASE, terrain: str = EVAL_TERRAIN
+                ) -> dict[float, list[LabelledFrame]]:
+    if n_scenes < 1 or per_altitude < 1:
+        raise ValueError(f"need >= 1 scene and frame per altitude, got {n_scenes}, {per_altitude}")
+    out: dict[float, list[LabelledFrame]] = {float(a): [] for a in altitudes}
+    for i in range(n_scenes):
+        frames = render_frames(seed_base + i, terrain, list(altitudes), per_altitude)
+        for j, a in enumerate(altitudes):
+            out[float(a)] += frames[j * per_altitude:(j + 1) * per_altitude]
+    return out
+
+
+def match_frame(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray, ignore: np.ndarray,
+                iou_threshold: float = 0.5) -> np.ndarray:
+    """Per detection (in the given order): 1 = true positive, 0 = false alarm, -1 = ignored."""
+    order = np.argsort(-scores, kind="stable")
+    res = np.zeros(len(scores), dtype=np.int8)
+    if len(scores) == 0:
+        return res
+    b = torch.as_tensor(boxes, dtype=torch.float32)
+    iou_gt = (box_iou(b, torch.as_tensor(gt, dtype=torch.float32)).numpy() if len(gt)
+              else np.zeros((len(b), 0)))
+    iou_ig = (box_iou(b, torch.as_tensor(ignore, dtype=torch.float32)).numpy().max(axis=1)
+              if len(ignore) else np.zeros(len(b)))
+    taken = np.zeros(len(gt), dtype=bool)
+    for i in order:
+        if len(gt):
+            cand = np.where(~taken, iou_gt[i], -1.0)
+            j = int(np.argmax(cand))
+            if cand[j] >= iou_threshold:
+                taken[j] = True
+                res[i] = 1
+                continue
+        res[i] = -1 if iou_ig[i] >= iou_threshold else 0
+    return res
+
+
+def average_precision(scores: np.ndarray, tp: np.ndarray, n_gt: int) -> float:
+    """All-point interpolated AP (VOC 2010+) of scored detections marked tp (1) / fp (0)."""
+    if n_gt == 0:
+        return float("nan")
+    order = np.argsort(-scores, kind="stable")
+    t = tp[order].astype(float)
+    ctp, cfp = np.cumsum(t), np.cumsum(1 - t)
+    rec = ctp / n_gt
+    prec = ctp / np.maximum(ctp + cfp, 1e-9)
+    mrec = np.concatenate([[0.0], rec, [1.0]])
+    mpre = np.concatenate([[0.0], prec, [0.0]])
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]
+    idx = np.where(mrec[1:] != mrec[:-1])[0]
+    return float(np.sum((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]))
+
+
+def evaluate(detector: PersonDetector, frames: list[LabelledFrame], score_threshold: float
+             ) -> dict:
+    """Precision, recall, AP@0.5 and false alarms per km^2 of `detector` on frames. The
+    detector must be built with a score threshold <= AP_MIN_SCORE so the curve is complete."""
+    all_s, all_tp = [], []
+    n_gt = 0
+    area_m2 = 0.0
+    for lf in frames:
+        ppx = frame_person_px(lf, detector.cfg.person_width_m)
+        dets = [d for d in detector.detect(lf.image_rgb, person_px=ppx) if d.score >= AP_MIN_SCORE]
+        boxes = np.array([d.box_xyxy_px for d in dets], float).reshape(-1, 4)
+        scores = np.array([d.score for d in dets], float)
+        res = match_frame(boxes, scores, lf.boxes, lf.ignore)
+        keep = res >= 0
+        all_s.append(scores[keep]); all_tp.append(res[keep])
+        n_gt += len(lf.boxes)
+        area_m2 += lf.footprint_m2
+    s = np.concatenate(all_s) if all_s else np.zeros(0)
+    tp = np.concatenate(all_tp) if all_tp else np.zeros(0, np.int8)
+    op = s >= score_threshold
+    n_tp, n_fp = int(tp[op].sum()), int((1 - tp[op]).sum())
+    return {"precision": round(n_tp / max(n_tp + n_fp, 1), 4) if n_tp + n_fp else 0.0,
+            "recall": round(n_tp / n_gt, 4) if n_gt else float("nan"),
+            "ap50": round(average_precision(s, tp, n_gt), 4),
+            "fa_per_km2": round(n_fp / max(area_m2 / 1e6, 1e-12), 1),
+            "persons": n_gt, "frames": len(frames), "false_alarms": n_fp}

@@ -1,0 +1,264 @@
+"""Fine-tuning the SSDLite on synthetic SAR frames (`sar detector finetune`), on the CPU.
+
+Data: frames of domain-randomised training scenes (services.detector.synth: training seeds and
+terrains only), cut into model-input tiles exactly as the service cuts them (PersonDetector.plan
+with person_px from the altitude and K; the altitude is jittered by -15..+20 % so the model
+tolerates scale error). Tiles holding a person are all kept; empty ones (grass, rocks, logs,
+bags: the negatives that matter) with probability `empty_keep`.
+
+Model: starts from the pretrained pedestrian SSDLite; the stem and the first inverted residual
+blocks up to `freeze_through` (stride 8: generic edges and textures) are frozen, and their
+output is computed once per tile and cached (fp16), so each epoch runs only the trainable part.
+
+Loss (SSD, as the TF OD API's SSD meta-architecture, with a focal classification term):
+- matching: an anchor is positive for the ground-truth box of highest IoU when IoU >= 0.5, and
+  every ground-truth box gets its best anchor (bipartite-style forced match, so even boxes
+  smaller than the smallest anchor are learnt); negative when its best IoU < 0.4; the rest, and
+  anchors overlapping persons cut by a tile edge (IoU >= 0.4 with an "ignore" box), are ignored;
+- classification: sigmoid focal loss (alpha 0.25, gamma 2; Lin et al. 2017) on the person logit
+  over positives and negatives: consistent with the model's sigmoid scores (the background
+  logit is not used at inference and is left untouched);
+- boxes: smooth-L1 (Huber, delta 1) on the Faster R-CNN box encodings (scale 10, 10, 5, 5) of
+  the positives; both terms normalised by the number of positives.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from services.detector.boxes import box_iou
+from services.detector.config import DetectorConfig
+from services.detector.detect import PersonDetector
+from services.detector.model import SSD
+from services.detector.synth import (TRAIN_SEED_BASE, TRAIN_TERRAINS, frame_person_px,
+                                     render_frames, tile_examples)
+
+POS_IOU = 0.5
+NEG_IOU = 0.4
+
+
+def encode_boxes(gt_yxyx: torch.Tensor, anchors: torch.Tensor,
+                 scale=(10.0, 10.0, 5.0, 5.0)) -> torch.Tensor:
+    """Inverse of boxes.decode_boxes: (ty, tx, th, tw) of gt boxes against anchors."""
+    ya = (anchors[:, 0] + anchors[:, 2]) / 2; xa = (anchors[:, 1] + anchors[:, 3]) / 2
+    ha = anchors[:, 2] - anchors[:, 0]; wa = anchors[:, 3] - anchors[:, 1]
+    y = (gt_yxyx[:, 0] + gt_yxyx[:, 2]) / 2; x = (gt_yxyx[:, 1] + gt_yxyx[:, 3]) / 2
+    h = (gt_yxyx[:, 2] - gt_yxyx[:, 0]).clamp(min=1e-4)
+    w = (gt_yxyx[:, 3] - gt_yxyx[:, 1]).clamp(min=1e-4)
+    return torch.stack([(y - ya) / ha * scale[0], (x - xa) / wa * scale[1],
+                        torch.log(h / ha) * scale[2], torch.log(w / wa) * scale[3]], dim=1)
+
+
+def match_anchors(anchors: torch.Tensor, gt: np.ndarray, ignore: np.ndarray,
+                  scale=(10.0, 10.0, 5.0, 5.0)) -> tuple[torch.Tensor, torch.Tensor]:
+    """labels [A] int8 (1 person, 0 background, -1 ignored) and box targets [A,4] (valid where
+    label == 1) for one tile."""
+    a = anchors.shape[0]
+    labels = torch.zeros(a, dtype=torch.int8)
+    targets = torch.zeros(a, 4)
+    if len(ignore):
+        iou_ign = box_iou(torch.as_tensor(ignore, dtype=torch.float32), anchors).max(dim=0).values
+        labels[iou_ign >= NEG_IOU] = -1
+    if len(gt) == 0:
+        return labels, targets
+    g = torch.as_tensor(gt, dtype=torch.float32)
+    iou = box_iou(g, anchors)                       # [G, A]
+    best_iou, best_gt = iou.max(dim=0)
+    labels[(best_iou >= NEG_IOU) & (best_iou < POS_IOU)] = -1
+    pos = best_iou >= POS_IOU
+    forced = iou.argmax(dim=1)                      # every gt keeps its best anchor
+    best_gt[forced] = torch.arange(len(g))
+    pos[forced] = True
+    labels[pos] = 1
+    targets[pos] = encode_boxes(g[best_gt[pos]], anchors[pos], scale)
+    return labels, targets
+
+
+def ssd_loss(rel: torch.Tensor, logits: torch.Tensor, labels: torch.Tensor,
+             targets: torch.Tensor, alpha: float = 0.25, gamma: float = 2.0
+             ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(classification, box) losses of a batch; rel/logits from SSD.forward, labels [N,A]
+    (1/0/-1), targets [N,A,4]."""
+    person = logits[..., 1]
+    valid = labels >= 0
+    y = (labels == 1).float()
+    n_pos = y.sum().clamp(min=1.0)
+    ce = F.binary_cross_entropy_with_logits(person, y, reduction="none")
+    p = torch.sigmoid(person)
+    p_t = p * y + (1 - p) * (1 - y)
+    a_t = alpha * y + (1 - alpha) * (1 - y)
+    focal = a_t * (1 - p_t) ** gamma * ce
+    cls = (focal * valid).sum() / n_pos
+    pos = labels == 1
+    box = F.smooth_l1_loss(rel[pos], targets[pos].float(), beta=1.0, reduction="sum") / n_pos
+    return cls, box
+
+
+# ----------------------------------------------------------------------------- the model split
+
+def split_point(model: SSD, freeze_through: str) -> int:
+    names = list(model.features.keys())
+    if freeze_through not in names:
+        raise ValueError(f"freeze_through {freeze_through!r} is not a block of the model "
+                         f"(blocks: {', '.join(names)})")
+    k = names.index(freeze_through) + 1
+    tapped = {b for b, _ in model.spec.taps}
+    if tapped & set(names[:k]):
+        raise ValueError(f"freeze_through {freeze_through!r} freezes a block that feeds a box "
+                         "predictor")
+    return k
+
+
+def run_prefix(model: SSD, x: torch.Tensor, k: int) -> torch.Tensor:
+    for name in list(model.features.keys())[:k]:
+        x, _ = model.features[name](x)
+    return x
+
+
+def run_suffix(model: SSD, x: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """SSD.forward from block k on (same taps and predictors)."""
+    feats = [None] * len(model._taps)
+    for name in list(model.features.keys())[k:]:
+        x, expansion = model.features[name](x)
+        i = model._taps.get((name, "output"))
+        if i is not None:
+            feats[i] = x
+        i = model._taps.get((name, "expansion"))
+        if i is not None:
+            feats[i] = expansion
+    boxes, logits = [], []
+    for f, pred in zip(feats, model.box_predictors):
+        b, c = pred(f)
+        boxes.append(b); logits.append(c)
+    return torch.cat(boxes, dim=1), torch.cat(logits, dim=1)
+
+
+# ----------------------------------------------------------------------------- data
+
+@dataclass
+class TileSet:
+    features: torch.Tensor  # [N, C, h, w] fp16 frozen-prefix output
+    labels: torch.Tensor    # [N, A] int8
+    targets: torch.Tensor   # [N, A, 4] fp16
+    n_persons: int
+    n_frames: int
+
+
+def build_tiles(model: SSD, det_cfg: DetectorConfig, n_frames: int, k: int, seed: int = 0,
+                frames_per_scene: int = 8, empty_keep: float = 0.3, log=print) -> TileSet:
+    """Render n_frames training frames, tile them as the service does, match anchors, and
+    cache the frozen prefix's features."""
+    detector = PersonDetector(model, det_cfg)
+    anchors = model.anchors(tuple(model.spec.input_hw))
+    rng = np.random.default_rng([seed, 21])
+    feats, labels, targets = [], [], []
+    n_persons = 0
+    done = 0
+    scene = 0
+    t0 = time.monotonic()
+    batch_imgs: list[np.ndarray] = []
+
+    def flush():
+        if not batch_imgs:
+            return
+        x = model.preprocess(torch.from_numpy(np.stack(batch_imgs)))
+        with torch.inference_mode():
+            feats.append(run_prefix(model, x.contiguous(memory_format=torch.channels_last),
+                                    k).half().contiguous())
+        batch_imgs.clear()
+
+    while done < n_frames:
+        s = TRAIN_SEED_BASE + seed * 10_000 + scene
+        terrain = TRAIN_TERRAINS[scene % len(TRAIN_TERRAINS)]
+        scene += 1
+        per = min(frames_per_scene, n_frames - done)
+        frames = render_frames(s, terrain, [(10.0, 25.0)], per, randomise=True)
+        for lf in frames:
+            ppx = frame_person_px(lf, det_cfg.person_width_m) * rng.uniform(0.85, 1.2)
+            tiles = detector.plan(lf.image_rgb.shape[:2], ppx)
+            for ex in tile_examples(lf, tiles, detector.input_hw):
+                if len(ex.boxes) == 0 and rng.uniform() > empty_keep:
+                    continue
+                lab, tgt = match_anchors(anchors, ex.boxes, ex.ignore, model.spec.box_scale)
+                labels.append(lab); targets.append(tgt.half())
+                n_persons += len(ex.boxes)
+                batch_imgs.append(ex.image)
+                if len(batch_imgs) == 32:
+                    flush()
+        done += len(frames)
+        if scene % 10 == 0:
+            log(f"  {done}/{n_frames} frames, {len(labels)} tiles, {n_persons} persons "
+                f"({time.monotonic() - t0:.0f} s)")
+    flush()
+    return TileSet(torch.cat(feats), torch.stack(labels), torch.stack(targets), n_persons, done)
+
+
+# ----------------------------------------------------------------------------- training
+
+def finetune(model: SSD, det_cfg: DetectorConfig, n_frames: int = 400, epochs: int = 6,
+             batch: int = 16, lr: float = 3e-4, freeze_through: str = "expanded_conv_5",
+             seed: int = 0, log=print) -> dict:
+    """Fine-tune `model` in place; returns a summary (counts, losses, seconds)."""
+    if n_frames < 1 or epochs < 1 or batch < 1:
+        raise ValueError(f"finetune needs frames, epochs and batch >= 1, got {n_frames}, "
+                         f"{epochs}, {batch}")
+    torch.manual_seed(seed)
+    torch.set_num_threads(det_cfg.threads)
+    torch.set_flush_denormal(True)
+    t0 = time.monotonic()
+    model.eval()
+    k = split_point(model, freeze_through)
+    log(f"rendering {n_frames} training frames (seeds from {TRAIN_SEED_BASE + seed * 10_000}, "
+        f"terrains {', '.join(TRAIN_TERRAINS)})")
+    data = build_tiles(model, det_cfg, n_frames, k, seed=seed, log=log)
+    t_data = time.monotonic() - t0
+    n = len(data.labels)
+    log(f"{n} tiles ({data.n_persons} persons) from {data.n_frames} frames in {t_data:.0f} s")
+    names = list(model.features.keys())
+    params = []
+    for i, name in enumerate(names):
+        for p in model.features[name].parameters():
+            p.requires_grad_(i >= k)
+            if i >= k:
+                params.append(p)
+    params += list(model.box_predictors.parameters())
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
+    steps = epochs * math.ceil(n / batch)
+    warm = max(1, steps // 20)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda i: min(1.0, (i + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(i, steps) / steps)))
+    model.train()
+    gen = torch.Generator().manual_seed(seed)
+    history = []
+    for ep in range(epochs):
+        order = torch.randperm(n, generator=gen)
+        tot_c = tot_b = 0.0
+        nb = 0
+        te = time.monotonic()
+        for i in range(0, n, batch):
+            idx = order[i:i + batch]
+            x = data.features[idx].float().contiguous(memory_format=torch.channels_last)
+            rel, logits = run_suffix(model, x, k)
+            cls, box = ssd_loss(rel, logits, data.labels[idx], data.targets[idx])
+            loss = cls + box
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 10.0)
+            opt.step(); sched.step()
+            tot_c += float(cls.detach()); tot_b += float(box.detach()); nb += 1
+        history.append({"epoch": ep + 1, "cls": round(tot_c / nb, 4), "box": round(tot_b / nb, 4),
+                        "s": round(time.monotonic() - te, 1)})
+        log(f"epoch {ep + 1}/{epochs}: cls {tot_c / nb:.4f} box {tot_b / nb:.4f} "
+            f"({time.monotonic() - te:.0f} s)")
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return {"frames": data.n_frames, "tiles": n, "persons": data.n_persons, "epochs": epochs,
+            "batch": batch, "lr": lr, "freeze_through": freeze_through, "seed": seed,
+            "data_s": round(t_data, 1), "total_s": round(time.monotonic() - t0, 1),
+            "history": history}
