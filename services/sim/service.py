@@ -231,7 +231,12 @@ class MavlinkLink:
         except OSError as exc:   # a port taken (another sim of the same vehicle?)
             raise RuntimeError(f"{exc}: set mavlink_gateway ports or stop the other run") from None
         self.quad = quad
-        self.armed = True   # the endpoint owns arming; truth reports it as armed
+
+    @property
+    def armed(self) -> bool:
+        """The endpoint's autopilot owns arming (reported on `truth`)."""
+        ap = getattr(self.ep, "ap", None)
+        return bool(getattr(ap, "armed", True))
 
     def decide(self, t: float, dt: float):
         sp = self.ep.step(t, dt)
