@@ -206,10 +206,16 @@ class CameraWorker:
         self._thread = threading.Thread(target=self._run, daemon=True, name="camera")
         self._thread.start()
 
+    # Below this height the camera sees nothing useful (it sits 5 cm under the body, so on the
+    # ground it is at or below the ground plane): no frame, and no error either.
+    MIN_RENDER_ALT_M = 1.0
+
     def offer(self, snap: PoseSnapshot, missed_slots: int = 0) -> bool:
         with self._cv:
             if self.camera is None:
                 return False   # world not generated yet: no camera, nothing skipped
+            if snap.pos[2] < self.MIN_RENDER_ALT_M:
+                return False
             self.skipped += missed_slots
             if self._busy or self._pending is not None:
                 self.skipped += 1
