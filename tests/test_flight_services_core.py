@@ -190,7 +190,7 @@ def test_camera_worker_skips_instead_of_queueing():
             return t
 
     w = CameraWorker(published.append, camera=None)
-    snap = PoseSnapshot(0.0, np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3))
+    snap = PoseSnapshot(0.0, np.array([0.0, 0.0, 15.0]), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3))
     assert not w.offer(snap) and w.skipped == 0   # no world yet: nothing rendered or counted
     w.camera = SlowCamera()
     assert w.offer(snap)
