@@ -49,6 +49,7 @@ def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_pat
             p.stop()
         obs.close()
     s0, s1 = obs.last_status("v0"), obs.last_status("v1")
+    assert s1.state == "LOST" and s1.detail.startswith("lost: liveliness gone"), s1
     # v1's count stopped when it died (at most one lane finished between status and kill);
     # v0 flew its own lanes and every lane v1 had left.
     assert v1_done <= s1.lanes_done <= v1_done + 1, s1

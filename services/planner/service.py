@@ -81,6 +81,7 @@ class Slot:
     last_mode: str = ""
     next_frame_t: float = -math.inf
     frozen_at: float | None = None          # sim time its mission clock stopped (stalled)
+    disarmed_since: float | None = None     # wall time it was seen disarmed in flight
     detail: str = ""
 
 
@@ -457,6 +458,14 @@ class PlannerService:
             return
         if not slot.started or slot.finished:
             return
+        # Disarmed under a flying mission (autopilot restarted, crash, pilot kill switch);
+        # RTL and LAND excluded: the autopilot may land and disarm before the plan's clock.
+        vs = self._state(v)
+        flying = slot.arm is not None and slot.arm.ready and slot.mm.state in TAKERS
+        if flying and vs is not None and not vs.armed and (st is None or not st.armed):
+            slot.disarmed_since = slot.disarmed_since or wall
+        else:
+            slot.disarmed_since = None
         why = None
         if slot.seen_alive and not alive and gone is not None \
                 and wall - gone > self.s.loss_timeout_wall_s:
@@ -464,6 +473,9 @@ class PlannerService:
         elif slot.seen_connected and disc is not None and \
                 wall - disc > self.s.loss_timeout_wall_s:
             why = f"autopilot disconnected for {wall - disc:.1f} s"
+        elif slot.disarmed_since is not None and \
+                wall - slot.disarmed_since > self.s.loss_timeout_wall_s:
+            why = f"disarmed in flight for {wall - slot.disarmed_since:.1f} s"
         if why is None:
             return
         slot.lost = True
@@ -665,8 +677,12 @@ class PlannerService:
 
     # ------------------------------------------------------------------ status
     def display_state(self, slot: Slot) -> str:
+        if slot.lost:
+            return "LOST"
         if slot.mm.state == State.DONE and not slot.finished:
             return State.LAND.value  # touched down, not yet disarmed
+        if slot.finished and slot.dropped and slot.mm.state not in (State.IDLE, State.DONE):
+            return State.DONE.value  # back on the ground after being lost
         return slot.mm.state.value
 
     def publish_status(self) -> None:
