@@ -60,3 +60,50 @@ def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_pat
     assert "v1 lost" in done
     print(f"fleet: v1 killed after {v1_done} lane(s); v0 flew {s0.lanes_done} lanes; "
           f"coverage {s0.coverage:.3f}; {done}")
+
+
+def test_energy_reserve_rtl_hands_lanes_over(router, tmp_path):
+    """v1's battery drains fast: it returns at the reserve (RTL), lands, and v0 flies the lanes it
+    left."""
+    cfg = run_config(router, vehicles=2)
+    planner = Proc(cfg, PLANNER, "v0", tmp_path)
+    v0 = Proc(cfg, VEHICLE, "v0", tmp_path, "--start=0,-5")
+    v1 = Proc(cfg, VEHICLE, "v1", tmp_path, "--start=4,-5", "--battery-drain=0.025")
+    obs = Observer(cfg)
+    seen, lock = set(), threading.Lock()
+
+    def on_state(key, msg: VehicleStateMsg):
+        with lock:
+            seen.add(key.split("/")[1])
+    obs.bus.subscribe_topic("state", on_state)
+    try:
+        assert wait_until(lambda: obs.last_status("v0") is not None and len(seen) == 2, 20), \
+            planner.log()
+        ans = obs.answer(obs.send("start", area=SMALL_AREA, crs_enu=True))
+        assert ans is not None and ans.accepted, obs.texts()
+        total = sum(obs.plans[v][0].lanes for v in ("v0", "v1"))
+        assert wait_until(lambda: obs.has_text("v1: ", "-> RTL (energy reserve reached)"), 40), \
+            obs.texts()
+        assert wait_until(lambda: obs.has_text("v1 ended its search early", "v0 takes"), 5), \
+            obs.texts()
+        assert wait_until(lambda: obs.has_text("mission 'm1' complete"), 90), \
+            (obs.texts(), planner.log())
+    finally:
+        for p in (planner, v0, v1):
+            p.stop()
+        obs.close()
+    s0, s1 = obs.last_status("v0"), obs.last_status("v1")
+    assert s1.state == "DONE" and s1.lanes_done < 3, s1
+    assert s0.lanes_done == s0.lanes_total == total - s1.lanes_done, s0
+    assert s0.coverage >= 0.95, s0
+    # It turned back when what was left above the reserve ran out (drain ~1.7 Wh per sim s,
+    # statuses every 0.5 s sim): searching with energy above the reserve, returning without.
+    hist = obs.status["v1"]
+    i_rtl = next(i for i, m in enumerate(hist) if m.state == "RTL")
+    before = [m for m in hist[:i_rtl] if m.state == "SEARCH"]
+    assert before and before[-1].energy_left_wh > 0 > hist[i_rtl].energy_left_wh - 2.0, \
+        (before[-1:], hist[i_rtl])
+    print(f"energy: v1 turned back after {s1.lanes_done} lane(s) with "
+          f"{hist[i_rtl].energy_left_wh:.2f} Wh above the reserve (last search status "
+          f"{before[-1].energy_left_wh:.2f} Wh); v0 flew {s0.lanes_done}; coverage "
+          f"{s0.coverage:.3f}")

@@ -11,7 +11,8 @@ service over the real bus without the flight stack (tests, planner development):
   references stream, arm (the first --refuse-arm tries are refused), disarm only on the
   ground, land, rtl, hold; auto-disarms 1 s after touching down from a flight (PX4
   COM_DISARM_LAND) or 10 s after arming without taking off (COM_DISARM_PRFLT);
-- holds liveliness tokens for "mavlink_gateway" and "controller" of its vehicle.
+- holds liveliness tokens for "mavlink_gateway" and "controller" of its vehicle;
+- with --battery-drain, reports a battery fraction that drains while armed.
 """
 from __future__ import annotations
 
@@ -37,6 +38,9 @@ def add_args(p) -> None:
     p.add_argument("--refuse-arm", type=int, default=0, help="refuse this many arm requests")
     p.add_argument("--start", default="0,0", help="ground start position x,y [m ENU]")
     p.add_argument("--home", default="", help="geodetic home lat,lon reported in the status")
+    p.add_argument("--battery-drain", type=float, default=0.0,
+                   help="battery fraction used per sim second while armed (0: no battery "
+                        "reading, NaN in the status)")
 
 
 def run(ctx: ServiceContext) -> None:
@@ -54,6 +58,7 @@ def run(ctx: ServiceContext) -> None:
     armed, mode, flew = False, "POSCTL", False
     refuse = int(args.refuse_arm)
     armed_at, ground_since = 0.0, None
+    battery = 1.0
     speed = clock.speed
     loop_dt = max(1.0 / (100.0 * speed), 1.0 / 200.0)
     status_dt = max(0.5 / speed, 0.1)
@@ -113,6 +118,8 @@ def run(ctx: ServiceContext) -> None:
             if not armed:
                 vel = np.zeros(3)
             pos = pos + vel * dt
+            if armed:
+                battery = max(0.0, battery - args.battery_drain * dt)
             if pos[2] <= 0.0:
                 pos[2] = 0.0
                 vel[2] = max(vel[2], 0.0)
@@ -134,6 +141,7 @@ def run(ctx: ServiceContext) -> None:
                 bus.publish("autopilot/status", AutopilotStatusMsg(
                     stamp=t, connected=True, armed=armed, mode=mode, landed=landed,
                     home_lat=home[0], home_lon=home[1], home_alt=0.0 if args.home else math.nan,
+                    battery_frac=battery if args.battery_drain > 0 else math.nan,
                     setpoint_hz=0.0), vehicle=v)
             ctx.stopping.wait(max(0.0, loop_dt - (time.monotonic() - w0)))
     finally:
