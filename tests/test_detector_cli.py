@@ -18,7 +18,7 @@ def weights():
 
 def test_detect_json_format(capsys):
     imgs = [str(FIX / "astronaut.jpg"), str(FIX / "coffee.jpg")]
-    assert main(["detect", *imgs, "--no-tiling", "--json"]) == 0
+    assert main(["detect", *imgs, "--no-tiling", "--json", "--weights", "pretrained"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert [r["image"] for r in out] == imgs
     ast, coffee = out
@@ -29,6 +29,7 @@ def test_detect_json_format(capsys):
     assert d["score"] >= 0.3
     x0, y0, x1, y1 = d["box_xyxy_px"]
     assert 0 <= x0 < x1 <= 512 and 0 <= y0 < y1 <= 512  # pixels of the 512 x 512 original
+    # the default weights (fine-tuned on the sim's view, committed) through the tiled path
     assert main(["detect", imgs[0], "--json", "--altitude", "15"]) == 0
     tiled = json.loads(capsys.readouterr().out)
     assert tiled[0]["image"] == imgs[0]

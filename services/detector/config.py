@@ -44,19 +44,26 @@ class ConfirmationConfig(BaseModel):
 
 class DetectorConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    weights: str = Field("pretrained", description="pretrained | finetuned | PATH (.pt of ours "
-                                                   "or a TF OD API frozen .pb)")
+    weights: str = Field("finetuned", description="pretrained | finetuned | PATH (.pt of ours "
+                                                  "or a TF OD API frozen .pb); finetuned = "
+                                                  "trained on the sim's view (`sar detector "
+                                                  "finetune`), the default for the sim")
     cache_dir: str = Field("~/.cache/sar/detector",
                            description="where `sar detector fetch-weights` keeps the converted "
                                        "weights (and the original frozen graph)")
-    finetuned_path: str = Field("services/detector/weights/finetuned.pt",
+    finetuned_path: str = Field("services/detector/weights/ssdlite_sar_finetuned.pt",
                                 description="fine-tuned weights (relative to the repo root)")
     score_threshold: float = Field(0.3, ge=0.0, le=1.0)
     nms_iou: float = Field(0.6, gt=0.0, le=1.0, description="NMS IoU within a tile (the TF "
                                                              "graph's value)")
     merge_iou: float = Field(0.5, gt=0.0, le=1.0, description="NMS IoU across tiles, full frame")
     tiling: bool = True
-    target_person_px: float = Field(30.0, gt=0.0, description="body width wanted at model input")
+    target_person_px: float = Field(
+        25.0, gt=0.0, description="body width wanted at model input (the fine-tuned weights "
+                                  "are trained at this scale). 25, not 30: at 15 m a 1280 x 720 "
+                                  "frame then needs 8 tiles of 425 px (one batch, ~7 frames/s "
+                                  "on 2 threads); 26-30 px needs 15-18 tiles because of the "
+                                  "1.8 m overlap (3.6 frames/s)")
     person_width_m: float = Field(0.5, gt=0.0, description="body width used to size tiles")
     person_length_m: float = Field(1.8, gt=0.0, description="body length: tiles overlap by it "
                                                             "so a lying person fits in one")
@@ -69,5 +76,18 @@ class DetectorConfig(BaseModel):
                                                         "fastest per tile on 2 CPU threads; "
                                                         "32 thrashes the cache)")
     crop_margin: float = Field(0.5, ge=0.0, description="crop = box grown by this fraction")
+    # --- the service (services/detector/service.py)
+    queue_len: int = Field(2, ge=1, le=64, description="camera frames held while one is being "
+                                                       "processed; older ones are dropped")
+    min_altitude_m: float = Field(2.0, gt=0.0, description="frames taken lower than this "
+                                                           "(take-off, landing) are skipped")
+    republish_period_s: float = Field(5.0, gt=0.0, description="confirmed persons are sent "
+                                      "again this often (wall s) so late joiners get them")
+    crop_max_px: int = Field(128, ge=16, le=1024, description="longest side of the JPEG crop")
+    crop_jpeg_quality: int = Field(80, ge=10, le=100)
+    home_lat: float | None = Field(None, description="WGS-84 of the ENU origin, deg; unset: "
+                                   "taken from autopilot/status when the gateway reports it")
+    home_lon: float | None = None
+    home_alt: float = Field(0.0, description="m, with home_lat/home_lon")
     geolocation: GeolocationConfig = Field(default_factory=GeolocationConfig)
     confirmation: ConfirmationConfig = Field(default_factory=ConfirmationConfig)

@@ -1,0 +1,112 @@
+"""The detector service as a real process on a real Zenoh router: rendered camera frames in,
+detections + a confirmed person out; a corrupt JPEG and a frame without pose are dropped and
+counted in its health; missing weights end it with the set-up command and a non-zero code."""
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from conftest import REPO, wait_until
+from services.common import topics as tp
+from services.common.bus import Bus
+from services.common.messages import ServiceHealthMsg
+from services.detector.synth import LabelledFrame, camera_message
+from services.sim.camera import CameraRenderer, level_pose
+from services.sim.camera_config import CameraConfig, WorldConfig
+from services.sim.world import generate_world
+
+import cv2
+
+
+def _start(cfg, *extra_env):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
+    env["SAR_CONFIG_JSON"] = cfg.model_dump_json()
+    return subprocess.Popen([sys.executable, "-m", "services.detector.service", "--vehicle", "v0"],
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def _frames(n=5):
+    world = generate_world(WorldConfig(seed=8, terrain="meadow", origin_m=(-20, -20),
+                                       size_m=(60, 60), scatter_area_m=(0, 0, 20, 20),
+                                       n_persons=0, n_distractors=5, trees_per_ha=0))
+    world.add_person(10.0, 10.0, "lying", 0.4, oid=7)
+    world.add_person(13.0, 8.0, "sitting", 2.0, oid=8)
+    r = CameraRenderer(CameraConfig(), world, seed=9)
+    out = []
+    for i in range(n):
+        pos, q = level_pose(9.0 + 1.0 * i, 9.5, 15.0, yaw=0.2)
+        fr = r.render(pos, q)
+        out.append(LabelledFrame(cv2.cvtColor(fr.image, cv2.COLOR_BGR2RGB), 15.0, fr.pose.k, fr,
+                                 np.zeros((0, 4)), np.zeros((0, 4)), 0.0))
+    return out
+
+
+def test_service_detects_confirms_and_counts_bad_frames(cfg):
+    cfg = cfg.model_copy(deep=True)
+    cfg.detector.republish_period_s = 1.0
+    cfg.detector.home_lat, cfg.detector.home_lon = 47.4, 8.5
+    frames = _frames()
+    proc = _start(cfg)
+    try:
+        with Bus(cfg, "test", "v0", liveliness=False, health=False) as bus:
+            batches, persons, health = [], [], []
+            bus.subscribe_topic("detections", lambda k, m: batches.append(m), "v0")
+            bus.subscribe_topic("persons", lambda k, m: persons.append(m), "v0")
+            bus.subscribe(tp.health_key("v0", "detector"), ServiceHealthMsg,
+                          lambda k, m: health.append(m))
+            # ready = its loop runs (the info appears once the frame queue is subscribed)
+            assert wait_until(lambda: health and "frames_processed" in health[-1].info, 30), \
+                "detector never reported ready"
+            pub = bus.publisher("camera/frame")
+            corrupt = camera_message(frames[0], 100, 0.05)
+            corrupt.jpeg = corrupt.jpeg[:200] + b"\x00" * 50
+            nopose = camera_message(frames[0], 101, 0.06)
+            nopose.cam_q = [0.0, 0.0, 0.0, 0.0]
+            for m in (corrupt, nopose):
+                pub.put(m, stamp=m.stamp)
+                time.sleep(0.3)
+            for i, lf in enumerate(frames):
+                m = camera_message(lf, i, 0.1 * (i + 1))
+                pub.put(m, stamp=m.stamp)
+                # one at a time: the service keeps only the newest frames when it is behind
+                assert wait_until(lambda: any(b.frame_id == i for b in batches), 20), \
+                    f"no detections for frame {i}"
+            assert wait_until(lambda: persons, 10), "no confirmed person"
+            assert all(b.detections is not None for b in batches)
+            assert sum(len(b.detections) for b in batches) >= 3
+            d = next(d for b in batches for d in b.detections)
+            assert d.crop_jpeg[:2] == b"\xff\xd8" and d.world_pos[2] == 0.0
+            p = persons[0]
+            assert min(np.hypot(p.world_pos[0] - x, p.world_pos[1] - y)
+                       for x, y in ((10, 10), (13, 8))) < 1.5
+            assert abs(p.lat - 47.4) < 0.01 and p.n_frames >= 2
+            # the periodic republish: the same person arrives again without new frames
+            n = len(persons)
+            assert wait_until(lambda: len(persons) > n and persons[-1].person_id in
+                              {q.person_id for q in persons[:n]}, 5)
+
+            def counted():
+                info = health[-1].info if health else {}
+                rej = info.get("frames_rejected", {})
+                return (rej.get("corrupt_jpeg") == 1 and rej.get("missing_pose") == 1
+                        and info.get("frames_processed") == len(frames))
+            assert wait_until(counted, 5), health[-1].info
+            assert proc.poll() is None, "the detector died"
+    finally:
+        proc.terminate()
+        out = proc.communicate(timeout=10)[0]
+    assert proc.returncode == 0, out[-2000:]
+
+
+def test_service_without_weights_exits_with_setup_command(cfg, tmp_path):
+    cfg = cfg.model_copy(deep=True)
+    cfg.detector.weights = "pretrained"
+    cfg.detector.cache_dir = str(tmp_path / "empty-cache")
+    proc = _start(cfg)
+    out = proc.communicate(timeout=60)[0]
+    assert proc.returncode == 4, out[-2000:]
+    assert "sar detector fetch-weights" in out
