@@ -495,6 +495,7 @@ class PlannerService:
         pos = np.array([vs.pos[0] + slot.offset[0], vs.pos[1] + slot.offset[1], vs.pos[2]])
         if slot.mm.return_from(pos, "back after being lost"):
             slot.lost = False
+            slot.frozen_at = None  # the new return starts now, not after the lost time
             self.event(f"{v} is back; its lanes were reassigned: returning home", "warning")
         else:
             slot.finished = True
