@@ -9,9 +9,12 @@ import sys
 import time
 
 
-def _cfg(args):
+def _cfg(args, bench: bool = False):
     from services.common.cli import config_from_args
-    return config_from_args(args).detector
+    cfg = config_from_args(args).detector
+    if bench:
+        cfg.threads = cfg.bench_threads
+    return cfg
 
 
 def _load(cfg, weights: str | None):
@@ -68,7 +71,7 @@ def cmd_finetune(args) -> int:
     from services.detector.train import finetune
     from services.detector.weights import REPO_ROOT, resolve_weights
     from services.detector.convert import load_model
-    cfg = _cfg(args)
+    cfg = _cfg(args, bench=True)
     start = args.start or "pretrained"
     model = load_model(resolve_weights(start, cfg.cache_dir, cfg.finetuned_path))
     out = Path(args.out or cfg.finetuned_path).expanduser()
@@ -134,7 +137,7 @@ def bench_frame(detector, altitude_m: float = 15.0, width=1280, height=720, hfov
 
 
 def cmd_bench_latency(args) -> int:
-    cfg = _cfg(args)
+    cfg = _cfg(args, bench=True)
     det = _load(cfg, args.weights)
     out = {"weights": args.weights or cfg.weights, "threads": cfg.threads,
            "tile_ms": bench_tile_latency(det, n=args.n, batch=cfg.max_batch),
@@ -155,7 +158,7 @@ def cmd_bench_detector(args) -> int:
     from services.detector.pipeline import FramePipeline
     from services.detector.synth import camera_message
     from services.detector.weights import load_detector
-    cfg = _cfg(args)
+    cfg = _cfg(args, bench=True)
     log = (lambda m: print(m, file=sys.stderr, flush=True)) if not args.json else (lambda m: None)
     altitudes = [float(a) for a in args.altitudes]
     t0 = time.monotonic()

@@ -70,7 +70,12 @@ class DetectorConfig(BaseModel):
     tile_overlap_px: int = Field(32, ge=0, description="minimum overlap between neighbouring "
                                                        "tiles, source pixels")
     max_tiles: int = Field(64, ge=1, description="cap per frame (low altitude = many tiles)")
-    threads: int = Field(2, ge=1, le=64, description="torch intra-op threads")
+    # One thread in the service: beside the sim, gateway and controller on a 2-core machine,
+    # torch's OpenMP workers spin-wait for a busy core and a frame took 1.7 s on 2 threads
+    # against 0.26 s on 1 (measured with the demo running). Benches use bench_threads.
+    threads: int = Field(1, ge=1, le=64, description="torch intra-op threads (service, detect)")
+    bench_threads: int = Field(2, ge=1, le=64, description="torch threads for `sar bench detector*`"
+                                                           " and fine-tuning on a quiet machine")
     max_batch: int = Field(8, ge=1, le=256, description="tiles per forward: a frame's tiles go "
                                                         "through in batches of this many (8 is "
                                                         "fastest per tile on 2 CPU threads; "
