@@ -442,8 +442,10 @@ class Gateway:
             gap = (now - ts[-1]) * 1e3 if ts else math.nan
             return {"setpoint_hz": 0.0 if not ts else 1.0 / window, "max_gap_ms": gap}
         gaps = np.diff(ts)
-        tail = now - ts[-1] if self._streaming else 0.0
-        return {"setpoint_hz": (len(ts) - 1) / (ts[-1] - ts[0]),
+        # A stopped stream (controller silent) is a gap that is still growing, and a rate of 0:
+        # the figures must flag it, not replay the window from before it stopped.
+        tail = now - ts[-1]
+        return {"setpoint_hz": (len(ts) - 1) / (ts[-1] - ts[0]) if self._streaming else 0.0,
                 "max_gap_ms": float(max(gaps.max(), tail) * 1e3)}
 
     # ------------------------------------------------------------------ housekeeping

@@ -384,6 +384,20 @@ class MissionManager:
         self._start_rtl(reason)
         return True
 
+    def hold_at(self, pos) -> bool:
+        """Re-anchor a HOLD at `pos` (ENU): the autopilot's failsafe landed the vehicle while the
+        mission held, so a later resume must start from where it is, not from the air. False
+        unless holding."""
+        if self.state != State.HOLD:
+            return False
+        p = np.asarray(pos, float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"hold_at: position must be a finite (x, y, z), got {pos!r}")
+        self.last_ref = Reference(t=self.t, pos=p.copy(), yaw=self._yaw())
+        self._set_traj(Trajectory.through(p[None, :], [], self.cfg.limits, t0=0.0,
+                                          initial_yaw=self._yaw()))
+        return True
+
     # --- helpers ----------------------------------------------------------------------------------
     def _go(self, new: State, reason: str) -> None:
         if new != self.state:

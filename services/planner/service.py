@@ -82,6 +82,9 @@ class Slot:
     next_frame_t: float = -math.inf
     frozen_at: float | None = None          # sim time its mission clock stopped (stalled)
     disarmed_since: float | None = None     # wall time it was seen disarmed in flight
+    failsafe_hold: bool = False             # held because the autopilot's failsafe took over
+    rearm: ArmSequence | None = None        # re-arming after a failsafe landing
+    offboard_retry_wall: float = -math.inf  # next OFFBOARD request after a failsafe
     detail: str = ""
 
 
@@ -412,7 +415,7 @@ class PlannerService:
             slot = m.slots.get(v) if m is not None else None
             if slot is None:
                 continue
-            for seq in (slot.arm, slot.land):
+            for seq in (slot.arm, slot.land, slot.rearm):
                 if seq is not None:
                     seq.on_ack(ack.command_id, ack.accepted, ack.result, t)
             if not ack.accepted and ack.command_id.startswith("planner-"):
@@ -461,7 +464,8 @@ class PlannerService:
         # Disarmed under a flying mission (autopilot restarted, crash, pilot kill switch);
         # RTL and LAND excluded: the autopilot may land and disarm before the plan's clock.
         vs = self._state(v)
-        flying = slot.arm is not None and slot.arm.ready and slot.mm.state in TAKERS
+        flying = slot.arm is not None and slot.arm.ready and slot.mm.state in TAKERS \
+            and not slot.failsafe_hold   # a failsafe landing is recovered, not lost
         if flying and vs is not None and not vs.armed and (st is None or not st.armed):
             slot.disarmed_since = slot.disarmed_since or wall
         else:
@@ -606,17 +610,30 @@ class PlannerService:
             if slot.arm.failed:
                 mm.command("abort")
             inputs.autopilot_ready = slot.arm.ready
-        # Autopilot left OFFBOARD under an airborne mission (pilot or failsafe): hold.
+        # Autopilot left OFFBOARD under an airborne mission: hold. The pilot's or operator's
+        # hold waits for resume; the failsafe's (setpoints stopped) resumes by itself once the
+        # controller streams again (_recover_failsafe).
         mode = st.mode if st else slot.last_mode
         if mm.state not in GROUND and slot.arm is not None and slot.arm.ready and mode:
             if "OFFBOARD" in slot.last_mode.upper() and "OFFBOARD" not in mode.upper():
-                self.event(f"{v}: autopilot left OFFBOARD (now {mode}"
-                           f"{', failsafe ' + st.failsafe if st and st.failsafe else ''}); "
-                           "the mission holds until resumed", "warning")
-                if mm.state not in (State.HOLD, State.LAND, State.RTL):
+                by_failsafe = bool(st and st.failsafe)   # the autopilot's own flag
+                if by_failsafe and mm.state not in (State.HOLD, State.LAND, State.RTL):
+                    self.event(f"{v}: autopilot left OFFBOARD (now {mode}, failsafe "
+                               f"{st.failsafe}); "
+                               "holding until the controller streams again", "warning")
                     mm.command("pause")
+                    slot.failsafe_hold = True
+                else:
+                    self.event(f"{v}: autopilot left OFFBOARD (now {mode}"
+                               f"{', failsafe ' + st.failsafe if st and st.failsafe else ''}); "
+                               "the mission holds until resumed", "warning")
+                    if mm.state not in (State.HOLD, State.LAND, State.RTL):
+                        mm.command("pause")
         if mode:
             slot.last_mode = mode
+        if slot.failsafe_hold:
+            self._recover_failsafe(slot, st, vs_msg, t, wall, bool(armed), connected,
+                                   bool(inputs.services_ready))
         if slot.pending_persons and mm.state == State.SEARCH:
             inputs.person_xy = tuple(slot.pending_persons.pop(0))
         out = mm.tick(t, vs, inputs)
@@ -669,6 +686,58 @@ class PlannerService:
                 (mm.state in (State.RTL, State.LAND, State.DONE, State.IDLE)) and \
                 mm.remaining_search() is not None:
             self._drop_out(m, slot, f"ended its search early ({mm.state.value})")
+
+    def _controller_streaming(self, v: str, st: AutopilotStatusMsg | None) -> bool:
+        """The controller's token is up and the gateway is sending its setpoints."""
+        with self.lock:
+            up = "controller" in self.alive[v]
+        return up and st is not None and st.connected and st.setpoint_hz > 0.0
+
+    def _recover_failsafe(self, slot: Slot, st, vs_msg, t: float, wall: float, armed: bool,
+                          connected: bool, services_ok: bool) -> None:
+        """After the autopilot's offboard-loss failsafe: once the controller streams again, back
+        to OFFBOARD (re-arm first if the failsafe landed and disarmed) and resume the search."""
+        v, mm = slot.vehicle, slot.mm
+        if mm.state != State.HOLD:        # the operator took over (rtl, land, resume)
+            slot.failsafe_hold, slot.rearm = False, None
+            return
+        if slot.rearm is None and not armed and st is not None and st.landed:
+            # Landed and disarmed by the failsafe: hold on the ground, take off again later.
+            if vs_msg is not None:
+                mm.hold_at([vs_msg.pos[0] + slot.offset[0], vs_msg.pos[1] + slot.offset[1],
+                            vs_msg.pos[2]])
+            slot.rearm = ArmSequence(v, self.s)
+            self.event(f"{v}: landed and disarmed by the failsafe; re-arming when the "
+                       "controller streams again", "warning")
+        if slot.rearm is not None:
+            req = slot.rearm.step(t, wall, connected=connected, services_ok=services_ok,
+                                  mode=st.mode if st else "", armed=armed)
+            if req:
+                self.send_autopilot(v, req)
+            slot.detail = "failsafe recovery: " + slot.rearm.describe()
+            if slot.rearm.failed:
+                self.event(f"{v}: re-arming after the failsafe failed ({slot.rearm.failure}); "
+                           "the mission holds until resumed", "error")
+                slot.failsafe_hold, slot.rearm = False, None
+                return
+            if not slot.rearm.ready:
+                return
+        elif not self._controller_streaming(v, st):
+            return
+        elif "OFFBOARD" not in (st.mode or "").upper():
+            if wall >= slot.offboard_retry_wall:
+                from services.planner.service_autopilot import new_command_id
+                slot.offboard_retry_wall = wall + self.s.command_retry_s / self.ctx.clock.speed
+                self.send_autopilot(v, Request("offboard", new_command_id(v, "offboard")))
+            return
+        if vs_msg is not None:   # resume from where the failsafe left it (held, descended)
+            mm.hold_at([vs_msg.pos[0] + slot.offset[0], vs_msg.pos[1] + slot.offset[1],
+                        vs_msg.pos[2]])
+        res = mm.command("resume")
+        slot.failsafe_hold, slot.rearm = False, None
+        slot.detail = ""
+        self.event(f"{v}: controller streaming again, autopilot in OFFBOARD: "
+                   f"{res.reason}", "info" if res.accepted else "warning")
 
     def _publish_ref(self, v, pos, vel, acc, yaw, yaw_rate, mode, t) -> None:
         self.bus.publish("reference", ReferenceMsg(
