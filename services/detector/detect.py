@@ -60,8 +60,8 @@ class PersonDetector:
         torch.set_num_threads(self.cfg.threads)
         # Dark or flat image regions drive activations into float32 denormals, which are
         # ~10x slower on x86 (a HERIDAL frame's tiles took 1.5 s per batch of 8 instead of
-        # 0.12 s). Flushing them to zero changes no detection.
-        torch.set_flush_denormal(True)
+        # 0.12 s). Flushing them to zero changes no detection. It is a process-wide FPU mode,
+        # so it is switched on around our forward passes only (see _forward).
         self.model = model.eval().to(memory_format=torch.channels_last)
         self.input_hw = tuple(model.spec.input_hw)
         self.person_label_ids = [k for k, v in model.spec.labels.items() if v == "person"]
@@ -69,8 +69,12 @@ class PersonDetector:
     def _forward(self, batch_uint8: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         n = self.cfg.max_batch
         out = []
-        for i in range(0, len(batch_uint8), n):
-            out += self._forward_batch(batch_uint8[i:i + n])
+        torch.set_flush_denormal(True)
+        try:
+            for i in range(0, len(batch_uint8), n):
+                out += self._forward_batch(batch_uint8[i:i + n])
+        finally:
+            torch.set_flush_denormal(False)
         return out
 
     def _forward_batch(self, batch_uint8: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -204,12 +204,19 @@ def finetune(model: SSD, det_cfg: DetectorConfig, n_frames: int = 400, epochs: i
              batch: int = 16, lr: float = 3e-4, freeze_through: str = "expanded_conv_5",
              seed: int = 0, log=print) -> dict:
     """Fine-tune `model` in place; returns a summary (counts, losses, seconds)."""
+    torch.set_flush_denormal(True)  # a process-wide FPU mode: restored on the way out
+    try:
+        return _finetune(model, det_cfg, n_frames, epochs, batch, lr, freeze_through, seed, log)
+    finally:
+        torch.set_flush_denormal(False)
+
+
+def _finetune(model, det_cfg, n_frames, epochs, batch, lr, freeze_through, seed, log) -> dict:
     if n_frames < 1 or epochs < 1 or batch < 1:
         raise ValueError(f"finetune needs frames, epochs and batch >= 1, got {n_frames}, "
                          f"{epochs}, {batch}")
     torch.manual_seed(seed)
     torch.set_num_threads(det_cfg.threads)
-    torch.set_flush_denormal(True)
     t0 = time.monotonic()
     model.eval()
     k = split_point(model, freeze_through)
