@@ -126,6 +126,12 @@ class Gateway:
         self._state_tb: collections.OrderedDict = collections.OrderedDict()   # stamp -> time_boot_ms
         self._connected = False
         self._warned_params = False
+        # receive-side link health: arrival times and MAVLink sequence gaps of the autopilot's
+        # messages (what a lossy or delaying link shows on this side)
+        self._rx_times: collections.deque = collections.deque(maxlen=20000)
+        self._rx_seq: dict[tuple[int, int], int] = {}
+        self.rx_received = 0
+        self.rx_lost = 0
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> "Gateway":
@@ -221,12 +227,42 @@ class Gateway:
                     self.conn.clients_last_alive[addr] = time.time()
                     self.conn.clients = {addr}   # replies go to the autopilot alone
                 self.conn.clients_last_alive[addr] = time.time()
+            self._rx_note(msgs)
             for m in msgs:
                 try:
                     self._handle(m)
                 except Exception:
                     self.stats.bad("handler error")
                     log.exception("handling %s failed", m.get_type())
+
+    def _rx_note(self, msgs) -> None:
+        """Count the autopilot's messages, and those its sequence numbers say went missing."""
+        now = time.monotonic()
+        for m in msgs:
+            if m.get_srcSystem() != self.target_system:
+                continue
+            src = (m.get_srcSystem(), m.get_srcComponent())
+            seq = m.get_seq()
+            last = self._rx_seq.get(src)
+            if last is not None:
+                missing = (seq - last - 1) % 256
+                if missing < 128:      # a larger jump is a reordered or repeated frame
+                    self.rx_lost += missing
+            self._rx_seq[src] = seq
+            self.rx_received += 1
+            self._rx_times.append(now)
+
+    def rx_figures(self, window_s: float | None = None) -> dict:
+        """Largest gap [ms] between the autopilot's messages over the window (the silence now
+        included), and the fraction of its messages lost so far (MAVLink sequence gaps)."""
+        window = window_s or self.cfg.health_window_s
+        now = time.monotonic()
+        ts = [t for t in list(self._rx_times) if now - t <= window]
+        gap = max([*(np.diff(ts) if len(ts) > 1 else []), now - ts[-1]]) if ts else math.nan
+        total = self.rx_received + self.rx_lost
+        return {"rx_max_gap_ms": float(gap * 1e3) if math.isfinite(gap) else None,
+                "rx_lost": self.rx_lost,
+                "rx_loss_frac": round(self.rx_lost / total, 4) if total else 0.0}
 
     def _handle(self, m) -> None:
         kind = m.get_type()
@@ -505,6 +541,7 @@ class Gateway:
              "streaming": self._streaming, "setpoints_sent": self.setpoints_sent,
              "signing": bool(self.cfg.signing_key)}
         d.update(self.stats.snapshot())
+        d.update(self.rx_figures())
         return d
 
     # ------------------------------------------------------------------ parameters

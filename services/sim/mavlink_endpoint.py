@@ -79,6 +79,9 @@ class _Link:
 
     def send(self, msg) -> None:
         buf = msg.pack(self.mav)
+        # pack() alone leaves the sequence number as it is (MAVLink.send() would step it): step
+        # it, as PX4 does, so the receiver can count lost frames from the gaps
+        self.mav.seq = (self.mav.seq + 1) % 256
         for addr in (self.remote, self.peer):
             if addr is None:
                 continue

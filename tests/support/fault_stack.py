@@ -101,6 +101,8 @@ class Chain:
         assert wait_until(lambda: rec.has_text("mission 'm1' complete"), timeout, 0.2), \
             (rec.states_seen("v0"), rec.texts())
         assert wait_until(lambda: rec.has_text("v0: landed and disarmed"), 30, 0.2), rec.texts()
+        # mission/status comes at 2 Hz sim: the one after the event shows DONE
+        wait_until(lambda: rec.last_status("v0").state == "DONE", 10, 0.1)
         return rec.last_status("v0")
 
 

@@ -1,0 +1,76 @@
+"""Loss and delay on the MAVLink link, through a lossy/delaying UDP relay the test puts between
+the sim's endpoint and the gateway (real chain, mission flying): the gateway's link health
+flags it (latency from TIMESYNC; receive-side loss from MAVLink sequence numbers), and the
+autopilot's offboard-loss failsafe fires when the setpoints stop for COM_OF_LOSS_T, not before
+(a shorter gap, a delay or a 20 % loss do not trip it); after the gap the mission resumes."""
+from __future__ import annotations
+
+import time
+
+from conftest import free_udp_port, wait_until
+from services.common.messages import ServiceHealthMsg
+from support.fault_relay import UdpRelay
+from support.fault_stack import Chain, chain_config
+
+SPEED = 2.0
+
+
+def _failsafes(rec, since: float) -> list:
+    return [a for a in rec.ap_since(since) if a.failsafe]
+
+
+def test_mavlink_loss_delay_flagged_and_failsafe_at_threshold(tmp_path):
+    gw_port = free_udp_port()
+    cfg = chain_config(speed=SPEED, **{"mavlink_gateway.connection": f"udpin:127.0.0.1:{gw_port}"})
+    ap = cfg.mavlink_gateway
+    relay = UdpRelay((ap.host, ap.autopilot_port), ("127.0.0.1", gw_port), seed=1)
+    cfg.mavlink_gateway.gateway_port = relay.listen_port     # the sim sends to the relay
+    loss_t_wall = cfg.sim.failsafe.loss_timeout_s / SPEED    # COM_OF_LOSS_T in wall seconds
+    relay.start()
+    try:
+        with Chain(cfg, tmp_path) as ch:
+            rec = ch.rec
+            health: list = []
+            rec.bus.subscribe("sar/v0/health/mavlink_gateway", ServiceHealthMsg,
+                              lambda k, m: health.append(m.info))
+            ch.start_mission()
+            ch.wait_search()
+            # 1. delay: 60 ms each way shows as link latency; no failsafe
+            t0 = time.monotonic()
+            relay.set(delay_s=0.06)
+            assert wait_until(lambda: (a := rec.last_ap()) is not None and a.latency_ms > 45,
+                              8), rec.last_ap()
+            relay.set(delay_s=0.0)
+            # 2. 20 % loss both ways: counted on the gateway's side from sequence gaps
+            assert wait_until(lambda: health and "rx_lost" in health[-1], 5), health[-1:]
+            h0 = health[-1]
+            relay.set(loss=0.2)
+            time.sleep(4.0)
+            relay.set(loss=0.0)
+            assert wait_until(lambda: len(health) >= 2 and health[-1] is not h0, 3)
+            h1 = health[-1]
+            lost = h1["rx_lost"] - h0["rx_lost"]
+            got = h1["messages"] - h0["messages"]
+            assert lost > 0 and 0.1 < lost / (lost + got) < 0.3, (h0, h1)
+            # 3. setpoints cut for half COM_OF_LOSS_T: no failsafe
+            time.sleep(0.5)
+            relay.blackout(0.5 * loss_t_wall, "up")
+            time.sleep(1.5)
+            assert not _failsafes(rec, t0), _failsafes(rec, t0)[:1]
+            assert not rec.has_text("Failsafe"), rec.texts()
+            # 4. setpoints cut for 6 x COM_OF_LOSS_T: the failsafe fires at the threshold
+            t_cut = relay.blackout(6 * loss_t_wall, "up")
+            fired = []
+            assert wait_until(lambda: bool(fired.extend(
+                time.monotonic() for t in rec.texts() if "Failsafe: offboard lost" in t)
+                or fired), 10, 0.01), rec.texts()
+            after = fired[0] - t_cut
+            assert 0.9 * loss_t_wall <= after <= loss_t_wall + 1.0, (after, loss_t_wall)
+            assert wait_until(lambda: rec.has_text("holding until the controller streams"), 5)
+            # 5. the link back: the autopilot takes the setpoints again, the mission goes on
+            assert wait_until(lambda: rec.has_text("controller streaming again"), 30), rec.texts()
+            assert wait_until(lambda: (s := rec.last_status("v0")) is not None
+                              and s.state in ("RESUME", "SEARCH"), 10), rec.states_seen("v0")
+    finally:
+        relay.close()
+    assert relay.counts["dropped_up"] > 0 and relay.counts["dropped_down"] > 0, relay.counts
