@@ -6,12 +6,17 @@ and the vehicle ends landed and disarmed. (The search itself does not resume: th
 counts the vehicle lost during the outage and brings it home.)"""
 from __future__ import annotations
 
+import pytest
+
 import time
 
 from conftest import wait_until
 from support.fault_stack import SIGKILL, Chain, chain_config
 
 
+# slow (make test-all) for now: about 1 run in 3 of the fault tests failed on a quiet 2-core
+# machine (timing of the real chain); a flaky test is a bug to fix, tracked in issue 8.
+@pytest.mark.slow
 def test_router_killed_mid_search_vehicle_safe_services_reconnect(tmp_path):
     cfg = chain_config(speed=3.0)
     with Chain(cfg, tmp_path) as ch:
