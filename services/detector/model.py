@@ -232,9 +232,11 @@ class SSD(nn.Module):
                 raise ValueError(f"feature map tap {block!r} names no block")
         self._taps = {(b, w): i for i, (b, w) in enumerate(spec.taps)}
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, start: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+        """Box encodings and class logits. `start` > 0 runs from that block on, x being the
+        output of the block before it (fine-tuning caches the frozen stem's output)."""
         feats: list[torch.Tensor | None] = [None] * len(self._taps)
-        for name, block in self.features.items():
+        for name, block in list(self.features.items())[start:]:
             x, expansion = block(x)
             i = self._taps.get((name, "output"))
             if i is not None:

@@ -122,20 +122,7 @@ def run_prefix(model: SSD, x: torch.Tensor, k: int) -> torch.Tensor:
 
 def run_suffix(model: SSD, x: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """SSD.forward from block k on (same taps and predictors)."""
-    feats = [None] * len(model._taps)
-    for name in list(model.features.keys())[k:]:
-        x, expansion = model.features[name](x)
-        i = model._taps.get((name, "output"))
-        if i is not None:
-            feats[i] = x
-        i = model._taps.get((name, "expansion"))
-        if i is not None:
-            feats[i] = expansion
-    boxes, logits = [], []
-    for f, pred in zip(feats, model.box_predictors):
-        b, c = pred(f)
-        boxes.append(b); logits.append(c)
-    return torch.cat(boxes, dim=1), torch.cat(logits, dim=1)
+    return model(x, start=k)
 
 
 # ----------------------------------------------------------------------------- data
