@@ -1,4 +1,5 @@
-"""The torch SSDLite reproduces the original TF frozen graph on real photos.
+"""The torch SSDLite reproduces the original TF frozen graph on real photos, run by eager torch
+and by onnxruntime (the service's default backend).
 
 Fixture: tests/fixtures/detector/tf_outputs.json, made once by make_tf_fixture.py with
 tensorflow-cpu in a throwaway venv (not a project dependency). Photos: scikit-image's sample
@@ -18,6 +19,7 @@ from services.detector.boxes import box_iou
 from services.detector.config import DetectorConfig
 from services.detector.detect import PersonDetector
 from services.detector.model import tf_resize_bilinear
+from services.detector.runtime import BACKENDS, make_runner
 from services.detector.weights import fetch_pretrained, load_detector
 
 FIX = Path(__file__).parent / "fixtures" / "detector"
@@ -35,12 +37,17 @@ def _rgb(name):
     return cv2.cvtColor(cv2.imread(str(FIX / name), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
-def _forward(model, rgb):
+@pytest.fixture(scope="module")
+def runners(model):
+    """The network through each backend (services/detector/runtime.py)."""
+    return {b: make_runner(model, b, threads=1) for b in BACKENDS}
+
+
+def _forward(model, runner, rgb):
     x = torch.from_numpy(tf_resize_bilinear(rgb, *model.spec.input_hw)).permute(2, 0, 1)[None]
-    x = x * model.spec.preprocess_mul - model.spec.preprocess_sub
-    with torch.inference_mode():
-        rel, logits = model(x)
-        (b, s, c), = model.detect(x)
+    x = (x * model.spec.preprocess_mul - model.spec.preprocess_sub).numpy()
+    rel, logits = runner(x)
+    (b, s, c), = model.postprocess(rel, logits, tuple(x.shape[-2:]))
     return logits[0], b, s
 
 
@@ -57,12 +64,13 @@ def _match(boxes_a, scores_a, boxes_b, scores_b):
             for i in range(len(scores_a))]
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("name", sorted(REF["images"]))
-def test_torch_reproduces_tf_graph(model, name):
+def test_torch_reproduces_tf_graph(model, runners, name, backend):
     ref = REF["images"][name]
     rgb = _rgb(name)
     assert list(rgb.shape[:2]) == ref["shape_hw"]
-    logits, b, s = _forward(model, rgb)
+    logits, b, s = _forward(model, runners[backend], rgb)
     # raw person logits at the anchors TF ranked highest
     top = ref["raw_top_person_logits"]
     got = logits[top["anchor"], 1].numpy()
@@ -78,11 +86,13 @@ def test_torch_reproduces_tf_graph(model, name):
         assert iou >= 0.95 and gap <= 0.02, (name, iou, gap)
 
 
-def test_whole_image_path_gives_tf_boxes_in_pixels(model):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_whole_image_path_gives_tf_boxes_in_pixels(model, backend):
     """`sar detect --no-tiling` path: TF's normalised box, in original-image pixels."""
     ref = REF["images"]["camera.jpg"]
     rgb = _rgb("camera.jpg")
-    det = PersonDetector(model, DetectorConfig())
+    det = PersonDetector(model, DetectorConfig(), backend=backend)
+    assert det.backend == backend
     dets = det.detect(rgb, tiling=False)
     strong = [d for d in ref["detections"] if d["score"] >= 0.3]
     assert len(dets) == len(strong) == 1

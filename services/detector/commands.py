@@ -94,27 +94,49 @@ def cmd_finetune(args) -> int:
 
 
 def bench_tile_latency(detector, n: int = 50, batch: int = 8) -> dict:
-    """Median wall time of the network on 300x300 tiles: one tile per forward, and per tile in
-    forwards of `batch` tiles (how a frame's tiles go through)."""
+    """Median wall time of the network on 300x300 tiles through the detector's backend: one
+    tile per forward, and per tile in forwards of `batch` tiles (how a frame's tiles go
+    through)."""
     import numpy as np
     import torch
     rng = np.random.default_rng(0)
     h, w = detector.input_hw
     tiles = rng.integers(0, 256, size=(batch, h, w, 3), dtype=np.uint8)
     m = detector.model
-    x1 = m.preprocess(torch.from_numpy(tiles[:1])).contiguous(memory_format=torch.channels_last)
-    xb = m.preprocess(torch.from_numpy(tiles)).contiguous(memory_format=torch.channels_last)
+    x1 = m.preprocess(torch.from_numpy(tiles[:1])).numpy()
+    xb = m.preprocess(torch.from_numpy(tiles)).numpy()
+    run = detector.runner
 
     def timed(x, reps):
-        with torch.inference_mode():
-            for _ in range(3):
-                m(x)
-            ts = []
-            for _ in range(reps):
-                t = time.perf_counter(); m(x); ts.append(time.perf_counter() - t)
+        for _ in range(3):
+            run(x)
+        ts = []
+        for _ in range(reps):
+            t = time.perf_counter(); run(x); ts.append(time.perf_counter() - t)
         return statistics.median(ts) * 1000.0
     return {"median": round(timed(x1, n), 2),
             f"median_per_tile_batch{batch}": round(timed(xb, max(5, n // batch)) / batch, 2)}
+
+
+def bench_backends(model, cfg, n: int = 30, threads=(1, 2)) -> dict:
+    """Per-tile latency of every backend at 1 and 2 threads, measured in alternation (each
+    round times every combination once) so machine load hits all of them alike; medians
+    over rounds, and the torch / onnxruntime ratio per thread count."""
+    from services.detector.detect import PersonDetector
+    from services.detector.runtime import BACKENDS
+    dets = {(b, t): PersonDetector(model, cfg.model_copy(update={"threads": t}), backend=b)
+            for b in BACKENDS for t in threads}
+    rounds = max(3, n // 10)
+    samples: dict = {k: [] for k in dets}
+    for _ in range(rounds):
+        for k, d in dets.items():
+            samples[k].append(bench_tile_latency(d, n=10, batch=cfg.max_batch)["median"])
+    out: dict = {b: {str(t): round(statistics.median(samples[(b, t)]), 2) for t in threads}
+                 for b in BACKENDS}
+    out["torch_over_onnxruntime"] = {
+        str(t): round(statistics.median(samples[("torch", t)])
+                      / statistics.median(samples[("onnxruntime", t)]), 2) for t in threads}
+    return out
 
 
 def bench_frame(detector, altitude_m: float = 15.0, width=1280, height=720, hfov_deg=62.2,
@@ -140,9 +162,12 @@ def cmd_bench_latency(args) -> int:
     cfg = _cfg(args, bench=True)
     det = _load(cfg, args.weights)
     out = {"weights": args.weights or cfg.weights, "threads": cfg.threads,
+           "backend": det.backend,
            "tile_ms": bench_tile_latency(det, n=args.n, batch=cfg.max_batch),
            "frame": bench_frame(det, altitude_m=args.altitude)}
     out["fps"] = out["frame"]["fps"]
+    # the service runs cfg.threads = 1 beside the rest of the stack: both counts, both backends
+    out["tile_ms_by_backend_threads"] = bench_backends(det.model, cfg, n=args.n)
     if args.json:
         print(json.dumps(out))
     else:
@@ -182,7 +207,9 @@ def cmd_bench_detector(args) -> int:
             log(f"{key} m {name}: {r}")
     default = cfg.weights if cfg.weights in models else next(iter(models))
     det = PersonDetector(models[default], cfg)
-    out["tile_ms"] = {"median": bench_tile_latency(det, n=args.n)["median"]}
+    out["tile_ms"] = {"median": bench_tile_latency(det, n=args.n)["median"],
+                      "backend": det.backend, "threads": cfg.threads,
+                      "by_backend_threads": bench_backends(det.model, cfg, n=args.n)}
     alt_fps = 15.0 if 15.0 in frames else altitudes[0]
     pipe = FramePipeline(det, cfg)
     msgs = [camera_message(lf, i, 0.1 * i) for i, lf in enumerate(frames[alt_fps])]

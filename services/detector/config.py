@@ -53,6 +53,9 @@ class DetectorConfig(BaseModel):
                                        "weights (and the original frozen graph)")
     finetuned_path: str = Field("services/detector/weights/ssdlite_sar_finetuned.pt",
                                 description="fine-tuned weights (relative to the repo root)")
+    backend: str = Field("onnxruntime", description="onnxruntime | torch: what runs the network "
+                         "(services/detector/runtime.py: onnxruntime is ~2x faster per tile on "
+                         "one thread; torch is the reference)")
     score_threshold: float = Field(0.3, ge=0.0, le=1.0)
     nms_iou: float = Field(0.6, gt=0.0, le=1.0, description="NMS IoU within a tile (the TF "
                                                              "graph's value)")
@@ -96,3 +99,10 @@ class DetectorConfig(BaseModel):
     home_alt: float = Field(0.0, description="m, with home_lat/home_lon")
     geolocation: GeolocationConfig = Field(default_factory=GeolocationConfig)
     confirmation: ConfirmationConfig = Field(default_factory=ConfirmationConfig)
+
+    @field_validator("backend")
+    @classmethod
+    def _backend(cls, v: str) -> str:
+        if v not in ("onnxruntime", "torch"):
+            raise ValueError(f"backend must be onnxruntime or torch, got {v!r}")
+        return v

@@ -10,6 +10,7 @@ import torch
 from services.detector.boxes import box_iou
 from services.detector.config import DetectorConfig
 from services.detector.model import SSD, tf_resize_bilinear
+from services.detector.runtime import make_runner
 from services.detector.tiling import Tile, cut_tiles, plan_tiles, tile_overlap_px
 
 
@@ -55,37 +56,39 @@ def merge_across_tiles(boxes: np.ndarray, scores: np.ndarray, edge_touch: np.nda
 class PersonDetector:
     """A loaded SSD plus the detector config; `detect(image)` gives full-frame detections."""
 
-    def __init__(self, model: SSD, cfg: DetectorConfig | None = None):
+    def __init__(self, model: SSD, cfg: DetectorConfig | None = None,
+                 backend: str | None = None):
         self.cfg = cfg or DetectorConfig()
-        torch.set_num_threads(self.cfg.threads)
-        # Dark or flat image regions drive activations into float32 denormals, which are
-        # ~10x slower on x86 (a HERIDAL frame's tiles took 1.5 s per batch of 8 instead of
-        # 0.12 s). Flushing them to zero changes no detection. It is a process-wide FPU mode,
-        # so it is switched on around our forward passes only (see _forward).
-        self.model = model.eval().to(memory_format=torch.channels_last)
+        self.model = model.eval()
         self.input_hw = tuple(model.spec.input_hw)
-        self.person_label_ids = [k for k, v in model.spec.labels.items() if v == "person"]
+        self.person_label_ids = torch.tensor(
+            [k for k, v in model.spec.labels.items() if v == "person"])
+        # onnxruntime by default (services/detector/runtime.py says why); torch for training
+        self.runner = make_runner(self.model, backend or self.cfg.backend, self.cfg.threads)
+
+    @property
+    def backend(self) -> str:
+        return self.runner.name
 
     def _forward(self, batch_uint8: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         n = self.cfg.max_batch
         out = []
-        torch.set_flush_denormal(True)
-        try:
-            for i in range(0, len(batch_uint8), n):
-                out += self._forward_batch(batch_uint8[i:i + n])
-        finally:
-            torch.set_flush_denormal(False)
+        for i in range(0, len(batch_uint8), n):
+            out += self._forward_batch(batch_uint8[i:i + n])
         return out
 
+    def _infer(self, x: np.ndarray) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """float32 NCHW preprocessed batch -> per image (boxes yxyx, scores, label ids)."""
+        rel, logits = self.runner(x)
+        return self.model.postprocess(rel, logits, tuple(x.shape[-2:]),
+                                      score_threshold=self.cfg.score_threshold,
+                                      iou_threshold=self.cfg.nms_iou)
+
     def _forward_batch(self, batch_uint8: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-        x = self.model.preprocess(torch.from_numpy(batch_uint8))
-        x = x.contiguous(memory_format=torch.channels_last)
-        with torch.inference_mode():
-            dets = self.model.detect(x, score_threshold=self.cfg.score_threshold,
-                                     iou_threshold=self.cfg.nms_iou)
+        x = self.model.preprocess(torch.from_numpy(batch_uint8)).numpy()
         out = []
-        for b, s, c in dets:
-            person = torch.isin(c, torch.tensor(self.person_label_ids))
+        for b, s, c in self._infer(x):
+            person = torch.isin(c, self.person_label_ids)
             out.append((b[person].numpy(), s[person].numpy()))
         return out
 
@@ -96,11 +99,8 @@ class PersonDetector:
         resized = tf_resize_bilinear(img, *self.input_hw)
         x = torch.from_numpy(resized).permute(2, 0, 1)[None]
         x = (x * self.model.spec.preprocess_mul - self.model.spec.preprocess_sub)
-        with torch.inference_mode():
-            (b, s, c), = self.model.detect(x.contiguous(memory_format=torch.channels_last),
-                                           score_threshold=self.cfg.score_threshold,
-                                           iou_threshold=self.cfg.nms_iou)
-        keep = torch.isin(c, torch.tensor(self.person_label_ids))
+        (b, s, c), = self._infer(np.ascontiguousarray(x.numpy(), np.float32))
+        keep = torch.isin(c, self.person_label_ids)
         dets = []
         for (y0, x0, y1, x1), sc in zip(b[keep].tolist(), s[keep].tolist()):
             dets.append(Detection("person", sc, (x0 * w, y0 * h, x1 * w, y1 * h)))

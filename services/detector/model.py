@@ -283,9 +283,19 @@ class SSD(nn.Module):
         """Preprocessed batch -> per image (boxes [K,4] normalised yxyx clipped to [0,1],
         scores [K], TF label ids [K] (1-based)). Defaults are the graph's own post-processing
         (score > 1e-8, IoU 0.6, 100 per class and in all)."""
-        s = self.spec
         rel, logits = self(x)
-        anchors = self.anchors(tuple(x.shape[-2:]))
+        return self.postprocess(rel, logits, tuple(x.shape[-2:]), score_threshold,
+                                iou_threshold, max_total)
+
+    @torch.no_grad()
+    def postprocess(self, rel: torch.Tensor, logits: torch.Tensor, input_hw: tuple[int, int],
+                    score_threshold: float | None = None, iou_threshold: float | None = None,
+                    max_total: int | None = None
+                    ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """The graph's post-processing of the network's outputs (whichever backend ran it,
+        services.detector.runtime): decode against the anchors, sigmoid, per-class NMS."""
+        s = self.spec
+        anchors = self.anchors(tuple(input_hw))
         boxes = decode_boxes(rel, anchors[None], s.box_scale)
         scores = torch.sigmoid(logits[..., 1:])  # drop background, as the TF graph does
         out = []

@@ -140,7 +140,7 @@ def build_tiles(model: SSD, det_cfg: DetectorConfig, n_frames: int, k: int, seed
                 frames_per_scene: int = 8, empty_keep: float = 0.3, log=print) -> TileSet:
     """Render n_frames training frames, tile them as the service does, match anchors, and
     cache the frozen prefix's features."""
-    detector = PersonDetector(model, det_cfg)
+    detector = PersonDetector(model, det_cfg, backend="torch")  # weights change in training
     anchors = model.anchors(tuple(model.spec.input_hw))
     rng = np.random.default_rng([seed, 21])
     feats, labels, targets = [], [], []
