@@ -391,8 +391,11 @@ class SimMavlinkEndpoint:
                 int(t * 1e6))
         if name == "SYS_STATUS":
             v = ap.battery_voltage()
+            # PX4 sets MAV_SYS_STATUS_PREARM_CHECK in health only (not present / enabled) while
+            # the current mode could arm; MAVSDK's health.is_armable reads exactly that bit
+            health = _SENSORS | (mavlink.MAV_SYS_STATUS_PREARM_CHECK if self._prearm_ok() else 0)
             return mavlink.MAVLink_sys_status_message(
-                _SENSORS, _SENSORS, _SENSORS, 250, int(v * 1000), int(ap.battery_current() * 100),
+                _SENSORS, _SENSORS, health, 250, int(v * 1000), int(ap.battery_current() * 100),
                 int(round(ap.battery_frac() * 100)), 0, 0, 0, 0, 0, 0)
         if name == "BATTERY_STATUS":
             v = ap.battery_voltage()
@@ -408,6 +411,13 @@ class SimMavlinkEndpoint:
         if name == "SYSTEM_TIME":
             return mavlink.MAVLink_system_time_message(int(time.time() * 1e6), tb)
         raise ValueError(f"no builder for telemetry message {name}")
+
+    def _prearm_ok(self) -> bool:
+        """Would an (unforced) arm be accepted now? The checks of Px4LikeAutopilot.command_arm."""
+        ap = self.ap
+        if ap.battery_frac() < self.px4cfg.bat_crit_thr or ap.mode in ("LAND", "RTL"):
+            return False
+        return ap.mode != "OFFBOARD" or ap.offboard_stream_ok(self._t)
 
     def _geodetic(self, pos_world) -> tuple[float, float, float]:
         c = self.px4cfg
