@@ -19,7 +19,7 @@ from services.detector.boxes import box_iou
 from services.detector.config import DetectorConfig
 from services.detector.detect import PersonDetector
 from services.detector.model import tf_resize_bilinear
-from services.detector.runtime import BACKENDS, make_runner
+from services.detector.runtime import FLOAT_BACKENDS, make_runner
 from services.detector.weights import fetch_pretrained, load_detector
 
 FIX = Path(__file__).parent / "fixtures" / "detector"
@@ -40,7 +40,7 @@ def _rgb(name):
 @pytest.fixture(scope="module")
 def runners(model):
     """The network through each backend (services/detector/runtime.py)."""
-    return {b: make_runner(model, b, threads=1) for b in BACKENDS}
+    return {b: make_runner(model, b, threads=1) for b in FLOAT_BACKENDS}
 
 
 def _forward(model, runner, rgb):
@@ -64,7 +64,7 @@ def _match(boxes_a, scores_a, boxes_b, scores_b):
             for i in range(len(scores_a))]
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", FLOAT_BACKENDS)
 @pytest.mark.parametrize("name", sorted(REF["images"]))
 def test_torch_reproduces_tf_graph(model, runners, name, backend):
     ref = REF["images"][name]
@@ -86,7 +86,7 @@ def test_torch_reproduces_tf_graph(model, runners, name, backend):
         assert iou >= 0.95 and gap <= 0.02, (name, iou, gap)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", FLOAT_BACKENDS)
 def test_whole_image_path_gives_tf_boxes_in_pixels(model, backend):
     """`sar detect --no-tiling` path: TF's normalised box, in original-image pixels."""
     ref = REF["images"]["camera.jpg"]

@@ -78,8 +78,11 @@ def test_bench_detector_json_shape(capsys):
     assert set(out) == {"altitudes", "tile_ms", "fps"}
     assert set(out["altitudes"]) == {"10", "15", "20"}
     for alt in out["altitudes"].values():
-        assert set(alt) == {"pretrained", "finetuned"}
+        # the default weights also through the other onnxruntime engine (float vs int8)
+        assert set(alt) == {"pretrained", "finetuned", "finetuned@onnxruntime"}
         for r in alt.values():
             assert set(r) == {"precision", "recall", "ap50", "fa_per_km2"}
             assert 0.0 <= r["precision"] <= 1.0 and 0.0 <= r["recall"] <= 1.0
     assert out["tile_ms"]["median"] > 0 and out["fps"] > 0
+    by = out["tile_ms"]["by_backend_threads"]
+    assert set(by) >= {"onnxruntime-int8", "onnxruntime", "torch"} and by["torch"]["1"] > 0

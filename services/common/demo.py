@@ -56,6 +56,9 @@ class MissionRecord:
     n_detections: int = 0
     search_started: dict[str, float] = field(default_factory=dict)
     coverage_t: list[tuple[float, float]] = field(default_factory=list)
+    # per-frame detections (stamp, x, y, score), no crops: which persons the detector saw
+    detection_points: list[tuple[float, float, float, float]] = field(default_factory=list)
+    detector_info: dict[str, dict] = field(default_factory=dict)  # vehicle -> health info
 
 
 class MissionMonitor:
@@ -76,6 +79,7 @@ class MissionMonitor:
         b.subscribe_topic("world/truth", self._on_world)
         b.subscribe_topic("events", lambda k, e: self._with(lambda r: r.events.append(e)))
         b.subscribe_topic("detections", self._on_detections)
+        self._health_sub = b.session.declare_subscriber(tp.HEALTH_WILDCARD, self._on_health)
 
     def _with(self, fn):
         with self.lock:
@@ -122,6 +126,17 @@ class MissionMonitor:
     def _on_detections(self, key, d: m.DetectionBatchMsg):
         with self.lock:
             self.rec.n_detections += len(d.detections)
+            self.rec.detection_points.extend((d.stamp, det.world_pos[0], det.world_pos[1],
+                                              det.score) for det in d.detections)
+
+    def _on_health(self, sample):
+        try:
+            h = m.ServiceHealthMsg.decode(sample.payload.to_bytes())
+        except m.DecodeError:
+            return
+        if h.service == "detector":
+            with self.lock:
+                self.rec.detector_info[h.vehicle] = dict(h.info)
 
     def request_world(self) -> None:
         """The sim answers a get on world/truth (it also publishes it once on start)."""
@@ -163,6 +178,10 @@ def score(rec: MissionRecord, radius_m: float = MATCH_RADIUS_M) -> dict:
             "error_m": round(match[1], 2) if match else None,
             "time_to_find_s": round(found[match[0]].first_seen - t0, 1) if match else None,
             "reported_xy": [round(x, 2) for x in found[match[0]].world_pos[:2]] if match else None,
+            # what the detector saw of this person frame by frame (found or not: says whether
+            # a miss was the detector's or the confirmation's)
+            "detections_within_radius": sum(1 for d in rec.detection_points
+                                            if math.dist(t, d[1:3]) <= radius_m),
         })
     return {"persons": len(truth), "found": len(matches), "per_person": per_person,
             "false_alarms": len(false_alarms), "confirmed_reports": len(found),
@@ -378,6 +397,9 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
         "mission_time_s": round(max((s.stamp for s in final), default=0.0)
                                 - min(rec.search_started.values(), default=0.0), 1),
         "wall_s": round(time.monotonic() - wall0, 1),
+        "detector": {v: {k: i.get(k) for k in ("frames_processed", "frames_dropped_queue",
+                                                  "frames_rejected", "last_frame_ms", "fps")}
+                     for v, i in rec.detector_info.items()},
         "rmse_m": tracking_rmse(rec), "detections": rec.n_detections,
         "logs": str(launcher.log_dir),
     })
@@ -415,7 +437,11 @@ def cmd_demo(args) -> int:
     for i, p in enumerate(s["per_person"]):
         print(f"  person {i} at {p['truth_xy']}: " + (
             f"found at {p['reported_xy']} ({p['error_m']} m) after {p['time_to_find_s']} s"
-            if p["found"] else "NOT FOUND"))
+            if p["found"] else "NOT FOUND")
+            + f"; {p['detections_within_radius']} frame detections within {MATCH_RADIUS_M:g} m")
+    for v, d in s.get("detector", {}).items():
+        print(f"  detector {v}: {d['frames_processed']} frames processed, "
+              f"{d['frames_dropped_queue']} dropped behind the camera, last {d['last_frame_ms']} ms")
     print(f"report: {s['report']}")
     return 0 if s["success"] else 1
 

@@ -1,4 +1,4 @@
-"""`sar detect`, `sar detector fetch-weights | finetune`, `sar bench detector | detector-latency`."""
+"""`sar detect`, `sar detector fetch-weights | quantize | finetune`, `sar bench detector | detector-latency`."""
 from __future__ import annotations
 
 import argparse
@@ -61,6 +61,22 @@ def cmd_fetch_weights(args) -> int:
     cfg = _cfg(args)
     fetch_pretrained(args.cache_dir or cfg.cache_dir, force=args.force,
                      log=lambda m: print(m, file=sys.stderr))
+    return 0
+
+
+def cmd_quantize(args) -> int:
+    """Build (or rebuild with --force) the cached int8 graph of the configured weights."""
+    from services.detector.runtime import build_int8, int8_path
+    from services.detector.weights import load_detector
+    cfg = _cfg(args)
+    model = load_detector(args.weights or cfg.weights, cfg.cache_dir, cfg.finetuned_path)
+    path = int8_path(model, cfg.cache_dir)
+    if path.is_file() and not args.force:
+        print(f"int8 graph up to date: {path}", file=sys.stderr)
+        return 0
+    t0 = time.monotonic()
+    build_int8(model, cfg, path)
+    print(f"built {path} in {time.monotonic() - t0:.0f} s", file=sys.stderr)
     return 0
 
 
@@ -199,8 +215,15 @@ def cmd_bench_detector(args) -> int:
     for alt in altitudes:
         key = f"{alt:g}"
         out["altitudes"][key] = {}
-        for name, model in models.items():
-            r = evaluate(PersonDetector(model, eval_cfg), frames[alt], cfg.score_threshold)
+        runs = [(name, model, None) for name, model in models.items()]
+        # the default weights also through the other onnxruntime engine, side by side
+        other = {"onnxruntime-int8": "onnxruntime", "onnxruntime": "onnxruntime-int8"}.get(
+            cfg.backend)
+        if other and cfg.weights in models:
+            runs.append((f"{cfg.weights}@{other}", models[cfg.weights], other))
+        for name, model, backend in runs:
+            r = evaluate(PersonDetector(model, eval_cfg, backend=backend), frames[alt],
+                         cfg.score_threshold)
             out["altitudes"][key][name] = {k: r[k] for k in ("precision", "recall", "ap50",
                                                             "fa_per_km2")}
             details[f"{key}/{name}"] = {k: r[k] for k in ("persons", "frames", "false_alarms")}
@@ -269,6 +292,13 @@ def add_commands(sub, bench) -> None:
     f.add_argument("--force", action="store_true", help="download and convert again")
     add_common_run_args(f)
     f.set_defaults(func=cmd_fetch_weights)
+
+    qz = dsub.add_parser("quantize", help="build the cached int8 onnxruntime graph of the "
+                         "weights (set-up step; backend onnxruntime-int8)")
+    qz.add_argument("--weights", help="pretrained | finetuned | PATH (default: detector.weights)")
+    qz.add_argument("--force", action="store_true", help="build it again")
+    add_common_run_args(qz)
+    qz.set_defaults(func=cmd_quantize)
 
     t = dsub.add_parser("finetune", help="fine-tune the SSDLite on frames rendered by the sim "
                         "(domain randomised, training seeds only), on the CPU")

@@ -53,9 +53,11 @@ class DetectorConfig(BaseModel):
                                        "weights (and the original frozen graph)")
     finetuned_path: str = Field("services/detector/weights/ssdlite_sar_finetuned.pt",
                                 description="fine-tuned weights (relative to the repo root)")
-    backend: str = Field("onnxruntime", description="onnxruntime | torch: what runs the network "
-                         "(services/detector/runtime.py: onnxruntime is ~2x faster per tile on "
-                         "one thread; torch is the reference)")
+    backend: str = Field("onnxruntime-int8", description="onnxruntime-int8 | onnxruntime | torch: "
+                         "what runs the network (services/detector/runtime.py). int8: 1.7-2.4x "
+                         "faster per tile than float onnxruntime, same recall on the held-out "
+                         "scenes, precision 2-6 points lower (`sar bench detector`); the "
+                         "float engine is 2x faster than eager torch, the reference")
     score_threshold: float = Field(0.3, ge=0.0, le=1.0)
     nms_iou: float = Field(0.6, gt=0.0, le=1.0, description="NMS IoU within a tile (the TF "
                                                              "graph's value)")
@@ -77,6 +79,13 @@ class DetectorConfig(BaseModel):
     # torch's OpenMP workers spin-wait for a busy core and a frame took 1.7 s on 2 threads
     # against 0.26 s on 1 (measured with the demo running). Benches use bench_threads.
     threads: int = Field(1, ge=1, le=64, description="torch intra-op threads (service, detect)")
+    # Perception yields the CPU to the flight-critical processes (sim or autopilot link,
+    # gateway, controller): at x3 sim speed COM_OF_LOSS_T = 1 s is 0.33 s of wall time, and a
+    # detector competing at equal priority on 2 cores starved the setpoint stream into PX4's
+    # offboard-loss failsafe (seen in `sar demo --speed 3`). Niced, it still gets every idle
+    # cycle. 0 = leave the priority alone.
+    nice: int = Field(10, ge=0, le=19, description="niceness the detector service adds to "
+                                                   "itself at start")
     bench_threads: int = Field(2, ge=1, le=64, description="torch threads for `sar bench detector*`"
                                                            " and fine-tuning on a quiet machine")
     max_batch: int = Field(8, ge=1, le=256, description="tiles per forward: a frame's tiles go "
@@ -103,6 +112,6 @@ class DetectorConfig(BaseModel):
     @field_validator("backend")
     @classmethod
     def _backend(cls, v: str) -> str:
-        if v not in ("onnxruntime", "torch"):
-            raise ValueError(f"backend must be onnxruntime or torch, got {v!r}")
+        if v not in ("onnxruntime-int8", "onnxruntime", "torch"):
+            raise ValueError(f"backend must be onnxruntime-int8, onnxruntime or torch, got {v!r}")
         return v

@@ -64,7 +64,8 @@ class PersonDetector:
         self.person_label_ids = torch.tensor(
             [k for k, v in model.spec.labels.items() if v == "person"])
         # onnxruntime by default (services/detector/runtime.py says why); torch for training
-        self.runner = make_runner(self.model, backend or self.cfg.backend, self.cfg.threads)
+        self.runner = make_runner(self.model, backend or self.cfg.backend, self.cfg.threads,
+                                  self.cfg)
 
     @property
     def backend(self) -> str:

@@ -6,15 +6,29 @@ stay in torch, services.detector.model.SSD.postprocess).
   picks depthwise kernels that eager torch lacks: 14 ms per 300 x 300 tile on one thread
   against 27.5 ms for eager torch (channels-last), 10.4 against 15.2 ms on two (measured side
   by side with `sar bench detector-latency --json`, which prints both).
+- `onnxruntime-int8`: the same graph quantised to int8 (static, per-channel weights, QDQ)
+  with onnxruntime's quantisation tool, calibrated on tiles the sim's renderer makes from
+  training scenes (never the held-out evaluation seeds). On this machine's VNNI cores:
+  7.6 against 18.7 ms per tile on one thread, side by side. Built once per weights file and
+  onnxruntime version and cached under `detector.cache_dir`/onnx (`sar detector quantize`,
+  also run by `make venv`; the service builds it itself if it is missing). Its accuracy is
+  measured, not assumed: `sar bench detector` evaluates every backend on the held-out scenes.
 - `torch`: eager torch, the reference; fine-tuning uses it because its weights change.
 
-Both give the same outputs to float rounding (tests/test_detector_parity.py runs both).
+torch and onnxruntime give the same outputs to float rounding (tests/test_detector_parity.py
+runs both); int8 is checked against the held-out scenes (tests/test_detector_runtime.py).
 """
 from __future__ import annotations
 
 import copy
+import hashlib
 import io
+import json
+import logging
+import os
+import tempfile
 import warnings
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -22,7 +36,9 @@ import torch.nn.functional as F
 
 from services.detector.model import SSD, TFConv2d
 
-BACKENDS = ("onnxruntime", "torch")
+BACKENDS = ("onnxruntime-int8", "onnxruntime", "torch")
+FLOAT_BACKENDS = ("onnxruntime", "torch")  # reproduce the TF graph to float rounding
+log = logging.getLogger("sar.detector")
 
 
 class TorchRunner:
@@ -67,28 +83,117 @@ def export_onnx(model: SSD) -> bytes:
     return buf.getvalue()
 
 
+def _session(model_bytes_or_path, threads: int):
+    import onnxruntime as ort
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Worker threads that spin for work steal a core from the sim and the controller on
+    # a 2-core machine; denormals: see TorchRunner.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so.add_session_config_entry("session.set_denormal_as_zero", "1")
+    src = str(model_bytes_or_path) if isinstance(model_bytes_or_path, Path) else model_bytes_or_path
+    return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
+
+
 class OnnxRunner:
     name = "onnxruntime"
 
     def __init__(self, model: SSD, threads: int):
-        import onnxruntime as ort
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = threads
-        so.inter_op_num_threads = 1
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        # Worker threads that spin for work steal a core from the sim and the controller on
-        # a 2-core machine; denormals: see TorchRunner.
-        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        so.add_session_config_entry("session.set_denormal_as_zero", "1")
-        self.session = ort.InferenceSession(export_onnx(model), so,
-                                            providers=["CPUExecutionProvider"])
+        self.session = _session(export_onnx(model), threads)
 
     def __call__(self, x: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         rel, logits = self.session.run(None, {"image": np.ascontiguousarray(x, np.float32)})
         return torch.from_numpy(rel), torch.from_numpy(logits)
 
 
-def make_runner(model: SSD, backend: str, threads: int):
+def model_digest(model: SSD) -> str:
+    """Content hash of a model (spec + weights): names the cached int8 graph."""
+    h = hashlib.sha256(json.dumps(model.spec.to_dict(), sort_keys=True).encode())
+    for k, v in sorted(model.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def int8_path(model: SSD, cache_dir: str | os.PathLike) -> Path:
+    import onnxruntime as ort
+    return (Path(cache_dir).expanduser() / "onnx"
+            / f"ssd-{model_digest(model)}-int8-ort{ort.__version__}.onnx")
+
+
+# Calibration: tiles of training-distribution scenes (seeds above the fine-tuning set's, on
+# its terrains; the held-out evaluation seeds are never used), cut as the service cuts them.
+CALIBRATION_SEED_BASE = 500_000
+CALIBRATION_FRAMES = 12
+
+
+def calibration_batch(model: SSD, cfg, n_frames: int = CALIBRATION_FRAMES) -> np.ndarray:
+    from services.detector.synth import TRAIN_TERRAINS, frame_person_px, render_frames
+    from services.detector.tiling import cut_tiles, plan_tiles, tile_overlap_px
+    tiles_out = []
+    for i in range(n_frames):
+        lf, = render_frames(CALIBRATION_SEED_BASE + i, TRAIN_TERRAINS[i % len(TRAIN_TERRAINS)],
+                            [(10.0, 25.0)], 1)
+        ppx = frame_person_px(lf, cfg.person_width_m)
+        ov = tile_overlap_px(ppx, cfg.person_width_m, cfg.person_length_m, cfg.tile_overlap_px)
+        tiles = plan_tiles(lf.image_rgb.shape[:2], ppx, model.spec.input_hw,
+                           cfg.target_person_px, ov, cfg.max_tiles)
+        tiles_out.append(cut_tiles(lf.image_rgb, tiles, model.spec.input_hw)[:4])
+    batch = np.concatenate(tiles_out)
+    return model.preprocess(torch.from_numpy(batch)).numpy()
+
+
+def build_int8(model: SSD, cfg, out: Path) -> Path:
+    """Quantise the exported graph with onnxruntime's static quantiser; writes `out`."""
+    from onnxruntime.quantization import (CalibrationDataReader, QuantFormat, QuantType,
+                                          quantize_static)
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+    calib = calibration_batch(model, cfg)
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self._it = iter(calib[i:i + 1] for i in range(len(calib)))
+
+        def get_next(self):
+            x = next(self._it, None)
+            return None if x is None else {"image": x}
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        f32, pre, q = Path(tmp) / "f32.onnx", Path(tmp) / "pre.onnx", Path(tmp) / "int8.onnx"
+        f32.write_bytes(export_onnx(model))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            quant_pre_process(str(f32), str(pre))
+            # Min-max calibration: percentile (99.99 %) calibration gained little on the held-out
+            # scenes (precision 0.77 at 15 m either way) and took 3x as long to build; leaving
+            # the box predictors in float did not help either.
+            quantize_static(str(pre), str(q), Reader(), quant_format=QuantFormat.QDQ,
+                            per_channel=True, activation_type=QuantType.QUInt8,
+                            weight_type=QuantType.QInt8)
+        os.replace(q, out)  # atomic: a concurrent reader never sees half a file
+    return out
+
+
+class OnnxInt8Runner(OnnxRunner):
+    name = "onnxruntime-int8"
+
+    def __init__(self, model: SSD, threads: int, cfg=None):
+        from services.detector.config import DetectorConfig
+        cfg = cfg or DetectorConfig()
+        path = int8_path(model, cfg.cache_dir)
+        if not path.is_file():
+            log.info("building the int8 detector graph %s (once per weights file)", path.name)
+            build_int8(model, cfg, path)
+        self.path = path
+        self.session = _session(path, threads)
+
+
+def make_runner(model: SSD, backend: str, threads: int, cfg=None):
+    if backend == "onnxruntime-int8":
+        return OnnxInt8Runner(model, threads, cfg)
     if backend == "onnxruntime":
         return OnnxRunner(model, threads)
     if backend == "torch":

@@ -15,12 +15,14 @@
   consumers get them. State is in memory only: a restarted detector starts with no persons and
   re-confirms them from new frames under new ids (see pipeline.py: consumers merge by position);
 - lat/lon of persons from `detector.home_lat/home_lon`, else from autopilot/status' home;
+- lowers its own priority by `detector.nice` at start (flight control first, see config.py);
 - weights per `detector.weights`; if they are missing it logs the set-up command and exits 4
   (the launcher restarts it with back-off).
 """
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 
@@ -63,6 +65,11 @@ def run(ctx: ServiceContext) -> None:
     from services.detector.weights import load_detector
 
     cfg = ctx.cfg.detector
+    if cfg.nice:
+        try:
+            os.nice(cfg.nice)  # see DetectorConfig.nice: perception yields to flight control
+        except OSError as exc:
+            ctx.log.warning("could not lower the detector's priority: %s", exc)
     try:
         model = load_detector(cfg.weights, cfg.cache_dir, cfg.finetuned_path)
     except ValueError as exc:
