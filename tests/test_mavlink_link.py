@@ -190,6 +190,39 @@ def test_offboard_refused_without_stream_accepted_after():
         runner.stop()
 
 
+def test_offboard_waits_while_mpc_thr_hover_is_being_read():
+    """OFFBOARD asked for while MPC_THR_HOVER is still being read (attitude setpoints withheld,
+    no stream yet) waits for it and the pre-stream instead of being refused at once: refusing
+    spent the planner's OFFBOARD attempts while a loaded machine was still reading it."""
+    cfg = link_cfg()
+    runner = EndpointRunner(cfg, gcs_link=False).start()
+    gw = Gateway(cfg.mavlink_gateway, 0, clock=SimClock(cfg.run.speed), speed=cfg.run.speed,
+                 mass_kg=get_airframe(cfg.sim.airframe).mass_kg)
+    read = gw.read_params
+
+    def late_read(names, timeout_s=None):
+        if px4.PARAM_MPC_THR_HOVER in names:
+            time.sleep(1.0)   # the parameter's answer comes late (a loaded machine)
+        return read(names, timeout_s)
+
+    gw.read_params = late_read
+    gw.start()
+    ctl = None
+    try:
+        assert gw.wait_connected(5)
+        ctl = Controller(gw, thrust_n=get_airframe(cfg.sim.airframe).mass_kg * GRAVITY).start()
+        assert gw.thrust_model is None
+        ack = gw.command("offboard")
+        assert ack.accepted, ack.result
+        assert gw.thrust_model is not None
+        assert wait_until(lambda: gw.status().mode == "OFFBOARD", 3), gw.status()
+    finally:
+        if ctl:
+            ctl.stop()
+        gw.close()
+        runner.stop()
+
+
 def test_gateway_offboard_flight_and_setpoint_loss_failsafe():
     """The gateway refuses OFFBOARD without a controller, streams > 1 s, enters OFFBOARD, flies;
     when the controller goes silent it stops streaming and the autopilot fails safe: HOLD after
@@ -381,6 +414,8 @@ def test_signing_on_and_off():
     try:
         assert gw.wait_connected(5)
         assert wait_until(lambda: "MPC_THR_HOVER" in gw.params, 5)
+        # its configuration done (rates, parameters): no more commands of its own go out
+        assert gw.configured.wait(10)
         # an unsigned and a wrongly signed client are ignored by the endpoint
         g = cfg.mavlink_gateway
         for k in (None, signing_key_bytes("wrong key")):

@@ -126,6 +126,7 @@ class Gateway:
         self._state_tb: collections.OrderedDict = collections.OrderedDict()   # stamp -> time_boot_ms
         self._connected = False
         self._warned_params = False
+        self.configured = threading.Event()     # set when _configure (first heartbeat) is done
         # receive-side link health: arrival times and MAVLink sequence gaps of the autopilot's
         # messages (what a lossy or delaying link shows on this side)
         self._rx_times: collections.deque = collections.deque(maxlen=20000)
@@ -144,6 +145,8 @@ class Gateway:
             raise ConnectionError(f"cannot open MAVLink connection {self.conn_str!r}: {exc}") from None
         self._datagram = self.conn_str.startswith(("udp", "udpin", "udpout", "udpbcast"))
         self._udp_server = bool(getattr(self.conn, "udp_server", False))
+        if self._datagram:
+            _grow_rx_buffer(getattr(self.conn, "port", None))
         self.conn.mav.robust_parsing = True
         setup_signing(self.conn.mav, signing_key_bytes(self.cfg.signing_key),
                       self.cfg.signing_link_id, self.stats)
@@ -546,14 +549,17 @@ class Gateway:
 
     # ------------------------------------------------------------------ parameters
     def _configure(self) -> None:
-        """After the first heartbeat: message rates, MPC_THR_HOVER, failsafe parameters."""
-        for name, hz in self.cfg.rates.as_dict().items():
-            if hz > 0:
-                msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
-                self._command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
-                                   [msg_id, 1e6 / hz, 0, 0, 0, 0, 0], retries=1)
-        self.read_params(px4.GATEWAY_PARAMS)
+        try:
+            self._configure_once()
+        finally:
+            self.configured.set()
+
+    def _configure_once(self) -> None:
+        """After the first heartbeat: MPC_THR_HOVER, message rates, failsafe parameters.
+        MPC_THR_HOVER first: attitude setpoints are withheld until it is known, so an OFFBOARD
+        request waits for it (_wait_prestream); the rates' acks need not hold it up."""
         if self.thrust_model is None:
+            self.read_params((px4.PARAM_MPC_THR_HOVER,))
             hover = self.params.get(px4.PARAM_MPC_THR_HOVER)
             if hover is not None and 0.0 < hover < 1.0:
                 self.thrust_model = convert.HoverThrustModel(self.mass_kg, hover)
@@ -562,6 +568,12 @@ class Gateway:
             else:
                 self.on_event("error", "could not read MPC_THR_HOVER: attitude setpoints withheld "
                                        "(set mavlink_gateway.thr_hover)")
+        for name, hz in self.cfg.rates.as_dict().items():
+            if hz > 0:
+                msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+                self._command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                   [msg_id, 1e6 / hz, 0, 0, 0, 0, 0], retries=1)
+        self.read_params([p for p in px4.GATEWAY_PARAMS if p not in self.params])
         self.check_failsafe_params()
 
     def read_params(self, names, timeout_s: float | None = None) -> dict[str, float]:
@@ -673,6 +685,16 @@ class Gateway:
     def _wait_prestream(self) -> str:
         """OFFBOARD needs a setpoint stream running for > offboard_prestream_s first."""
         need = self.cfg.offboard_prestream_s
+        # MPC_THR_HOVER still being read (the configuration after the first heartbeat): wait for
+        # it, up to the read's own retries, rather than refuse at once. Refusing at once made
+        # the planner spend its OFFBOARD attempts (5 x command_retry_s) while a loaded machine
+        # was still reading it, and its preflight failed: the stream starts only once it is
+        # known. Refused when the configuration ended without it (or never ends).
+        limit = time.monotonic() + self._scaled(self.cfg.param_timeout_s *
+                                                (self.cfg.command_retries + 1))
+        while self.thrust_model is None and not self.configured.is_set() and \
+                time.monotonic() < limit and not self._stop.is_set():
+            time.sleep(0.01)
         deadline = time.monotonic() + self._scaled(need + self.cfg.command_timeout_s)
         while time.monotonic() < deadline and not self._stop.is_set():
             if self.thrust_model is None and self._sp and self._sp[0] == "attitude":
@@ -683,6 +705,28 @@ class Gateway:
         if not self.controller_alive():
             return "refused: controller silent, no setpoint stream to enter OFFBOARD with"
         return f"refused: setpoint stream not running for {need:g} s"
+
+
+# The autopilot's telemetry is ~230 datagrams per sim second (rates above), ~700 per wall second
+# at x3; the kernel's default UDP receive buffer (212992 bytes, ~1 KiB charged per datagram)
+# holds a third of a second of it. A longer stall of this process (a loaded machine, a GC)
+# then dropped datagrams the link had delivered: a STATUSTEXT saying why a failsafe fired, a
+# COMMAND_ACK. 4 MiB holds seconds of it (capped by net.core.rmem_max unless we may force it).
+RX_BUFFER_BYTES = 4 << 20
+
+
+def _grow_rx_buffer(sock) -> None:
+    import socket
+    if not isinstance(sock, socket.socket):
+        return
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, RX_BUFFER_BYTES)
+            return
+        except OSError:
+            continue
 
 
 def _env_flag(name: str) -> bool:
