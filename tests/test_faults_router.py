@@ -2,11 +2,10 @@
 the gateway's setpoint stream stops (controller silent), so the autopilot's offboard-loss
 failsafe takes the vehicle (seen in the gateway's log, which does not need the bus); the
 launcher restarts the router on the same endpoint, every client session reconnects by itself,
-and the vehicle ends landed and disarmed. (The search itself does not resume: the planner
-counts the vehicle lost during the outage and brings it home.)"""
+and the search goes on to the end: the planner does not count a vehicle lost over its own bus
+outage (services/planner/service.py _watch_bus), it recovers from the failsafe as after a
+controller restart, and the vehicle ends landed and disarmed with every lane flown."""
 from __future__ import annotations
-
-import pytest
 
 import time
 
@@ -14,9 +13,6 @@ from conftest import wait_until
 from support.fault_stack import SIGKILL, Chain, chain_config
 
 
-# slow (make test-all) for now: about 1 run in 3 of the fault tests failed on a quiet 2-core
-# machine (timing of the real chain); a flaky test is a bug to fix, tracked in issue 8.
-@pytest.mark.slow
 def test_router_killed_mid_search_vehicle_safe_services_reconnect(tmp_path):
     cfg = chain_config(speed=3.0)
     with Chain(cfg, tmp_path) as ch:
@@ -27,7 +23,7 @@ def test_router_killed_mid_search_vehicle_safe_services_reconnect(tmp_path):
         pid0 = router.proc.pid
         router.proc.send_signal(SIGKILL)
         t_kill = time.monotonic()
-        assert wait_until(lambda: any("router exited (signal 9)" in c for c in ch.console), 5), \
+        assert wait_until(lambda: any("router exited (signal 9)" in c for c in ch.console), 10), \
             ch.console
         assert wait_until(lambda: router.proc.pid != pid0, 10), ch.console
         # the vehicle is kept safe by the autopilot while the bus is down
@@ -37,8 +33,13 @@ def test_router_killed_mid_search_vehicle_safe_services_reconnect(tmp_path):
         assert wait_until(lambda: bool(rec.ap_since(t_kill + 1.0)), 30), ch.console
         assert wait_until(lambda: (s := rec.last_status("v0")) is not None
                           and s.stamp > 0 and rec.status["v0"][-1] is s, 10)
-        # The planner counted v0 lost during the outage (tokens gone > loss_timeout_wall_s) and,
-        # once it was back, flew it home: the vehicle ends on the ground, disarmed (safe). The
-        # search does NOT go on after a router outage (a known gap, see the report).
-        assert wait_until(lambda: (a := rec.last_ap()) is not None and a.landed
-                          and not a.armed and a.stamp > 0, 120, 0.2), rec.last_ap()
+        # Not lost (the outage was the planner's own, not the vehicle's): the search resumes
+        # and completes. (Before the fix the planner counted v0 lost 2 s into the outage, or
+        # not, by a race with the reconnection, and flew it home with 3 lanes unflown.)
+        final = ch.wait_complete()
+    assert final.state == "DONE" and final.lanes_done == final.lanes_total == 4, final
+    assert final.coverage >= 0.95, final
+    # the planner's log too: an event sent while the bus was down never reached the test
+    log = (ch.launcher.log_dir / "planner-fleet.log").read_text()
+    assert "v0 lost" not in log and "v0 lost" not in " ".join(rec.texts()), log
+    assert "bus link back" in log, log

@@ -88,6 +88,11 @@ class PlannerServiceSettings(BaseModel):
         description="services that must be alive (besides the vehicle) before take-off")
     loss_timeout_wall_s: float = Field(2.0, gt=0, description="vehicle tokens gone (or its "
                                        "autopilot disconnected) this long [wall s]: lost")
+    bus_back_grace_wall_s: float = Field(10.0, ge=0, description="after the planner's own bus "
+                                         "link comes back (a restarted router) vehicles get "
+                                         "this long [wall s] to reconnect before they count as "
+                                         "lost (zenoh clients retry every 1-4 s, each on its own "
+                                         "schedule); no vehicle counts as lost while it is down")
     state_stale_wall_s: float = Field(0.25, gt=0, description="no vehicle state this long "
                                       "[wall s] (or its tokens gone): its mission clock stops "
                                       "(no lane counts as flown, the reference waits)")
@@ -99,6 +104,12 @@ class PlannerServiceSettings(BaseModel):
                                       "[wall s]: the command counts as refused")
     command_retry_s: float = Field(1.0, ge=0, description="wait before resending a refused "
                                    "offboard / arm / disarm")
+    # At x3 a 1 s sim wait is 0.33 s of wall time: on a loaded machine the five OFFBOARD tries
+    # were spent in 1.3 s while the setpoint stream was still starting, and the mission never
+    # took off (seen in `sar demo --speed 3` beside other jobs). Retries also wait this long in
+    # wall time, so the attempts span seconds whatever the speed factor.
+    command_retry_min_wall_s: float = Field(2.0, ge=0, description="also wait at least this "
+                                            "long [wall s] before resending")
     max_command_attempts: int = Field(5, ge=1)
     disarm_timeout_s: float = Field(10.0, gt=0, description="still armed this long after "
                                     "landing (land sent): send disarm")

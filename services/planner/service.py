@@ -128,6 +128,11 @@ class PlannerService:
         self.acks: queue.Queue = queue.Queue()
         self.persons_in: queue.Queue = queue.Queue()
         self.mission: Mission | None = None
+        # The planner's own link to the bus (see _watch_bus): when it is down, every vehicle's
+        # tokens and statuses are gone at once, which says nothing about the vehicles.
+        self._bus_seen_up = False
+        self.bus_down_since: float | None = None
+        self.bus_back_at = -math.inf
         self._subscribe()
 
     # ------------------------------------------------------------------ inputs (zenoh threads)
@@ -178,6 +183,34 @@ class PlannerService:
         self.bus.publish("events", EventMsg(stamp=self.ctx.clock.now(), level=level,
                                             source="planner", text=text, command_id=command_id,
                                             accepted=accepted))
+
+    def _watch_bus(self, wall: float) -> None:
+        """Notice the planner's own bus outage (its router killed or restarted: the session has
+        no router and no peer). Without this every vehicle looked lost loss_timeout_wall_s into
+        a router outage and, once back, was flown home with its search dropped, or not, by a
+        race between the reconnection and that timeout. A vehicle cannot be judged over a
+        link the planner does not have: while it is down, and for bus_back_grace_wall_s after
+        it is back (each client reconnects on its own retry schedule), nobody counts as lost;
+        the autopilot's own failsafe keeps the vehicles safe meanwhile, and the failsafe
+        recovery takes them back to the search."""
+        info = self.bus.session.info
+        up = bool(info.routers_zid()) or bool(info.peers_zid())
+        if up:
+            if self.bus_down_since is not None:
+                self.log.warning("bus link back after %.1f s: vehicles have %.0f s to reconnect",
+                                 wall - self.bus_down_since, self.s.bus_back_grace_wall_s)
+                self.bus_back_at = wall
+                self.bus_down_since = None
+            self._bus_seen_up = True
+        elif self._bus_seen_up and self.bus_down_since is None:
+            self.bus_down_since = wall
+            self.log.warning("bus link lost (no router, no peer): no vehicle counts as lost "
+                             "until it is back")
+
+    def _bus_outage(self, wall: float) -> bool:
+        """The planner's own bus link is down, or came back less than the grace ago."""
+        return self.bus_down_since is not None or \
+            wall - self.bus_back_at < self.s.bus_back_grace_wall_s
 
     def _vehicle_alive(self, v: str) -> bool:
         with self.lock:
@@ -388,6 +421,7 @@ class PlannerService:
         m = self.mission
         t = self.ctx.clock.now()
         wall = time.monotonic()
+        self._watch_bus(wall)
         self._drain_acks(m, t)
         self._drain_persons(m)
         if m is None:
@@ -480,7 +514,7 @@ class PlannerService:
         elif slot.disarmed_since is not None and \
                 wall - slot.disarmed_since > self.s.loss_timeout_wall_s:
             why = f"disarmed in flight for {wall - slot.disarmed_since:.1f} s"
-        if why is None:
+        if why is None or self._bus_outage(wall):
             return
         slot.lost = True
         slot.detail = f"lost: {why}"
