@@ -327,6 +327,18 @@ def _wait_http(url: str, timeout_s: float) -> bool:
     return False
 
 
+def _finished(rec: MissionRecord, v: str) -> bool:
+    """The vehicle's mission is over: DONE (or aborted), or back to IDLE after it had started
+    (a failed preflight: nothing more will happen, so the demo stops instead of waiting out its
+    timeout)."""
+    s = rec.status.get(v)
+    if s is None:
+        return False
+    if s.state in ("DONE", "ABORTED", "FAILED"):
+        return True
+    return s.state == "IDLE" and len(rec.states_seen.get(v, set()) - {"IDLE"}) > 0
+
+
 def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = False,
                 say=print) -> dict:
     """Start the stack, fly the default mission through the ground station's API, score it."""
@@ -367,9 +379,7 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
         while time.monotonic() < deadline:
             time.sleep(0.5)
             with monitor.lock:
-                done = all(monitor.rec.status.get(v) is not None and
-                           monitor.rec.status[v].state in ("DONE", "ABORTED", "FAILED")
-                           for v in vehicles)
+                done = all(_finished(monitor.rec, v) for v in vehicles)
                 line = _progress_line(monitor.rec, vehicles, wall0)
             if not quiet and (tty or time.monotonic() - last_print > 10):
                 print(("\r" + line[:200]) if tty else line, end="" if tty else "\n", flush=True)

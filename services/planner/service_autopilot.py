@@ -40,17 +40,20 @@ class _CommandStep:
         self.pending: str | None = None   # command_id awaiting its ack
         self.sent_wall = 0.0
         self.retry_at = -1e18             # sim time of the next try
+        self.retry_wall_at = -1e18        # and its wall-time floor (command_retry_min_wall_s)
+        self.last_wall = 0.0              # wall time of the last step (acks carry none)
         self.accepted = False
         self.last_refusal = ""
 
     def step(self, t: float, wall: float) -> Request | None:
+        self.last_wall = wall
         if self.accepted:
             return None
         if self.pending is not None:
             if wall - self.sent_wall < self.s.ack_timeout_wall_s:
                 return None
-            self._refused(t, "no answer")
-        if t < self.retry_at or self.exhausted:
+            self._refused(t, "no answer", wall)
+        if t < self.retry_at or wall < self.retry_wall_at or self.exhausted:
             return None
         self.attempts += 1
         self.pending = new_command_id(self.vehicle, self.command)
@@ -68,10 +71,12 @@ class _CommandStep:
             self._refused(t, result or "refused")
         return True
 
-    def _refused(self, t: float, why: str) -> None:
+    def _refused(self, t: float, why: str, wall: float | None = None) -> None:
         self.pending = None
         self.last_refusal = why
         self.retry_at = t + self.s.command_retry_s
+        self.retry_wall_at = (self.last_wall if wall is None else wall) \
+            + self.s.command_retry_min_wall_s
 
     @property
     def exhausted(self) -> bool:
