@@ -13,9 +13,6 @@ from conftest import wait_until
 from support.fault_stack import SIGCONT, SIGKILL, SIGSTOP, Chain, chain_config, wait_mode
 
 
-# slow (make test-all) for now: about 1 run in 3 of the fault tests failed on a quiet 2-core
-# machine (timing of the real chain); a flaky test is a bug to fix, tracked in issue 8.
-@pytest.mark.slow
 def test_controller_sigkill_mid_search_holds_restarts_and_completes(tmp_path):
     cfg = chain_config(speed=3.0)
     with Chain(cfg, tmp_path) as ch:
@@ -41,6 +38,8 @@ def test_controller_sigkill_mid_search_holds_restarts_and_completes(tmp_path):
     assert any("resuming" in t for t in rec.texts() if "streaming again" in t), rec.texts()
 
 
+# slow (make test-all): ~2 min of flight (two stops, a failsafe landing, a re-arm and take-off);
+# make test has the SIGKILL case above.
 @pytest.mark.slow
 def test_controller_sigstop_hold_then_land_then_restart_rearms_and_completes(tmp_path):
     cfg = chain_config(speed=4.0)

@@ -5,8 +5,6 @@ autopilot's offboard-loss failsafe fires when the setpoints stop for COM_OF_LOSS
 (a shorter gap, a delay or a 20 % loss do not trip it); after the gap the mission resumes."""
 from __future__ import annotations
 
-import pytest
-
 import time
 
 from conftest import free_udp_port, wait_until
@@ -21,12 +19,24 @@ def _failsafes(rec, since: float) -> list:
     return [a for a in rec.ap_since(since) if a.failsafe]
 
 
-# slow (make test-all) for now: about 1 run in 3 of the fault tests failed on a quiet 2-core
-# machine (timing of the real chain); a flaky test is a bug to fix, tracked in issue 8.
-@pytest.mark.slow
+def _first_time(pred, timeout: float, step: float = 0.01) -> float | None:
+    """time.monotonic() when pred() first held, None if not within timeout."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return time.monotonic()
+        time.sleep(step)
+    return None
+
+
 def test_mavlink_loss_delay_flagged_and_failsafe_at_threshold(tmp_path):
     gw_port = free_udp_port()
-    cfg = chain_config(speed=SPEED, **{"mavlink_gateway.connection": f"udpin:127.0.0.1:{gw_port}"})
+    # COM_OF_LOSS_T 2 s sim (PX4's default is 1 s): 1 s wall at x2. With 1 s (0.5 s wall, the
+    # half-threshold cut 0.25 s) a stall of a quarter second anywhere in the chain on a loaded
+    # machine (relay, gateway, controller) added to the test's own cuts and tripped the failsafe
+    # where the test says it must not; the threshold is what is tested, not its value.
+    cfg = chain_config(speed=SPEED, **{"mavlink_gateway.connection": f"udpin:127.0.0.1:{gw_port}",
+                                       "sim.failsafe.loss_timeout_s": 2.0})
     ap = cfg.mavlink_gateway
     relay = UdpRelay((ap.host, ap.autopilot_port), ("127.0.0.1", gw_port), seed=1)
     cfg.mavlink_gateway.gateway_port = relay.listen_port     # the sim sends to the relay
@@ -61,17 +71,23 @@ def test_mavlink_loss_delay_flagged_and_failsafe_at_threshold(tmp_path):
             # 3. setpoints cut for half COM_OF_LOSS_T: no failsafe
             time.sleep(0.5)
             relay.blackout(0.5 * loss_t_wall, "up")
-            time.sleep(1.5)
-            assert not _failsafes(rec, t0), _failsafes(rec, t0)[:1]
-            assert not rec.has_text("Failsafe"), rec.texts()
-            # 4. setpoints cut for 6 x COM_OF_LOSS_T: the failsafe fires at the threshold
-            t_cut = relay.blackout(6 * loss_t_wall, "up")
-            fired = []
-            assert wait_until(lambda: bool(fired.extend(
-                time.monotonic() for t in rec.texts() if "Failsafe: offboard lost" in t)
-                or fired), 10, 0.01), rec.texts()
-            after = fired[0] - t_cut
-            assert 0.9 * loss_t_wall <= after <= loss_t_wall + 1.0, (after, loss_t_wall)
+            time.sleep(0.5 * loss_t_wall + 1.5)
+            assert not _failsafes(rec, t0), (_failsafes(rec, t0)[:1], relay.max_stall_s)
+            assert not rec.has_text("Failsafe"), (rec.texts(), relay.max_stall_s)
+            # 4. setpoints cut for 4 x COM_OF_LOSS_T: the failsafe fires at the threshold. Seen
+            # from the autopilot's STATUSTEXT, or its status (mode, failsafe flag: at 2 Hz, but
+            # repeated) should that one datagram be lost.
+            t_cut = relay.blackout(4 * loss_t_wall, "up")
+            fired = _first_time(lambda: rec.has_text("Failsafe: offboard lost")
+                                or bool(_failsafes(rec, t_cut)), 10)
+            assert fired is not None, (rec.texts(), relay.max_stall_s)
+            after = fired - t_cut
+            # Not before: the autopilot times the loss on the physics' clock, which may run up
+            # to sim.max_lag_s behind the run's clock and catch up (services/sim/service.py), so
+            # on the wall clock it can fire that much early; later by the status' period.
+            early = cfg.sim.max_lag_s / SPEED + 0.05
+            assert loss_t_wall - early <= after <= loss_t_wall + 1.5, \
+                (after, loss_t_wall, relay.max_stall_s)
             assert wait_until(lambda: rec.has_text("holding until the controller streams"), 5)
             # 5. the link back: the autopilot takes the setpoints again, the mission goes on
             assert wait_until(lambda: rec.has_text("controller streaming again"), 30), rec.texts()

@@ -167,6 +167,9 @@ def test_offboard_refused_without_stream_accepted_after():
     runner = EndpointRunner(cfg, gcs_link=False).start()
     client = RawClient(cfg)
     try:
+        # the physics runs before the first command: on a loaded machine its first step (the
+        # compiled kernel loading, a second or more) outlasted the command's 1 s wait for an ack
+        assert wait_until(lambda: runner.quad.t > 0.0, 30)
         set_mode = (mavlink.MAV_CMD_DO_SET_MODE, px4.BASE_CUSTOM, px4.MAIN_OFFBOARD, 0)
         assert client.command(*set_mode) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         # a few setpoints are not a stream yet

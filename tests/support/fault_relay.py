@@ -24,11 +24,18 @@ class UdpRelay:
         self.sim_side.bind(("127.0.0.1", 0))
         self.gw_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.gw_side.bind(("127.0.0.1", 0))
+        # The relay is a thread of the test process: when that stalls (a loaded machine), the
+        # kernel's default 208 KiB buffer (a third of a second of telemetry) overflows and drops
+        # datagrams the test did not mean to drop (a failsafe STATUSTEXT went missing once, in
+        # the relay's buffer or the gateway's: both are 4 MiB now).
+        for sock in (self.sim_side, self.gw_side):
+            _grow_rx_buffer(sock)
         self.listen_port = self.sim_side.getsockname()[1]
         self.loss = {"up": 0.0, "down": 0.0}
         self.delay_s = {"up": 0.0, "down": 0.0}
         self._black_until = {"up": 0.0, "down": 0.0}
         self.counts = {"up": 0, "down": 0, "dropped_up": 0, "dropped_down": 0}
+        self.max_stall_s = 0.0           # longest wait between two loop turns (diagnostics)
         self._rng = random.Random(seed)
         self._held: list = []            # (release time, n, socket, address, data)
         self._n = 0
@@ -78,12 +85,15 @@ class UdpRelay:
 
     def _loop(self) -> None:
         socks = [self.sim_side, self.gw_side]
+        last = time.monotonic()
         while not self._stop.is_set():
             with self._lock:
                 wait = min(0.05, max(0.0, self._held[0][0] - time.monotonic())) \
                     if self._held else 0.05
             r, _, _ = select.select(socks, [], [], wait)
             now = time.monotonic()
+            self.max_stall_s = max(self.max_stall_s, now - last - wait)
+            last = now
             for s in r:
                 try:
                     data, _ = s.recvfrom(65535)
@@ -100,3 +110,14 @@ class UdpRelay:
                         sock.sendto(data, addr)
                     except OSError:
                         pass
+
+
+def _grow_rx_buffer(sock, size: int = 4 << 20) -> None:
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, size)
+            return
+        except OSError:
+            continue

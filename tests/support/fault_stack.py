@@ -87,9 +87,9 @@ class Chain:
     def start_mission(self, area=SMALL_AREA, timeout: float = 60.0) -> None:
         rec = self.rec
         assert wait_until(lambda: rec.last_status("v0") is not None, timeout), self.console
-        # the gateway withholds attitude setpoints until it has read MPC_THR_HOVER; on a loaded
-        # machine that can outlast the planner's OFFBOARD retries, so start after it
-        assert wait_until(lambda: rec.has_text("MPC_THR_HOVER"), timeout, 0.1), rec.texts()
+        # Started at once, before the gateway has read MPC_THR_HOVER: its OFFBOARD waits for
+        # that read now (it used to refuse at once, and on a loaded machine the planner's
+        # OFFBOARD retries ran out first), and the planner's preflight waits for the vehicle.
         ans = rec.answer(rec.send("start", area=area, crs_enu=True), 30)
         assert ans is not None and ans.accepted, rec.texts()
 
