@@ -251,9 +251,13 @@ def test_cli_status_and_echo_against_a_live_bus(cfg):
         echo = subprocess.Popen([sys.executable, "-m", "services.common.cli", "echo", "sar/v0/state",
                                  "--count", "3", "--connect", connect, "--duration", "20"],
                                 cwd=REPO, env=env, stdout=subprocess.PIPE, text=True)
-        time.sleep(2.0)
-        for i in range(5):
+        # publish until the echo has its 3 and exits: a fixed 2 s head start was not enough for
+        # it to start and subscribe on a loaded machine (it missed the 5 sent and timed out)
+        deadline = time.monotonic() + 30
+        i = 0
+        while echo.poll() is None and time.monotonic() < deadline:
             tx.publish("state", m.VehicleStateMsg(pos=[float(i), 0, 0]))
+            i += 1
             time.sleep(0.05)
         out, _ = echo.communicate(timeout=30)
         lines = [json.loads(x) for x in out.splitlines() if x.startswith("{")]

@@ -38,8 +38,8 @@ def test_controller_sigkill_mid_search_holds_restarts_and_completes(tmp_path):
     assert any("resuming" in t for t in rec.texts() if "streaming again" in t), rec.texts()
 
 
-# slow (make test-all): ~2 min of flight (two stops, a failsafe landing, a re-arm and take-off);
-# make test has the SIGKILL case above.
+# slow (make test-all): the longer variant (two stops, a failsafe landing, a re-arm and a second
+# take-off: ~60 s on 2 cores); make test has the SIGKILL case above.
 @pytest.mark.slow
 def test_controller_sigstop_hold_then_land_then_restart_rearms_and_completes(tmp_path):
     cfg = chain_config(speed=4.0)
