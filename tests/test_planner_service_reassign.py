@@ -2,7 +2,8 @@
 a partitioned area flown by perfect trackers; one vehicle leaves mid-search and its unflown
 lanes are handed to the other (fleet.reassign_lanes + MissionManager.replace_search), which
 flies them; the fleet covers the whole area. Also: an operator RTL mid-lane does not count the
-lane as flown, a stalled vehicle's clock waits (delay), and mission args are validated."""
+lane as flown, a stalled vehicle's clock waits (delay), mission args are validated, and the
+planner's own bus outage does not count as a vehicle loss."""
 from __future__ import annotations
 
 import numpy as np
@@ -174,3 +175,35 @@ def test_ground_station_args_form():
     assert spec.area.home.alt == 400.0 and spec.area.name == "meadow"
     with pytest.raises(ValueError, match="mission settings invalid"):
         parse_mission({"area": area, "camera": {"lens": 3}}, base)
+
+
+def test_own_bus_outage_is_not_a_vehicle_loss():
+    """PlannerService._watch_bus/_bus_outage without processes: while the planner's session has
+    no router (and no peer) nobody may count as lost, and for bus_back_grace_wall_s after it is
+    back; before the bus was ever up, and once the grace is over, losses count again."""
+    import logging
+    import math
+    from types import SimpleNamespace
+
+    from services.planner.config import PlannerServiceSettings
+    from services.planner.service import PlannerService
+
+    links = {"routers": []}
+    info = SimpleNamespace(routers_zid=lambda: links["routers"], peers_zid=lambda: [])
+    s = PlannerServiceSettings(bus_back_grace_wall_s=10.0)
+    p = SimpleNamespace(bus=SimpleNamespace(session=SimpleNamespace(info=info)), s=s,
+                        log=logging.getLogger("test"), _bus_seen_up=False,
+                        bus_down_since=None, bus_back_at=-math.inf)
+
+    def at(wall):
+        PlannerService._watch_bus(p, wall)
+        return PlannerService._bus_outage(p, wall)
+
+    assert not at(0.0)                      # never connected yet: no outage to speak of
+    links["routers"] = ["r1"]
+    assert not at(1.0)
+    links["routers"] = []                   # the router is killed
+    assert at(2.0) and at(30.0)             # down, however long
+    links["routers"] = ["r2"]               # restarted: the grace runs from its return
+    assert at(31.0) and at(40.9)
+    assert not at(41.1)
