@@ -65,3 +65,17 @@ def test_stale_unconfirmed_tracks_expire_and_bad_input():
         c.update([det(1, 0, 0), det(2, 0, 0)])
     with pytest.raises(ValueError, match="finite"):
         c.update([GroundDetection(3, 0.0, np.array([np.nan, 0, 0]), np.eye(2), 0.5)])
+
+
+def test_weak_tracks_need_one_strong_detection_to_confirm():
+    """Hysteresis: detections >= the detector threshold extend a track; it confirms only once
+    one reaches min_peak_score (a textured patch of ground scoring 0.4-0.5 frame after frame
+    is not a person)."""
+    c = Confirmer(ConfirmationConfig(min_peak_score=0.6))
+    for f in range(1, 6):
+        assert c.update([det(f, 40.0 + 0.1 * f, 7.0, 0.45)]) == []
+    out = c.update([det(6, 40.2, 7.1, 0.75)])
+    assert len(out) == 1 and out[0].n_detections == 6 and out[0].score == 0.75
+    # with the bar at 0 the weak track would have confirmed at its third detection
+    c0 = Confirmer(ConfirmationConfig(min_peak_score=0.0))
+    assert [len(c0.update([det(f, 40.0, 7.0, 0.45)])) for f in (1, 2, 3)] == [0, 0, 1]

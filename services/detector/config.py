@@ -38,6 +38,12 @@ class ConfirmationConfig(BaseModel):
     radius_m: float = Field(3.0, gt=0.0)
     min_detections: int = Field(3, ge=1)
     min_frames: int = Field(2, ge=1)
+    # Hysteresis: a track gathers detections from score_threshold (0.3) up, but confirms only
+    # once one of them reaches min_peak_score. Persons at 15 m peak at 0.7-1.0 over a pass; the
+    # one confirmed false alarm of a `sar demo --speed 3` run (a patch of terrain, seen from a
+    # failsafe hover) peaked at 0.50.
+    min_peak_score: float = Field(0.6, ge=0.0, le=1.0, description="best detection score a "
+                                                                    "track needs to confirm")
     track_timeout_s: float = Field(30.0, gt=0.0, description="unconfirmed tracks not seen for "
                                                              "this long are forgotten")
 

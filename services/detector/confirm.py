@@ -4,7 +4,8 @@ A track gathers detections whose ground positions lie within `radius_m` of its m
 frame gives a track at most one detection: two persons close together in one frame start two
 tracks). A track is a confirmed person once it holds >= min_detections detections from
 >= min_frames distinct frames (issue 5: 3 detections within 3 m over 2 frames), so a
-single-frame false alarm, however strong, is never confirmed.
+single-frame false alarm, however strong, is never confirmed. It also needs one detection of
+at least `min_peak_score` (hysteresis: weak detections extend a track, a strong one confirms it).
 
 Track position = inverse-covariance weighted mean of its detections; its covariance = the
 inverse of the summed information (independent errors assumed: optimistic if pose errors are
@@ -116,7 +117,8 @@ class Confirmer:
             pos, _ = t.estimate(self.min_sigma_m)
             close = [d for d in t.dets if np.linalg.norm(d.pos[:2] - pos[:2]) <= self.cfg.radius_m]
             if (len(close) >= self.cfg.min_detections
-                    and len({d.frame_id for d in close}) >= self.cfg.min_frames):
+                    and len({d.frame_id for d in close}) >= self.cfg.min_frames
+                    and max(d.score for d in close) >= self.cfg.min_peak_score):
                 t.confirmed = True
             if t.confirmed:
                 out.append(self._person(t))
