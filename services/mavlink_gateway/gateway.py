@@ -26,6 +26,7 @@ import logging
 import math
 import os
 import select
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -707,16 +708,15 @@ class Gateway:
         return f"refused: setpoint stream not running for {need:g} s"
 
 
-# The autopilot's telemetry is ~230 datagrams per sim second (rates above), ~700 per wall second
-# at x3; the kernel's default UDP receive buffer (212992 bytes, ~1 KiB charged per datagram)
-# holds a third of a second of it. A longer stall of this process (a loaded machine, a GC)
-# then dropped datagrams the link had delivered: a STATUSTEXT saying why a failsafe fired, a
-# COMMAND_ACK. 4 MiB holds seconds of it (capped by net.core.rmem_max unless we may force it).
+# The autopilot's telemetry is ~230 datagrams per sim second (mavlink_gateway.rates), ~700 per
+# wall second at x3; the kernel's default UDP receive buffer (212992 bytes, ~1 KiB charged per
+# datagram) holds a third of a second of it. A longer stall of this process (a loaded machine,
+# a GC) then dropped datagrams the link had delivered: a STATUSTEXT saying why a failsafe fired,
+# a COMMAND_ACK. 4 MiB holds seconds of it (capped by net.core.rmem_max unless it may force it).
 RX_BUFFER_BYTES = 4 << 20
 
 
 def _grow_rx_buffer(sock) -> None:
-    import socket
     if not isinstance(sock, socket.socket):
         return
     for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
