@@ -79,3 +79,35 @@ def test_weak_tracks_need_one_strong_detection_to_confirm():
     # with the bar at 0 the weak track would have confirmed at its third detection
     c0 = Confirmer(ConfirmationConfig(min_peak_score=0.0))
     assert [len(c0.update([det(f, 40.0, 7.0, 0.45)])) for f in (1, 2, 3)] == [0, 0, 1]
+
+
+def test_repeated_views_from_one_spot_do_not_confirm():
+    """A hovering camera re-detecting one patch of ground: no baseline, no person; the same
+    detections seen from a moving camera confirm."""
+    cfg = ConfirmationConfig(min_baseline_m=2.0)
+    c = Confirmer(cfg)
+    for f in range(1, 8):
+        d = det(f, 30.0, 30.0, 0.9)
+        d.cam_xy = (30.0 + 0.2 * (f % 2), 28.0)   # hovering: 0.2 m of jitter
+        assert c.update([d]) == []
+    c2 = Confirmer(cfg)
+    out = []
+    for f in range(1, 4):
+        d = det(f, 30.0, 30.0, 0.9)
+        d.cam_xy = (30.0 + 2.5 * f, 28.0)         # a pass at 5 m/s, 2 frames/s
+        out = c2.update([d])
+    assert len(out) == 1
+
+
+def test_two_passes_together_confirm_within_the_track_timeout():
+    # the pipeline calls update() for every frame, detections or not: time passes between
+    c = Confirmer(ConfirmationConfig(track_timeout_s=120.0))
+    assert c.update([det(1, 5.0, 5.0, 0.45, t=532.0)]) == []
+    assert c.update([], now=580.0) == []
+    assert c.update([det(2, 5.2, 4.9, 0.6, t=609.6)]) == []
+    assert len(c.update([det(3, 4.8, 4.9, 0.6, t=610.6)])) == 1
+    short = Confirmer(ConfirmationConfig(track_timeout_s=30.0))
+    short.update([det(1, 5.0, 5.0, 0.45, t=532.0)])
+    short.update([], now=580.0)
+    short.update([det(2, 5.2, 4.9, 0.6, t=609.6)])
+    assert short.update([det(3, 4.8, 4.9, 0.6, t=610.6)]) == []

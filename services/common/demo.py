@@ -223,6 +223,9 @@ def write_report(rec: MissionRecord, summary: dict, out_dir: Path) -> Path:
     import matplotlib.pyplot as plt
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    # every frame detection's ground point (stamp, x, y, score): what the detector saw
+    (out_dir / "detections.json").write_text(json.dumps(
+        [[round(v, 2) for v in d] for d in rec.detection_points]))
     fig, ax = plt.subplots(figsize=(8, 6.5))
     for v, plan in sorted(rec.plans.items()):
         if plan.area:

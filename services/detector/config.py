@@ -39,13 +39,23 @@ class ConfirmationConfig(BaseModel):
     min_detections: int = Field(3, ge=1)
     min_frames: int = Field(2, ge=1)
     # Hysteresis: a track gathers detections from score_threshold (0.3) up, but confirms only
-    # once one of them reaches min_peak_score. Persons at 15 m peak at 0.7-1.0 over a pass; the
-    # one confirmed false alarm of a `sar demo --speed 3` run (a patch of terrain, seen from a
-    # failsafe hover) peaked at 0.50.
-    min_peak_score: float = Field(0.6, ge=0.0, le=1.0, description="best detection score a "
-                                                                    "track needs to confirm")
-    track_timeout_s: float = Field(30.0, gt=0.0, description="unconfirmed tracks not seen for "
-                                                             "this long are forgotten")
+    # once one of them reaches min_peak_score. Persons at 15 m peak at 0.6-1.0 over a pass
+    # (camouflage clothing lowest); the one confirmed false alarm of a `sar demo --speed 3` run
+    # (a patch of terrain, seen from a failsafe hover) peaked at 0.50.
+    min_peak_score: float = Field(0.55, ge=0.0, le=1.0, description="best detection score a "
+                                                                     "track needs to confirm")
+    # Distinct viewpoints: that false alarm came from near-identical views of a hovering
+    # vehicle; a person on a search pass is seen from camera positions 2.5 m apart (5 m/s,
+    # 2 frames/s). Off by default: a vehicle holding over a person (an operator's hover, the
+    # detector restarted during an inspection) must still confirm it.
+    min_baseline_m: float = Field(0.0, ge=0.0, description="the camera positions of a track's "
+                                  "frames must span this much (horizontal) to confirm; 0: off")
+    # 120 s, not 30: a person near a lane edge is seen again from the next lane up to ~90 s
+    # of sim time later (200 m lanes at 5 m/s, boustrophedon), and the two passes together
+    # often hold the three detections one pass lacks (a demo run missed a camouflaged person
+    # seen once on one pass and twice on the next, 77 s apart).
+    track_timeout_s: float = Field(120.0, gt=0.0, description="unconfirmed tracks not seen "
+                                                              "for this long [sim s] are forgotten")
 
 
 class DetectorConfig(BaseModel):

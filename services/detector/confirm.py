@@ -5,7 +5,9 @@ frame gives a track at most one detection: two persons close together in one fra
 tracks). A track is a confirmed person once it holds >= min_detections detections from
 >= min_frames distinct frames (issue 5: 3 detections within 3 m over 2 frames), so a
 single-frame false alarm, however strong, is never confirmed. It also needs one detection of
-at least `min_peak_score` (hysteresis: weak detections extend a track, a strong one confirms it).
+at least `min_peak_score` (hysteresis: weak detections extend a track, a strong one confirms it),
+and, when the detections carry the camera position, views spanning `min_baseline_m` (a hovering
+camera that sees the same patch of ground frame after frame confirms nothing by repetition).
 
 Track position = inverse-covariance weighted mean of its detections; its covariance = the
 inverse of the summed information (independent errors assumed: optimistic if pose errors are
@@ -29,6 +31,7 @@ class GroundDetection:
     cov_xy: np.ndarray           # [2,2] m^2
     score: float
     crop_ref: object = None      # whatever the caller uses to find the crop (frame, box, JPEG)
+    cam_xy: tuple[float, float] | None = None  # camera position at capture (viewpoint check)
 
 
 @dataclass
@@ -77,6 +80,16 @@ class Confirmer:
         self.tracks: list[_Track] = []
         self._ids = itertools.count(1)
 
+    @staticmethod
+    def _baseline(dets: list[GroundDetection]) -> float:
+        """Largest horizontal distance between the camera positions of the detections (inf
+        when the caller gave none: no viewpoint check)."""
+        xy = [d.cam_xy for d in dets if d.cam_xy is not None]
+        if len(xy) < len(dets) or not xy:
+            return float("inf")
+        a = np.asarray(xy, float)
+        return float(np.max(np.linalg.norm(a[:, None, :] - a[None, :, :], axis=-1)))
+
     def _person(self, t: _Track) -> ConfirmedPerson:
         pos, cov = t.estimate(self.min_sigma_m)
         best = max(t.dets, key=lambda d: d.score)
@@ -118,7 +131,8 @@ class Confirmer:
             close = [d for d in t.dets if np.linalg.norm(d.pos[:2] - pos[:2]) <= self.cfg.radius_m]
             if (len(close) >= self.cfg.min_detections
                     and len({d.frame_id for d in close}) >= self.cfg.min_frames
-                    and max(d.score for d in close) >= self.cfg.min_peak_score):
+                    and max(d.score for d in close) >= self.cfg.min_peak_score
+                    and self._baseline(close) >= self.cfg.min_baseline_m):
                 t.confirmed = True
             if t.confirmed:
                 out.append(self._person(t))

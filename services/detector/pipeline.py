@@ -184,7 +184,9 @@ class FramePipeline:
                                         cov_xy=[float(v) for v in cov.ravel()], crop_jpeg=crop))
                 if np.all(np.isfinite(cov)):
                     ground.append(GroundDetection(fi.frame_id, fi.stamp, np.asarray(fix.pos),
-                                                  cov, float(d.score), crop))
+                                                  cov, float(d.score), crop,
+                                                  cam_xy=(float(fi.cam_pos[0]),
+                                                          float(fi.cam_pos[1]))))
         confirmed = self.confirmer.update(ground, now=fi.stamp)
         persons = [self._person_msg(p, home) for p in confirmed]
         self.processed += 1
