@@ -59,8 +59,13 @@ class PersonDetector:
     def __init__(self, model: SSD, cfg: DetectorConfig | None = None,
                  backend: str | None = None):
         self.cfg = cfg or DetectorConfig()
+        # torch still decodes and NMSes: on more threads than the configured ones its OpenMP
+        # workers spin for a core the rest of the stack needs
+        torch.set_num_threads(self.cfg.threads)
         self.model = model.eval()
         self.input_hw = tuple(model.spec.input_hw)
+        self._lut = (np.arange(256, dtype=np.float32) * np.float32(model.spec.preprocess_mul)
+                     - np.float32(model.spec.preprocess_sub))
         self.person_label_ids = torch.tensor(
             [k for k, v in model.spec.labels.items() if v == "person"])
         # onnxruntime by default (services/detector/runtime.py says why); torch for training
@@ -86,7 +91,9 @@ class PersonDetector:
                                       iou_threshold=self.cfg.nms_iou)
 
     def _forward_batch(self, batch_uint8: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-        x = self.model.preprocess(torch.from_numpy(batch_uint8)).numpy()
+        # SSD.preprocess as a 256-entry lookup table and one transposing copy: the same float32
+        # values, 5x cheaper than torch's cast + scale on a batch of 8 tiles
+        x = np.ascontiguousarray(self._lut[batch_uint8].transpose(0, 3, 1, 2))
         out = []
         for b, s, c in self._infer(x):
             person = torch.isin(c, self.person_label_ids)

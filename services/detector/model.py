@@ -296,13 +296,17 @@ class SSD(nn.Module):
         services.detector.runtime): decode against the anchors, sigmoid, per-class NMS."""
         s = self.spec
         anchors = self.anchors(tuple(input_hw))
-        boxes = decode_boxes(rel, anchors[None], s.box_scale)
+        thr = s.nms_score_threshold if score_threshold is None else score_threshold
         scores = torch.sigmoid(logits[..., 1:])  # drop background, as the TF graph does
         out = []
-        for b, sc in zip(boxes, scores):
+        for r, sc in zip(rel, scores):
+            # only anchors some class could keep (NMS takes score > thr) are decoded: the same
+            # result, without exp() over all 1917 anchors of every tile
+            best = sc[:, 0] if sc.shape[1] == 1 else sc.max(dim=1).values
+            keep = torch.nonzero(best > thr).flatten()
+            b = decode_boxes(r[keep], anchors[keep], s.box_scale)
             bb, ss, cc = multiclass_nms(
-                b, sc, s.nms_iou if iou_threshold is None else iou_threshold,
-                s.nms_score_threshold if score_threshold is None else score_threshold,
+                b, sc[keep], s.nms_iou if iou_threshold is None else iou_threshold, thr,
                 s.max_per_class, s.max_total if max_total is None else max_total)
             out.append((bb, ss, cc + 1))
         return out
