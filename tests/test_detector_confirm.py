@@ -101,12 +101,12 @@ def test_repeated_views_from_one_spot_do_not_confirm():
 
 def test_two_passes_together_confirm_within_the_track_timeout():
     # the pipeline calls update() for every frame, detections or not: time passes between
-    c = Confirmer(ConfirmationConfig(track_timeout_s=120.0))
+    c = Confirmer(ConfirmationConfig(track_timeout_s=120.0, min_peak_score=0.55))
     assert c.update([det(1, 5.0, 5.0, 0.45, t=532.0)]) == []
     assert c.update([], now=580.0) == []
     assert c.update([det(2, 5.2, 4.9, 0.6, t=609.6)]) == []
     assert len(c.update([det(3, 4.8, 4.9, 0.6, t=610.6)])) == 1
-    short = Confirmer(ConfirmationConfig(track_timeout_s=30.0))
+    short = Confirmer(ConfirmationConfig(track_timeout_s=30.0, min_peak_score=0.55))
     short.update([det(1, 5.0, 5.0, 0.45, t=532.0)])
     short.update([], now=580.0)
     short.update([det(2, 5.2, 4.9, 0.6, t=609.6)])

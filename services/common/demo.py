@@ -33,17 +33,17 @@ DEMO_DEFAULTS = [
     # the demo's world: 3 hidden persons and distractors inside the 200 x 150 m area
     "sim.world.n_persons=3",
     "sim.world.n_distractors=12",
-    # 2 frames per sim second: at x3 that is 6 renders/s, about what the detector gets through
-    # beside the rest of the stack on 2 cores (more frames would only be dropped)
+    # 2 frames per sim second: at x2 that is 4 renders/s, which the detector gets through beside
+    # the rest of the stack on 2 cores (at x3, 6/s, it drops some)
     "sim.camera.rate_hz=2",
 ]
-# Speed x3 for one vehicle: the mission is ~700 s of sim time, so ~4 min of wall time. The
-# detector (int8 onnxruntime, one thread, niced) gets through the 6 frames/s that x3 offers on a
-# quiet 2-core machine; at x2 with float torch it could not (README "Measured"). A fleet of N
-# shares the same two cores N times over (sims, gateways, controllers, detectors), so it flies
-# at x3/N (never below x1): each vehicle's share of the area is ~1/N, so the wall time stays
-# about the same.
-DEMO_SPEED = 3.0
+# Speed x2 for one vehicle (~7 min of wall time): the detector then processes every frame
+# (0 dropped) and the flight tracks to 4 cm. x3 fits in 5 minutes but on 2 cores the stack then
+# needs more CPU than there is: 13-25 % of the frames were dropped and the camouflaged person of
+# seed 0 was missed in 2 of 3 runs (README "Measured"). `--speed 3` is there for a faster look.
+# A fleet of N shares the same two cores N times over (sims, gateways, controllers,
+# detectors), so it flies at x2/N (never below x1); each vehicle's share of the area is ~1/N.
+DEMO_SPEED = 2.0
 
 
 def demo_speed(vehicles: int) -> float:
@@ -504,7 +504,7 @@ def cmd_bench_mission(args) -> int:
 def add_commands(sub, bench) -> None:
     p = sub.add_parser("demo", help="fly a full simulated SAR mission and write a report")
     add_common_run_args(p)
-    p.add_argument("--realtime", action="store_true", help="fly at x1 (default: --speed 3, x3/N for N vehicles)")
+    p.add_argument("--realtime", action="store_true", help="fly at x1 (default: --speed 2, x2/N for N vehicles)")
     p.add_argument("--timeout", type=float, default=600.0, help="wall-clock limit [s]")
     p.add_argument("--out", help="report folder (default runs/demo-seed<S>-v<N>)")
     p.set_defaults(func=cmd_demo)

@@ -39,11 +39,11 @@ class ConfirmationConfig(BaseModel):
     min_detections: int = Field(3, ge=1)
     min_frames: int = Field(2, ge=1)
     # Hysteresis: a track gathers detections from score_threshold (0.3) up, but confirms only
-    # once one of them reaches min_peak_score. Persons at 15 m peak at 0.6-1.0 over a pass
-    # (camouflage clothing lowest); the one confirmed false alarm of a `sar demo --speed 3` run
-    # (a patch of terrain, seen from a failsafe hover) peaked at 0.50.
-    min_peak_score: float = Field(0.55, ge=0.0, le=1.0, description="best detection score a "
-                                                                     "track needs to confirm")
+    # once one of them reaches min_peak_score. In `sar demo` runs (seed 0) the persons peaked at
+    # 0.81-1.0 over a pass (a camouflaged one at 0.6 on a pass where frames were dropped); the
+    # confirmed false alarms (terrain patches seen on one or two passes) peaked at 0.50-0.65.
+    min_peak_score: float = Field(0.7, ge=0.0, le=1.0, description="best detection score a "
+                                                                    "track needs to confirm")
     # Distinct viewpoints: that false alarm came from near-identical views of a hovering
     # vehicle; a person on a search pass is seen from camera positions 2.5 m apart (5 m/s,
     # 2 frames/s). Off by default: a vehicle holding over a person (an operator's hover, the
