@@ -470,10 +470,14 @@ def cmd_demo(args) -> int:
 def cmd_bench_mission(args) -> int:
     fleets = [int(x) for x in args.fleets.split(",")]
     out: dict = {"vehicles": {}}
+    # demo_config fills in speed and the demo's --set defaults on args: start each run from
+    # what the user gave (a fleet must not inherit the single vehicle's speed)
+    speed0, sets0 = args.speed, list(args.set or [])
     for n in fleets:
         runs = []
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             args.vehicles, args.seed = n, seed
+            args.speed, args.set = speed0, list(sets0)
             cfg = demo_config(args)
             s = run_mission(cfg, Path(f"runs/bench-mission/v{n}-seed{seed}"), args.timeout,
                             quiet=True, say=lambda *_: None)
