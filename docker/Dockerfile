@@ -35,8 +35,11 @@ COPY ground_station ./ground_station
 COPY deploy/zenoh ./deploy/zenoh
 RUN pip install --no-deps -e . && sar --help >/dev/null
 
+# the int8 onnxruntime graph of the fine-tuned weights (the detector's default backend), built
+# into the image so a detector container does not spend ~45 s building it at start
 RUN mkdir -p /opt/sar/cache/detector \
- && if [ "${FETCH_DETECTOR_WEIGHTS}" = "1" ]; then sar detector fetch-weights; fi
+ && if [ "${FETCH_DETECTOR_WEIGHTS}" = "1" ]; then sar detector fetch-weights; fi \
+ && sar detector quantize
 
 COPY docker/entrypoint.sh /usr/local/bin/sar-entrypoint
 RUN chmod 0755 /usr/local/bin/sar-entrypoint \
