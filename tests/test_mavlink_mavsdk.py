@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO, bus_config, free_udp_port
+from conftest import REPO, bus_config, free_udp_port, stop_process
 
 # importing mavsdk warns that the `mavsdk` name moves to the native binding (FutureWarning) and
 # switches the whole process to uvloop's event-loop policy: keep the warning out of the report
@@ -86,13 +86,7 @@ class MavsdkServer:
         return self.grpc_port
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop_process(self.proc)
         self._reader.join(timeout=5)
 
 
@@ -109,13 +103,7 @@ class SimProcess:
             stdout=self._log, stderr=subprocess.STDOUT)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop_process(self.proc)
         self._log.close()
 
 

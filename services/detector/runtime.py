@@ -8,8 +8,8 @@ stay in torch, services.detector.model.SSD.postprocess).
   by side with `sar bench detector-latency --json`, which prints both).
 - `onnxruntime-int8`: the same graph quantised to int8 (static, per-channel weights, QDQ)
   with onnxruntime's quantisation tool, calibrated on tiles the sim's renderer makes from
-  training scenes (never the held-out evaluation seeds). On this machine's VNNI cores:
-  7.6 against 18.7 ms per tile on one thread, side by side. Built once per weights file and
+  training scenes (never the held-out evaluation seeds). On this machine's VNNI cores about
+  1.7x faster per tile than float onnxruntime (`sar bench detector-latency --json`). Built once per weights file and
   onnxruntime version and cached under `detector.cache_dir`/onnx (`sar detector quantize`,
   also run by `make venv`; the service builds it itself if it is missing). Its accuracy is
   measured, not assumed: `sar bench detector` evaluates every backend on the held-out scenes.

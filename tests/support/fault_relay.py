@@ -15,6 +15,8 @@ import socket
 import threading
 import time
 
+from services.mavlink_gateway.gateway import _grow_rx_buffer  # the gateway's own: 4 MiB
+
 
 class UdpRelay:
     def __init__(self, autopilot_addr: tuple[str, int], gateway_addr: tuple[str, int],
@@ -111,13 +113,3 @@ class UdpRelay:
                     except OSError:
                         pass
 
-
-def _grow_rx_buffer(sock, size: int = 4 << 20) -> None:
-    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
-        if opt is None:
-            continue
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, opt, size)
-            return
-        except OSError:
-            continue
