@@ -15,6 +15,11 @@ from support.fault_stack import SIGCONT, SIGKILL, SIGSTOP, Chain, chain_config, 
 
 def test_controller_sigkill_mid_search_holds_restarts_and_completes(tmp_path):
     cfg = chain_config(speed=3.0)
+    # The launcher's first restart comes 0.5 s after an exit, and a controller starts in under
+    # 0.5 s on a fast machine: the hold then lasted less than one HEARTBEAT (1 Hz sim) and the
+    # test saw no HOLD at all (CI, 2026-12-15). A 1 s wall backoff (3 s sim at x3, inside the 5 s
+    # hold before LAND) makes the hold this test is about last long enough to be seen.
+    cfg.launcher.restart_backoff_s = [1.0]
     with Chain(cfg, tmp_path) as ch:
         rec = ch.rec
         ch.start_mission()
@@ -22,10 +27,15 @@ def test_controller_sigkill_mid_search_holds_restarts_and_completes(tmp_path):
         pid0 = ch.pid("controller")
         t_kill = time.monotonic()
         ch.signal("controller", SIGKILL)
-        # The gateway stops the stream, the autopilot's failsafe holds (not before COM_OF_LOSS_T).
-        assert wait_mode(rec, lambda a: a.mode != "OFFBOARD" and a.failsafe, 10), rec.last_ap()
+        # The gateway stops the stream, the autopilot's failsafe holds. The status history, not
+        # the latest one: the autopilot may be back in OFFBOARD by the time we look.
+        assert wait_until(lambda: any(a.failsafe for a in rec.ap_since(t_kill)), 10), \
+            rec.ap_since(t_kill)
         held = [a for a in rec.ap_since(t_kill) if a.failsafe]
-        assert held and held[0].mode == "HOLD" and held[0].armed, held[:1]
+        assert held[0].mode == "HOLD" and held[0].armed, held[:1]
+        # not before COM_OF_LOSS_T (1 s sim) after the last setpoint, sent just before the kill
+        t_held = rec.first_since(t_kill, lambda a: bool(a.failsafe))
+        assert (t_held - t_kill) * cfg.run.speed >= 1.0, t_held - t_kill
         assert wait_until(lambda: rec.has_text("holding until the controller streams again"),
                           10), rec.texts()
         # The launcher restarts it; the planner resumes once it streams and OFFBOARD is back.

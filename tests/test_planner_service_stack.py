@@ -36,6 +36,8 @@ def test_mission_through_sim_gateway_controller(tmp_path):
         ans = obs.answer(obs.send("start", area=SMALL_AREA, crs_enu=True), 30)
         assert ans is not None and ans.accepted, obs.texts()
         assert wait_until(lambda: obs.has_text("mission 'm1' complete"), 300, 0.2), obs.texts()
+        # mission/status comes at 2 Hz sim: the one after the event shows DONE
+        wait_until(lambda: obs.last_status("v0").state == "DONE", 10, 0.1)
     finally:
         stop.set()
         launcher.stop()

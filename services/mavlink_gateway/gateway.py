@@ -15,7 +15,8 @@ Threads, so that no side can starve another:
   doing; if the controller has been silent for controller_timeout_s it STOPS sending, so PX4's
   own offboard-loss failsafe takes over (a replayed stale command would hide a dead controller);
 - housekeeping: own HEARTBEAT at 1 Hz (MAV_TYPE_ONBOARD_CONTROLLER), TIMESYNC requests, link-loss
-  detection (no autopilot HEARTBEAT for heartbeat_timeout_s), status at status_hz.
+  detection (no autopilot HEARTBEAT for heartbeat_timeout_s), status at status_hz and at once
+  on a change of mode, armed flag, failsafe, landed or link.
 Commands: COMMAND_LONG with COMMAND_ACK, re-sent (confirmation + 1) on timeout, timeouts in sim
 seconds (divided by run.speed), refusals carry the MAV_RESULT and the autopilot's STATUSTEXT.
 """
@@ -492,6 +493,7 @@ class Gateway:
     def _house_loop(self) -> None:
         next_hb = next_ts = next_status = 0.0
         was_connected = False
+        last_key = None
         while not self._stop.wait(0.05):
             now = time.monotonic()
             if now >= next_hb:
@@ -511,10 +513,16 @@ class Gateway:
                 self.on_event("error", f"autopilot heartbeat lost for "
                                        f"{self.cfg.heartbeat_timeout_s:g} s: link lost")
             was_connected = conn
-            if now >= next_status:
+            # At status_hz, and at once when the mode, armed flag, failsafe or link changes: an
+            # offboard-loss HOLD that the autopilot leaves again within half a second must still
+            # reach the planner and the ground station.
+            st = self.status()
+            key = (st.connected, st.armed, st.mode, st.failsafe, st.landed)
+            if now >= next_status or key != last_key:
                 next_status = now + 1.0 / self.cfg.status_hz
+                last_key = key
                 try:
-                    self.on_status(self.status())
+                    self.on_status(st)
                 except Exception:
                     log.exception("status callback failed")
 

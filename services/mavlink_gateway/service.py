@@ -3,7 +3,7 @@
 In:  sar/<v>/setpoint/attitude (controller) -> SET_ATTITUDE_TARGET stream
      sar/<v>/autopilot/command, and rtl/land/hold from sar/fleet/mission/command -> COMMAND_LONG
 Out: sar/<v>/state (VehicleState, source "px4", from LOCAL_POSITION_NED + ATTITUDE_QUATERNION),
-     sar/<v>/autopilot/status (2 Hz), sar/<v>/autopilot/ack, sar/fleet/events,
+     sar/<v>/autopilot/status (2 Hz and on change), sar/<v>/autopilot/ack, sar/fleet/events,
      health info: setpoint rate, largest gap vs COM_OF_LOSS_T, link latency, bad frames.
 Vehicle vN talks to the autopilot of index N (ports +N, system id +N).
 """

@@ -48,6 +48,11 @@ class Recorder(Observer):
         with self.lock:
             return [m for t, m in self.ap.get(vehicle, []) if t >= t0]
 
+    def first_since(self, t0: float, pred, vehicle: str = "v0") -> float | None:
+        """Wall (monotonic) time the first status since t0 matching pred arrived."""
+        with self.lock:
+            return next((t for t, m in self.ap.get(vehicle, []) if t >= t0 and pred(m)), None)
+
     def last_ap(self, vehicle: str = "v0"):
         with self.lock:
             s = self.ap.get(vehicle)
