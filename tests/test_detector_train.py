@@ -9,6 +9,7 @@ import torch
 from services.common.cli import main
 from services.detector.boxes import decode_boxes, ssd_anchor_spec, grid_anchors
 from services.detector.config import DetectorConfig
+from services.detector.evaluate import choose_threshold, pr_curve, recall_at_precision
 from services.detector.train import encode_boxes, finetune, match_anchors, ssd_loss
 from services.detector.weights import fetch_pretrained, load_detector
 
@@ -81,8 +82,37 @@ def test_bench_detector_json_shape(capsys):
         # the default weights also through the other onnxruntime engine (float vs int8)
         assert set(alt) == {"pretrained", "finetuned", "finetuned@onnxruntime"}
         for r in alt.values():
-            assert set(r) == {"precision", "recall", "ap50", "fa_per_km2"}
+            assert set(r) == {"precision", "recall", "ap50", "recall_at_p90", "fa_per_km2"}
             assert 0.0 <= r["precision"] <= 1.0 and 0.0 <= r["recall"] <= 1.0
     assert out["tile_ms"]["median"] > 0 and out["fps"] > 0
     by = out["tile_ms"]["by_backend_threads"]
     assert set(by) >= {"onnxruntime-int8", "onnxruntime", "torch"} and by["torch"]["1"] > 0
+
+
+def test_pr_curve_threshold_choice_and_recall_at_precision():
+    # 10 persons; detections by score: 6 hits, a false alarm, 2 hits, 2 false alarms, 1 hit
+    scores = np.array([.95, .9, .85, .8, .75, .7, .65, .6, .55, .5, .45, .4])
+    tp = np.array([1, 1, 1, 1, 1, 1, 0, 1, 1, 0, 0, 1])
+    th, prec, rec = pr_curve(scores, tp, 10)
+    assert th[0] == .95 and prec[0] == 1.0 and rec[0] == 0.1
+    assert rec[8] == 0.8 and prec[8] == 8 / 9
+    # balanced point: at 0.55, precision 8/9 and recall 0.8; at 0.4, 9/12 and 0.9
+    c = choose_threshold(scores, tp, 10)
+    assert c["precision"] == round(8 / 9, 4) and c["recall"] == 0.8
+    assert .5 < c["threshold"] < .55          # midway below the last detection kept
+    assert recall_at_precision(scores, tp, 10, 0.9) == 0.6    # 6/6 before the first false alarm
+    assert recall_at_precision(scores, tp, 10, 0.85) == 0.8
+    # tied scores count together: a hit and a false alarm at the same score
+    th, prec, rec = pr_curve(np.array([.9, .8, .8]), np.array([1, 1, 0]), 2)
+    assert list(th) == [.9, .8] and prec[1] == 2 / 3
+    with pytest.raises(ValueError, match="no scored detections"):
+        choose_threshold(np.zeros(0), np.zeros(0, np.int8), 3)
+
+
+def test_detector_calibrate_json(capsys):
+    assert main(["detector", "calibrate", "--json", "--scenes", "1", "--frames-per-scene",
+                 "1"]) == 0
+    out = json.loads(capsys.readouterr().out)["calibration"]
+    assert out["seeds"].startswith("800000") and out["frames"] == 1 and out["persons"] > 0
+    assert 0.0 < out["threshold"] < 1.0 and 0.0 <= out["precision"] <= 1.0
+    assert out["configured"] == DetectorConfig().frame_threshold

@@ -1,4 +1,5 @@
-"""`sar detect`, `sar detector fetch-weights | quantize | finetune`, `sar bench detector | detector-latency`."""
+"""`sar detect`, `sar detector fetch-weights | quantize | finetune | calibrate`,
+`sar bench detector | detector-latency`."""
 from __future__ import annotations
 
 import argparse
@@ -191,6 +192,29 @@ def cmd_bench_latency(args) -> int:
     return 0
 
 
+def cmd_calibrate(args) -> int:
+    """The per-frame decision threshold, chosen on validation scenes (never the held-out ones):
+    the point of the precision/recall curve with the largest min(precision, recall)."""
+    from services.detector.detect import PersonDetector
+    from services.detector.evaluate import (AP_MIN_SCORE, choose_threshold, eval_frames,
+                                            scored_detections)
+    from services.detector.synth import EVAL_TERRAIN, VAL_SEED_BASE
+    from services.detector.weights import load_detector
+    cfg = _cfg(args, bench=True)
+    weights = args.weights or cfg.weights
+    model = load_detector(weights, cfg.cache_dir, cfg.finetuned_path)
+    det = PersonDetector(model, cfg.model_copy(update={"score_threshold": AP_MIN_SCORE}))
+    frames = eval_frames(args.scenes, [args.altitude], args.frames_per_scene,
+                         seed_base=VAL_SEED_BASE, terrain=EVAL_TERRAIN)[float(args.altitude)]
+    s, tp, n_gt, _ = scored_detections(det, frames)
+    out = {"weights": weights, "backend": det.backend, "altitude_m": args.altitude,
+           "scenes": args.scenes, "frames": len(frames), "persons": n_gt,
+           "seeds": f"{VAL_SEED_BASE}..{VAL_SEED_BASE + args.scenes - 1} ({EVAL_TERRAIN})",
+           **choose_threshold(s, tp, n_gt), "configured": cfg.frame_threshold}
+    print(json.dumps({"calibration": out}) if args.json else json.dumps(out, indent=1))
+    return 0
+
+
 def cmd_bench_detector(args) -> int:
     """Held-out synthetic scenes: accuracy per altitude for pretrained and fine-tuned weights,
     per-tile latency and the service's frames/s at the default tiling (15 m)."""
@@ -223,9 +247,9 @@ def cmd_bench_detector(args) -> int:
             runs.append((f"{cfg.weights}@{other}", models[cfg.weights], other))
         for name, model, backend in runs:
             r = evaluate(PersonDetector(model, eval_cfg, backend=backend), frames[alt],
-                         cfg.score_threshold)
+                         cfg.frame_threshold)
             out["altitudes"][key][name] = {k: r[k] for k in ("precision", "recall", "ap50",
-                                                            "fa_per_km2")}
+                                                            "recall_at_p90", "fa_per_km2")}
             details[f"{key}/{name}"] = {k: r[k] for k in ("persons", "frames", "false_alarms")}
             log(f"{key} m {name}: {r}")
     default = cfg.weights if cfg.weights in models else next(iter(models))
@@ -247,7 +271,7 @@ def cmd_bench_detector(args) -> int:
                               frames[alt_fps][0].image_rgb.shape[:2],
                               frames[alt_fps][0].k[0, 0] * cfg.person_width_m
                               / frames[alt_fps][0].altitude_m)),
-                          "score_threshold": cfg.score_threshold, "scenes": args.scenes,
+                          "frame_threshold": cfg.frame_threshold, "scenes": args.scenes,
                           "frames_per_altitude_per_scene": args.frames_per_altitude,
                           "threads": cfg.threads, "wall_s": round(time.monotonic() - t0, 1)}
     print(json.dumps(out) if args.json else json.dumps(out, indent=1))
@@ -316,9 +340,19 @@ def add_commands(sub, bench) -> None:
     add_common_run_args(t)
     t.set_defaults(func=cmd_finetune)
 
+    c = dsub.add_parser("calibrate", help="choose the per-frame decision threshold "
+                        "(detector.frame_threshold) on validation scenes (seeds from 800000)")
+    c.add_argument("--weights", help="pretrained | finetuned | PATH (default: detector.weights)")
+    c.add_argument("--scenes", type=int, default=24)
+    c.add_argument("--frames-per-scene", type=int, default=4)
+    c.add_argument("--altitude", type=float, default=15.0)
+    c.add_argument("--json", action="store_true")
+    add_common_run_args(c)
+    c.set_defaults(func=cmd_calibrate)
+
     b = bench.add_parser("detector", help="held-out synthetic scenes: precision, recall, AP@0.5, "
                          "false alarms/km^2 per altitude and weights; tile latency; frames/s")
-    b.add_argument("--scenes", type=int, default=4, help="held-out scenes (seeds from 900000)")
+    b.add_argument("--scenes", type=int, default=20, help="held-out scenes (seeds from 900000)")
     b.add_argument("--frames-per-altitude", type=int, default=4, help="per scene and altitude")
     b.add_argument("--altitudes", nargs="+", type=float, default=[10.0, 15.0, 20.0])
     b.add_argument("--weights", nargs="+", default=["pretrained", "finetuned"])

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+# `sar detector calibrate --json` (fine-tuned weights, onnxruntime-int8, 24 validation scenes at
+# 15 m, 2026-12-15): see DetectorConfig.frame_threshold.
+FRAME_THRESHOLD = 0.372   # validation: precision 0.9145, recall 0.9224 (232 persons)
+
 
 class GeolocationConfig(BaseModel):
     """Error model of the pose at capture, propagated into each detection's ground position."""
@@ -74,7 +78,14 @@ class DetectorConfig(BaseModel):
                          "faster per tile than float onnxruntime, same recall on the held-out "
                          "scenes, precision 2-6 points lower (`sar bench detector`); the "
                          "float engine is 2x faster than eager torch, the reference")
+    # Detections from score_threshold up are published and feed the tracks (and `sar detect`).
     score_threshold: float = Field(0.3, ge=0.0, le=1.0)
+    # The per-frame person / no-person decision (the bench's precision and recall): chosen on
+    # validation scenes, never on the held-out ones, by `sar detector calibrate` (the balanced
+    # point, max of min(precision, recall), at 15 m on the default weights and engine).
+    frame_threshold: float = Field(FRAME_THRESHOLD, ge=0.0, le=1.0,
+                                   description="per-frame decision threshold "
+                                               "(`sar detector calibrate`)")
     nms_iou: float = Field(0.6, gt=0.0, le=1.0, description="NMS IoU within a tile (the TF "
                                                              "graph's value)")
     merge_iou: float = Field(0.5, gt=0.0, le=1.0, description="NMS IoU across tiles, full frame")

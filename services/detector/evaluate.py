@@ -7,7 +7,11 @@ altitude and K). Scoring, per altitude:
   IoU >= 0.5 (greedy in score order, VOC style); one overlapping a person cut by the frame edge
   (visible < synth.MIN_VISIBLE) with IoU >= 0.5 is ignored (neither TP nor FP); else it is a
   false alarm;
-- precision and recall at the operating threshold `detector.score_threshold`;
+- precision and recall at the per-frame decision threshold `detector.frame_threshold`, chosen
+  on validation scenes (VAL_SEED_BASE, same terrain, disjoint seeds) by `choose_threshold`, never
+  on the held-out scenes themselves;
+- recall at precision >= 0.9: the best recall along the held-out curve whose precision is >= 0.9
+  (an oracle threshold on the held-out scenes: says what the model can do, not what it does);
 - AP@0.5: area under the all-point interpolated precision/recall curve of all detections
   scored >= 0.05;
 - false alarms per km^2: false alarms at the operating threshold / ground area imaged.
@@ -79,10 +83,39 @@ def average_precision(scores: np.ndarray, tp: np.ndarray, n_gt: int) -> float:
     return float(np.sum((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]))
 
 
-def evaluate(detector: PersonDetector, frames: list[LabelledFrame], score_threshold: float
-             ) -> dict:
-    """Precision, recall, AP@0.5 and false alarms per km^2 of `detector` on frames. The
-    detector must be built with a score threshold <= AP_MIN_SCORE so the curve is complete."""
+def pr_curve(scores: np.ndarray, tp: np.ndarray, n_gt: int):
+    """(thresholds, precision, recall) with each detection's score as a threshold, descending."""
+    order = np.argsort(-scores, kind="stable")
+    s, t = scores[order], tp[order].astype(float)
+    ctp, cfp = np.cumsum(t), np.cumsum(1 - t)
+    # a threshold keeps every detection scored >= it: take the last index of each tied score
+    last = np.r_[s[1:] != s[:-1], True] if len(s) else np.zeros(0, bool)
+    return s[last], (ctp / np.maximum(ctp + cfp, 1e-9))[last], (ctp / max(n_gt, 1))[last]
+
+
+def recall_at_precision(scores: np.ndarray, tp: np.ndarray, n_gt: int, p_min: float) -> float:
+    _, prec, rec = pr_curve(scores, tp, n_gt)
+    ok = prec >= p_min
+    return float(rec[ok].max()) if ok.any() else 0.0
+
+
+def choose_threshold(scores: np.ndarray, tp: np.ndarray, n_gt: int) -> dict:
+    """The threshold that maximises min(precision, recall) (ties: the higher F1, then the higher
+    threshold): the balanced operating point the 0.9 / 0.9 target asks for."""
+    th, prec, rec = pr_curve(scores, tp, n_gt)
+    if len(th) == 0:
+        raise ValueError("no scored detections to choose a threshold from")
+    f1 = 2 * prec * rec / np.maximum(prec + rec, 1e-9)
+    i = max(range(len(th)), key=lambda k: (round(min(prec[k], rec[k]), 6), round(f1[k], 6), th[k]))
+    # midway to the next lower score, so the choice does not sit on one detection's score
+    lower = th[i + 1] if i + 1 < len(th) else th[i]
+    return {"threshold": round(float(th[i] + lower) / 2, 3), "precision": round(float(prec[i]), 4),
+            "recall": round(float(rec[i]), 4)}
+
+
+def scored_detections(detector: PersonDetector, frames: list[LabelledFrame]):
+    """(scores, tp, n_gt, area_m2) of all detections scored >= AP_MIN_SCORE on frames (the
+    ignored ones left out)."""
     all_s, all_tp = [], []
     n_gt = 0
     area_m2 = 0.0
@@ -93,15 +126,25 @@ def evaluate(detector: PersonDetector, frames: list[LabelledFrame], score_thresh
         scores = np.array([d.score for d in dets], float)
         res = match_frame(boxes, scores, lf.boxes, lf.ignore)
         keep = res >= 0
-        all_s.append(scores[keep]); all_tp.append(res[keep])
+        all_s.append(scores[keep])
+        all_tp.append(res[keep])
         n_gt += len(lf.boxes)
         area_m2 += lf.footprint_m2
     s = np.concatenate(all_s) if all_s else np.zeros(0)
     tp = np.concatenate(all_tp) if all_tp else np.zeros(0, np.int8)
+    return s, tp, n_gt, area_m2
+
+
+def evaluate(detector: PersonDetector, frames: list[LabelledFrame], score_threshold: float
+             ) -> dict:
+    """Precision, recall, AP@0.5 and false alarms per km^2 of `detector` on frames. The
+    detector must be built with a score threshold <= AP_MIN_SCORE so the curve is complete."""
+    s, tp, n_gt, area_m2 = scored_detections(detector, frames)
     op = s >= score_threshold
     n_tp, n_fp = int(tp[op].sum()), int((1 - tp[op]).sum())
     return {"precision": round(n_tp / max(n_tp + n_fp, 1), 4) if n_tp + n_fp else 0.0,
             "recall": round(n_tp / n_gt, 4) if n_gt else float("nan"),
             "ap50": round(average_precision(s, tp, n_gt), 4),
+            "recall_at_p90": round(recall_at_precision(s, tp, n_gt, 0.9), 4),
             "fa_per_km2": round(n_fp / max(area_m2 / 1e6, 1e-12), 1),
             "persons": n_gt, "frames": len(frames), "false_alarms": n_fp}

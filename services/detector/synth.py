@@ -31,6 +31,9 @@ from services.sim.world import World, generate_world
 
 TRAIN_SEED_BASE = 100_000
 EVAL_SEED_BASE = 900_000
+# Validation scenes (the per-frame decision threshold is chosen on these, never on the held-out
+# EVAL scenes): the held-out terrain, as the operating point depends on it, on disjoint seeds.
+VAL_SEED_BASE = 800_000
 TRAIN_TERRAINS = ("meadow", "dry")
 EVAL_TERRAIN = "heath"
 SCATTER = (0.0, 0.0, 40.0, 40.0)
