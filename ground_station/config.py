@@ -38,6 +38,10 @@ class GroundStationConfig(BaseModel):
     track_sample_s: float = Field(1.0, gt=0, description="stored track: one point per this")
     track_min_move_m: float = Field(0.5, ge=0, description="...and only after moving this far")
     ingest_batch_s: float = Field(0.05, gt=0, description="bus data committed at least this often")
+    # A confirmed person reported under a new id this close to a stored one is the same person
+    # (a restarted detector re-finding it, a second vehicle on the next lane): merged, not
+    # listed twice. The detector's confirmation radius (3 m).
+    person_merge_radius_m: float = Field(3.0, ge=0, description="persons this close are one")
     # --- live stream
     stream_rate_hz: float = Field(10.0, gt=0, le=50, description="telemetry per vehicle to clients")
     client_queue_len: int = Field(256, ge=8, description="messages queued per stream client; "

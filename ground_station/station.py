@@ -303,17 +303,22 @@ class GroundStation:
 
     def _ingest_person(self, vehicle: str, p: m.ConfirmedPersonMsg) -> None:
         persisted = True
+        key = f"{vehicle}/{p.person_id}"
         try:
-            self.store.upsert_person(vehicle, p)
+            # merged by position (a re-found or twice-found person keeps one entry): the
+            # broadcast then names the stored person, so the page does not show it twice
+            key = self.store.upsert_person(vehicle, p, self.gs.person_merge_radius_m)
         except StoreUnavailable as exc:
             self._persist_failed(exc)
             persisted = False
+        shown_vehicle, _, shown_id = key.partition("/")
         lat, lon = finite_or_none(p.lat), finite_or_none(p.lon)
         if lat is None:
             home = self.home()
             if home is not None:
                 lat, lon = self.enu_to_latlon(p.world_pos[0], p.world_pos[1], home)
-        self.broadcast({"type": "person", "vehicle": vehicle, "person_id": p.person_id,
+        self.broadcast({"type": "person", "vehicle": shown_vehicle, "person_id": shown_id,
+                        "reported_as": f"{vehicle}/{p.person_id}",
                         "world_pos": p.world_pos, "lat": lat, "lon": lon, "score": p.score,
                         "n_detections": p.n_detections, "n_frames": p.n_frames,
                         "has_crop": bool(p.crop_jpeg), "persisted": persisted})

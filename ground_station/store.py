@@ -36,6 +36,8 @@ CREATE TABLE IF NOT EXISTS persons (
     key TEXT PRIMARY KEY, person_id TEXT NOT NULL, vehicle TEXT NOT NULL, x REAL, y REAL,
     z REAL, cov TEXT, lat REAL, lon REAL, n_detections INTEGER, n_frames INTEGER, score REAL,
     first_seen REAL, received REAL NOT NULL, crop BLOB);
+CREATE TABLE IF NOT EXISTS person_aliases (
+    alias TEXT PRIMARY KEY, key TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS events (
     id INTEGER PRIMARY KEY AUTOINCREMENT, wall REAL NOT NULL, stamp REAL NOT NULL,
     level TEXT NOT NULL, source TEXT NOT NULL, actor TEXT NOT NULL, action TEXT NOT NULL,
@@ -232,33 +234,78 @@ class Store:
         return self._read(f"SELECT COUNT(*) FROM {table}")[0][0]
 
     # ------------------------------------------------------------------ persons
-    def upsert_person(self, vehicle: str, p) -> None:
+    def upsert_person(self, vehicle: str, p, merge_radius_m: float = 3.0) -> str:
+        """Store a confirmed person; returns the key of the row it went to. A report under a
+        new id within merge_radius_m of a stored person (a restarted detector re-finding it,
+        or a second vehicle confirming it from the next lane) is merged into that person
+        (its key kept as an alias), not listed twice: the position and counts of whichever
+        report has more detections, the best score and its crop."""
         key = f"{vehicle}/{p.person_id}"
-        self._write(lambda db: db.execute(
-            "INSERT INTO persons (key, person_id, vehicle, x, y, z, cov, lat, lon, n_detections,"
-            " n_frames, score, first_seen, received, crop) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)"
-            " ON CONFLICT(key) DO UPDATE SET x=excluded.x, y=excluded.y, z=excluded.z,"
-            " cov=excluded.cov, lat=excluded.lat, lon=excluded.lon,"
-            " n_detections=excluded.n_detections, n_frames=excluded.n_frames,"
-            " score=excluded.score, crop=COALESCE(excluded.crop, persons.crop)",
-            (key, p.person_id, vehicle, *map(float, p.world_pos[:3]), json.dumps(p.cov_xy),
-             _finite(p.lat), _finite(p.lon), p.n_detections, p.n_frames, p.score, p.first_seen,
-             time.time(), p.crop_jpeg or None)))
+        pos = [float(v) for v in p.world_pos[:3]]
+        vals = (json.dumps(p.cov_xy), _finite(p.lat), _finite(p.lon), p.n_detections,
+                p.n_frames, p.score, p.crop_jpeg or None)
+
+        def go(db) -> str:
+            row = db.execute("SELECT key FROM person_aliases WHERE alias=?", (key,)).fetchone()
+            target = row[0] if row else None
+            if target is None and not db.execute("SELECT 1 FROM persons WHERE key=?",
+                                                 (key,)).fetchone():
+                near = db.execute(
+                    "SELECT key, (x-?)*(x-?)+(y-?)*(y-?) AS d2 FROM persons ORDER BY d2 LIMIT 1",
+                    (pos[0], pos[0], pos[1], pos[1])).fetchone()
+                if near is not None and near[1] <= merge_radius_m ** 2:
+                    target = near[0]
+                    db.execute("INSERT INTO person_aliases (alias, key) VALUES (?, ?)",
+                               (key, target))
+            if target is not None:     # a merged report: take what it improves
+                db.execute(
+                    "UPDATE persons SET"
+                    " x=CASE WHEN ?>=n_detections THEN ? ELSE x END,"
+                    " y=CASE WHEN ?>=n_detections THEN ? ELSE y END,"
+                    " z=CASE WHEN ?>=n_detections THEN ? ELSE z END,"
+                    " cov=CASE WHEN ?>=n_detections THEN ? ELSE cov END,"
+                    " lat=CASE WHEN ?>=n_detections THEN ? ELSE lat END,"
+                    " lon=CASE WHEN ?>=n_detections THEN ? ELSE lon END,"
+                    " n_frames=MAX(n_frames, ?),"
+                    " crop=CASE WHEN ?>score AND ? IS NOT NULL THEN ? ELSE crop END,"
+                    " score=MAX(score, ?), n_detections=MAX(n_detections, ?) WHERE key=?",
+                    (vals[3], pos[0], vals[3], pos[1], vals[3], pos[2], vals[3], vals[0],
+                     vals[3], vals[1], vals[3], vals[2], vals[4], vals[5], vals[6], vals[6],
+                     vals[5], vals[3], target))
+                return target
+            db.execute(
+                "INSERT INTO persons (key, person_id, vehicle, x, y, z, cov, lat, lon,"
+                " n_detections, n_frames, score, first_seen, received, crop)"
+                " VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)"
+                " ON CONFLICT(key) DO UPDATE SET x=excluded.x, y=excluded.y, z=excluded.z,"
+                " cov=excluded.cov, lat=excluded.lat, lon=excluded.lon,"
+                " n_detections=excluded.n_detections, n_frames=excluded.n_frames,"
+                " score=excluded.score, crop=COALESCE(excluded.crop, persons.crop)",
+                (key, p.person_id, vehicle, *pos, vals[0], vals[1], vals[2], vals[3], vals[4],
+                 vals[5], p.first_seen, time.time(), vals[6]))
+            return key
+        return self._write(go)
 
     def list_persons(self) -> list[dict]:
         rows = self._read(f"SELECT {', '.join(PERSON_COLS)}, crop IS NOT NULL FROM persons "
                           "ORDER BY received")
+        aliases: dict[str, list[str]] = {}
+        for alias, key in self._read("SELECT alias, key FROM person_aliases ORDER BY rowid"):
+            aliases.setdefault(key, []).append(alias)
         out = []
         for r in rows:
             d = dict(zip(PERSON_COLS, r))
             d["world_pos"] = [d.pop("x"), d.pop("y"), d.pop("z")]
             d["cov_xy"] = json.loads(d.pop("cov") or "[]")
             d["has_crop"] = bool(r[len(PERSON_COLS)])
+            d["merged"] = aliases.get(f"{d['vehicle']}/{d['person_id']}", [])
             out.append(d)
         return out
 
     def person_crop(self, vehicle: str, person_id: str) -> bytes | None:
-        rows = self._read("SELECT crop FROM persons WHERE key=?", (f"{vehicle}/{person_id}",))
+        key = f"{vehicle}/{person_id}"
+        rows = self._read("SELECT crop FROM persons WHERE key=COALESCE("
+                          "(SELECT key FROM person_aliases WHERE alias=?), ?)", (key, key))
         return rows[0][0] if rows and rows[0][0] else None
 
     # ------------------------------------------------------------------ events

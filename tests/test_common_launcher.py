@@ -267,3 +267,20 @@ def test_cli_status_and_echo_against_a_live_bus(cfg):
                                 text=True, timeout=30)
         rows = json.loads(status.stdout)
         assert any(r["service"] == "sim" and r["vehicle"] == "v0" for r in rows)
+
+
+def test_detector_instances_per_vehicle_or_shared_pool(tmp_path):
+    from services.common.launcher import SERVICES
+    cfg = load_config(overrides=["run.vehicles=5"], env={})
+    spec = {s.name: s for s in SERVICES}
+    lau = Launcher(cfg, log_dir=tmp_path)
+    assert lau.instances(spec["detector"]) == [(f"v{i}", []) for i in range(5)]
+    assert lau.instances(spec["planner"]) == [("fleet", [])]
+    cfg.detector.pool_workers = 2
+    lau = Launcher(cfg, log_dir=tmp_path)
+    assert lau.instances(spec["detector"]) == [("pool0", ["--serve", "v0,v2,v4"]),
+                                              ("pool1", ["--serve", "v1,v3"])]
+    assert lau.instances(spec["controller"]) == [(f"v{i}", []) for i in range(5)]
+    cfg.detector.pool_workers = 9          # more workers than vehicles: one each
+    assert Launcher(cfg, log_dir=tmp_path).instances(spec["detector"]) == [
+        (f"pool{i}", ["--serve", f"v{i}"]) for i in range(5)]

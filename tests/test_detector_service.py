@@ -21,10 +21,11 @@ from services.sim.world import generate_world
 import cv2
 
 
-def _start(cfg, *extra_env):
+def _start(cfg, *args, vehicle="v0"):
     env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
     env["SAR_CONFIG_JSON"] = cfg.model_dump_json()
-    return subprocess.Popen([sys.executable, "-m", "services.detector.service", "--vehicle", "v0"],
+    return subprocess.Popen([sys.executable, "-m", "services.detector.service", "--vehicle",
+                             vehicle, *args],
                             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
 
@@ -110,3 +111,45 @@ def test_service_without_weights_exits_with_setup_command(cfg, tmp_path):
     out = proc.communicate(timeout=60)[0]
     assert proc.returncode == 4, out[-2000:]
     assert "sar detector fetch-weights" in out
+
+
+def test_pool_worker_serves_each_vehicle_apart(cfg):
+    """A shared-pool worker (`pool0 --serve v1,v2`): frames of both vehicles come back as each
+    vehicle's detections and persons, with its own confirmation (no cross-vehicle tracks), and
+    its health reports each vehicle; a vehicle it does not serve is left alone."""
+    frames = _frames(4)
+    proc = _start(cfg, "--serve", "v1,v2", vehicle="pool0")
+    try:
+        with Bus(cfg, "test", "v0", liveliness=False, health=False) as bus:
+            batches = {v: [] for v in ("v0", "v1", "v2")}
+            persons = {v: [] for v in ("v0", "v1", "v2")}
+            health = []
+            bus.subscribe_topic("detections", lambda k, m: batches[k.split("/")[1]].append(m))
+            bus.subscribe_topic("persons", lambda k, m: persons[k.split("/")[1]].append(m))
+            bus.subscribe(tp.health_key("pool0", "detector"), ServiceHealthMsg,
+                          lambda k, m: health.append(m))
+            assert wait_until(lambda: health and "vehicles" in health[-1].info, 30), \
+                "pool worker never reported ready"
+            pubs = {v: bus.publisher("camera/frame", v) for v in ("v0", "v1", "v2")}
+            # v1 sees the persons; v2 sees the same ground only in its first frame
+            for i, lf in enumerate(frames):
+                for v in ("v1", "v2", "v0"):
+                    if v == "v2" and i > 0:
+                        continue
+                    m = camera_message(lf, i, 0.1 * (i + 1))
+                    pubs[v].put(m, stamp=m.stamp)
+                assert wait_until(lambda: any(b.frame_id == i for b in batches["v1"]), 20), \
+                    f"no v1 detections for frame {i}"
+            assert wait_until(lambda: persons["v1"], 10), "no confirmed person for v1"
+            assert len(batches["v2"]) == 1 and not persons["v2"]   # one frame: not confirmed
+            assert not batches["v0"] and not persons["v0"]         # not served by this worker
+
+            def counted():
+                info = health[-1].info.get("vehicles", {})
+                return (set(info) == {"v1", "v2"} and info["v1"]["frames_processed"] == 4
+                        and info["v2"]["frames_processed"] == 1)
+            assert wait_until(counted, 5), health[-1].info
+    finally:
+        proc.terminate()
+        out = proc.communicate(timeout=10)[0]
+    assert proc.returncode == 0, out[-2000:]

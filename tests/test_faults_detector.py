@@ -62,12 +62,15 @@ def _world_persons(bus) -> list:
     return []
 
 
-def _gs_person_ids(url: str) -> set[str]:
+def _gs_persons(url: str) -> list[dict]:
     try:
-        return {p["person_id"] for p in httpx.get(url + "/api/v1/persons", headers=OP,
-                                                  timeout=5).json()}
+        return httpx.get(url + "/api/v1/persons", headers=OP, timeout=5).json()
     except httpx.HTTPError:     # not answering yet (a loaded machine): nothing listed
-        return set()
+        return []
+
+
+def _gs_person_ids(url: str) -> set[str]:
+    return {p["person_id"] for p in _gs_persons(url)}
 
 
 def test_detector_sigkill_restarted_and_no_confirmed_person_lost(tmp_path):
@@ -131,10 +134,13 @@ def test_detector_sigkill_restarted_and_no_confirmed_person_lost(tmp_path):
             assert wait_until(lambda: (s := rec.last_status("v0")) is not None
                               and s.persons_found == len(found), 5), (rec.last_status("v0"),
                                                                       found)
-            # ...and the ground station still lists it (persisted; stored by id, so the
-            # re-confirmation is an entry of its own)
-            listed = _gs_person_ids(gs_url)
-            assert first.person_id in listed and p2.person_id in listed, listed
+            # ...and the ground station still lists it, once: the re-confirmation under the
+            # new id is merged into the stored person by position
+            def gs_merged():
+                ps = _gs_persons(gs_url)
+                return (len(ps) == 1 and ps[0]["person_id"] == first.person_id
+                        and f"v0/{p2.person_id}" in ps[0]["merged"])
+            assert wait_until(gs_merged, 10, 0.2), _gs_persons(gs_url)
         finally:
             hover.stop.set()
         assert ch.launcher.child("detector", "v0").restarts == 1

@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "services.common.demo",          # demo, bench mission
     "services.common.certs",         # certs, security router-config, health-check
     "services.common.bench_fleet",   # bench fleet
+    "services.detector.bench_pool",  # bench detector-pool
 ]
 
 

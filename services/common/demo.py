@@ -144,7 +144,11 @@ class MissionMonitor:
             return
         if h.service == "detector":
             with self.lock:
-                self.rec.detector_info[h.vehicle] = dict(h.info)
+                if "vehicles" in h.info:   # a shared-pool worker: its figures per vehicle
+                    for v, info in h.info["vehicles"].items():
+                        self.rec.detector_info[v] = dict(info)
+                else:
+                    self.rec.detector_info[h.vehicle] = dict(h.info)
 
     def request_world(self) -> None:
         """The sim answers a get on world/truth (it also publishes it once on start)."""

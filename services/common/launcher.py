@@ -163,7 +163,7 @@ class Launcher:
 
     def _spawn(self, child: Child) -> None:
         cmd = [sys.executable, "-m", child.spec.module, "--vehicle", child.vehicle,
-               *self.extra_args.get(child.spec.name, [])]
+               *child.extra_args, *self.extra_args.get(child.spec.name, [])]
         logf = open(child.log_path, "ab", buffering=0)
         child.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                       stdin=subprocess.DEVNULL, env=self._env(child),
@@ -199,13 +199,26 @@ class Launcher:
                 self.stop()
                 raise RuntimeError(f"zenoh router did not listen on {host}:{port} within 15 s; "
                                    f"see {router.log_path}")
-        vehicles = tp.vehicle_ids(self.cfg.run.vehicles)
         for spec in self.services:
-            for v in (vehicles if spec.per_vehicle else [tp.FLEET]):
-                child = Child(spec, v, self.log_dir / f"{spec.name}-{v}.log")
+            for v, args in self.instances(spec):
+                child = Child(spec, v, self.log_dir / f"{spec.name}-{v}.log", extra_args=args)
                 self.children.append(child)
                 self._spawn(child)
         self.say(f"logs in {self.log_dir}")
+
+    def instances(self, spec: ServiceSpec) -> list[tuple[str, list[str]]]:
+        """(vehicle id, extra arguments) of each process of a service: one per vehicle, one for
+        a fleet-level service, or the detector's shared pool (detector.pool_workers > 0:
+        worker k is `poolk --serve` the vehicles i with i % K == k)."""
+        vehicles = tp.vehicle_ids(self.cfg.run.vehicles)
+        if not spec.per_vehicle:
+            return [(tp.FLEET, [])]
+        k_workers = self.cfg.detector.pool_workers if spec.name == "detector" else 0
+        if k_workers <= 0:
+            return [(v, []) for v in vehicles]
+        k_workers = min(k_workers, len(vehicles))
+        return [(f"pool{k}", ["--serve", ",".join(vehicles[k::k_workers])])
+                for k in range(k_workers)]
 
     # ------------------------------------------------------------------ supervise
     def poll(self) -> None:

@@ -121,6 +121,12 @@ class DetectorConfig(BaseModel):
                                                         "32 thrashes the cache)")
     crop_margin: float = Field(0.5, ge=0.0, description="crop = box grown by this fraction")
     # --- the service (services/detector/service.py)
+    # 0: one detector process per vehicle (the deployment: a frame never leaves its vehicle).
+    # K > 0: K shared worker processes for all vehicles of one machine (worker k serves the
+    # vehicles i with i % K == k), one network each: see docs/DEPLOYMENT.md for the measurement
+    # that chose between them (`sar bench detector-pool`).
+    pool_workers: int = Field(0, ge=0, le=32, description="0: a detector per vehicle; K: a "
+                                                          "shared pool of K workers")
     queue_len: int = Field(2, ge=1, le=64, description="camera frames held while one is being "
                                                        "processed; older ones are dropped")
     min_altitude_m: float = Field(2.0, gt=0.0, description="frames taken lower than this "

@@ -16,6 +16,10 @@
   re-confirms them from new frames under new ids (see pipeline.py: consumers merge by position);
 - lat/lon of persons from `detector.home_lat/home_lon`, else from autopilot/status' home;
 - lowers its own priority by `detector.nice` at start (flight control first, see config.py);
+- one process per vehicle (default), or a worker of a shared pool (`detector.pool_workers` > 0:
+  the launcher starts that many workers, `poolK --serve v..`, and gives worker k the vehicles
+  i with i % K == k); a worker holds one network and a queue, pipeline and confirmation per
+  vehicle, and takes frames round robin; its health info is per vehicle under `vehicles`;
 - weights per `detector.weights`; if they are missing it logs the set-up command and exits 4
   (the launcher restarts it with back-off).
 """
@@ -59,9 +63,73 @@ def _motion(state_latest) -> tuple[np.ndarray, np.ndarray]:
     return np.zeros(3), np.zeros(3)
 
 
+class _VehicleLane:
+    """One served vehicle: its frame queue, latest state and status, pipeline and publishers."""
+
+    def __init__(self, ctx: ServiceContext, vehicle: str, detector, ready) -> None:
+        from services.common.bus import DropOldestQueue
+        from services.detector.pipeline import FramePipeline
+        cfg = ctx.cfg.detector
+        self.vehicle = vehicle
+        self.frames = DropOldestQueue(cfg.queue_len)
+
+        def on_frame(key, msg) -> None:
+            self.frames.put(key, msg)
+            ready.set()
+
+        ctx.bus.subscribe_topic("camera/frame", on_frame, vehicle)
+        self.state = ctx.bus.latest("state", vehicle)
+        self.status = ctx.bus.latest("autopilot/status", vehicle)
+        self.pub_det = ctx.bus.publisher("detections", vehicle)
+        self.pub_person = ctx.bus.publisher("persons", vehicle)
+        self.pipeline = FramePipeline(detector, cfg, vehicle)
+        self.t_window, self.n_window, self.fps = time.monotonic(), 0, 0.0
+
+    def process(self, ctx: ServiceContext, msg) -> None:
+        cfg = ctx.cfg.detector
+        vel, omega = _motion(self.state)
+        t_rx = time.perf_counter()
+        batch, persons = self.pipeline.process(msg, home=_home(cfg, self.status), velocity=vel,
+                                               ang_vel_world=omega)
+        if batch is not None:
+            batch.latency_s = time.perf_counter() - t_rx
+            self.pub_det.put(batch, stamp=batch.stamp)
+            self.n_window += 1
+        for p in persons:
+            self.pub_person.put(p, stamp=p.stamp)
+        for p in self.pipeline.take_new():
+            ctx.log.info("%s: person %s confirmed at E %.1f N %.1f (score %.2f)", self.vehicle,
+                         p.person_id, p.world_pos[0], p.world_pos[1], p.score)
+
+    def republish(self, ctx: ServiceContext) -> None:
+        for p in self.pipeline.all_persons(_home(ctx.cfg.detector, self.status)):
+            self.pub_person.put(p, stamp=p.stamp)
+
+    def info(self, now: float) -> dict:
+        if now - self.t_window >= 2.0:
+            self.fps = self.n_window / (now - self.t_window)
+            self.t_window, self.n_window = now, 0
+        return {**self.pipeline.info(), "frames_dropped_queue": self.frames.dropped,
+                "fps": round(self.fps, 2)}
+
+
+def served_vehicles(ctx: ServiceContext) -> list[str]:
+    """The vehicles this process detects for: its own (one detector per vehicle), or, as a
+    worker of a shared pool (`--serve v0,v2`, set by the launcher), the ones it was given."""
+    from services.common import topics as tp
+    serve = getattr(getattr(ctx, "args", None), "serve", None)
+    if not serve:
+        return [ctx.vehicle]
+    vehicles = [tp.check_vehicle_id(v.strip()) for v in serve.split(",") if v.strip()]
+    if not vehicles:
+        raise ValueError(f"--serve {serve!r}: no vehicle ids")
+    return vehicles
+
+
 def run(ctx: ServiceContext) -> None:
+    import threading
+
     from services.detector.detect import PersonDetector
-    from services.detector.pipeline import FramePipeline
     from services.detector.weights import load_detector
 
     cfg = ctx.cfg.detector
@@ -75,46 +143,43 @@ def run(ctx: ServiceContext) -> None:
     except ValueError as exc:
         ctx.log.error("cannot load detector weights %r: %s", cfg.weights, exc)
         raise SystemExit(EXIT_NO_WEIGHTS)
-    pipeline = FramePipeline(PersonDetector(model, cfg), cfg, ctx.vehicle)
-    ctx.log.info("weights %s: %s; tiles for %.0f px persons", cfg.weights,
-                 model.spec.source or "?", cfg.target_person_px)
-
-    frames = ctx.bus.queue("camera/frame", maxlen=cfg.queue_len)
-    state = ctx.bus.latest("state")
-    status = ctx.bus.latest("autopilot/status")
-    pub_det = ctx.bus.publisher("detections")
-    pub_person = ctx.bus.publisher("persons")
+    detector = PersonDetector(model, cfg)   # one network for every served vehicle
+    ready = threading.Event()
+    lanes = [_VehicleLane(ctx, v, detector, ready) for v in served_vehicles(ctx)]
+    ctx.log.info("weights %s: %s; tiles for %.0f px persons; serving %s", cfg.weights,
+                 model.spec.source or "?", cfg.target_person_px,
+                 ", ".join(lane.vehicle for lane in lanes))
     last_republish = time.monotonic()
-    t_window, n_window, fps = time.monotonic(), 0, 0.0
 
     while not ctx.stopping.is_set():
-        item = frames.get(timeout=0.2)
+        # Round robin, one frame per vehicle per pass, so one busy camera cannot starve the
+        # others; each vehicle's queue drops its own oldest frames. Cleared before the pass:
+        # a frame arriving during it sets the event again and the wait returns at once.
+        ready.clear()
+        busy = False
+        for lane in lanes:
+            item = lane.frames.get(timeout=0)
+            if item is not None:
+                busy = True
+                lane.process(ctx, item[1])
+        if not busy:
+            ready.wait(0.2)
         now = time.monotonic()
-        if item is not None:
-            _, msg = item
-            home = _home(cfg, status)
-            vel, omega = _motion(state)
-            t_rx = time.perf_counter()
-            batch, persons = pipeline.process(msg, home=home, velocity=vel, ang_vel_world=omega)
-            if batch is not None:
-                batch.latency_s = time.perf_counter() - t_rx
-                pub_det.put(batch, stamp=batch.stamp)
-                n_window += 1
-            for p in persons:
-                pub_person.put(p, stamp=p.stamp)
-            for p in pipeline.take_new():
-                ctx.log.info("person %s confirmed at E %.1f N %.1f (score %.2f)",
-                             p.person_id, p.world_pos[0], p.world_pos[1], p.score)
         if now - last_republish >= cfg.republish_period_s:
             last_republish = now
-            for p in pipeline.all_persons(_home(cfg, status)):
-                pub_person.put(p, stamp=p.stamp)
-        if now - t_window >= 2.0:
-            fps = n_window / (now - t_window)
-            t_window, n_window = now, 0
-        ctx.bus.info.update(pipeline.info(), frames_dropped_queue=frames.dropped,
-                            fps=round(fps, 2), weights=cfg.weights)
+            for lane in lanes:
+                lane.republish(ctx)
+        if len(lanes) == 1 and lanes[0].vehicle == ctx.vehicle:
+            ctx.bus.info.update(lanes[0].info(now), weights=cfg.weights)
+        else:
+            ctx.bus.info.update(vehicles={lane.vehicle: lane.info(now) for lane in lanes},
+                                weights=cfg.weights)
+
+
+def _add_args(parser) -> None:
+    parser.add_argument("--serve", help="pool worker: comma-separated vehicle ids to detect for "
+                                        "(default: --vehicle's own)")
 
 
 if __name__ == "__main__":
-    sys.exit(service_main("detector", run))
+    sys.exit(service_main("detector", run, add_args=_add_args))
