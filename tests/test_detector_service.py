@@ -153,3 +153,18 @@ def test_pool_worker_serves_each_vehicle_apart(cfg):
         proc.terminate()
         out = proc.communicate(timeout=10)[0]
     assert proc.returncode == 0, out[-2000:]
+
+
+def test_bench_detector_pool_json(capsys):
+    """The pool-vs-per-vehicle bench end to end, tiny: both modes, real processes."""
+    from services.common.cli import main
+    assert main(["bench", "detector-pool", "--json", "--fleet-size", "2", "--modes", "0,1",
+                 "--window", "3", "--camera-hz", "2", "--warmup", "60"]) == 0
+    import json
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["detector_pool"]) == {"per_vehicle", "pool1"}
+    pv, pool = out["detector_pool"]["per_vehicle"], out["detector_pool"]["pool1"]
+    assert pv["processes"] == 2 and pool["processes"] == 1
+    for r in (pv, pool):
+        assert r["fps_per_vehicle"]["min"] > 0 and r["rss_mb"] > 50 and r["restarts"] == 0
+        assert r["latency_ms"]["median"] > 0
