@@ -123,7 +123,7 @@ class FakeVehicle:
             self.bus.publish("persons", m.ConfirmedPersonMsg(
                 person_id="p1", world_pos=[px, py, 0.0], cov_xy=[0.3, 0, 0, 0.3],
                 lat=float(lat), lon=float(lon), n_detections=3, n_frames=3, score=0.82,
-                first_seen=self.bus.clock.now(), crop_jpeg=crop_jpeg(99)),
+                first_seen=self.bus.clock.now(), crop_jpeg=crop_jpeg(99), verified=True),
                 vehicle=self.vehicle)
 
 

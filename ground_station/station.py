@@ -318,7 +318,7 @@ class GroundStation:
             if home is not None:
                 lat, lon = self.enu_to_latlon(p.world_pos[0], p.world_pos[1], home)
         self.broadcast({"type": "person", "vehicle": shown_vehicle, "person_id": shown_id,
-                        "reported_as": f"{vehicle}/{p.person_id}",
+                        "reported_as": f"{vehicle}/{p.person_id}", "verified": bool(p.verified),
                         "world_pos": p.world_pos, "lat": lat, "lon": lon, "score": p.score,
                         "n_detections": p.n_detections, "n_frames": p.n_frames,
                         "has_crop": bool(p.crop_jpeg), "persisted": persisted})

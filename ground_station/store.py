@@ -35,7 +35,7 @@ CREATE INDEX IF NOT EXISTS detections_vehicle ON detections(vehicle, stamp);
 CREATE TABLE IF NOT EXISTS persons (
     key TEXT PRIMARY KEY, person_id TEXT NOT NULL, vehicle TEXT NOT NULL, x REAL, y REAL,
     z REAL, cov TEXT, lat REAL, lon REAL, n_detections INTEGER, n_frames INTEGER, score REAL,
-    first_seen REAL, received REAL NOT NULL, crop BLOB);
+    first_seen REAL, received REAL NOT NULL, crop BLOB, verified INTEGER NOT NULL DEFAULT 0);
 CREATE TABLE IF NOT EXISTS person_aliases (
     alias TEXT PRIMARY KEY, key TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS events (
@@ -54,7 +54,7 @@ DETECTION_COLS = ("id", "vehicle", "frame_id", "stamp", "received", "label", "sc
 EVENT_COLS = ("id", "wall", "stamp", "level", "source", "actor", "action", "vehicle",
               "command_id", "accepted", "text", "detail")
 PERSON_COLS = ("person_id", "vehicle", "x", "y", "z", "cov", "lat", "lon", "n_detections",
-               "n_frames", "score", "first_seen", "received")
+               "n_frames", "score", "first_seen", "received", "verified")
 
 
 class StoreUnavailable(RuntimeError):
@@ -94,6 +94,9 @@ class Store:
                 page = db.execute("PRAGMA page_size").fetchone()[0]
                 db.execute(f"PRAGMA max_page_count={max(self.max_bytes // page, 16)}")
             db.executescript(SCHEMA)
+            cols = {r[1] for r in db.execute("PRAGMA table_info(persons)")}
+            if "verified" not in cols:   # a database from before verification existed
+                db.execute("ALTER TABLE persons ADD COLUMN verified INTEGER NOT NULL DEFAULT 0")
         except (sqlite3.Error, OSError) as exc:
             self.error = (_explain(exc, self.path) if isinstance(exc, sqlite3.Error)
                           else f"database {self.path} cannot be created: {exc}")
@@ -268,21 +271,23 @@ class Store:
                     " lon=CASE WHEN ?>=n_detections THEN ? ELSE lon END,"
                     " n_frames=MAX(n_frames, ?),"
                     " crop=CASE WHEN ?>score AND ? IS NOT NULL THEN ? ELSE crop END,"
-                    " score=MAX(score, ?), n_detections=MAX(n_detections, ?) WHERE key=?",
+                    " score=MAX(score, ?), n_detections=MAX(n_detections, ?),"
+                    " verified=MAX(verified, ?) WHERE key=?",
                     (vals[3], pos[0], vals[3], pos[1], vals[3], pos[2], vals[3], vals[0],
                      vals[3], vals[1], vals[3], vals[2], vals[4], vals[5], vals[6], vals[6],
-                     vals[5], vals[3], target))
+                     vals[5], vals[3], int(bool(p.verified)), target))
                 return target
             db.execute(
                 "INSERT INTO persons (key, person_id, vehicle, x, y, z, cov, lat, lon,"
-                " n_detections, n_frames, score, first_seen, received, crop)"
-                " VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)"
+                " n_detections, n_frames, score, first_seen, received, crop, verified)"
+                " VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)"
                 " ON CONFLICT(key) DO UPDATE SET x=excluded.x, y=excluded.y, z=excluded.z,"
                 " cov=excluded.cov, lat=excluded.lat, lon=excluded.lon,"
                 " n_detections=excluded.n_detections, n_frames=excluded.n_frames,"
-                " score=excluded.score, crop=COALESCE(excluded.crop, persons.crop)",
+                " score=excluded.score, crop=COALESCE(excluded.crop, persons.crop),"
+                " verified=MAX(persons.verified, excluded.verified)",
                 (key, p.person_id, vehicle, *pos, vals[0], vals[1], vals[2], vals[3], vals[4],
-                 vals[5], p.first_seen, time.time(), vals[6]))
+                 vals[5], p.first_seen, time.time(), vals[6], int(bool(p.verified))))
             return key
         return self._write(go)
 
@@ -298,6 +303,7 @@ class Store:
             d["world_pos"] = [d.pop("x"), d.pop("y"), d.pop("z")]
             d["cov_xy"] = json.loads(d.pop("cov") or "[]")
             d["has_crop"] = bool(r[len(PERSON_COLS)])
+            d["verified"] = bool(d["verified"])
             d["merged"] = aliases.get(f"{d['vehicle']}/{d['person_id']}", [])
             out.append(d)
         return out

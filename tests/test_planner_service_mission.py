@@ -49,12 +49,24 @@ def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path
         # A second start while flying is refused, with the reason.
         again = obs.answer(obs.send("start"))
         assert again is not None and not again.accepted and "already running" in again.text
-        # The detector confirms a person: the vehicle inspects it, then resumes.
+        # The detector confirms a candidate (not yet verified): the vehicle inspects it; the
+        # closer look verifies it (found, once), then the vehicle resumes.
         obs.bus.publish("persons", ConfirmedPersonMsg(
             person_id="p1", world_pos=[30.0, 20.0, 0.0], n_detections=4, n_frames=3,
-            score=0.9), vehicle="v0")
+            score=0.75), vehicle="v0")
         assert obs.wait_state("v0", "INSPECT", 10), obs.texts()
+        assert obs.has_text("candidate person p1 by v0"), obs.texts()
+        assert not any("person p1 found" in t for t in obs.texts()), obs.texts()
+        obs.bus.publish("persons", ConfirmedPersonMsg(
+            person_id="p1", world_pos=[30.2, 20.1, 0.0], n_detections=9, n_frames=6,
+            score=0.93, verified=True), vehicle="v0")
+        assert wait_until(lambda: obs.has_text("person p1 found by v0"), 10), obs.texts()
         assert wait_until(lambda: obs.has_text("INSPECT -> RESUME"), 30), obs.texts()
+        # a candidate the inspection never verifies: listed at the end, never found
+        obs.bus.publish("persons", ConfirmedPersonMsg(
+            person_id="r1", world_pos=[10.0, 30.0, 0.0], n_detections=3, n_frames=2,
+            score=0.72), vehicle="v0")
+        assert wait_until(lambda: obs.has_text("candidate person r1 by v0"), 10), obs.texts()
         # The ground station's hold: to the autopilot (leaves OFFBOARD) and to the planner.
         obs.bus.publish("autopilot/command", AutopilotCommandMsg(
             command="hold", command_id="gs-hold", issued_by="test"), vehicle="v0")
@@ -65,6 +77,9 @@ def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path
         assert res is not None and res.accepted, obs.texts()
         assert obs.wait_state("v0", "DONE", 90), (obs.texts(), procs[0].log())
         assert wait_until(lambda: obs.has_text("mission 'm1' complete"), 10), obs.texts()
+        done = next(t for t in obs.texts() if "mission 'm1' complete" in t)
+        assert "1 person(s) found" in done and "1 candidate(s) not verified" in done, done
+        assert sum("person p1 found" in t for t in obs.texts()) == 1, obs.texts()
     finally:
         for p in procs:
             p.stop()

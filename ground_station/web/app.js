@@ -213,11 +213,13 @@ async function review(id, verdict) {
 }
 function onPerson(p) {
   const key = p.vehicle + "/" + p.person_id;
+  // once verified, stays verified (a later report of the same person may be a weaker view)
+  if (S.persons[key] && S.persons[key].verified) p.verified = true;
   S.persons[key] = p;
   if (p.has_crop) p.thumb = thumb(API + "/persons/" + p.vehicle + "/" + p.person_id + "/crop.jpg");
   if (!S.alerted.has(key)) {
     S.alerted.add(key);
-    $("alert-text").textContent = `${p.person_id} (by ${p.vehicle}, score ${fmt(p.score, 2)}): ` +
+    $("alert-text").textContent = `${p.verified ? "" : "CANDIDATE, inspecting: "}${p.person_id} (by ${p.vehicle}, score ${fmt(p.score, 2)}): ` +
       `lat ${fmt(p.lat, 6)}, lon ${fmt(p.lon, 6)} | local E ${fmt(p.world_pos[0])} m, N ${fmt(p.world_pos[1])} m`;
     $("alert").classList.remove("hidden");
   }
@@ -399,7 +401,7 @@ function draw() {
     const x = sx(p.world_pos[0]), y = sy(p.world_pos[1]);
     ctx.strokeStyle = "#ff1744"; ctx.lineWidth = 3; ctx.beginPath(); ctx.arc(x, y, 14, 0, 7); ctx.stroke();
     if (p.thumb && p.thumb.complete && p.thumb.naturalWidth) ctx.drawImage(p.thumb, x - 60, y - 60, 44, 44);
-    ctx.fillStyle = "#ff1744"; ctx.font = "bold 12px sans-serif"; ctx.fillText("PERSON " + p.person_id, x + 16, y + 4);
+    ctx.fillStyle = "#ff1744"; ctx.font = "bold 12px sans-serif"; ctx.fillText((p.verified ? "PERSON " : "CANDIDATE ") + p.person_id, x + 16, y + 4);
   }
   for (const v of S.order) {
     const o = S.vehicles[v], t = o.state;

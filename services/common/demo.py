@@ -167,7 +167,10 @@ class MissionMonitor:
 def score(rec: MissionRecord, radius_m: float = MATCH_RADIUS_M) -> dict:
     """Match confirmed persons to ground truth (greedy nearest, one-to-one, within radius)."""
     truth = [tuple(p[:2]) for p in (rec.world.persons if rec.world else [])]
-    found = list(rec.persons.values())
+    # what the stack reports as found: verified persons (a candidate the inspection did not
+    # verify is listed apart, neither found nor a false alarm)
+    found = [p for p in rec.persons.values() if p.verified]
+    candidates = [p for p in rec.persons.values() if not p.verified]
     pairs = sorted(((math.dist(t, f.world_pos[:2]), i, j) for i, t in enumerate(truth)
                     for j, f in enumerate(found)), key=lambda x: x[0])
     used_t, used_f, matches = set(), set(), []
@@ -197,6 +200,11 @@ def score(rec: MissionRecord, radius_m: float = MATCH_RADIUS_M) -> dict:
         })
     return {"persons": len(truth), "found": len(matches), "per_person": per_person,
             "false_alarms": len(false_alarms), "confirmed_reports": len(found),
+            "unverified_candidates": [
+                {"reported_xy": [round(x, 2) for x in c.world_pos[:2]],
+                 "best_score": round(c.score, 2),
+                 "near_a_person": any(math.dist(t, c.world_pos[:2]) <= radius_m for t in truth)}
+                for c in candidates],
             "geo_err_m": [round(d, 2) for _, _, d in matches]}
 
 
@@ -296,6 +304,7 @@ figure{{display:inline-block;margin:4px}}.ok{{color:green}}.bad{{color:#b00}}</s
 <h1>SAR mission report</h1>
 <p class="{'ok' if summary['success'] else 'bad'}"><b>{summary['found']} of {summary['persons']} persons found
 within {MATCH_RADIUS_M:g} m</b>; confirmed false alarms: {summary['false_alarms']};
+candidates not verified by inspection: {len(summary.get('unverified_candidates', []))};
 vehicles: {summary['vehicles']}; seed {summary['seed']}; speed x{summary['speed']:g};
 mission sim time {summary['mission_time_s']} s, wall {summary['wall_s']} s.</p>
 <p>Coverage {summary['coverage_pct']} %; tracking RMSE (x, y, z) {summary['rmse_m']} m
@@ -464,6 +473,9 @@ def cmd_demo(args) -> int:
             f"found at {p['reported_xy']} ({p['error_m']} m) after {p['time_to_find_s']} s"
             if p["found"] else "NOT FOUND")
             + f"; {p['detections_within_radius']} frame detections within {MATCH_RADIUS_M:g} m")
+    for c in s.get("unverified_candidates", []):
+        print(f"  candidate at {c['reported_xy']} not verified by inspection (best score "
+              f"{c['best_score']}{', near a person' if c['near_a_person'] else ''})")
     for v, d in s.get("detector", {}).items():
         print(f"  detector {v}: {d['frames_processed']} frames processed, "
               f"{d['frames_dropped_queue']} dropped behind the camera, last {d['last_frame_ms']} ms")

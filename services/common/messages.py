@@ -303,9 +303,11 @@ class DetectionBatchMsg(Message):
     latency_s: float = 0.0                            # [s] wall, frame receipt -> publish
 
 
-@message("ConfirmedPerson")
+@message("ConfirmedPerson", version=2)
 class ConfirmedPersonMsg(Message):
-    """A person confirmed across frames (>= 3 detections within 3 m over >= 2 frames)."""
+    """A person confirmed across frames (>= 3 detections within 3 m over >= 2 frames);
+    `verified` once a detection reached detector.confirmation.verify_score (else a candidate,
+    e.g. awaiting the planner's close inspection)."""
     person_id: str = ""
     world_pos: list[float] = field(default_factory=_v3)  # [m] ENU
     cov_xy: list[float] = field(default_factory=lambda: [0.0] * 4)  # [m^2]
@@ -316,6 +318,7 @@ class ConfirmedPersonMsg(Message):
     score: float = 0.0
     first_seen: float = 0.0                            # [s] sim time
     crop_jpeg: bytes = b""
+    verified: bool = False
 
 
 # ---------------------------------------------------------------------------- mission

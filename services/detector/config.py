@@ -48,6 +48,14 @@ class ConfirmationConfig(BaseModel):
     # confirmed false alarms (terrain patches seen on one or two passes) peaked at 0.50-0.65.
     min_peak_score: float = Field(0.7, ge=0.0, le=1.0, description="best detection score a "
                                                                     "track needs to confirm")
+    # Verification by the close look: a confirmed person is a *candidate* until one of its
+    # detections reaches verify_score; the planner's inspection (a hover at 8 m over every
+    # candidate) gives that close look. `sar bench mission` seeds 0-2 (1 vehicle): every
+    # person's best score 0.91-1.0 (inspection included); the one confirmed false alarm (two
+    # ground rocks at a lane end, inspected from 8 m) peaked at 0.78. Planner, ground station
+    # and the mission report count only verified persons as found.
+    verify_score: float = Field(0.85, ge=0.0, le=1.0, description="best detection score that "
+                                "verifies a confirmed person (candidates below it)")
     # Distinct viewpoints: that false alarm came from near-identical views of a hovering
     # vehicle; a person on a search pass is seen from camera positions 2.5 m apart (5 m/s,
     # 2 frames/s). Off by default: a vehicle holding over a person (an operator's hover, the

@@ -205,7 +205,8 @@ class FramePipeline:
                                lat=lat, lon=lon, n_detections=p.n_detections,
                                n_frames=p.n_frames, score=float(p.score),
                                first_seen=float(p.first_seen),
-                               crop_jpeg=p.best_crop if isinstance(p.best_crop, bytes) else b"")
+                               crop_jpeg=p.best_crop if isinstance(p.best_crop, bytes) else b"",
+                               verified=float(p.score) >= self.cfg.confirmation.verify_score)
         if pid not in self.persons:
             self._new.append(m)
         self.persons[pid] = m
