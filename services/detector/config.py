@@ -53,7 +53,9 @@ class ConfirmationConfig(BaseModel):
     # candidate) gives that close look. `sar bench mission` seeds 0-2 (1 vehicle): every
     # person's best score 0.91-1.0 (inspection included); the one confirmed false alarm (two
     # ground rocks at a lane end, inspected from 8 m) peaked at 0.78. Planner, ground station
-    # and the mission report count only verified persons as found.
+    # and the mission report count only verified persons as found. Checked on seeds 0-9
+    # (services/detector/README.md): 2 of 3 false alarms removed, one person (0.84) left a
+    # candidate: the margin is thin.
     verify_score: float = Field(0.85, ge=0.0, le=1.0, description="best detection score that "
                                 "verifies a confirmed person (candidates below it)")
     # Distinct viewpoints: that false alarm came from near-identical views of a hovering
