@@ -37,13 +37,15 @@ DEMO_DEFAULTS = [
     # the rest of the stack on 2 cores (at x3, 6/s, it drops some)
     "sim.camera.rate_hz=2",
 ]
-# Speed x2 for one vehicle (~7 min of wall time): the detector then processes every frame
-# (0 dropped) and the flight tracks to 4 cm. x3 fits in 5 minutes but on 2 cores the stack then
-# needs more CPU than there is: 13-25 % of the frames were dropped and the camouflaged person of
-# seed 0 was missed in 2 of 3 runs (README "Measured"). `--speed 3` is there for a faster look.
+# Speed x2.5 for one vehicle: `sar demo --speed 2.5` (seed 0, quiet 2-core machine,
+# 2026-12-15) took 296.6 s of wall time, inside the 5 minutes, found 3 of 3, dropped 3 of 1428
+# frames, RMSE 0.048 / 0.027 / 0.014 m, as good as x2 (370 s, 0 dropped, 0.045 / 0.025 / 0.018
+# m). x3 needs more CPU than 2 cores have: 13-25 % of the frames were dropped and the
+# camouflaged person of seed 0 was missed in 2 of 3 runs (README "Measured"). On a slower or
+# busier machine use `--speed 2` (the 10-seed mission bench ran at x2).
 # A fleet of N shares the same two cores N times over (sims, gateways, controllers,
-# detectors), so it flies at x2/N (never below x1); each vehicle's share of the area is ~1/N.
-DEMO_SPEED = 2.0
+# detectors), so it flies at x2.5/N (never below x1); each vehicle's share of the area is ~1/N.
+DEMO_SPEED = 2.5
 
 
 def demo_speed(vehicles: int) -> float:
@@ -335,7 +337,8 @@ def _progress_line(rec: MissionRecord, vehicles: list[str], t0: float) -> str:
         parts.append(f"{v} {s.state:8} [{bar}] {n}/{s.lanes_total} lanes {100 * s.coverage:5.1f}%")
     sim_t = max((s.stamp for s in rec.status.values()), default=0.0)
     return (f"sim {sim_t:6.0f}s wall {time.monotonic() - t0:5.0f}s | " + " | ".join(parts)
-            + f" | persons found: {len(rec.persons)}")
+            # the planner's count: verified persons, each once (not every report heard)
+            + f" | persons found: {sum(s.persons_found for s in rec.status.values())}")
 
 
 def _wait_http(url: str, timeout_s: float) -> bool:
@@ -524,7 +527,7 @@ def cmd_bench_mission(args) -> int:
 def add_commands(sub, bench) -> None:
     p = sub.add_parser("demo", help="fly a full simulated SAR mission and write a report")
     add_common_run_args(p)
-    p.add_argument("--realtime", action="store_true", help="fly at x1 (default: --speed 2, x2/N for N vehicles)")
+    p.add_argument("--realtime", action="store_true", help="fly at x1 (default: --speed 2.5, x2.5/N for N vehicles, never below x1)")
     p.add_argument("--timeout", type=float, default=600.0, help="wall-clock limit [s]")
     p.add_argument("--out", help="report folder (default runs/demo-seed<S>-v<N>)")
     p.set_defaults(func=cmd_demo)
