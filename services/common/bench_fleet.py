@@ -196,16 +196,21 @@ def run_fleet(n: int, base_cfg, warmup_s: float, window_s: float, camera_hz: flo
     }
 
 
+def comma_ints(text, flag: str, lo: int, hi: int, what: str) -> list[int]:
+    """`1,2,4` -> [1, 2, 4], each in lo..hi, else a ValueError naming the flag."""
+    try:
+        vals = [int(x) for x in str(text).split(",") if x.strip()]
+    except ValueError:
+        vals = []
+    if not vals or any(v < lo or v > hi for v in vals):
+        raise ValueError(f"{flag} must be comma-separated {what} in {lo}..{hi}, got {text!r}")
+    return vals
+
+
 def cmd_bench_fleet(args) -> int:
     import sys
     from services.common.cli import config_from_args
-    try:
-        counts = [int(x) for x in str(args.vehicles_list).split(",") if x.strip()]
-    except ValueError:
-        counts = []
-    if not counts or any(c < 1 or c > 32 for c in counts):
-        raise ValueError(f"--n must be comma-separated vehicle counts in 1..32, got "
-                         f"{args.vehicles_list!r}")
+    counts = comma_ints(args.vehicles_list, "--n", 1, 32, "vehicle counts")
     if args.window <= 0 or args.warmup <= 0:
         raise ValueError("--window and --warmup must be > 0 seconds")
     base = config_from_args(args)

@@ -259,9 +259,11 @@ class Bus:
         self.subscribe_topic(topic, holder.set, vehicle or self.vehicle)
         return holder
 
-    def queue(self, topic: str, maxlen: int, vehicle: str | None = None) -> "DropOldestQueue":
-        """A bounded queue of the newest messages: when full, the oldest is dropped (counted)."""
-        q = DropOldestQueue(maxlen)
+    def queue(self, topic: str, maxlen: int, vehicle: str | None = None,
+              notify: threading.Event | None = None) -> "DropOldestQueue":
+        """A bounded queue of the newest messages: when full, the oldest is dropped (counted).
+        `notify` is set on every arrival (one waiter over several queues)."""
+        q = DropOldestQueue(maxlen, notify)
         self.subscribe_topic(topic, q.put, vehicle or self.vehicle)
         return q
 
@@ -314,9 +316,10 @@ class Bus:
 class DropOldestQueue:
     """Bounded FIFO for fast producers (camera frames): never blocks, never grows."""
 
-    def __init__(self, maxlen: int):
+    def __init__(self, maxlen: int, notify: threading.Event | None = None):
         self._q: collections.deque = collections.deque(maxlen=maxlen)
         self._cv = threading.Condition()
+        self._notify = notify
         self.dropped = 0
 
     def put(self, key: str, msg) -> None:
@@ -325,6 +328,8 @@ class DropOldestQueue:
                 self.dropped += 1
             self._q.append((key, msg))
             self._cv.notify()
+        if self._notify is not None:
+            self._notify.set()
 
     def get(self, timeout: float | None = None):
         with self._cv:

@@ -145,14 +145,9 @@ def run_mode(n_vehicles: int, workers: int, base_cfg, frames, camera_hz: float,
 
 
 def cmd_bench_detector_pool(args) -> int:
+    from services.common.bench_fleet import comma_ints
     from services.common.cli import config_from_args
-    try:
-        modes = [int(x) for x in str(args.modes).split(",") if x.strip()]
-    except ValueError:
-        modes = []
-    if not modes or any(k < 0 for k in modes):
-        raise ValueError(f"--modes: comma-separated worker counts >= 0 (0 = one detector per "
-                         f"vehicle), got {args.modes!r}")
+    modes = comma_ints(args.modes, "--modes", 0, 32, "worker counts (0 = one detector per vehicle)")
     if args.fleet_size < 1 or args.window <= 0 or args.warmup <= 0 or args.camera_hz <= 0:
         raise ValueError("--fleet-size >= 1; --window, --warmup and --camera-hz > 0")
     base = config_from_args(args)

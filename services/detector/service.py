@@ -67,17 +67,10 @@ class _VehicleLane:
     """One served vehicle: its frame queue, latest state and status, pipeline and publishers."""
 
     def __init__(self, ctx: ServiceContext, vehicle: str, detector, ready) -> None:
-        from services.common.bus import DropOldestQueue
         from services.detector.pipeline import FramePipeline
         cfg = ctx.cfg.detector
         self.vehicle = vehicle
-        self.frames = DropOldestQueue(cfg.queue_len)
-
-        def on_frame(key, msg) -> None:
-            self.frames.put(key, msg)
-            ready.set()
-
-        ctx.bus.subscribe_topic("camera/frame", on_frame, vehicle)
+        self.frames = ctx.bus.queue("camera/frame", cfg.queue_len, vehicle, notify=ready)
         self.state = ctx.bus.latest("state", vehicle)
         self.status = ctx.bus.latest("autopilot/status", vehicle)
         self.pub_det = ctx.bus.publisher("detections", vehicle)

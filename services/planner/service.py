@@ -89,6 +89,15 @@ class Slot:
 
 
 @dataclass
+class ReportedPerson:
+    xy: np.ndarray            # ENU, mission frame
+    vehicle: str              # who reported it first
+    person_id: str
+    verified: bool
+    best_score: float
+
+
+@dataclass
 class Mission:
     mission_id: str
     spec: MissionSpec
@@ -97,10 +106,9 @@ class Mission:
     router: NoFlyRouter
     fleet_recalled: bool = False
     complete: bool = False
-    # [xy, vehicle, person_id, verified, best score]: confirmed reports, one per person
-    # (merged by same_person_radius_m); a candidate (not verified) is inspected, counted as
-    # found only once the detector verifies it (a detection >= its verify_score)
-    persons: list = field(default_factory=list)
+    # confirmed reports, one per person (merged by same_person_radius_m); a candidate (not
+    # verified) is inspected, counted as found only once the detector verifies it
+    persons: list["ReportedPerson"] = field(default_factory=list)
 
     @property
     def vehicles(self) -> list[str]:
@@ -437,14 +445,15 @@ class PlannerService:
         if m.active is False and not m.complete and any(s.started for s in m.slots.values()):
             m.complete = True
             lanes = {v: f"{len(s.mm.lanes_done)}/{s.mm.lanes_total}" for v, s in m.slots.items()}
-            found = sum(1 for q in m.persons if q[3])
-            unverified = [q for q in m.persons if not q[3]]
+            found = sum(1 for q in m.persons if q.verified)
+            unverified = [q for q in m.persons if not q.verified]
             self.event(f"mission {m.mission_id!r} complete: coverage {m.coverage.fraction:.1%}, "
                        f"{found} person(s) found, lanes {lanes}"
                        + "".join(f", {v} lost" for v, s in m.slots.items() if s.lost)
                        + (f"; {len(unverified)} candidate(s) not verified by inspection: "
-                          + ", ".join(f"ENU ({q[0][0]:.1f}, {q[0][1]:.1f}) best score {q[4]:.2f}"
-                                      for q in unverified) if unverified else ""))
+                          + ", ".join(f"ENU ({q.xy[0]:.1f}, {q.xy[1]:.1f}) best score "
+                                      f"{q.best_score:.2f}" for q in unverified)
+                          if unverified else ""))
         self.bus.info = {"mission_id": m.mission_id, "coverage": round(m.coverage.fraction, 4),
                          "states": {v: self.display_state(s) for v, s in m.slots.items()}}
 
@@ -474,19 +483,19 @@ class PlannerService:
                 continue
             xy = np.asarray(p.world_pos[:2], float) + slot.offset
             r = m.spec.cfg.same_person_radius_m
-            known = next((q for q in m.persons if np.linalg.norm(xy - q[0]) <= r), None)
+            known = next((q for q in m.persons if np.linalg.norm(xy - q.xy) <= r), None)
             if known is not None:
                 # the same person, already reported (by this or another vehicle); its update
                 # (a closer look, the next lane) may verify a candidate
-                known[4] = max(known[4], float(p.score))
-                if p.verified and not known[3]:
-                    known[3] = True
-                    self._found(m, m.slots.get(known[1], slot), known[2] or p.person_id,
-                                known[0], p, v)
+                known.best_score = max(known.best_score, float(p.score))
+                if p.verified and not known.verified:
+                    known.verified = True
+                    self._found(m.slots.get(known.vehicle, slot), known.person_id or p.person_id,
+                                known.xy, p, v)
                 continue
-            m.persons.append([xy, v, p.person_id, bool(p.verified), float(p.score)])
+            m.persons.append(ReportedPerson(xy, v, p.person_id, bool(p.verified), float(p.score)))
             if p.verified:
-                self._found(m, slot, p.person_id, xy, p, v)
+                self._found(slot, p.person_id, xy, p, v)
             else:
                 self.event(f"candidate person {p.person_id or '?'} by {v} at ENU ({xy[0]:.1f}, "
                            f"{xy[1]:.1f}) m, best score {p.score:.2f}: inspecting to verify",
@@ -494,7 +503,7 @@ class PlannerService:
             if not slot.lost and slot.mm.state not in GROUND:
                 slot.pending_persons.append(xy)
 
-    def _found(self, m: Mission, slot: Slot, person_id: str, xy, p, v: str) -> None:
+    def _found(self, slot: Slot, person_id: str, xy, p, v: str) -> None:
         slot.persons_found += 1
         where = f" ({p.lat:.6f}, {p.lon:.6f})" if math.isfinite(p.lat) else ""
         self.event(f"person {person_id or '?'} found by {v} at ENU ({xy[0]:.1f}, "
