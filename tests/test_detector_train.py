@@ -10,7 +10,9 @@ from services.common.cli import main
 from services.detector.boxes import decode_boxes, ssd_anchor_spec, grid_anchors
 from services.detector.config import DetectorConfig
 from services.detector.evaluate import choose_threshold, pr_curve, recall_at_precision
-from services.detector.train import encode_boxes, finetune, match_anchors, ssd_loss
+from services.detector.synth import render_frames
+from services.detector.train import (build_tiles, encode_boxes, finetune, match_anchors,
+                                     split_point, ssd_loss)
 from services.detector.weights import fetch_pretrained, load_detector
 
 
@@ -69,6 +71,34 @@ def test_tiny_finetune_lowers_the_loss():
     assert any(not torch.equal(after[k], before[k]) for k in trained)
     with pytest.raises(ValueError, match="freeze_through"):
         finetune(model, cfg, n_frames=1, epochs=1, freeze_through="expanded_conv_14")
+
+
+def test_clutter_scenes_and_hard_negative_mining():
+    # clutter scenes hold no person, and many more bushes/rocks than the ordinary scenes
+    lf = render_frames(200_000, "meadow", [15.0], 1, clutter=True)[0]
+    assert len(lf.boxes) == 0 and len(lf.ignore) == 0
+    cfg = DetectorConfig()
+    fetch_pretrained(cfg.cache_dir, log=lambda m: None)
+    model = load_detector("finetuned", cfg.cache_dir, cfg.finetuned_path)
+    k = split_point(model, "expanded_conv_5")
+    base = build_tiles(model, cfg, 3, k, seed=0, empty_keep=0.0, log=lambda m: None)
+    assert base.n_hard_negatives == 0 and base.n_persons > 0
+    with pytest.raises(ValueError, match="no training tiles"):
+        build_tiles(model, cfg, 0, k, seed=0, clutter_frames=1, mine_score=1.01, empty_keep=0.0,
+                    log=lambda m: None)
+    # mine_score 0 keeps every clutter tile, > 1 none (random extras off): all-background
+    every = build_tiles(model, cfg, 3, k, seed=0, empty_keep=0.0, clutter_frames=1,
+                        mine_score=0.0, log=lambda m: None)
+    none = build_tiles(model, cfg, 3, k, seed=0, empty_keep=0.0, clutter_frames=1,
+                       mine_score=1.01, log=lambda m: None)
+    assert none.n_hard_negatives == 0 and len(none.labels) == len(base.labels)
+    assert every.n_hard_negatives >= 4
+    assert len(every.labels) == len(base.labels) + every.n_hard_negatives
+    mined = every.labels[len(base.labels):]
+    assert int((mined != 0).sum()) == 0
+    assert every.features.shape[0] == len(every.labels)
+    with pytest.raises(ValueError, match="altitude"):
+        finetune(model, cfg, n_frames=1, epochs=1, altitude_m=(20.0, 10.0))
 
 
 def test_bench_detector_json_shape(capsys):

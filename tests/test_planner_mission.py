@@ -167,6 +167,37 @@ def test_nominal_mission_with_inspection_and_resume():
     assert abs(s.v.pos[0] + 5) < 0.1 and abs(s.v.pos[1] + 5) < 0.1 and s.v.pos[2] < 0.3
 
 
+def test_inspection_looks_obliquely_from_around_the_candidate():
+    # inspect_views stops inspect_offset_m around the person at the inspection altitude, yaw
+    # held (so the offsets lie along the camera's axes and the person stays in frame), and the
+    # inspection ends over the person
+    s = reach(State.SEARCH)
+    cfg = s.m.cfg
+    s.step(MissionInputs(person_xy=PERSON))
+    assert s.m.state == State.INSPECT
+    track = []
+    s.run_until(lambda x: x.m.state != State.INSPECT or track.append(
+        (x.t, x.v.pos.copy(), float(np.linalg.norm(x.v.vel)), x.m.last_ref.yaw)) and False, 200)
+    low = [(t, p, v, y) for t, p, v, y in track if abs(p[2] - cfg.inspect_altitude_m) < 0.05]
+    assert low, "never reached the inspection altitude"
+    yaws = {round(y, 6) for _, _, _, y in track}
+    assert len(yaws) == 1
+    stopped = [p for _, p, v, _ in low if v < 0.01]
+    d = [float(np.hypot(p[0] - PERSON[0], p[1] - PERSON[1])) for p in stopped]
+    near = [x for x in d if abs(x - cfg.inspect_offset_m) < 0.1]
+    over = [x for x in d if x < 0.1]
+    assert over and near
+    # the stops around: inspect_views distinct bearings
+    bearings = {round(float(np.degrees(np.arctan2(p[1] - PERSON[1], p[0] - PERSON[0]))) / 10)
+                for p, x in zip(stopped, d) if abs(x - cfg.inspect_offset_m) < 0.1}
+    assert len(bearings) == cfg.inspect_views
+    assert np.allclose(s.reports[-1]["vehicle_pos"][:2], PERSON, atol=0.5)
+    # a view offset that would leave the frame is refused
+    assert cfg.inspect_offset_m == pytest.approx(3.0, abs=0.01)
+    with pytest.raises(ValueError, match="inspect_view_angle_deg"):
+        PlannerConfig(inspect_view_angle_deg=17.0)
+
+
 def test_inspect_then_rtl_when_not_continuing():
     s = Sim(small_plan(continue_after_find=False))
     s.cmd("start")

@@ -98,7 +98,8 @@ def cmd_finetune(args) -> int:
     t0 = time.monotonic()
     summary = finetune(model, cfg, n_frames=args.frames, epochs=args.epochs, batch=args.batch,
                        lr=args.lr, freeze_through=args.freeze_through, seed=args.train_seed,
-                       log=log)
+                       altitude_m=tuple(args.altitudes), clutter_frames=args.clutter_frames,
+                       mine_score=args.mine_score, log=log)
     sd = {k: (v.half() if args.fp16 and v.is_floating_point() else v)
           for k, v in model.state_dict().items()}
     summary.update(start=start, tile_person_px=cfg.target_person_px,
@@ -334,6 +335,12 @@ def add_commands(sub, bench) -> None:
                    help="last frozen backbone block (its output is cached)")
     t.add_argument("--train-seed", type=int, default=0,
                    help="selects the training scene seeds (disjoint from the evaluation's)")
+    t.add_argument("--altitudes", type=float, nargs=2, default=[7.0, 25.0], metavar=("MIN", "MAX"),
+                   help="training altitude range [m] (search 15 m, inspection 8 m)")
+    t.add_argument("--clutter-frames", type=int, default=0,
+                   help="frames of person-free clutter scenes to mine hard negatives from")
+    t.add_argument("--mine-score", type=float, default=0.1,
+                   help="keep a clutter tile when the model scores a person >= this")
     t.add_argument("--start", help="weights to start from (default: pretrained)")
     t.add_argument("--out", help="default: detector.finetuned_path")
     t.add_argument("--fp16", action="store_true", help="store the weights as float16")

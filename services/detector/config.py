@@ -6,7 +6,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 # `sar detector calibrate --json` (fine-tuned weights, onnxruntime-int8, 24 validation scenes at
 # 15 m, 2026-12-15): see DetectorConfig.frame_threshold.
-FRAME_THRESHOLD = 0.372   # validation: precision 0.9145, recall 0.9224 (232 persons)
+FRAME_THRESHOLD = 0.319   # validation: precision 0.9435, recall 0.9353 (232 persons)
 
 
 class GeolocationConfig(BaseModel):
@@ -49,14 +49,15 @@ class ConfirmationConfig(BaseModel):
     min_peak_score: float = Field(0.7, ge=0.0, le=1.0, description="best detection score a "
                                                                     "track needs to confirm")
     # Verification by the close look: a confirmed person is a *candidate* until one of its
-    # detections reaches verify_score; the planner's inspection (a hover at 8 m over every
-    # candidate) gives that close look. `sar bench mission` seeds 0-2 (1 vehicle): every
-    # person's best score 0.91-1.0 (inspection included); the one confirmed false alarm (two
-    # ground rocks at a lane end, inspected from 8 m) peaked at 0.78. Planner, ground station
-    # and the mission report count only verified persons as found. Checked on seeds 0-9
-    # (services/detector/README.md): 2 of 3 false alarms removed, one person (0.84) left a
-    # candidate: the margin is thin.
-    verify_score: float = Field(0.85, ge=0.0, le=1.0, description="best detection score that "
+    # detections reaches verify_score; the planner's inspection (views from 12 m, 14 deg off
+    # the vertical, around every candidate: services/planner/README.md) gives that close look.
+    # Chosen for the hard-negative-trained weights on scenes no bench scores: the 36 persons of
+    # demo worlds seeds 10-21, rendered from the inspection's 4 oblique views, scored 0.75-1.0
+    # at best (standing persons 0.75-0.96, lying 0.99-1.0); the weights' best score on person-free
+    # clutter tiles (seeds 220000+, 1662 tiles) was <= 0.51 in 99 % of them. (The earlier 0.85
+    # with the first weights and an 8 m nadir hover left a standing person at 0.84 a candidate.)
+    # Planner, ground station and the mission report count only verified persons as found.
+    verify_score: float = Field(0.75, ge=0.0, le=1.0, description="best detection score that "
                                 "verifies a confirmed person (candidates below it)")
     # Distinct viewpoints: that false alarm came from near-identical views of a hovering
     # vehicle; a person on a search pass is seen from camera positions 2.5 m apart (5 m/s,

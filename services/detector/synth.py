@@ -34,6 +34,10 @@ EVAL_SEED_BASE = 900_000
 # Validation scenes (the per-frame decision threshold is chosen on these, never on the held-out
 # EVAL scenes): the held-out terrain, as the operating point depends on it, on disjoint seeds.
 VAL_SEED_BASE = 800_000
+# Hard-negative scenes for training (no persons, dense bushes, rocks and distractors): a bush
+# with a rock beside it seen from 15 m was confirmed as a person at 0.91 in a mission bench
+# (seed 7), a clutter the ordinary training scenes hold too rarely.
+CLUTTER_SEED_BASE = 200_000
 TRAIN_TERRAINS = ("meadow", "dry")
 EVAL_TERRAIN = "heath"
 SCATTER = (0.0, 0.0, 40.0, 40.0)
@@ -43,9 +47,12 @@ MIN_VISIBLE = 0.6
 
 
 def scene_world(seed: int, terrain: str, randomise: bool = True, n_persons: int = 24,
-                n_distractors: int = 24) -> World:
-    """A small seeded world; `randomise` draws light and clutter from the seed."""
+                n_distractors: int = 24, clutter: bool = False) -> World:
+    """A small seeded world; `randomise` draws light and clutter from the seed. `clutter`: a
+    hard-negative scene, no persons, 3-10x the usual bushes and rocks, twice the distractors."""
     rng = np.random.default_rng([seed, 11])
+    if clutter:
+        n_persons, n_distractors = 0, 2 * n_distractors
     kw = dict(seed=seed, terrain=terrain, origin_m=(-18.0, -18.0), size_m=(76.0, 76.0),
               scatter_area_m=SCATTER, n_persons=n_persons, n_distractors=n_distractors,
               min_object_spacing_m=3.5)
@@ -55,8 +62,8 @@ def scene_world(seed: int, terrain: str, randomise: bool = True, n_persons: int 
                   shadow_strength=float(rng.uniform(0.25, 0.7)),
                   brightness=float(rng.uniform(0.7, 1.3)),
                   trees_per_ha=float(rng.uniform(0, 25)),
-                  bushes_per_ha=float(rng.uniform(10, 80)),
-                  rocks_per_ha=float(rng.uniform(50, 400)),
+                  bushes_per_ha=float(rng.uniform(150, 500) if clutter else rng.uniform(10, 80)),
+                  rocks_per_ha=float(rng.uniform(600, 2000) if clutter else rng.uniform(50, 400)),
                   n_paths=int(rng.integers(0, 4)))
     return generate_world(WorldConfig(**kw))
 
@@ -102,10 +109,10 @@ def footprint_area_m2(r_wc: np.ndarray, t_wc: np.ndarray, k: np.ndarray, w: int,
 
 
 def render_frames(seed: int, terrain: str, altitudes, per_altitude: int,
-                  randomise: bool = True) -> list[LabelledFrame]:
+                  randomise: bool = True, clutter: bool = False) -> list[LabelledFrame]:
     """Frames of one scene: `per_altitude` views at each altitude, centred on random points of
     the scatter area (heading uniform, roll/pitch up to ~6 deg, random body rates)."""
-    world = scene_world(seed, terrain, randomise)
+    world = scene_world(seed, terrain, randomise, clutter=clutter)
     cam_cfg = scene_camera(seed, randomise)
     renderer = CameraRenderer(cam_cfg, world, seed=seed)
     rng = np.random.default_rng([seed, 13])

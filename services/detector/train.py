@@ -4,7 +4,14 @@ Data: frames of domain-randomised training scenes (services.detector.synth: trai
 terrains only), cut into model-input tiles exactly as the service cuts them (PersonDetector.plan
 with person_px from the altitude and K; the altitude is jittered by -15..+20 % so the model
 tolerates scale error). Tiles holding a person are all kept; empty ones (grass, rocks, logs,
-bags: the negatives that matter) with probability `empty_keep`.
+bags: the negatives that matter) with probability `empty_keep`. Altitudes are drawn from
+`altitude_m` (default 7-25 m: the search flies at 15 m and inspects at 8 m).
+
+Hard negatives (`clutter_frames`): frames of person-free clutter scenes (synth.scene_world
+clutter: dense bushes, rocks and distractors) are tiled the same way and scored by the model
+being trained, before training; a tile is kept when its best person score reaches `mine_score`
+(the bush-and-rock patterns the model mistakes for persons; Felzenszwalb et al.'s hard-negative
+mining, done once up front) or, at random, with probability `empty_keep` / 3.
 
 Model: starts from the pretrained pedestrian SSDLite; the stem and the first inverted residual
 blocks up to `freeze_through` (stride 8: generic edges and textures) are frozen, and their
@@ -35,8 +42,8 @@ from services.detector.boxes import box_iou
 from services.detector.config import DetectorConfig
 from services.detector.detect import PersonDetector
 from services.detector.model import SSD
-from services.detector.synth import (TRAIN_SEED_BASE, TRAIN_TERRAINS, frame_person_px,
-                                     render_frames, tile_examples)
+from services.detector.synth import (CLUTTER_SEED_BASE, TRAIN_SEED_BASE, TRAIN_TERRAINS,
+                                     frame_person_px, render_frames, tile_examples)
 
 POS_IOU = 0.5
 NEG_IOU = 0.4
@@ -134,12 +141,15 @@ class TileSet:
     targets: torch.Tensor   # [N, A, 4] fp16
     n_persons: int
     n_frames: int
+    n_hard_negatives: int = 0
 
 
 def build_tiles(model: SSD, det_cfg: DetectorConfig, n_frames: int, k: int, seed: int = 0,
-                frames_per_scene: int = 8, empty_keep: float = 0.3, log=print) -> TileSet:
-    """Render n_frames training frames, tile them as the service does, match anchors, and
-    cache the frozen prefix's features."""
+                frames_per_scene: int = 8, empty_keep: float = 0.3,
+                altitude_m: tuple[float, float] = (7.0, 25.0), clutter_frames: int = 0,
+                mine_score: float = 0.1, log=print) -> TileSet:
+    """Render n_frames training frames (and clutter_frames hard-negative frames), tile them as
+    the service does, match anchors, and cache the frozen prefix's features."""
     detector = PersonDetector(model, det_cfg, backend="torch")  # weights change in training
     anchors = model.anchors(tuple(model.spec.input_hw))
     rng = np.random.default_rng([seed, 21])
@@ -164,7 +174,7 @@ def build_tiles(model: SSD, det_cfg: DetectorConfig, n_frames: int, k: int, seed
         terrain = TRAIN_TERRAINS[scene % len(TRAIN_TERRAINS)]
         scene += 1
         per = min(frames_per_scene, n_frames - done)
-        frames = render_frames(s, terrain, [(10.0, 25.0)], per, randomise=True)
+        frames = render_frames(s, terrain, [tuple(altitude_m)], per, randomise=True)
         for lf in frames:
             ppx = frame_person_px(lf, det_cfg.person_width_m) * rng.uniform(0.85, 1.2)
             tiles = detector.plan(lf.image_rgb.shape[:2], ppx)
@@ -182,26 +192,85 @@ def build_tiles(model: SSD, det_cfg: DetectorConfig, n_frames: int, k: int, seed
             log(f"  {done}/{n_frames} frames, {len(labels)} tiles, {n_persons} persons "
                 f"({time.monotonic() - t0:.0f} s)")
     flush()
-    return TileSet(torch.cat(feats), torch.stack(labels), torch.stack(targets), n_persons, done)
+    n_mined = 0
+    if clutter_frames > 0:
+        n_mined = _mine_clutter(model, detector, det_cfg, anchors, k, seed, clutter_frames,
+                                frames_per_scene, empty_keep, altitude_m, mine_score, rng,
+                                feats, labels, targets, log)
+    if not labels:
+        raise ValueError(f"no training tiles from {done} frames and {clutter_frames} clutter "
+                         "frames: render more frames or raise empty_keep / lower mine_score")
+    return TileSet(torch.cat(feats), torch.stack(labels), torch.stack(targets), n_persons,
+                   done, n_mined)
+
+
+def _mine_clutter(model, detector, det_cfg, anchors, k, seed, n_frames, frames_per_scene,
+                  empty_keep, altitude_m, mine_score, rng, feats, labels, targets, log) -> int:
+    """Hard negatives: clutter-scene tiles the current model scores >= mine_score (appended
+    to feats/labels/targets as all-background tiles); returns how many were kept."""
+    t0 = time.monotonic()
+    kept = seen = done = scene = 0
+    best_scores: list[float] = []
+    while done < n_frames:
+        s = CLUTTER_SEED_BASE + seed * 10_000 + scene
+        terrain = TRAIN_TERRAINS[scene % len(TRAIN_TERRAINS)]
+        scene += 1
+        per = min(frames_per_scene, n_frames - done)
+        imgs = []
+        for lf in render_frames(s, terrain, [tuple(altitude_m)], per, randomise=True,
+                                clutter=True):
+            ppx = frame_person_px(lf, det_cfg.person_width_m) * rng.uniform(0.85, 1.2)
+            imgs += [ex.image for ex in tile_examples(lf, detector.plan(lf.image_rgb.shape[:2],
+                                                                        ppx), detector.input_hw)]
+        done += per
+        for i in range(0, len(imgs), 32):
+            x = model.preprocess(torch.from_numpy(np.stack(imgs[i:i + 32])))
+            with torch.inference_mode():
+                f = run_prefix(model, x.contiguous(memory_format=torch.channels_last), k)
+                _, logits = run_suffix(model, f, k)
+            score = torch.sigmoid(logits[..., 1]).amax(dim=1)
+            keep = (score >= mine_score) | torch.from_numpy(
+                rng.uniform(size=len(score)) < empty_keep / 3)
+            seen += len(score)
+            best_scores += [float(v) for v in score]
+            if keep.any():
+                feats.append(f[keep].half().contiguous())
+                for _ in range(int(keep.sum())):
+                    lab, tgt = match_anchors(anchors, np.zeros((0, 4)), np.zeros((0, 4)))
+                    labels.append(lab); targets.append(tgt.half())
+                kept += int(keep.sum())
+        if scene % 5 == 0:
+            log(f"  clutter: {done}/{n_frames} frames, {kept} of {seen} tiles kept "
+                f"({time.monotonic() - t0:.0f} s)")
+    q = np.quantile(best_scores, [0.5, 0.9, 0.99]) if best_scores else [0, 0, 0]
+    log(f"clutter: {kept} hard-negative tiles of {seen} (best-score quantiles 50/90/99 % "
+        f"{q[0]:.2f} / {q[1]:.2f} / {q[2]:.2f}) in {time.monotonic() - t0:.0f} s")
+    return kept
 
 
 # ----------------------------------------------------------------------------- training
 
 def finetune(model: SSD, det_cfg: DetectorConfig, n_frames: int = 400, epochs: int = 6,
              batch: int = 16, lr: float = 3e-4, freeze_through: str = "expanded_conv_5",
-             seed: int = 0, log=print) -> dict:
+             seed: int = 0, altitude_m: tuple[float, float] = (7.0, 25.0),
+             clutter_frames: int = 0, mine_score: float = 0.1, log=print) -> dict:
     """Fine-tune `model` in place; returns a summary (counts, losses, seconds)."""
     torch.set_flush_denormal(True)  # a process-wide FPU mode: restored on the way out
     try:
-        return _finetune(model, det_cfg, n_frames, epochs, batch, lr, freeze_through, seed, log)
+        return _finetune(model, det_cfg, n_frames, epochs, batch, lr, freeze_through, seed,
+                         altitude_m, clutter_frames, mine_score, log)
     finally:
         torch.set_flush_denormal(False)
 
 
-def _finetune(model, det_cfg, n_frames, epochs, batch, lr, freeze_through, seed, log) -> dict:
+def _finetune(model, det_cfg, n_frames, epochs, batch, lr, freeze_through, seed, altitude_m,
+              clutter_frames, mine_score, log) -> dict:
     if n_frames < 1 or epochs < 1 or batch < 1:
         raise ValueError(f"finetune needs frames, epochs and batch >= 1, got {n_frames}, "
                          f"{epochs}, {batch}")
+    if not (0 < altitude_m[0] <= altitude_m[1]) or clutter_frames < 0:
+        raise ValueError(f"finetune needs 0 < altitude min <= max and clutter frames >= 0, got "
+                         f"{altitude_m}, {clutter_frames}")
     torch.manual_seed(seed)
     torch.set_num_threads(det_cfg.threads)
     t0 = time.monotonic()
@@ -209,10 +278,12 @@ def _finetune(model, det_cfg, n_frames, epochs, batch, lr, freeze_through, seed,
     k = split_point(model, freeze_through)
     log(f"rendering {n_frames} training frames (seeds from {TRAIN_SEED_BASE + seed * 10_000}, "
         f"terrains {', '.join(TRAIN_TERRAINS)})")
-    data = build_tiles(model, det_cfg, n_frames, k, seed=seed, log=log)
+    data = build_tiles(model, det_cfg, n_frames, k, seed=seed, altitude_m=altitude_m,
+                       clutter_frames=clutter_frames, mine_score=mine_score, log=log)
     t_data = time.monotonic() - t0
     n = len(data.labels)
-    log(f"{n} tiles ({data.n_persons} persons) from {data.n_frames} frames in {t_data:.0f} s")
+    log(f"{n} tiles ({data.n_persons} persons, {data.n_hard_negatives} hard negatives) from "
+        f"{data.n_frames} + {clutter_frames} frames in {t_data:.0f} s")
     names = list(model.features.keys())
     params = []
     for i, name in enumerate(names):
@@ -252,7 +323,9 @@ def _finetune(model, det_cfg, n_frames, epochs, batch, lr, freeze_through, seed,
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
-    return {"frames": data.n_frames, "tiles": n, "persons": data.n_persons, "epochs": epochs,
+    return {"frames": data.n_frames, "tiles": n, "persons": data.n_persons,
+            "altitude_m": list(altitude_m), "clutter_frames": clutter_frames,
+            "mine_score": mine_score, "hard_negatives": data.n_hard_negatives, "epochs": epochs,
             "batch": batch, "lr": lr, "freeze_through": freeze_through, "seed": seed,
             "data_s": round(t_data, 1), "total_s": round(time.monotonic() - t0, 1),
             "history": history}

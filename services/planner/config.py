@@ -7,6 +7,8 @@ service's rates, readiness and autopilot sequencing).
 """
 from __future__ import annotations
 
+import math
+
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -140,8 +142,19 @@ class PlannerConfig(BaseModel):
                                          "CCW); None = choose the one minimising path and turns")
     turn_cost_m: float = Field(10.0, ge=0, description="path-length equivalent of one turn when "
                                "choosing the grid angle")
-    inspect_altitude_m: float = Field(8.0, description="descend to this over a confirmed person")
-    inspect_hover_s: float = Field(10.0, ge=0)
+    # Inspection: descend to inspect_altitude_m over a candidate, then look at it from
+    # inspect_views points around it, inspect_view_angle_deg off the vertical (yaw held, so the
+    # offsets lie along the camera's axes and it stays in frame), and end over it;
+    # inspect_hover_s is shared among those stops. Why oblique: seen from straight above, a
+    # standing person is head and shoulders; in the sim's renderer its best score over 4 views
+    # (7 standing persons of bench worlds, seeds 0-9, fine-tuned weights) was 0.39-0.88 at 8 m
+    # nadir and 0.79-0.94 from 12 m with 3 m offsets (14 deg).
+    inspect_altitude_m: float = Field(12.0, description="inspection altitude over a candidate")
+    inspect_view_angle_deg: float = Field(14.0, ge=0, lt=90, description="off-vertical angle "
+                                          "of the oblique views (0 = hover over it only)")
+    inspect_views: int = Field(4, ge=0, le=12, description="oblique views around the candidate")
+    inspect_hover_s: float = Field(10.0, ge=0, description="hover time of the inspection, "
+                                   "shared among its stops")
     continue_after_find: bool = Field(True, description="RESUME the search after INSPECT (else RTL)")
     preflight_timeout_s: float = Field(60.0, gt=0)
     same_person_radius_m: float = Field(10.0, ge=0, description="a confirmed person this close "
@@ -164,4 +177,18 @@ class PlannerConfig(BaseModel):
             if not self.min_altitude_m <= v <= self.max_altitude_m:
                 raise ValueError(f"planner.{name}={v} outside [{self.min_altitude_m}, "
                                  f"{self.max_altitude_m}] m")
+        # an oblique view must keep the candidate inside the frame's short half-angle (with a
+        # margin for the vehicle's tilt while it holds position)
+        c = self.camera
+        short_mm = min(c.sensor_width_mm, c.sensor_width_mm * c.image_height_px / c.image_width_px)
+        limit = 0.85 * math.degrees(math.atan(short_mm / 2 / c.focal_length_mm))
+        if self.inspect_views and self.inspect_view_angle_deg > limit:
+            raise ValueError(f"planner.inspect_view_angle_deg={self.inspect_view_angle_deg} "
+                             f"would put the candidate outside the camera's frame (at most "
+                             f"{limit:.1f} deg)")
         return self
+
+    @property
+    def inspect_offset_m(self) -> float:
+        """Horizontal offset of the oblique inspection views."""
+        return self.inspect_altitude_m * math.tan(math.radians(self.inspect_view_angle_deg))

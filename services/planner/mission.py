@@ -506,21 +506,37 @@ class MissionManager:
         self._go(State.LAND, reason)
 
     def _start_inspect(self, p: np.ndarray) -> None:
+        """Fly to the candidate, descend, look at it obliquely from inspect_views points around
+        it (config.py says why) and end over it."""
         self.inspect_xy = p
         here = self._here()
         lim = self.cfg.limits
         ins = self.cfg.inspect_altitude_m
-        legs = [Leg("inspect", -1, lim.transit_speed_mps, lim.climb_speed_mps, None)]
+        yaw = self._yaw()  # held throughout: the offsets then lie along the camera's axes
         pts = [here]
         target = self.plan.router.route(here[:2], p)
         for q in target[1:]:
             pts.append(np.array([q[0], q[1], here[2]]))
-        legs = legs * (len(pts) - 1)
+        legs = [Leg("inspect", -1, lim.transit_speed_mps, lim.climb_speed_mps, yaw)
+                for _ in range(len(pts) - 1)]
         pts.append(np.array([pts[-1][0], pts[-1][1], ins]))
-        legs.append(Leg("inspect", -1, lim.transit_speed_mps, lim.descent_speed_mps, None))
-        self._set_traj(Trajectory.through(np.array(pts), [Leg(**vars(lg)) for lg in legs], lim,
-                                          initial_velocity=self._vel(), initial_yaw=self._yaw(),
-                                          dwell_s={len(pts) - 1: self.cfg.inspect_hover_s}))
+        legs.append(Leg("inspect", -1, lim.transit_speed_mps, lim.descent_speed_mps, yaw))
+        r, n = self.cfg.inspect_offset_m, self.cfg.inspect_views
+        views = [p + r * np.array([math.cos(yaw + 2 * math.pi * k / n),
+                                   math.sin(yaw + 2 * math.pi * k / n)])
+                 for k in range(n)] if r > 0 else []
+        if views:
+            # the views are searched too: a no-fly zone keeps its margin (the route avoids it)
+            views = [v for v in views if not self.plan.router.blocked(p, v)]
+        stops = [len(pts) - 1]
+        for v in views + ([p] if views else []):
+            pts.append(np.array([v[0], v[1], ins]))
+            legs.append(Leg("inspect", -1, lim.transit_speed_mps, lim.descent_speed_mps, yaw))
+            stops.append(len(pts) - 1)
+        dwell = self.cfg.inspect_hover_s / len(stops)
+        self._set_traj(Trajectory.through(np.array(pts), legs, lim,
+                                          initial_velocity=self._vel(), initial_yaw=yaw,
+                                          dwell_s={i: dwell for i in stops}))
         self._go(State.INSPECT, "confirmed person")
 
     def _resume_from(self, prev: State | None) -> tuple[bool, str]:
