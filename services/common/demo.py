@@ -37,12 +37,11 @@ DEMO_DEFAULTS = [
     # the rest of the stack on 2 cores (at x3, 6/s, it drops some)
     "sim.camera.rate_hz=2",
 ]
-# Speed x2.5 for one vehicle: `sar demo --speed 2.5` (seed 0, quiet 2-core machine,
-# 2026-12-15) took 296.6 s of wall time, inside the 5 minutes, found 3 of 3, dropped 3 of 1428
-# frames, RMSE 0.048 / 0.027 / 0.014 m, as good as x2 (370 s, 0 dropped, 0.045 / 0.025 / 0.018
-# m). x3 needs more CPU than 2 cores have: 13-25 % of the frames were dropped and the
-# camouflaged person of seed 0 was missed in 2 of 3 runs (README "Measured"). On a slower or
-# busier machine use `--speed 2` (the 10-seed mission bench ran at x2).
+# Speed x2.5 for one vehicle: in the 10-seed mission bench (2026-12-15, README "Measured") a run
+# took 292-315 s of wall time (seed 0: 311 s, about 10 s over the 5-minute goal since the
+# inspection's four oblique views), found 29 of 30 persons, dropped up to 7 % of the frames.
+# Faster does not fit 2 cores: x2.7 (273 s) dropped 124 of 1276 frames and missed seed 0's
+# camouflaged person; x3 dropped 13-25 %. On a busier machine use `--speed 2`.
 # A fleet of N shares the same two cores N times over (sims, gateways, controllers,
 # detectors), so it flies at x2.5/N (never below x1); each vehicle's share of the area is ~1/N.
 DEMO_SPEED = 2.5

@@ -336,7 +336,7 @@ def add_commands(sub, bench) -> None:
     t.add_argument("--train-seed", type=int, default=0,
                    help="selects the training scene seeds (disjoint from the evaluation's)")
     t.add_argument("--altitudes", type=float, nargs=2, default=[7.0, 25.0], metavar=("MIN", "MAX"),
-                   help="training altitude range [m] (search 15 m, inspection 8 m)")
+                   help="training altitude range [m] (search 15 m, inspection 12 m)")
     t.add_argument("--clutter-frames", type=int, default=0,
                    help="frames of person-free clutter scenes to mine hard negatives from")
     t.add_argument("--mine-score", type=float, default=0.1,

@@ -5,7 +5,8 @@ terrains only), cut into model-input tiles exactly as the service cuts them (Per
 with person_px from the altitude and K; the altitude is jittered by -15..+20 % so the model
 tolerates scale error). Tiles holding a person are all kept; empty ones (grass, rocks, logs,
 bags: the negatives that matter) with probability `empty_keep`. Altitudes are drawn from
-`altitude_m` (default 7-25 m: the search flies at 15 m and inspects at 8 m).
+`altitude_m` (default 7-25 m: the search flies at 15 m, inspects from 12 m, and a mission may
+set either lower).
 
 Hard negatives (`clutter_frames`): frames of person-free clutter scenes (synth.scene_world
 clutter: dense bushes, rocks and distractors) are tiled the same way and scored by the model
