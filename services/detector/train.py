@@ -195,7 +195,7 @@ def build_tiles(model: SSD, det_cfg: DetectorConfig, n_frames: int, k: int, seed
     flush()
     n_mined = 0
     if clutter_frames > 0:
-        n_mined = _mine_clutter(model, detector, det_cfg, anchors, k, seed, clutter_frames,
+        n_mined = _mine_clutter(model, detector, det_cfg, len(anchors), k, seed, clutter_frames,
                                 frames_per_scene, empty_keep, altitude_m, mine_score, rng,
                                 feats, labels, targets, log)
     if not labels:
@@ -205,7 +205,7 @@ def build_tiles(model: SSD, det_cfg: DetectorConfig, n_frames: int, k: int, seed
                    done, n_mined)
 
 
-def _mine_clutter(model, detector, det_cfg, anchors, k, seed, n_frames, frames_per_scene,
+def _mine_clutter(model, detector, det_cfg, n_anchors, k, seed, n_frames, frames_per_scene,
                   empty_keep, altitude_m, mine_score, rng, feats, labels, targets, log) -> int:
     """Hard negatives: clutter-scene tiles the current model scores >= mine_score (appended
     to feats/labels/targets as all-background tiles); returns how many were kept."""
@@ -235,11 +235,12 @@ def _mine_clutter(model, detector, det_cfg, anchors, k, seed, n_frames, frames_p
             seen += len(score)
             best_scores += [float(v) for v in score]
             if keep.any():
+                n_keep = int(keep.sum())
                 feats.append(f[keep].half().contiguous())
-                for _ in range(int(keep.sum())):
-                    lab, tgt = match_anchors(anchors, np.zeros((0, 4)), np.zeros((0, 4)))
-                    labels.append(lab); targets.append(tgt.half())
-                kept += int(keep.sum())
+                # no person in a clutter scene: every anchor is background
+                labels += [torch.zeros(n_anchors, dtype=torch.int8)] * n_keep
+                targets += [torch.zeros(n_anchors, 4, dtype=torch.float16)] * n_keep
+                kept += n_keep
         if scene % 5 == 0:
             log(f"  clutter: {done}/{n_frames} frames, {kept} of {seen} tiles kept "
                 f"({time.monotonic() - t0:.0f} s)")
