@@ -2,12 +2,13 @@
 # container each (docker-compose.yml). Build from the repository root:
 #     docker build -f docker/Dockerfile -t sar-stack .
 #
-# torch: the CPU wheel from PyTorch's own CPU index (the default PyPI torch pulls multi-GB CUDA
-# libraries that a CPU-only field laptop or companion computer never uses). Fetched at build time
-# on the machine that runs `docker build`; override TORCH_INDEX for a mirror.
+# Versions: requirements/lock.txt, the same lock `make venv` and CI install, used here as pip
+# constraints (the image takes the runtime dependencies only, each at its locked version).
+# torch: the lock's 2.13.0+cpu wheel from PyTorch's own CPU index (the default PyPI torch pulls
+# multi-GB CUDA libraries that a CPU-only field laptop or companion computer never uses). Fetched
+# at build time on the machine that runs `docker build`; override TORCH_INDEX for a mirror.
 FROM python:3.11-slim
 
-ARG TORCH_VERSION=2.13.0
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 # 1 = convert the pretrained detector weights into the image at build time (set-up, never at
 # run time: services/detector/README.md)
@@ -24,12 +25,14 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /app
-RUN pip install --index-url "${TORCH_INDEX}" "torch==${TORCH_VERSION}"
+COPY requirements/lock.txt ./requirements/lock.txt
+RUN pip install "$(grep -E '^pip==' requirements/lock.txt)" "$(grep -E '^setuptools==' requirements/lock.txt)"
 
 # dependencies first (cached while only the code changes), then the project itself
 COPY pyproject.toml README.md ./
 RUN mkdir -p services ground_station && touch services/__init__.py ground_station/__init__.py \
- && pip install . && pip uninstall -y sar-stack && rm -rf services ground_station build
+ && pip install --extra-index-url "${TORCH_INDEX}" -c requirements/lock.txt . \
+ && pip uninstall -y sar-stack && rm -rf services ground_station build
 COPY services ./services
 COPY ground_station ./ground_station
 COPY deploy/zenoh ./deploy/zenoh

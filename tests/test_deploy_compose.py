@@ -154,11 +154,15 @@ def test_zenoh_image_pinned_to_the_python_zenoh_line():
     assert match.group(1, 2) == (major, minor)
 
 
-def test_dockerfile_base_and_torch_pin():
+def test_dockerfile_base_and_lock():
+    """The image installs from the same lock as `make venv` (as constraints), pip and the build
+    backend at their locked versions too."""
     text = (REPO / "docker" / "Dockerfile").read_text()
     assert re.search(r"^FROM python:3\.11-slim$", text, re.M)
-    pin = re.search(r'"torch==([^"]+)"', (REPO / "pyproject.toml").read_text()).group(1)
-    assert f"ARG TORCH_VERSION={pin}" in text
+    assert "COPY requirements/lock.txt" in text
+    assert re.search(r"pip install [^\n]*-c requirements/lock\.txt \.", text)
+    assert "grep -E '^pip==' requirements/lock.txt" in text
+    assert "torch==" not in text   # torch's version is the lock's, not a second pin
     entry = REPO / "docker" / "entrypoint.sh"
     assert entry.is_file() and os.access(entry, os.X_OK)
 
