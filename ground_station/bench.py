@@ -22,7 +22,7 @@ import numpy as np
 import websockets
 
 from ground_station.harness import GroundStationProcess, RouterProc, fake_vehicle, gs_config
-from services.common.bus import SimClock
+from services.common.clock import Clock, WallClock
 from services.common.config import load_config
 
 
@@ -36,7 +36,7 @@ def _stalled_client(host: str, port: int, token: str) -> socket.socket:
     return s
 
 
-async def _fast_client(url: str, clock: SimClock, duration: float, out: dict) -> None:
+async def _fast_client(url: str, clock: Clock, duration: float, out: dict) -> None:
     stale: list[float] = []
     per_vehicle: dict[str, int] = {}
     other = 0
@@ -96,7 +96,7 @@ def run_bench(clients: int = 20, stalled: int = 1, vehicles: int = 2, duration_s
         host, port = cfg.ground_station.host, cfg.ground_station.port
         _wait_for_telemetry(f"http://{host}:{port}", vehicles)
         stalls = [_stalled_client(host, port, "dev-viewer") for _ in range(stalled)]
-        clock = SimClock(cfg.run.speed, cfg.run.epoch)
+        clock = WallClock(cfg.run.speed, cfg.run.epoch)
         url = f"ws://{host}:{port}/api/v1/stream?token=dev-viewer"
         results = [dict() for _ in range(clients)]
 

@@ -31,7 +31,8 @@ import numpy as np
 from ground_station.store import Store, StoreUnavailable
 from services.common import messages as m
 from services.common import topics as tp
-from services.common.bus import Bus, SimClock
+from services.common.bus import Bus
+from services.common.clock import Clock
 from services.common.config import SarConfig
 from services.planner.areas import GeoPoint
 from services.planner.camera import Camera
@@ -128,7 +129,7 @@ class StreamClient:
 
 
 class GroundStation:
-    def __init__(self, cfg: SarConfig, bus: Bus, clock: SimClock | None = None):
+    def __init__(self, cfg: SarConfig, bus: Bus, clock: Clock | None = None):
         self.cfg, self.gs, self.bus = cfg, cfg.ground_station, bus
         self.clock = clock or bus.clock
         self.store = Store(self.gs.db_path, self.gs.db_synchronous, self.gs.db_max_bytes,
@@ -205,6 +206,7 @@ class GroundStation:
         if live is not None:
             live.plan = plain({"mission_id": msg.mission_id, "altitude_m": msg.altitude_m,
                                "spacing_m": msg.spacing_m, "speed_mps": msg.speed_mps,
+                               "trigger_distance_m": msg.trigger_distance_m,
                                "path": msg.path, "area": msg.area, "no_fly": msg.no_fly,
                                "lanes": msg.lanes, "home_lat": msg.home_lat,
                                "home_lon": msg.home_lon})

@@ -23,26 +23,12 @@ from typing import Callable, Generic, TypeVar
 import zenoh
 
 from services.common import topics as tp
+from services.common.clock import Clock, make_clock
 from services.common.config import BusConfig, SarConfig
 from services.common.messages import DecodeError, Message, ServiceHealthMsg
 
 log = logging.getLogger("sar.bus")
 M = TypeVar("M", bound=Message)
-
-
-class SimClock:
-    """Sim time = (wall - epoch) * speed. All processes of a run share epoch and speed."""
-
-    def __init__(self, speed: float = 1.0, epoch: float | None = None):
-        self.speed = float(speed)
-        self.epoch = time.time() if not epoch else float(epoch)
-
-    def now(self) -> float:
-        return (time.time() - self.epoch) * self.speed
-
-    def sleep_sim(self, dt_sim: float) -> None:
-        if dt_sim > 0:
-            time.sleep(dt_sim / self.speed)
 
 
 def zenoh_config(bus: BusConfig, mode: str | None = None, listen: list[str] | None = None,
@@ -65,6 +51,8 @@ def zenoh_config(bus: BusConfig, mode: str | None = None, listen: list[str] | No
     conf.insert_json5("transport/link/tx/lease", json.dumps(int(bus.lease_ms)))
     conf.insert_json5("transport/link/tx/keep_alive", json.dumps(int(bus.keep_alive)))
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(bus.shared_memory)))
+    conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+                      json.dumps(int(bus.drop_wait_us)))
     if mode == "client":
         # Bounded first connect: a wrong password or certificate shows up only as a timeout,
         # which must end in an error. A session that did open still reconnects to a restarted
@@ -149,18 +137,23 @@ class TypedPublisher(Generic[M]):
 
 
 class Latest(Generic[M]):
-    """Holds the newest message of a subscription (thread-safe), with its wall receipt time."""
+    """Holds the newest message of a subscription (thread-safe), with its receipt time (wall,
+    and sim time on `clock` when one is given)."""
 
-    def __init__(self):
+    def __init__(self, clock: Clock | None = None):
         self._lock = threading.Lock()
+        self._clock = clock
         self.msg: M | None = None
         self.key: str | None = None
         self.received_at = 0.0
+        self.received_sim = -float("inf")
         self.updated = threading.Event()
 
     def set(self, key: str, msg: M) -> None:
+        sim = self._clock.now() if self._clock is not None else -float("inf")
         with self._lock:
             self.msg, self.key, self.received_at = msg, key, time.monotonic()
+            self.received_sim = sim
         self.updated.set()
 
     def get(self) -> M | None:
@@ -168,19 +161,26 @@ class Latest(Generic[M]):
             return self.msg
 
     def age_s(self) -> float:
+        """Wall seconds since the newest message arrived (inf if none)."""
         return time.monotonic() - self.received_at if self.msg is not None else float("inf")
+
+    def age_sim_s(self) -> float:
+        """Sim seconds since the newest message arrived, on the bus's clock (inf if none)."""
+        if self.msg is None or self._clock is None:
+            return float("inf")
+        return max(0.0, self._clock.now() - self.received_sim)
 
 
 class Bus:
     """One service's view of the bus. Use as a context manager or call close()."""
 
     def __init__(self, cfg: SarConfig, service: str, vehicle: str = tp.FLEET,
-                 clock: SimClock | None = None, session: zenoh.Session | None = None,
+                 clock: Clock | None = None, session: zenoh.Session | None = None,
                  liveliness: bool = True, health: bool = True, **session_kw):
         self.cfg, self.service, self.vehicle = cfg, service, vehicle
         if vehicle != tp.FLEET:
             tp.check_vehicle_id(vehicle)
-        self.clock = clock or SimClock(cfg.run.speed, cfg.run.epoch)
+        self.clock = clock or make_clock(cfg)
         self._owns_session = session is None
         self.session = session or open_session(cfg.bus, **{"user": service, **session_kw})
         self.counters = _Counters(cfg.bus.drop_log_interval_s)
@@ -255,7 +255,7 @@ class Bus:
         return self.subscribe(key, t.msg, callback)
 
     def latest(self, topic: str, vehicle: str | None = None) -> Latest:
-        holder: Latest = Latest()
+        holder: Latest = Latest(self.clock)
         self.subscribe_topic(topic, holder.set, vehicle or self.vehicle)
         return holder
 

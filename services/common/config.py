@@ -13,9 +13,9 @@ import json
 import os
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ground_station.config import GroundStationConfig
 from services.controller.config import ControllerConfig
@@ -44,6 +44,11 @@ class BusConfig(BaseModel):
     # SIGKILL: off by default.
     shared_memory: bool = False
     drop_log_interval_s: float = 1.0
+    # A DROP publication waits this long for a full transmit queue before it is dropped
+    # (zenoh's default is 1 ms). On a loaded 2-core machine zenoh's transmit thread can miss
+    # 1 ms; a dropped state or setpoint costs far more than the wait (a lockstep tick waits
+    # for it), and a dead link is still noticed by the lease.
+    drop_wait_us: int = Field(20000, ge=0, le=1_000_000)
     health_period_s: float = 1.0
     # A client's first connect gives up after this long (a refused login looks like a timeout
     # to zenoh, so it must end); once open, a session still reconnects to a restarted router.
@@ -53,15 +58,31 @@ class BusConfig(BaseModel):
 
 
 class RunConfig(BaseModel):
-    """What a run is: vehicles, sim-time speed factor, seed, where logs go."""
+    """What a run is: vehicles, sim time, seed, where logs go.
+
+    clock (services/common/clock.py): "lockstep" (default): the sim owns sim time and advances
+    a control tick only when the controller, detector and planner have done their part, so a
+    slow machine runs slower, never differently; `speed` is a ceiling (sim seconds per wall
+    second at most, 0 = as fast as the machine goes). "wall": sim time = (wall - epoch) *
+    speed in every process, for a real autopilot (`sar up --autopilot`), where nothing can
+    hold time back."""
     model_config = ConfigDict(extra="forbid")
     vehicles: int = Field(1, ge=1, le=32)
-    speed: float = Field(1.0, gt=0.0, le=100.0, description="sim seconds per wall second")
+    clock: Literal["lockstep", "wall"] = "lockstep"
+    speed: float = Field(1.0, ge=0.0, le=100.0,
+                         description="sim s per wall s (lockstep: at most; 0 = no ceiling)")
     seed: int = 0
     log_dir: str = "logs"
-    # Sim time = (wall time - epoch) * speed. The launcher fixes epoch for all its children so
-    # their clocks agree; 0 means "now" when the process starts.
+    # Wall clock only: sim time = (wall time - epoch) * speed. The launcher fixes epoch for all
+    # its children so their clocks agree; 0 means "now" when the process starts.
     epoch: float = 0.0
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.clock == "wall" and self.speed <= 0:
+            raise ValueError("run.speed must be > 0 with run.clock = 'wall' (0 = no ceiling "
+                             "is for lockstep only)")
+        return self
 
 
 class LauncherConfig(BaseModel):
@@ -85,6 +106,19 @@ class SarConfig(BaseModel):
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
     mavlink_gateway: GatewayConfig = Field(default_factory=GatewayConfig)
     ground_station: GroundStationConfig = Field(default_factory=GroundStationConfig)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.sim.link == "camera_only" and self.run.clock == "lockstep":
+            raise ValueError("sim.link = 'camera_only' flies an external autopilot, which "
+                             "cannot be held in lockstep: set run.clock = 'wall'")
+        if self.run.clock == "lockstep" and \
+                self.detector.queue_len <= self.sim.lockstep.max_frames_in_flight:
+            raise ValueError(f"detector.queue_len ({self.detector.queue_len}) must exceed "
+                             f"sim.lockstep.max_frames_in_flight "
+                             f"({self.sim.lockstep.max_frames_in_flight}): frames in flight "
+                             "must fit the detector's queue")
+        return self
 
 
 ENV_PREFIX = "SAR_"

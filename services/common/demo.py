@@ -33,9 +33,6 @@ DEMO_DEFAULTS = [
     # the demo's world: 3 hidden persons and distractors inside the 200 x 150 m area
     "sim.world.n_persons=3",
     "sim.world.n_distractors=12",
-    # 2 frames per sim second: at x2 that is 4 renders/s, which the detector gets through beside
-    # the rest of the stack on 2 cores (at x3, 6/s, it drops some)
-    "sim.camera.rate_hz=2",
 ]
 # Speed x2.5 for one vehicle: in the 10-seed mission bench (2026-12-15, README "Measured") a run
 # took 292-315 s of wall time (seed 0: 311 s, about 10 s over the 5-minute goal since the
@@ -68,6 +65,7 @@ class MissionRecord:
     # per-frame detections (stamp, x, y, score), no crops: which persons the detector saw
     detection_points: list[tuple[float, float, float, float]] = field(default_factory=list)
     detector_info: dict[str, dict] = field(default_factory=dict)  # vehicle -> health info
+    sim_info: dict[str, dict] = field(default_factory=dict)       # vehicle -> health info
 
 
 class MissionMonitor:
@@ -143,6 +141,9 @@ class MissionMonitor:
             h = m.ServiceHealthMsg.decode(sample.payload.to_bytes())
         except m.DecodeError:
             return
+        if h.service == "sim":
+            with self.lock:
+                self.rec.sim_info[h.vehicle] = dict(h.info)
         if h.service == "detector":
             with self.lock:
                 if "vehicles" in h.info:   # a shared-pool worker: its figures per vehicle
@@ -436,6 +437,9 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
         "detector": {v: {k: i.get(k) for k in ("frames_processed", "frames_dropped_queue",
                                                   "frames_rejected", "last_frame_ms", "fps")}
                      for v, i in rec.detector_info.items()},
+        "lockstep": {v: {k: i.get(k) for k in ("clock", "lockstep_waited_s", "lockstep_stalls",
+                                                 "frames_triggered", "late_ticks", "rtf")}
+                     for v, i in rec.sim_info.items()},
         "rmse_m": tracking_rmse(rec), "detections": rec.n_detections,
         "logs": str(launcher.log_dir),
     })
@@ -481,6 +485,10 @@ def cmd_demo(args) -> int:
     for v, d in s.get("detector", {}).items():
         print(f"  detector {v}: {d['frames_processed']} frames processed, "
               f"{d['frames_dropped_queue']} dropped behind the camera, last {d['last_frame_ms']} ms")
+    for v, d in s.get("lockstep", {}).items():
+        if d.get("clock") == "lockstep":
+            print(f"  lockstep {v}: {d['frames_triggered']} frames triggered, stalls "
+                  f"{d['lockstep_stalls']}, wall seconds waited for {d['lockstep_waited_s']}")
     print(f"report: {s['report']}")
     return 0 if s["success"] else 1
 

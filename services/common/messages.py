@@ -351,13 +351,14 @@ class MissionStatusMsg(Message):
     detail: str = ""
 
 
-@message("MissionPlan")
+@message("MissionPlan", version=2)
 class MissionPlanMsg(Message):
     """A planned search for one vehicle (ENU path; area polygon and no-fly zones)."""
     mission_id: str = ""
     altitude_m: float = 15.0
     spacing_m: float = 0.0
     speed_mps: float = 0.0
+    trigger_distance_m: float = 0.0   # [m] the camera fires this often along the search
     path: list[list[float]] = field(default_factory=list)      # [[x, y, z], ...] m ENU
     area: list[list[float]] = field(default_factory=list)      # [[x, y], ...] m ENU
     no_fly: list[list[list[float]]] = field(default_factory=list)
@@ -397,10 +398,10 @@ class AutopilotStatusMsg(Message):
 @message("AutopilotCommand")
 class AutopilotCommandMsg(Message):
     """Command to one vehicle's autopilot, carried out by the MAVLink gateway (or the sim)."""
-    command: str = ""        # arm | disarm | offboard | takeoff | land | rtl | hold
+    command: str = ""        # arm | disarm | offboard | takeoff | land | rtl | hold | camera_trigger
     command_id: str = ""     # echoed by the CommandAck that answers it
     issued_by: str = ""      # service or operator that asked
-    params: list[float] = field(default_factory=list)  # e.g. takeoff altitude [m]
+    params: list[float] = field(default_factory=list)  # takeoff [alt m]; camera_trigger [dist m, interval s]
 
 
 @message("CommandAck")
@@ -410,6 +411,27 @@ class CommandAckMsg(Message):
     command: str = ""
     accepted: bool = False
     result: str = ""         # MAV_RESULT name, "TIMEOUT" or a refusal reason
+
+
+# ---------------------------------------------------------------------------- lockstep time
+
+@message("Clock")
+class ClockMsg(Message):
+    """Run sim time in lockstep (services/common/clock.py): stamp = sim time now [s], published
+    by the clock owner (the sim) at every control tick; time stands still in between."""
+    tick_s: float = 0.0          # [s] sim length of one tick
+    speed_ceiling: float = 0.0   # sim s per wall s at most (0 = none)
+
+
+@message("LockstepAck")
+class LockstepAckMsg(Message):
+    """A lockstep member's progress (services/sim/lockstep_clock.py): stamp = the sim time through
+    which it has done its work; its next work is due at stamp + period_s (0: frame-driven only).
+    frame_id: the newest camera frame it has finished (-1: none). Re-sent every 0.2 s (wall)
+    while nothing changes, so a lost one costs a fraction of a second, never a stall."""
+    service: str = ""            # detector | planner | sim
+    period_s: float = 0.0        # [s] sim
+    frame_id: int = -1
 
 
 # ---------------------------------------------------------------------------- health

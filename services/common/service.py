@@ -22,7 +22,8 @@ from dataclasses import dataclass
 from typing import Callable
 
 from services.common import topics as tp
-from services.common.bus import Bus, SimClock
+from services.common.bus import Bus
+from services.common.clock import Clock, make_clock
 from services.common.config import SarConfig
 
 
@@ -32,7 +33,7 @@ class ServiceContext:
     vehicle: str
     cfg: SarConfig
     bus: Bus
-    clock: SimClock
+    clock: Clock
     stopping: threading.Event
     log: logging.Logger
     argv: list[str]
@@ -73,15 +74,18 @@ def service_main(name: str, run: Callable[[ServiceContext], None],
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    clock = SimClock(cfg.run.speed, cfg.run.epoch)
+    clock = make_clock(cfg)
     try:
         bus = Bus(cfg, name, vehicle, clock=clock)
     except ConnectionError as exc:
         log.error("%s", exc)
         return 3
+    if clock.lockstep:
+        clock.attach(bus)   # sim time from the clock owner's `clock` topic
     ctx = ServiceContext(name, vehicle, cfg, bus, clock, stopping, log, rest)
     ctx.args = args  # type: ignore[attr-defined]
-    log.info("up (pid %d, speed x%g)", os.getpid(), cfg.run.speed)
+    log.info("up (pid %d, %s clock, speed %s)", os.getpid(), cfg.run.clock,
+             f"x{cfg.run.speed:g}" if cfg.run.speed > 0 else "unlimited")
     try:
         run(ctx)
     finally:

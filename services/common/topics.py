@@ -118,6 +118,14 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
           "controllers)", "50 Hz", "ENU / FLU"),
     Topic("world/truth", m.WorldTruthMsg, RESULT, "fleet", "sim", "demo scoring only",
           "on start + zenoh get", "ENU"),
+    # Lockstep time (run.clock = "lockstep"): the sim owns the clock; the members that hold it
+    # back report how far they got. CONTROL QoS: each message supersedes the last, and a late
+    # one holds the whole run back.
+    Topic("clock", m.ClockMsg, CONTROL, "fleet", "sim (clock owner)", "every service",
+          "per control tick (100 Hz sim)", "-"),
+    Topic("lockstep/ack", m.LockstepAckMsg, CONTROL, "vehicle", "detector, planner, sim",
+          "sim (clock owner: its vehicle's and the other sims')",
+          "per frame / tick, 1 Hz wall idle", "-"),
 ]}
 
 

@@ -4,11 +4,11 @@
 
 Subscribes its vehicle's `state` (VehicleState) and `reference` (Reference), runs the law
 (services.controller.laws.make_law; default controller.law) at controller.control_hz in SIM time
-(ctx.clock: at run.speed X it runs X times faster in wall time) and publishes
-`setpoint/attitude` with ref_stamp = the stamp of the state it answers. With
-controller.sync_to_state (default) each tick runs as soon as a new state arrives (at most
-control_hz; a timer keeps the rate when states stop), so the setpoint answers the newest state
-without waiting up to a period; otherwise a free-running timer.
+(ctx.clock, services/common/clock.py) and publishes `setpoint/attitude` with ref_stamp = the
+stamp of the state it answers. With controller.sync_to_state (default) each tick runs as soon as
+a new state arrives, at that state's stamp (at most control_hz; a sim-time timer notices when
+states stop), so the setpoint answers the newest state without waiting up to a period: in
+lockstep the sim holds the next tick until this answer arrives. Otherwise a free-running timer.
 
 `ControlCore` holds everything but the bus, so it can be driven directly:
 - no reference yet, or none for controller.reference_timeout_s: nothing is published (the
@@ -26,6 +26,7 @@ Health info: loop rate achieved, publish rate, compute time per update, overruns
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass
 
@@ -170,79 +171,128 @@ def _add_args(parser) -> None:
                         help="position law (default: controller.law from the config)")
 
 
+class ControllerLoop:
+    """The service's timing around ControlCore: when to tick, with which inputs, and the
+    health figures. With controller.sync_to_state each new state is answered at once on the
+    bus's receive thread (as PX4's position loop runs on each new estimate; in lockstep the
+    sim holds the next tick until this answer arrives), at the state's own stamp, no closer
+    than 0.9 periods (a faster state stream is thinned to control_hz); the same state again
+    (the sim asking once more after a lost message) gets the same answer again, the law not
+    stepped twice. A sim-time timer on the main thread notices when states stop. Without
+    sync_to_state a free-running sim-time timer ticks."""
+
+    def __init__(self, ctx: ServiceContext, core: ControlCore, sync: bool):
+        self.ctx, self.core = ctx, core
+        self.clock = ctx.clock
+        self.dt = core.dt
+        self.sync = sync
+        self.lock = threading.Lock()
+        self.state_msg: VehicleStateMsg | None = None
+        self.ref = ctx.bus.latest("reference")
+        self.pub = ctx.bus.publisher("setpoint/attitude")
+        self.last_tick = -math.inf
+        self.last_sp: AttitudeSetpointMsg | None = None
+        self.ticks = self.published = self.overruns = 0
+        self.comp_sum = self.comp_max = 0.0
+        self.comp_n = 0
+        self.last_mode = None
+        self.state_age = math.inf
+
+    def on_state(self, _key, st: VehicleStateMsg) -> None:
+        with self.lock:
+            self.state_msg = st
+            if not self.sync:
+                return
+            if st.stamp == self.last_tick and self.last_sp is not None:
+                self.pub.put(self.last_sp, stamp=st.stamp)
+                return
+            if st.stamp < self.last_tick + 0.9 * self.dt:
+                return
+            if st.stamp - self.last_tick > 5 * self.dt and self.last_tick > -math.inf:
+                self.overruns += 1
+            self.last_tick = st.stamp
+            self._tick(max(st.stamp, self.clock.now()), st)
+
+    def check_stale(self) -> None:
+        """Main thread: a tick when states have stopped for 1.5 periods of sim time."""
+        with self.lock:
+            now = self.clock.now()
+            if now >= self.last_tick + 1.5 * self.dt:
+                self.last_tick = now
+                self._tick(now, self.state_msg)
+
+    def timer_tick(self) -> None:
+        with self.lock:
+            now = self.clock.now()
+            if now < self.last_tick + self.dt:
+                return
+            if now - self.last_tick > 5 * self.dt and self.last_tick > -math.inf:
+                self.overruns += 1   # stall: skip, don't burst
+                self.last_tick = now
+            else:
+                self.last_tick += self.dt
+            self._tick(now, self.state_msg)
+
+    def _tick(self, now: float, st) -> None:
+        self.ticks += 1
+        r = self.ref.get()
+        # ages in sim seconds, from the messages' own stamps (the run's clock)
+        self.state_age = max(0.0, now - st.stamp) if st is not None else math.inf
+        ref_age = max(0.0, now - r.stamp) if r is not None else math.inf
+        d = self.core.tick(st, self.state_age, r, ref_age)
+        self.last_sp = d.setpoint
+        if d.setpoint is not None:
+            self.pub.put(d.setpoint, stamp=now)
+            self.published += 1
+            self.comp_sum += d.compute_s
+            self.comp_max = max(self.comp_max, d.compute_s)
+            self.comp_n += 1
+        if d.mode != self.last_mode:
+            self.ctx.log.info("mode %s -> %s%s", self.last_mode, d.mode,
+                              f" ({self.core.last_reason})" if d.mode == "invalid" else "")
+            self.last_mode = d.mode
+
+    def report(self, span_sim: float) -> None:
+        with self.lock:
+            cfg, core = self.ctx.cfg, self.core
+            self.ctx.bus.info.update(
+                law=core.law_name, mode=self.last_mode,
+                loop_hz=round(self.ticks / span_sim, 1),
+                publish_hz=round(self.published / span_sim, 1),
+                target_hz=cfg.controller.control_hz,
+                compute_us_mean=round(self.comp_sum / max(self.comp_n, 1) * 1e6, 1),
+                compute_us_max=round(self.comp_max * 1e6, 1), overruns=self.overruns,
+                resets=core.resets, invalid_inputs=core.invalid,
+                state_age_ms=round(self.state_age * 1e3, 1)
+                if math.isfinite(self.state_age) else None)
+            self.ticks = self.published = self.comp_n = 0
+            self.comp_sum = self.comp_max = 0.0
+
+
 def run(ctx: ServiceContext) -> None:
     cfg = ctx.cfg
     law_name = getattr(ctx.args, "law", None) or cfg.controller.law
     core = ControlCore(law_name, vehicle_limits(cfg), cfg.controller)
-    state = ctx.bus.latest("state")
-    ref = ctx.bus.latest("reference")
-    pub = ctx.bus.publisher("setpoint/attitude")
-    clock = ctx.clock
-    dt = core.dt
-    next_t = clock.now()
-    ticks = published = overruns = 0
-    comp_sum = comp_max = 0.0
-    comp_n = 0
-    w_last = time.monotonic()
-    last_mode = None
-    ctx.log.info("law %s at %g Hz (sim), speed x%g", law_name, cfg.controller.control_hz,
-                 clock.speed)
     sync = cfg.controller.sync_to_state
-    last_tick = -math.inf
+    loop = ControllerLoop(ctx, core, sync)
+    clock = ctx.clock
+    ctx.log.info("law %s at %g Hz (sim), %s clock", law_name, cfg.controller.control_hz,
+                 cfg.run.clock)
+    ctx.bus.subscribe_topic("state", loop.on_state, ctx.vehicle)
+    w_last = time.monotonic()
+    t_last = clock.now()
     while not ctx.stopping.is_set():
-        now = clock.now()
         if sync:
-            # Tick on each new state (as PX4's position loop runs on each new estimate), no
-            # closer than 0.9 periods (a faster state stream is thinned to control_hz); the
-            # timer ticks only when states stop (1.5 periods), to notice staleness.
-            fresh = state.updated.is_set()
-            due = last_tick + (0.9 if fresh else 1.5) * dt
-            if now < due:
-                wait = min((due - now) / clock.speed, 0.05)
-                if fresh:
-                    ctx.stopping.wait(wait)
-                else:
-                    state.updated.wait(wait)   # wakes at once when a state arrives
-                continue
-            state.updated.clear()
-            if now - last_tick > 5 * dt and last_tick > -math.inf:
-                overruns += 1
-            last_tick = now
+            ctx.stopping.wait(0.5 * loop.dt / max(clock.speed, 1.0) if not clock.lockstep
+                              else 0.02)
+            loop.check_stale()
         else:
-            if now < next_t:
-                ctx.stopping.wait(min((next_t - now) / clock.speed, 0.05))
-                continue
-            if now - next_t > 5 * dt:   # fell behind (stall): skip, don't burst
-                overruns += 1
-                next_t = now
-            next_t += dt
-        ticks += 1
-        d = core.tick(state.get(), state.age_s() * clock.speed, ref.get(),
-                      ref.age_s() * clock.speed)
-        if d.setpoint is not None:
-            pub.put(d.setpoint, stamp=clock.now())
-            published += 1
-            comp_sum += d.compute_s
-            comp_max = max(comp_max, d.compute_s)
-            comp_n += 1
-        if d.mode != last_mode:
-            ctx.log.info("mode %s -> %s%s", last_mode, d.mode,
-                         f" ({core.last_reason})" if d.mode == "invalid" else "")
-            last_mode = d.mode
+            clock.wait_until(loop.last_tick + loop.dt, ctx.stopping)
+            loop.timer_tick()
         w = time.monotonic()
         if w - w_last >= 1.0:
-            span_sim = (w - w_last) * clock.speed
-            ctx.bus.info.update(
-                law=law_name, mode=d.mode, loop_hz=round(ticks / span_sim, 1),
-                publish_hz=round(published / span_sim, 1), target_hz=cfg.controller.control_hz,
-                compute_us_mean=round(comp_sum / max(comp_n, 1) * 1e6, 1),
-                compute_us_max=round(comp_max * 1e6, 1), overruns=overruns, resets=core.resets,
-                invalid_inputs=core.invalid,
-                state_age_ms=round(state.age_s() * clock.speed * 1e3, 1)
-                if state.get() is not None else None)
-            ticks = published = comp_n = 0
-            comp_sum = comp_max = 0.0
-            w_last = w
+            loop.report(max(clock.now() - t_last, 1e-9))
+            w_last, t_last = w, clock.now()
 
 
 if __name__ == "__main__":

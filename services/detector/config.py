@@ -138,8 +138,10 @@ class DetectorConfig(BaseModel):
     # that chose between them (`sar bench detector-pool`).
     pool_workers: int = Field(0, ge=0, le=32, description="0: a detector per vehicle; K: a "
                                                           "shared pool of K workers")
-    queue_len: int = Field(2, ge=1, le=64, description="camera frames held while one is being "
-                                                       "processed; older ones are dropped")
+    queue_len: int = Field(4, ge=1, le=64, description="camera frames held while one is being "
+                                                       "processed; older ones are dropped (in "
+                                                       "lockstep > sim.lockstep."
+                                                       "max_frames_in_flight)")
     min_altitude_m: float = Field(2.0, gt=0.0, description="frames taken lower than this "
                                                            "(take-off, landing) are skipped")
     republish_period_s: float = Field(5.0, gt=0.0, description="confirmed persons are sent "

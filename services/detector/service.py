@@ -3,8 +3,11 @@
     python -m services.detector.service --vehicle v0      (started by the launcher)
 
 - subscribes `camera/frame` of its vehicle through a drop-oldest queue of `detector.queue_len`
-  frames: when detection is slower than the camera, the oldest frames are dropped (counted as
-  `frames_dropped_queue` in the health info), never queued without bound;
+  frames: on a wall clock, when detection is slower than the camera, the oldest frames are
+  dropped (counted as `frames_dropped_queue` in the health info), never queued without bound;
+  in lockstep it reports each frame done on `lockstep/ack` (and once a second while idle), and
+  the sim holds time while sim.lockstep.max_frames_in_flight of its frames are not done, so
+  none is dropped;
 - each frame goes through services.detector.pipeline.FramePipeline (validation, altitude-aware
   tiling, detection, geolocation, confirmation). A corrupt JPEG, a missing pose (zero
   quaternion), bad intrinsics or a wrong size is dropped and counted per reason
@@ -33,6 +36,7 @@ import time
 import numpy as np
 
 from services.common.frames import quat_to_rotmat
+from services.common.messages import LockstepAckMsg
 from services.common.service import ServiceContext, service_main
 
 EXIT_NO_WEIGHTS = 4
@@ -75,6 +79,11 @@ class _VehicleLane:
         self.status = ctx.bus.latest("autopilot/status", vehicle)
         self.pub_det = ctx.bus.publisher("detections", vehicle)
         self.pub_person = ctx.bus.publisher("persons", vehicle)
+        # lockstep (services/sim/lockstep_clock.py): the sim holds its next tick while too
+        # many of its frames wait here; this tells it which frame is done
+        self.pub_ack = ctx.bus.publisher("lockstep/ack", vehicle) if ctx.clock.lockstep else None
+        self.frame_done = -1
+        self.ack_wall = -math.inf
         self.pipeline = FramePipeline(detector, cfg, vehicle)
         self.t_window, self.n_window, self.fps = time.monotonic(), 0, 0.0
 
@@ -93,6 +102,15 @@ class _VehicleLane:
         for p in self.pipeline.take_new():
             ctx.log.info("%s: person %s confirmed at E %.1f N %.1f (score %.2f)", self.vehicle,
                          p.person_id, p.world_pos[0], p.world_pos[1], p.score)
+        if isinstance(getattr(msg, "frame_id", None), int):
+            self.frame_done = max(self.frame_done, msg.frame_id)
+        self.ack(ctx)
+
+    def ack(self, ctx: ServiceContext, stamp: float | None = None) -> None:
+        if self.pub_ack is not None:
+            self.pub_ack.put(LockstepAckMsg(service="detector", frame_id=self.frame_done),
+                             stamp=ctx.clock.now() if stamp is None else stamp)
+            self.ack_wall = time.monotonic()
 
     def republish(self, ctx: ServiceContext) -> None:
         for p in self.pipeline.all_persons(_home(ctx.cfg.detector, self.status)):
@@ -143,6 +161,8 @@ def run(ctx: ServiceContext) -> None:
                  model.spec.source or "?", cfg.target_person_px,
                  ", ".join(lane.vehicle for lane in lanes))
     last_republish = time.monotonic()
+    for lane in lanes:
+        lane.ack(ctx)   # here: the sim's lockstep waits for this detector's frames from now on
 
     while not ctx.stopping.is_set():
         # Round robin, one frame per vehicle per pass, so one busy camera cannot starve the
@@ -158,6 +178,9 @@ def run(ctx: ServiceContext) -> None:
         if not busy:
             ready.wait(0.2)
         now = time.monotonic()
+        for lane in lanes:
+            if now - lane.ack_wall >= 0.2:   # re-sent while idle: a lost ack costs 0.2 s
+                lane.ack(ctx)
         if now - last_republish >= cfg.republish_period_s:
             last_republish = now
             for lane in lanes:

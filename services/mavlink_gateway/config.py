@@ -57,7 +57,8 @@ class GatewayConfig(BaseModel):
                                description="minimum SET_ATTITUDE_TARGET rate (timer thread)")
     setpoint_max_hz: float = Field(200.0, ge=20.0, le=1000.0,
                                    description="new controller setpoints are forwarded at once, up to this rate")
-    # The controller counts as silent when its last setpoint is this old (sim seconds): the
+    # The controller counts as silent when its last setpoint is this old (sim seconds, on the
+    # run's clock: in lockstep a loaded machine slows time instead of silencing anyone): the
     # gateway then STOPS streaming, so PX4's own offboard-loss failsafe (COM_OF_LOSS_T) acts,
     # instead of the gateway replaying a stale command forever.
     controller_timeout_s: float = Field(0.3, gt=0.0, le=5.0)
@@ -68,10 +69,16 @@ class GatewayConfig(BaseModel):
     # thr_hover None = read MPC_THR_HOVER from the autopilot (PARAM_REQUEST_READ).
     mass_kg: float | None = Field(None, gt=0.0, description="vehicle mass for the thrust model [kg]")
     thr_hover: float | None = Field(None, gt=0.0, lt=1.0, description="override MPC_THR_HOVER")
-    # ---- commands
-    command_timeout_s: float = Field(1.0, gt=0.0, description="COMMAND_ACK wait per try (wall s, x 1/speed)")
+    # ---- commands and parameters: the link's protocol runs in wall seconds whatever the sim
+    # speed (a busy CPU or a lossy radio delays answers in wall time)
+    command_timeout_s: float = Field(1.0, gt=0.0, description="COMMAND_ACK wait per try (wall s)")
     command_retries: int = Field(3, ge=0, le=10, description="re-sends after the first try")
-    param_timeout_s: float = Field(1.0, gt=0.0, description="PARAM_VALUE wait per try")
+    # PARAM_REQUEST_READ is re-sent after param_timeout_s, then after twice that, ... (at most
+    # param_retry_max_s), until param_deadline_s; MPC_THR_HOVER is read again in the background
+    # after that until it is known (attitude setpoints wait for it).
+    param_timeout_s: float = Field(0.5, gt=0.0, description="PARAM_VALUE wait, first try (wall s)")
+    param_retry_max_s: float = Field(4.0, gt=0.0, description="longest wait between re-sends (wall s)")
+    param_deadline_s: float = Field(30.0, gt=0.0, description="a read gives up after this (wall s)")
     takeoff_alt_m: float = Field(2.5, gt=0.0, description="default takeoff height above home [m]")
     # ---- telemetry
     rates: TelemetryRates = Field(default_factory=TelemetryRates)

@@ -1,6 +1,6 @@
 """The MAVLink gateway library (MAVROS's role): one autopilot, pure of Zenoh.
 
-    gw = Gateway(cfg.mavlink_gateway, vehicle_index=0, clock=SimClock(), speed=1.0,
+    gw = Gateway(cfg.mavlink_gateway, vehicle_index=0, clock=WallClock(),
                  mass_kg=1.5, on_state=..., on_status=..., on_event=...)
     gw.start(); gw.wait_connected(30)
     gw.set_attitude_setpoint(AttitudeSetpointMsg(...))   # from the controller, any rate
@@ -10,15 +10,21 @@
 Threads, so that no side can starve another:
 - receive: drains the link, decodes telemetry (NED/FRD -> ENU/FLU via convert), answers
   TIMESYNC, hands COMMAND_ACK / PARAM_VALUE to waiting callers;
-- setpoint streamer: sends the newest setpoint at once when the controller publishes one (up to
-  setpoint_max_hz) and re-sends it at least every 1/setpoint_hz, whatever the receive side is
-  doing; if the controller has been silent for controller_timeout_s it STOPS sending, so PX4's
-  own offboard-loss failsafe takes over (a replayed stale command would hide a dead controller);
+- setpoint streamer: sends the newest setpoint at once when the controller publishes one (at
+  most setpoint_max_hz of sim time) and re-sends it at least every 1/setpoint_hz wall seconds,
+  whatever the receive side is doing; if the controller has been silent for
+  controller_timeout_s of sim time it STOPS sending, so PX4's own offboard-loss failsafe takes
+  over (a replayed stale command would hide a dead controller);
 - housekeeping: own HEARTBEAT at 1 Hz (MAV_TYPE_ONBOARD_CONTROLLER), TIMESYNC requests, link-loss
   detection (no autopilot HEARTBEAT for heartbeat_timeout_s), status at status_hz and at once
   on a change of mode, armed flag, failsafe, landed or link.
-Commands: COMMAND_LONG with COMMAND_ACK, re-sent (confirmation + 1) on timeout, timeouts in sim
-seconds (divided by run.speed), refusals carry the MAV_RESULT and the autopilot's STATUSTEXT.
+Commands: COMMAND_LONG with COMMAND_ACK, re-sent (confirmation + 1) on timeout; refusals carry
+the MAV_RESULT and the autopilot's STATUSTEXT. Parameters: PARAM_REQUEST_READ re-sent with
+backoff until a deadline (as MAVSDK and QGroundControl do). The protocol's timeouts are wall
+seconds whatever the sim speed; the stream's timing (controller silence, OFFBOARD pre-stream)
+is sim time on the run's clock (services.common.clock), so in lockstep a busy machine slows
+the run instead of tripping the failsafe. After a lost link comes back (an autopilot reboot),
+rates and parameters are configured again.
 """
 from __future__ import annotations
 
@@ -27,23 +33,23 @@ import logging
 import math
 import os
 import select
-import socket
 import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.common.clock import WallClock
 from services.common.messages import (AttitudeSetpointMsg, AutopilotStatusMsg, CommandAckMsg,
                                       VehicleStateMsg)
 from services.mavlink_gateway import convert, px4
 from services.mavlink_gateway.config import GatewayConfig
-from services.mavlink_gateway.link import (FrameStats, mavlink, parse_datagram, setup_signing,
-                                           signing_key_bytes)
+from services.mavlink_gateway.link import (FrameStats, grow_rx_buffer, mavlink, parse_datagram,
+                                           setup_signing, signing_key_bytes)
 
 log = logging.getLogger("sar.mavlink_gateway")
 
-COMMANDS = ("arm", "disarm", "offboard", "takeoff", "land", "rtl", "hold")
+COMMANDS = ("arm", "disarm", "offboard", "takeoff", "land", "rtl", "hold", "camera_trigger")
 _RESULT_NAMES = {v.name: k for k, v in mavlink.enums["MAV_RESULT"].items()}
 RESULT_NAME = {k: v.name.replace("MAV_RESULT_", "") for k, v in mavlink.enums["MAV_RESULT"].items()}
 
@@ -84,14 +90,15 @@ class _Telemetry:
 
 class Gateway:
     def __init__(self, cfg: GatewayConfig, vehicle_index: int = 0, *, clock=None,
-                 speed: float = 1.0, mass_kg: float = 1.5, origin: tuple | None = None,
+                 mass_kg: float = 1.5, origin: tuple | None = None,
                  on_state=None, on_status=None, on_event=None, connection: str | None = None):
         if not (isinstance(vehicle_index, int) and vehicle_index >= 0):
             raise ValueError(f"vehicle_index must be an int >= 0, got {vehicle_index!r}")
-        if not (math.isfinite(speed) and speed > 0):
-            raise ValueError(f"speed must be > 0, got {speed!r}")
-        self.cfg, self.index, self.speed = cfg, vehicle_index, float(speed)
-        self.clock = clock
+        self.cfg, self.index = cfg, vehicle_index
+        self.clock = clock if clock is not None else WallClock()
+        # In lockstep the sim's autopilot keeps the run's own sim time (its time_boot_ms is
+        # run time), so the offset is exactly 0 and TIMESYNC only measures the link.
+        self.lockstep = bool(getattr(self.clock, "lockstep", False))
         self.mass_kg = float(cfg.mass_kg or mass_kg)
         self.target_system = cfg.system_id + vehicle_index
         self.conn_str = connection or connection_string(cfg, vehicle_index)
@@ -115,20 +122,24 @@ class Gateway:
         # setpoint stream
         self._sp_lock = threading.Lock()
         self._sp: tuple | None = None           # ("attitude", fields) | ("position", fields)
-        self._sp_wall = -math.inf               # when the controller's last setpoint arrived
+        self._sp_sim = -math.inf                # sim time the controller's last setpoint arrived
         self._sp_new = threading.Event()
-        self._stream_start = math.nan           # wall time the current stream began
+        self._stream_start = math.nan           # sim time the current stream began
         self._send_times: collections.deque = collections.deque(maxlen=20000)
+        self._stream_lock = threading.Lock()    # one sender at a time (caller or stream thread)
+        self._last_send_wall = -math.inf
+        self._last_send_sim = -math.inf
         self._streaming = False
         self.setpoints_sent = 0
         # time
-        self.offset_s = math.nan                # local sim time - autopilot time [s]
+        self.offset_s = 0.0 if self.lockstep else math.nan   # local sim time - autopilot time [s]
         self.rtt_s = math.nan
         self._ts_pending: dict[int, float] = {}
         self._state_tb: collections.OrderedDict = collections.OrderedDict()   # stamp -> time_boot_ms
         self._connected = False
-        self._warned_params = False
-        self.configured = threading.Event()     # set when _configure (first heartbeat) is done
+        self._link_lost = False                 # heartbeat lost since the last configuration
+        self.configured = threading.Event()     # set when a configuration round has ended
+        self._configuring = threading.Lock()
         # receive-side link health: arrival times and MAVLink sequence gaps of the autopilot's
         # messages (what a lossy or delaying link shows on this side)
         self._rx_times: collections.deque = collections.deque(maxlen=20000)
@@ -148,7 +159,7 @@ class Gateway:
         self._datagram = self.conn_str.startswith(("udp", "udpin", "udpout", "udpbcast"))
         self._udp_server = bool(getattr(self.conn, "udp_server", False))
         if self._datagram:
-            _grow_rx_buffer(getattr(self.conn, "port", None))
+            grow_rx_buffer(getattr(self.conn, "port", None))
         self.conn.mav.robust_parsing = True
         setup_signing(self.conn.mav, signing_key_bytes(self.cfg.signing_key),
                       self.cfg.signing_link_id, self.stats)
@@ -171,7 +182,7 @@ class Gateway:
                 pass
 
     def sim_now(self) -> float:
-        return self.clock.now() if self.clock is not None else time.monotonic() * self.speed
+        return self.clock.now()
 
     @property
     def connected(self) -> bool:
@@ -284,10 +295,12 @@ class Gateway:
             tel.armed = bool(m.base_mode & px4.BASE_ARMED)   # the armed flag, never the mode
             tel.custom_mode, tel.base_mode, tel.system_status = m.custom_mode, m.base_mode, m.system_status
             first = not self._connected
+            back = self._link_lost and not self.connected
             tel.last_heartbeat = time.monotonic()
-            if first:
-                self._connected = True
-                self.on_event("info", f"autopilot {src} connected ({px4.mode_name(m.custom_mode)})")
+            if first or back:
+                self._connected, self._link_lost = True, False
+                self.on_event("info", f"autopilot {src} {'connected' if first else 'back'} "
+                                      f"({px4.mode_name(m.custom_mode)})")
                 threading.Thread(target=self._configure, name="mav-configure", daemon=True).start()
             with self._cv:
                 self._cv.notify_all()
@@ -354,7 +367,9 @@ class Gateway:
         rtt = now_wall - sent_wall
         local_mid = (sent_sim + self.sim_now()) / 2.0
         offset = local_mid - m.tc1 * 1e-9
-        if math.isnan(self.offset_s) or rtt < 0.05:
+        if self.lockstep:
+            pass
+        elif math.isnan(self.offset_s) or rtt < 0.05:
             a = 1.0 if math.isnan(self.offset_s) else 0.2
             self.offset_s = offset if math.isnan(self.offset_s) else (1 - a) * self.offset_s + a * offset
         self.rtt_s = rtt if math.isnan(self.rtt_s) else 0.8 * self.rtt_s + 0.2 * rtt
@@ -389,64 +404,85 @@ class Gateway:
         q = np.asarray(sp.q_d, dtype=float)
         if q.shape != (4,) or not np.all(np.isfinite(q)) or not math.isfinite(sp.thrust_n):
             raise ValueError(f"bad attitude setpoint q={sp.q_d!r} thrust={sp.thrust_n!r}")
-        with self._sp_lock:
-            self._sp = ("attitude", sp)
-            self._sp_wall = time.monotonic()
-        self._sp_new.set()
+        self._new_setpoint(("attitude", sp))
 
     def set_position_setpoint(self, pos=None, vel=None, acc=None, yaw=None, yaw_rate=None) -> None:
         """Position / velocity / acceleration setpoint (ENU, from the project origin), streamed
         as SET_POSITION_TARGET_LOCAL_NED with the type mask of the parts given."""
         if pos is None and vel is None and acc is None:
             raise ValueError("a position setpoint needs pos, vel or acc")
+        self._new_setpoint(("position", dict(pos=pos, vel=vel, acc=acc, yaw=yaw,
+                                             yaw_rate=yaw_rate)))
+
+    def _new_setpoint(self, item: tuple) -> None:
+        """Store it and send it at once from the caller's thread (no hand-over to the stream
+        thread: in lockstep the sim waits for exactly this message), unless that would exceed
+        setpoint_max_hz (sim time): then the stream thread sends it when the gap allows."""
         with self._sp_lock:
-            self._sp = ("position", dict(pos=pos, vel=vel, acc=acc, yaw=yaw, yaw_rate=yaw_rate))
-            self._sp_wall = time.monotonic()
-        self._sp_new.set()
+            self._sp = item
+            self._sp_sim = self.sim_now()
+        if self.lockstep or self.sim_now() - self._last_send_sim >= 1.0 / self.cfg.setpoint_max_hz:
+            self._send_setpoint()
+        else:
+            self._sp_new.set()
 
     def controller_alive(self) -> bool:
-        return (time.monotonic() - self._sp_wall) * self.speed <= self.cfg.controller_timeout_s
+        return self.sim_now() - self._sp_sim <= self.cfg.controller_timeout_s
 
     def stream_age_s(self) -> float:
         """Sim seconds the current setpoint stream has been running (0 if none)."""
         if not self._streaming or math.isnan(self._stream_start):
             return 0.0
-        return (time.monotonic() - self._stream_start) * self.speed
+        return self.sim_now() - self._stream_start
 
-    def _stream_loop(self) -> None:
-        period = 1.0 / self.cfg.setpoint_hz
-        min_gap = 1.0 / self.cfg.setpoint_max_hz
-        last = -math.inf
-        while not self._stop.is_set():
-            woke = self._sp_new.wait(max(period - (time.monotonic() - last), 0.0))
-            self._sp_new.clear()
-            if self._stop.is_set():
-                return
+    def _send_setpoint(self) -> bool:
+        """Send the newest setpoint (any thread); stop the stream when the controller went
+        silent. True if one was sent."""
+        with self._stream_lock:
             now = time.monotonic()
-            if woke and now - last < min_gap:
-                time.sleep(min_gap - (now - last))
-                now = time.monotonic()
             if not self.controller_alive():
                 if self._streaming:
                     self._streaming = False
                     self.on_event("warning", "controller silent: setpoint stream stopped, the "
                                              "autopilot's offboard-loss failsafe takes over")
-                continue
+                return False
             with self._sp_lock:
                 kind, sp = self._sp
             try:
                 msg = self._setpoint_message(kind, sp)
-            except Exception:   # never let one bad setpoint end the stream thread
+            except Exception:   # never let one bad setpoint end the stream
                 log.exception("cannot encode %s setpoint", kind)
-                continue
+                return False
             if msg is None or not self._send(msg):
-                continue
+                return False
             if not self._streaming:
                 self._streaming = True
-                self._stream_start = now
+                self._stream_start = self.sim_now()
             self._send_times.append(now)
             self.setpoints_sent += 1
-            last = now
+            self._last_send_wall, self._last_send_sim = now, self.sim_now()
+            return True
+
+    def _stream_loop(self) -> None:
+        """Re-send the newest setpoint at least every 1/setpoint_hz (wall), send one deferred
+        by setpoint_max_hz, and notice a silent controller."""
+        period = 1.0 / self.cfg.setpoint_hz
+        min_gap = 1.0 / self.cfg.setpoint_max_hz     # sim seconds
+        while not self._stop.is_set():
+            # until the next re-send is due (a full period while nothing is being sent)
+            since = time.monotonic() - self._last_send_wall
+            woke = self._sp_new.wait(period - since if since < period else period)
+            self._sp_new.clear()
+            if self._stop.is_set():
+                return
+            if woke:
+                gap = min_gap - (self.sim_now() - self._last_send_sim)
+                if gap > 0:
+                    time.sleep(min(gap, min_gap) / max(self.clock.speed, 1e-3))
+            elif time.monotonic() - self._last_send_wall < period:
+                continue
+            if self._sp is not None:
+                self._send_setpoint()
 
     def _setpoint_message(self, kind: str, sp):
         tb = self._remote_ms_now()
@@ -510,6 +546,7 @@ class Gateway:
                 self._send(mavlink.MAVLink_timesync_message(0, ts1))
             conn = self.connected
             if was_connected and not conn:
+                self._link_lost = True
                 self.on_event("error", f"autopilot heartbeat lost for "
                                        f"{self.cfg.heartbeat_timeout_s:g} s: link lost")
             was_connected = conn
@@ -558,25 +595,28 @@ class Gateway:
 
     # ------------------------------------------------------------------ parameters
     def _configure(self) -> None:
+        if not self._configuring.acquire(blocking=False):
+            return   # a configuration round is running already
         try:
             self._configure_once()
         finally:
+            self._configuring.release()
             self.configured.set()
 
     def _configure_once(self) -> None:
-        """After the first heartbeat: MPC_THR_HOVER, message rates, failsafe parameters.
-        MPC_THR_HOVER first: attitude setpoints are withheld until it is known, so an OFFBOARD
-        request waits for it (_wait_prestream); the rates' acks need not hold it up."""
+        """After the first heartbeat (and after a lost link came back): MPC_THR_HOVER, message
+        rates, failsafe parameters. MPC_THR_HOVER first: attitude setpoints are withheld until
+        it is known, so an OFFBOARD request waits for it (_wait_prestream). When the read runs
+        out of its deadline it goes on in the background until it succeeds: a busy machine
+        must delay a mission, not keep it from ever starting."""
         if self.thrust_model is None:
-            self.read_params((px4.PARAM_MPC_THR_HOVER,))
-            hover = self.params.get(px4.PARAM_MPC_THR_HOVER)
-            if hover is not None and 0.0 < hover < 1.0:
-                self.thrust_model = convert.HoverThrustModel(self.mass_kg, hover)
-                self.on_event("info", f"MPC_THR_HOVER {hover:.3f}: thrust_norm = F / "
-                                      f"({self.mass_kg:g} kg g) * {hover:.3f}")
-            else:
-                self.on_event("error", "could not read MPC_THR_HOVER: attitude setpoints withheld "
-                                       "(set mavlink_gateway.thr_hover)")
+            self._read_hover()
+            if self.thrust_model is None:
+                self.on_event("error", "could not read MPC_THR_HOVER within "
+                                       f"{self.cfg.param_deadline_s:g} s: attitude setpoints "
+                                       "withheld, still trying (or set mavlink_gateway.thr_hover)")
+                threading.Thread(target=self._read_hover_until_known, name="mav-hover",
+                                 daemon=True).start()
         for name, hz in self.cfg.rates.as_dict().items():
             if hz > 0:
                 msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
@@ -585,21 +625,51 @@ class Gateway:
         self.read_params([p for p in px4.GATEWAY_PARAMS if p not in self.params])
         self.check_failsafe_params()
 
-    def read_params(self, names, timeout_s: float | None = None) -> dict[str, float]:
-        wait = self._scaled(timeout_s or self.cfg.param_timeout_s)
-        out = {}
-        for name in names:
-            for _ in range(self.cfg.command_retries + 1):
-                with self._cv:
-                    self.params.pop(name, None)
+    def _read_hover(self, deadline_s: float | None = None) -> bool:
+        hover = self.read_params((px4.PARAM_MPC_THR_HOVER,), deadline_s).get(px4.PARAM_MPC_THR_HOVER)
+        if hover is not None and 0.0 < hover < 1.0:
+            self.thrust_model = convert.HoverThrustModel(self.mass_kg, hover)
+            self.on_event("info", f"MPC_THR_HOVER {hover:.3f}: thrust_norm = F / "
+                                  f"({self.mass_kg:g} kg g) * {hover:.3f}")
+            return True
+        if hover is not None:
+            self.on_event("error", f"MPC_THR_HOVER {hover!r} is not in (0, 1): attitude "
+                                   "setpoints withheld (set mavlink_gateway.thr_hover)")
+        return False
+
+    def _read_hover_until_known(self) -> None:
+        while self.thrust_model is None and not self._stop.is_set():
+            if self.connected and self._read_hover():
+                return
+            self._stop.wait(self.cfg.param_retry_max_s)
+
+    def read_params(self, names, deadline_s: float | None = None) -> dict[str, float]:
+        """Read parameters by name: PARAM_REQUEST_READ for each one not answered yet, re-sent
+        after param_timeout_s, 2x that, ... (at most param_retry_max_s apart) until all are
+        read or deadline_s (wall, default param_deadline_s) runs out. {name: value} read."""
+        names = list(names)
+        deadline = time.monotonic() + (self.cfg.param_deadline_s if deadline_s is None
+                                       else deadline_s)
+        with self._cv:
+            for name in names:
+                self.params.pop(name, None)   # a value from before this read does not count
+        wait = self.cfg.param_timeout_s
+        missing = names
+        while missing and not self._stop.is_set():
+            for name in missing:
                 self._send(mavlink.MAVLink_param_request_read_message(
                     self.target_system, 1, name.encode(), -1))
-                with self._cv:
-                    if self._cv.wait_for(lambda: name in self.params or self._stop.is_set(), wait):
-                        if name in self.params:
-                            out[name] = self.params[name]
-                            break
-        return out
+            round_end = min(time.monotonic() + wait, deadline)
+            with self._cv:
+                self._cv.wait_for(lambda: all(n in self.params for n in missing)
+                                  or self._stop.is_set(),
+                                  max(round_end - time.monotonic(), 0.0))
+                missing = [n for n in missing if n not in self.params]
+            if time.monotonic() >= deadline:
+                break
+            wait = min(wait * 2, self.cfg.param_retry_max_s)
+        with self._cv:
+            return {n: self.params[n] for n in names if n in self.params}
 
     def check_failsafe_params(self) -> list[str]:
         missing = [p for p in px4.FAILSAFE_PARAMS if p not in self.params]
@@ -611,15 +681,12 @@ class Gateway:
         return warnings
 
     # ------------------------------------------------------------------ commands
-    def _scaled(self, sim_s: float) -> float:
-        return max(sim_s / self.speed, 0.05)
-
     def _command_long(self, cmd: int, params: list[float], retries: int | None = None,
                       timeout_s: float | None = None) -> tuple[int | None, int]:
         """Send COMMAND_LONG until a COMMAND_ACK for it arrives: (MAV_RESULT or None on timeout,
-        tries)."""
+        tries). Waits are wall seconds."""
         retries = self.cfg.command_retries if retries is None else retries
-        wait = self._scaled(timeout_s or self.cfg.command_timeout_s)
+        wait = timeout_s or self.cfg.command_timeout_s
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
         for attempt in range(retries + 1):
             t_sent = time.monotonic()
@@ -677,6 +744,18 @@ class Gateway:
             cmd, p = mavlink.MAV_CMD_NAV_TAKEOFF, [-1, 0, 0, math.nan, math.nan, math.nan, alt]
         elif name == "land":
             cmd, p = mavlink.MAV_CMD_NAV_LAND, [0, 0, 0, math.nan, math.nan, math.nan, math.nan]
+        elif name == "camera_trigger":
+            # params [distance_m, interval_s]: distance > 0 -> PX4's distance mode (shoot once
+            # at once), else interval > 0 -> time mode, else off (distance 0)
+            dist = float(params[0]) if params else 0.0
+            interval = float(params[1]) if len(params) > 1 else 0.0
+            if not (math.isfinite(dist) and math.isfinite(interval)) or dist < 0 or interval < 0:
+                ack.result = f"refused: camera_trigger needs [distance_m >= 0, interval_s >= 0]"
+                return ack
+            if dist > 0 or interval <= 0:
+                cmd, p = mavlink.MAV_CMD_DO_SET_CAM_TRIGG_DIST, [dist, 0, 1 if dist > 0 else 0]
+            else:
+                cmd, p = mavlink.MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL, [interval * 1e3, -1]
         else:  # rtl
             cmd, p = mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, []
         result, tries = self._command_long(cmd, p)
@@ -692,49 +771,32 @@ class Gateway:
         return ack
 
     def _wait_prestream(self) -> str:
-        """OFFBOARD needs a setpoint stream running for > offboard_prestream_s first."""
+        """OFFBOARD needs a setpoint stream running for > offboard_prestream_s (sim) first.
+        While MPC_THR_HOVER is still being read (attitude setpoints are withheld until it is
+        known) the request waits for it, up to the read's deadline (wall), instead of being
+        refused at once: the planner's OFFBOARD attempts must not run out while a loaded
+        machine reads a parameter."""
         need = self.cfg.offboard_prestream_s
-        # MPC_THR_HOVER still being read (the configuration after the first heartbeat): wait for
-        # it, up to the read's own retries, rather than refuse at once. Refusing at once made
-        # the planner spend its OFFBOARD attempts (5 x command_retry_s) while a loaded machine
-        # was still reading it, and its preflight failed: the stream starts only once it is
-        # known. Refused when the configuration ended without it (or never ends).
-        limit = time.monotonic() + self._scaled(self.cfg.param_timeout_s *
-                                                (self.cfg.command_retries + 1))
-        while self.thrust_model is None and not self.configured.is_set() and \
-                time.monotonic() < limit and not self._stop.is_set():
+        limit = time.monotonic() + self.cfg.param_deadline_s
+        attitude = lambda: self._sp is not None and self._sp[0] == "attitude"
+        while self.thrust_model is None and attitude() and time.monotonic() < limit and \
+                not self._stop.is_set():
             time.sleep(0.01)
-        deadline = time.monotonic() + self._scaled(need + self.cfg.command_timeout_s)
-        while time.monotonic() < deadline and not self._stop.is_set():
-            if self.thrust_model is None and self._sp and self._sp[0] == "attitude":
-                return "refused: MPC_THR_HOVER unknown, attitude setpoints withheld"
+        if self.thrust_model is None and attitude():
+            return "refused: MPC_THR_HOVER unknown, attitude setpoints withheld"
+        # the stream's age is sim time; how long that takes in wall time is the clock's affair
+        # (a lockstep run on a loaded machine runs slower): bounded in wall seconds only as a
+        # last resort
+        t_limit = self.sim_now() + need + 1.0
+        w_limit = time.monotonic() + max(10.0, self.cfg.command_timeout_s)
+        while self.sim_now() < t_limit and time.monotonic() < w_limit and \
+                not self._stop.is_set():
             if self.controller_alive() and self.stream_age_s() >= need:
                 return ""
             time.sleep(0.01)
         if not self.controller_alive():
             return "refused: controller silent, no setpoint stream to enter OFFBOARD with"
         return f"refused: setpoint stream not running for {need:g} s"
-
-
-# The autopilot's telemetry is ~230 datagrams per sim second (mavlink_gateway.rates), ~700 per
-# wall second at x3; the kernel's default UDP receive buffer (212992 bytes, ~1 KiB charged per
-# datagram) holds a third of a second of it. A longer stall of this process (a loaded machine,
-# a GC) then dropped datagrams the link had delivered: a STATUSTEXT saying why a failsafe fired,
-# a COMMAND_ACK. 4 MiB holds seconds of it (capped by net.core.rmem_max unless it may force it).
-RX_BUFFER_BYTES = 4 << 20
-
-
-def _grow_rx_buffer(sock) -> None:
-    if not isinstance(sock, socket.socket):
-        return
-    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
-        if opt is None:
-            continue
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, opt, RX_BUFFER_BYTES)
-            return
-        except OSError:
-            continue
 
 
 def _env_flag(name: str) -> bool:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import collections
 import hashlib
 import os
+import socket
 import threading
 import time
 
@@ -42,6 +43,7 @@ class FrameStats:
 
     def __init__(self):
         self._lock = threading.Lock()
+        self.datagrams = 0        # what came off the link (datagrams, or stream reads)
         self.messages = 0
         self.bad_frames = 0
         self.bad_reasons: collections.Counter = collections.Counter()
@@ -52,13 +54,18 @@ class FrameStats:
             self.bad_frames += 1
             self.bad_reasons[_reason_class(reason)] += 1
 
+    def received(self) -> None:
+        with self._lock:
+            self.datagrams += 1
+
     def good(self, n: int = 1) -> None:
         with self._lock:
             self.messages += n
 
     def snapshot(self) -> dict:
         with self._lock:
-            return {"messages": self.messages, "bad_frames": self.bad_frames,
+            return {"datagrams": self.datagrams, "messages": self.messages,
+                    "bad_frames": self.bad_frames,
                     "bad_reasons": dict(self.bad_reasons),
                     "unsigned_or_bad_signature": self.unsigned_rejected}
 
@@ -92,6 +99,7 @@ def parse_datagram(mav, data: bytes, stats: FrameStats, datagram: bool = True) -
     """Every good message in `data`; bad frames (CRC, length, signature, junk) are counted in
     stats, never raised. datagram=False for stream links (serial/TCP) keeps partial frames."""
     out = []
+    stats.received()
     try:
         msgs = mav.parse_buffer(data) or []
     except Exception as exc:  # pymavlink raises several types on hostile input
@@ -135,3 +143,24 @@ def setup_signing(mav, key: bytes | None, link_id: int, stats: FrameStats) -> No
     s.timestamp = signing_timestamp_now()
     s.sign_outgoing = True
     s.allow_unsigned_callback = refuse
+
+
+# The autopilot's telemetry is ~230 datagrams per sim second (mavlink_gateway.rates), ~700 per
+# wall second at x3; the kernel's default UDP receive buffer (212992 bytes, ~1 KiB charged per
+# datagram) holds a third of a second of it. A longer stall of this process (a loaded machine,
+# a GC) then dropped datagrams the link had delivered: a STATUSTEXT saying why a failsafe fired,
+# a COMMAND_ACK. 4 MiB holds seconds of it (capped by net.core.rmem_max unless it may force it).
+RX_BUFFER_BYTES = 4 << 20
+
+
+def grow_rx_buffer(sock) -> None:
+    if not isinstance(sock, socket.socket):
+        return
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, RX_BUFFER_BYTES)
+            return
+        except OSError:
+            continue

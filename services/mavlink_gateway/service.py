@@ -41,7 +41,7 @@ def run(ctx: ServiceContext) -> None:
         event_pub.put(EventMsg(level=level, source=f"mavlink_gateway/{ctx.vehicle}", text=text,
                                command_id=command_id, accepted=accepted), stamp=ctx.clock.now())
 
-    gw = Gateway(cfg.mavlink_gateway, index, clock=ctx.clock, speed=cfg.run.speed,
+    gw = Gateway(cfg.mavlink_gateway, index, clock=ctx.clock,
                  mass_kg=get_airframe(cfg.sim.airframe).mass_kg,
                  origin=(home.home_lat, home.home_lon, home.home_alt_m),
                  on_state=lambda m: state_pub.put(m),

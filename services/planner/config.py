@@ -96,7 +96,8 @@ class PlannerServiceSettings(BaseModel):
                                          "lost (zenoh clients retry every 1-4 s, each on its own "
                                          "schedule); no vehicle counts as lost while it is down")
     state_stale_wall_s: float = Field(0.25, gt=0, description="no vehicle state this long "
-                                      "[wall s] (or its tokens gone): its mission clock stops "
+                                      "[wall s; sim s in lockstep, where time stands while the "
+                                      "sim waits] (or its tokens gone): its mission clock stops "
                                       "(no lane counts as flown, the reference waits)")
     status_timeout_wall_s: float = Field(3.0, gt=0, description="autopilot/status older than "
                                          "this [wall s] does not count as connected")
@@ -125,9 +126,16 @@ class PlannerConfig(BaseModel):
     min_altitude_m: float = Field(3.0, gt=0)
     max_altitude_m: float = Field(120.0, gt=0, description="regulatory ceiling (EU open cat.)")
     # Side overlap 30 %: keeps the footprint edges covered while the body-fixed camera rolls in
-    # turns and gusts; front overlap only sets QGC's trigger distance (the detector sees frames).
+    # turns and gusts. The camera fires by distance while searching (PX4's CAM_TRIGG_DIST):
+    # every footprint_front * (1 - front_overlap) metres (QGC's trigger distance), and closer
+    # still if that leaves a ground point in fewer than min_views frames along the track: the
+    # detector confirms a person over several detections in several frames.
     side_overlap: float = Field(0.3, ge=0.0, lt=0.95)
     front_overlap: float = Field(0.5, ge=0.0, lt=0.95)
+    min_views: int = Field(4, ge=1, le=50, description="frames each ground point is in along "
+                           "the track, at least (sets the trigger distance with front_overlap)")
+    inspect_frame_interval_s: float = Field(0.5, gt=0, description="camera interval [s sim] "
+                                            "while inspecting a candidate (hovering)")
     spacing_source: Literal["footprint", "sweep_width"] = Field(
         "footprint", description="lane spacing from the camera footprint (QGC CameraCalc) or "
         "from the detector's effective sweep width")

@@ -21,6 +21,7 @@ from enum import Enum
 
 import numpy as np
 
+from services.common.camera_trigger import CameraTrigger
 from services.common.flight import Reference, VehicleState
 from services.planner.coverage import CoverageGrid
 from services.planner.energy import BudgetMonitor
@@ -94,6 +95,9 @@ class MissionOutput:
     command_results: list[CommandResult] = field(default_factory=list)
     transitions: list[tuple[State, State, str]] = field(default_factory=list)
     reports: list[dict] = field(default_factory=list)
+    # the camera trigger this state wants: ("distance", m) | ("interval", s) | ("off", 0)
+    camera: tuple[str, float] = ("off", 0.0)
+    shot: bool = False        # the trigger (as the autopilot runs it) fired on this tick
 
 
 class MissionManager:
@@ -121,7 +125,10 @@ class MissionManager:
                                      self.cfg.limits.descent_speed_mps)
         self.coverage = CoverageGrid(plan.area.region, plan.camera, self.cfg.max_gsd_cm,
                                      max(self.cfg.coverage_cell_m, 1.0))
-        self._next_frame_t = -math.inf
+        # the autopilot's camera trigger rule, run here on the flown poses: coverage counts the
+        # shots the commanded trigger takes
+        self.shutter = CameraTrigger()
+        self.camera_mode: tuple[str, float] = ("off", 0.0)
         self._transitions: list[tuple[State, State, str]] = []
         self._reports: list[dict] = []
         self.alt = plan.altitude_m
@@ -232,14 +239,31 @@ class MissionManager:
                 self.last_ref = ref
             else:
                 ref = None
-        # Coverage from what the vehicle actually does.
-        if vehicle.pos[2] > 0.5 and self.t >= self._next_frame_t:
+        # The camera: by distance while searching, by time while inspecting, else off; coverage
+        # from the shots that rule takes on what the vehicle actually does.
+        mode = self.camera_wanted()
+        if mode != self.camera_mode:
+            self.camera_mode = mode
+            if mode[0] == "distance":
+                self.shutter.set_distance(mode[1], vehicle.pos[:2], self.t)
+            elif mode[0] == "interval":
+                self.shutter.set_interval(mode[1], self.t)
+            else:
+                self.shutter.off()
+        shot = self.shutter.due(self.t, vehicle.pos[:2]) and vehicle.pos[2] > 1.0
+        if shot:
             self.coverage.add_pose(vehicle.pos, vehicle.q)
-            self._next_frame_t = self.t + 1.0 / self.cfg.camera.frame_rate_hz
         out = MissionOutput(self.t, self.state, ref, self.progress(), results,
-                            self._transitions, self._reports)
+                            self._transitions, self._reports, camera=mode, shot=shot)
         self._transitions, self._reports = [], []
         return out
+
+    def camera_wanted(self) -> tuple[str, float]:
+        if self.state == State.SEARCH:
+            return ("distance", round(self.plan.trigger_distance_m, 4))
+        if self.state == State.INSPECT:
+            return ("interval", float(self.cfg.inspect_frame_interval_s))
+        return ("off", 0.0)
 
     def _follow(self, tau: float, vehicle: VehicleState, inputs: MissionInputs) -> None:
         s = self.state

@@ -32,6 +32,11 @@ def lane_spacing(cfg: PlannerConfig, camera: Camera, altitude_m: float) -> float
     return camera.transect_spacing_m(altitude_m, cfg.side_overlap)
 
 
+def camera_trigger_distance(camera: Camera, altitude_m: float, cfg: PlannerConfig) -> float:
+    front = camera.footprint_m(altitude_m)[1]
+    return min(camera.trigger_distance_m(altitude_m, cfg.front_overlap), front / cfg.min_views)
+
+
 @dataclass
 class MissionPlan:
     area: SearchArea
@@ -61,6 +66,12 @@ class MissionPlan:
         return self.camera.gsd_cm(self.altitude_m)
 
     @property
+    def trigger_distance_m(self) -> float:
+        """Camera trigger distance of the search: QGC's (front overlap), or shorter so that
+        every ground point is in at least min_views frames along the track."""
+        return camera_trigger_distance(self.camera, self.altitude_m, self.config)
+
+    @property
     def lower_bound_m(self) -> float:
         return self.area.region.area / self.spacing_m
 
@@ -73,8 +84,7 @@ class MissionPlan:
             "altitude_m": self.altitude_m, "gsd_cm": round(self.gsd_cm, 3),
             "footprint_m": [round(fp[0], 2), round(fp[1], 2)],
             "spacing_m": round(self.spacing_m, 3),
-            "trigger_distance_m": round(self.camera.trigger_distance_m(
-                self.altitude_m, self.config.front_overlap), 3),
+            "trigger_distance_m": round(self.trigger_distance_m, 3),
             "grid_angle_deg": None if self.search.grid_angle_deg is None
             else round(self.search.grid_angle_deg, 2),
             "lanes": self.search.lane_count, "turns": self.search.turns,

@@ -34,7 +34,8 @@ import zenoh
 from services.common import topics as tp
 from services.common.flight import VehicleState
 from services.common.messages import (AutopilotCommandMsg, AutopilotStatusMsg, CommandAckMsg,
-                                      ConfirmedPersonMsg, EventMsg, MissionCommandMsg,
+                                      ConfirmedPersonMsg, EventMsg, LockstepAckMsg,
+                                      MissionCommandMsg,
                                       MissionPlanMsg, MissionStatusMsg, ReferenceMsg,
                                       VehicleStateMsg)
 from services.common.service import ServiceContext, service_main
@@ -79,12 +80,12 @@ class Slot:
     pending_persons: list = field(default_factory=list)
     persons_found: int = 0
     last_mode: str = ""
-    next_frame_t: float = -math.inf
     frozen_at: float | None = None          # sim time its mission clock stopped (stalled)
     disarmed_since: float | None = None     # wall time it was seen disarmed in flight
     failsafe_hold: bool = False             # held because the autopilot's failsafe took over
     rearm: ArmSequence | None = None        # re-arming after a failsafe landing
     offboard_retry_wall: float = -math.inf  # next OFFBOARD request after a failsafe
+    camera_sent: tuple | None = None        # the camera trigger last commanded
     detail: str = ""
 
 
@@ -160,6 +161,18 @@ class PlannerService:
     def _on_state(self, key: str, msg: VehicleStateMsg) -> None:
         with self.lock:
             self.states[_vehicle_of(key)] = (msg, time.monotonic())
+
+    def _state_age(self, v: str, t: float, wall: float) -> float:
+        """How old the vehicle's newest state is: sim seconds in lockstep (time stands while
+        the sim waits for anyone, so a wall age would call a waiting vehicle stalled), wall
+        seconds on a wall clock."""
+        with self.lock:
+            item = self.states.get(v)
+        if item is None:
+            return math.inf
+        if self.ctx.clock.lockstep:
+            return max(0.0, t - item[0].stamp)
+        return wall - item[1]
 
     def _on_status(self, key: str, msg: AutopilotStatusMsg) -> None:
         v = _vehicle_of(key)
@@ -248,7 +261,18 @@ class PlannerService:
     def send_autopilot(self, v: str, req: Request) -> None:
         self.bus.publish("autopilot/command", AutopilotCommandMsg(
             stamp=self.ctx.clock.now(), command=req.command, command_id=req.command_id,
-            issued_by="planner"), vehicle=v)
+            issued_by="planner", params=[float(x) for x in req.params]), vehicle=v)
+
+    def _camera(self, slot: Slot, mode: tuple[str, float]) -> None:
+        """Command the autopilot's camera trigger when the mission wants another one."""
+        if mode == slot.camera_sent:
+            return
+        from services.planner.service_autopilot import new_command_id
+        slot.camera_sent = mode
+        params = (mode[1], 0.0) if mode[0] == "distance" else \
+            (0.0, mode[1]) if mode[0] == "interval" else (0.0, 0.0)
+        self.send_autopilot(slot.vehicle, Request("camera_trigger", new_command_id(
+            slot.vehicle, "camera"), params))
 
     # ------------------------------------------------------------------ commands
     def handle_command(self, cmd: MissionCommandMsg) -> None:
@@ -420,6 +444,7 @@ class PlannerService:
             msg = MissionPlanMsg(
                 stamp=self.ctx.clock.now(), mission_id=m.mission_id, altitude_m=p.altitude_m,
                 spacing_m=p.spacing_m, speed_mps=p.config.limits.search_speed_mps,
+                trigger_distance_m=p.trigger_distance_m,
                 path=[[float(q[0]) - ox, float(q[1]) - oy, float(q[2])] for q in np.asarray(pts)],
                 area=[[float(x) - ox, float(y) - oy] for x, y in p.area.polygon.exterior.coords],
                 no_fly=[[[float(x) - ox, float(y) - oy] for x, y in z.exterior.coords]
@@ -428,9 +453,9 @@ class PlannerService:
             self.bus.publish("mission/plan", msg, vehicle=v)
 
     # ------------------------------------------------------------------ tick
-    def tick(self) -> None:
+    def tick(self, t: float | None = None) -> None:
         m = self.mission
-        t = self.ctx.clock.now()
+        t = self.ctx.clock.now() if t is None else t
         wall = time.monotonic()
         self._watch_bus(wall)
         self._drain_acks(m, t)
@@ -471,6 +496,9 @@ class PlannerService:
                     seq.on_ack(ack.command_id, ack.accepted, ack.result, t)
             if not ack.accepted and ack.command_id.startswith("planner-"):
                 self.log.info("%s: %s refused: %s", v, ack.command, ack.result)
+                if ack.command == "camera_trigger":
+                    self.event(f"{v}: camera trigger refused ({ack.result}): frames as the "
+                               "autopilot's own trigger takes them", "warning")
 
     def _drain_persons(self, m: Mission | None) -> None:
         while True:
@@ -640,8 +668,7 @@ class PlannerService:
         st = self._status(v)
         # A stalled vehicle (state silent, or its tokens gone) stops its mission clock: lanes
         # are counted from the reference's time, and must not be while nobody flies them.
-        with self.lock:
-            age = wall - self.states[v][1] if v in self.states else math.inf
+        age = self._state_age(v, t, wall)
         if mm.state not in GROUND and (age > self.s.state_stale_wall_s
                                        or not self._vehicle_alive(v)):
             if slot.frozen_at is None:
@@ -728,10 +755,10 @@ class PlannerService:
             yaw = _yaw_of(vs_msg.q) if vs_msg is not None else 0.0
             self._publish_ref(v, [p[0], p[1], min(p[2], 0.0) if mm.state == State.DONE else p[2]],
                               [0.0] * 3, [0.0] * 3, yaw, 0.0, "idle", t)
-        # Fleet coverage from the flown poses.
-        if vs.pos[2] > 0.5 and t >= slot.next_frame_t:
+        # The camera trigger the mission state wants, and fleet coverage from its shots.
+        self._camera(slot, out.camera)
+        if out.shot:
             m.coverage.add_pose(vs.pos, vs.q)
-            slot.next_frame_t = t + 1.0 / m.spec.cfg.camera.frame_rate_hz
         # Landing finished: PX4 land + disarm.
         if mm.state == State.DONE:
             if slot.land is None:
@@ -794,7 +821,7 @@ class PlannerService:
         elif "OFFBOARD" not in (st.mode or "").upper():
             if wall >= slot.offboard_retry_wall:
                 from services.planner.service_autopilot import new_command_id
-                slot.offboard_retry_wall = wall + self.s.command_retry_s / self.ctx.clock.speed
+                slot.offboard_retry_wall = wall + self.s.command_retry_min_wall_s
                 self.send_autopilot(v, Request("offboard", new_command_id(v, "offboard")))
             return
         if vs_msg is not None:   # resume from where the failsafe left it (held, descended)
@@ -843,32 +870,79 @@ class PlannerService:
                 detail=detail), vehicle=v)
 
     # ------------------------------------------------------------------ loop
+    def _drain_commands(self) -> None:
+        while True:
+            try:
+                cmd = self.commands.get_nowait()
+            except queue.Empty:
+                return
+            self.handle_command(cmd)
+
     def run(self) -> None:
+        try:
+            if self.ctx.clock.lockstep:
+                self._run_lockstep()
+            else:
+                self._run_wall()
+        finally:
+            try:
+                self._live_sub.undeclare()
+            except Exception:
+                pass
+
+    def _run_wall(self) -> None:
         speed = self.ctx.clock.speed
         tick_dt = max(1.0 / (self.s.tick_hz * speed), 1.0 / self.s.max_tick_wall_hz)
         status_dt = max(1.0 / (self.s.status_hz * speed), 1.0 / self.s.max_status_wall_hz)
         next_status = time.monotonic()
         self.log.info("planner up: vehicles %s, tick every %.1f ms wall (%.1f Hz sim)",
                       ", ".join(self.run_vehicles), tick_dt * 1e3, 1.0 / (tick_dt * speed))
-        try:
-            while not self.ctx.stopping.is_set():
-                t0 = time.monotonic()
-                while True:
-                    try:
-                        cmd = self.commands.get_nowait()
-                    except queue.Empty:
-                        break
-                    self.handle_command(cmd)
-                self.tick()
-                if t0 >= next_status:
-                    self.publish_status()
-                    next_status = t0 + status_dt
-                self.ctx.stopping.wait(max(0.0, tick_dt - (time.monotonic() - t0)))
-        finally:
-            try:
-                self._live_sub.undeclare()
-            except Exception:
-                pass
+        while not self.ctx.stopping.is_set():
+            t0 = time.monotonic()
+            self._drain_commands()
+            self.tick()
+            if t0 >= next_status:
+                self.publish_status()
+                next_status = t0 + status_dt
+            self.ctx.stopping.wait(max(0.0, tick_dt - (time.monotonic() - t0)))
+
+    def _run_lockstep(self) -> None:
+        """A tick at every 1/tick_hz of sim time, reported on `lockstep/ack` for each vehicle:
+        the sim does not move past a tick time before this planner has done it."""
+        clock = self.ctx.clock
+        dt = 1.0 / self.s.tick_hz
+        acks = {v: self.bus.publisher("lockstep/ack", v) for v in self.run_vehicles}
+        status_dt = 1.0 / self.s.status_hz
+        k_next = math.ceil(clock.now() / dt - 1e-6)       # tick k at sim time k * dt
+        t_next = k_next * dt
+        next_status = t_next
+        last_ack = -math.inf
+        t_done = -math.inf
+        self.log.info("planner up: vehicles %s, lockstep ticks every %.0f ms sim",
+                      ", ".join(self.run_vehicles), dt * 1e3)
+
+        def ack(t: float) -> None:
+            nonlocal last_ack
+            for pub in acks.values():
+                pub.put(LockstepAckMsg(service="planner", period_s=dt), stamp=t)
+            last_ack = time.monotonic()
+
+        while not self.ctx.stopping.is_set():
+            if not clock.wait_until(t_next - 1e-9, self.ctx.stopping, 0.05):
+                self._drain_commands()    # commands are taken while time stands still too
+                if time.monotonic() - last_ack > 0.2 and t_done > -math.inf:
+                    ack(t_done)           # a lost ack costs 0.2 s, not a stall
+                continue
+            self._drain_commands()
+            self.tick(t_next)
+            if t_next >= next_status - 1e-9:
+                self.publish_status()
+                next_status = t_next + status_dt
+            t_done = t_next
+            ack(t_done)
+            # the clock cannot pass an unacknowledged tick, but it may have started ahead of us
+            k_next = max(k_next + 1, math.ceil(clock.now() / dt - 1e-6))
+            t_next = k_next * dt
 
 
 def _vehicle_of(key: str) -> str:

@@ -29,6 +29,7 @@ class Request:
     """An autopilot command to send now."""
     command: str
     command_id: str
+    params: tuple = ()
 
 
 class _CommandStep:

@@ -30,7 +30,12 @@ class CameraConfig(BaseModel):
         48.8, gt=1.0, lt=170.0,
         description="full-sensor vertical FOV; informational: the output crops the sensor "
                     "height to the output aspect (square pixels), see module docstring")
-    rate_hz: float = Field(10.0, gt=0.0, le=120.0, description="frames per second")
+    rate_hz: float = Field(10.0, gt=0.0, le=120.0,
+                           description="frames per second in interval mode (trigger)")
+    # Who fires the shutter (services/common/camera_trigger.py): "commanded" = the autopilot's
+    # camera trigger, off until the mission sets a distance (search) or an interval
+    # (inspection), as PX4's TRIG_MODE 4; "interval" = always on at rate_hz (TRIG_MODE 2).
+    trigger: Literal["commanded", "interval"] = "commanded"
     mount_pitch_deg: float = Field(
         90.0, ge=-90.0, le=90.0,
         description="optical axis angle below the body's forward axis: 90 = nadir (straight "

@@ -134,6 +134,31 @@ class FailsafeConfig(BaseModel):
     land_speed_m_s: float = Field(0.7, gt=0.0, description="MPC_LAND_SPEED")
 
 
+class LockstepConfig(BaseModel):
+    """The clock owner's side of lockstep time (run.clock = "lockstep", services/sim/lockstep_clock.py).
+    A member that holds a tick back longer than its stall time is reported and left out of
+    the lockstep until it catches up again (a dead or stopped service must not freeze the run;
+    the fault tests' failsafes still fire). Stall times are wall seconds."""
+    model_config = ConfigDict(extra="forbid")
+    owner: str = Field("v0", description="vehicle whose sim owns the clock")
+    max_frames_in_flight: int = Field(2, ge=1, le=16,
+                                      description="camera frames triggered, not yet detected")
+    controller_stall_s: float = Field(2.0, gt=0.0, description="wall s without the answer")
+    detector_stall_s: float = Field(30.0, gt=0.0, description="wall s without a frame done")
+    planner_stall_s: float = Field(10.0, gt=0.0, description="wall s without its tick")
+    sim_stall_s: float = Field(10.0, gt=0.0, description="owner: wall s without a vehicle's tick")
+    # A controller whose setpoint answers a state at most this old (sim s) joins the lockstep
+    # (from then on every state waits for its answer).
+    controller_join_s: float = Field(0.1, gt=0.0)
+    # While no controller is in the lockstep (before the mission streams, after it lands) no
+    # answer paces the ticks: the sim then runs at most this fast (x), so its telemetry does
+    # not flood the link; with a controller in, run.speed alone is the ceiling.
+    free_speed: float = Field(10.0, gt=0.0)
+    # Ceiling pacing: a run behind its ceiling by more than this (wall s) restarts the pacing
+    # from now rather than bursting to catch up.
+    max_behind_s: float = Field(0.25, gt=0.0)
+
+
 class SimConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     airframe: str = Field("f450_jetson", description="px4_sih_quadx | f450_jetson")
@@ -151,6 +176,7 @@ class SimConfig(BaseModel):
     camera: CameraConfig = Field(default_factory=CameraConfig)
     px4: Px4SitlConfig = Field(default_factory=Px4SitlConfig, description="PX4-like autopilot of the MAVLink endpoint")
     world: WorldConfig = Field(default_factory=WorldConfig)
+    lockstep: LockstepConfig = Field(default_factory=LockstepConfig)
     # ---- the service (services/sim/service.py) ----
     # "mavlink": the PX4-like MAVLink endpoint (services/sim/mavlink_endpoint.py) decides each
     # control tick's setpoint (the paper's chain: controller -> Zenoh -> gateway -> MAVLink);

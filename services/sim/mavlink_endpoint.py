@@ -19,12 +19,22 @@ Telemetry uses the sim's MEASURED state (what PX4's estimator would report). Loc
 and again at arming, as PX4 does. GLOBAL_POSITION_INT / HOME_POSITION lat/lon come from the
 world's origin [sim.px4] home_lat/home_lon/home_alt_m (the ENU world origin). The clock
 (time_boot_ms, TIMESYNC) is sim time. Mode logic: services.sim.px4_autopilot.
+
+Lockstep (run.clock = "lockstep"): `pump(timeout)` receives and handles what came in without
+advancing time (the sim calls it while it waits for the controller's answer);
+`state_sent_ms` / `answered_ms` are the time_boot_ms of the newest LOCAL_POSITION_NED sent
+and of the newest state a setpoint answered (SET_ATTITUDE_TARGET / SET_POSITION_TARGET_LOCAL_NED
+time_boot_ms, which the gateway fills with the state's). The camera trigger
+(services.common.camera_trigger, `ep.camera_trigger`) takes MAV_CMD_DO_SET_CAM_TRIGG_DIST and
+MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL, as PX4's camera_trigger does. HEARTBEAT stays at 1 Hz: a
+SET_MESSAGE_INTERVAL for it is denied (the link's presence depends on it).
 """
 from __future__ import annotations
 
 import collections
 import logging
 import math
+import select
 import socket
 import time
 
@@ -33,8 +43,9 @@ import numpy as np
 from services.common.flight import AttitudeThrust
 from services.common.frames import quat_to_euler
 from services.mavlink_gateway import convert, px4
-from services.mavlink_gateway.link import (FrameStats, mavlink, new_parser, parse_datagram,
-                                           setup_signing, signing_key_bytes)
+from services.mavlink_gateway.link import (FrameStats, grow_rx_buffer, mavlink, new_parser,
+                                           parse_datagram, setup_signing, signing_key_bytes)
+from services.common.camera_trigger import CameraTrigger
 from services.sim.px4_autopilot import (FORCE_MAGIC, LANDED_ON_GROUND, RESULT_ACCEPTED,
                                         RESULT_DENIED, RESULT_UNSUPPORTED, Px4LikeAutopilot)
 
@@ -72,6 +83,7 @@ class _Link:
             raise OSError(f"sim MAVLink endpoint: cannot bind {name} link to {bind[0]}:{bind[1]}: "
                           f"{exc}") from None
         self.sock.setblocking(False)
+        grow_rx_buffer(self.sock)   # a burst (or a stalled sim) must not lose commands
         self.mav = new_parser(sysid, mavlink.MAV_COMP_ID_AUTOPILOT1)
         self.stats = stats
         setup_signing(self.mav, key, link_id, stats)
@@ -93,13 +105,16 @@ class _Link:
 
 class SimMavlinkEndpoint:
     def __init__(self, quad, cfg, vehicle_index: int = 0, *, gcs_link: bool = True,
-                 record_setpoints: bool = False):
+                 record_setpoints: bool = False, wall_clock: bool | None = None):
         if not isinstance(vehicle_index, int) or vehicle_index < 0:
             raise ValueError(f"vehicle_index must be an int >= 0, got {vehicle_index!r}")
         g = cfg.mavlink_gateway
         self.cfg, self.quad, self.index = cfg, quad, vehicle_index
         self.sysid = g.system_id + vehicle_index
-        self.speed = cfg.run.speed
+        # between ticks sim time moves on at run.speed on a wall clock; in lockstep it stands
+        if wall_clock is None:
+            wall_clock = cfg.run.clock == "wall"
+        self.speed = cfg.run.speed if wall_clock else 0.0
         self.px4cfg = cfg.sim.px4
         self.ap = Px4LikeAutopilot(quad, cfg.sim)
         self.stats = FrameStats()
@@ -130,6 +145,9 @@ class SimMavlinkEndpoint:
         self.record_setpoints = record_setpoints
         self.setpoint_log: list[tuple[float, int]] = []    # (wall recv, time_boot_ms) if recorded
         self.sent_state_wall: dict[int, float] = {}         # time_boot_ms -> wall, if recorded
+        self.state_sent_ms = -1        # time_boot_ms of the newest LOCAL_POSITION_NED sent
+        self.answered_ms = -1          # newest state time_boot_ms a setpoint answered
+        self.camera_trigger = CameraTrigger()   # the sim service shares its own
         self._closed = False
 
     # ------------------------------------------------------------------ the tick
@@ -145,6 +163,30 @@ class SimMavlinkEndpoint:
             self._set_home()
         self._send_telemetry()
         return sp
+
+    def pump(self, timeout_s: float = 0.0) -> bool:
+        """Wait up to timeout_s (wall) for datagrams and handle them, time standing still.
+        True if anything came in."""
+        socks = [link.sock for link in self.links]
+        try:
+            ready, _, _ = select.select(socks, [], [], max(timeout_s, 0.0))
+        except (OSError, ValueError):
+            return False
+        for link in self.links:
+            if link.sock in ready:
+                self._receive(link)
+        if ready:
+            self._send_pending()
+        return bool(ready)
+
+    def resend_state(self) -> None:
+        """Send the state of this tick again (attitude, then position: what the gateway builds
+        a VehicleState from), time standing still: a lockstep tick whose answer is late asks
+        again, in case a message on the way was lost."""
+        for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
+            if math.isfinite(self.interval.get(name, math.inf)):
+                self._send_all(self._build(name))
+                self.counters["state_resent"] += 1
 
     def close(self) -> None:
         if self._closed:
@@ -192,6 +234,7 @@ class SimMavlinkEndpoint:
             if not self._for_us(m.target_system):
                 return
             self.counters["attitude_setpoints"] += 1
+            self.answered_ms = max(self.answered_ms, int(m.time_boot_ms))
             if self.record_setpoints:
                 self.setpoint_log.append((time.monotonic(), int(m.time_boot_ms)))
             if m.type_mask & px4.ATT_IGNORE_ATTITUDE:
@@ -209,6 +252,7 @@ class SimMavlinkEndpoint:
                 self.counters["position_setpoints_bad_frame"] += 1
                 return
             self.counters["position_setpoints"] += 1
+            self.answered_ms = max(self.answered_ms, int(m.time_boot_ms))
             parts = convert.position_target_from_ned(
                 m.type_mask, self._local_to_home_ned([m.x, m.y, m.z]), [m.vx, m.vy, m.vz],
                 [m.afx, m.afy, m.afz], m.yaw, m.yaw_rate)
@@ -262,6 +306,10 @@ class SimMavlinkEndpoint:
             name = _NAME_BY_ID.get(int(p[0]))
             if name is None or name not in self.interval:
                 return RESULT_UNSUPPORTED, f"message {int(p[0])} not streamed by this sim"
+            if name == "HEARTBEAT":
+                return RESULT_DENIED, "HEARTBEAT stays at 1 Hz"
+            if not math.isfinite(p[1]):
+                return RESULT_DENIED, "message interval must be a finite number of us"
             us = p[1]
             self.interval[name] = (self.default_interval[name] if us == 0 else
                                    math.inf if us < 0 else max(us * 1e-6, 0.002))
@@ -272,6 +320,20 @@ class SimMavlinkEndpoint:
             if name is None and int(p[0]) != mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
                 return RESULT_UNSUPPORTED, f"message {int(p[0])} cannot be requested here"
             self._requested.append((link, int(p[0])))
+            return RESULT_ACCEPTED, ""
+        if cmd == mavlink.MAV_CMD_DO_SET_CAM_TRIGG_DIST:
+            if not (math.isfinite(p[0]) and p[0] >= 0):
+                return RESULT_DENIED, "trigger distance must be >= 0 m"
+            self.camera_trigger.set_distance(p[0], self.quad.measured().pos[:2], t,
+                                             now=p[2] > 0.5)
+            return RESULT_ACCEPTED, ""
+        if cmd == mavlink.MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL:
+            if not math.isfinite(p[0]):
+                return RESULT_DENIED, "trigger interval must be a number of ms"
+            if p[0] <= 0:
+                self.camera_trigger.off()
+            else:
+                self.camera_trigger.set_interval(p[0] * 1e-3, t)
             return RESULT_ACCEPTED, ""
         if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._requested.append((link, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
@@ -331,6 +393,10 @@ class SimMavlinkEndpoint:
             if due <= t:   # far behind (a pause): do not burst to catch up
                 due = t + interval
             self.next_due[name] = due
+        self._send_pending()
+
+    def _send_pending(self) -> None:
+        """One-shot messages (requested ones, STATUSTEXT): at once, also between ticks."""
         while self._requested:
             link, msg_id = self._requested.popleft()
             name = _NAME_BY_ID.get(msg_id)
@@ -343,7 +409,7 @@ class SimMavlinkEndpoint:
 
     def _build(self, name: str):
         t, ap = self._t, self.ap
-        tb = int(t * 1000) & 0xFFFFFFFF
+        tb = int(round(t * 1000)) & 0xFFFFFFFF
         s = self.quad.measured()
         if name == "HEARTBEAT":
             base = px4.BASE_CUSTOM | (px4.BASE_ARMED if ap.armed else 0)
@@ -369,6 +435,7 @@ class SimMavlinkEndpoint:
             r, p, y = q2e(q_n)
             return mavlink.MAVLink_attitude_message(tb, r, p, y, *[float(v) for v in w_n])
         if name == "LOCAL_POSITION_NED":
+            self.state_sent_ms = tb
             if self.record_setpoints:
                 self.sent_state_wall[tb] = time.monotonic()
             return mavlink.MAVLink_local_position_ned_message(tb, *[float(v) for v in pos_n],

@@ -1,6 +1,6 @@
 """Run a quadrotor + its MAVLink endpoint in real time (scaled by run.speed) on a thread: what the
-sim service does, in a few lines, for tests, benches and `sar` tools that need a live PX4-like
-vehicle without the whole stack.
+sim service does on a wall clock, in a few lines, for tests, benches and `sar` tools that need a
+live PX4-like vehicle without the whole stack (its peers use a WallClock of run.speed).
 
     runner = EndpointRunner(cfg, vehicle_index=0).start()
     ... talk MAVLink to 127.0.0.1:(autopilot_port + i) ...
@@ -23,7 +23,7 @@ class EndpointRunner:
         if quad is None:
             self.quad.reset(pos=pos)
         self.ep = SimMavlinkEndpoint(self.quad, cfg, vehicle_index, gcs_link=gcs_link,
-                                     record_setpoints=record_setpoints)
+                                     record_setpoints=record_setpoints, wall_clock=True)
         self.dt = 1.0 / cfg.sim.control_hz
         self.speed = cfg.run.speed
         self._stop = threading.Event()

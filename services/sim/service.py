@@ -39,12 +39,14 @@ import numpy as np
 from services.common import topics as tp
 from services.common.frames import rotmat_to_quat
 from services.common.messages import (AttitudeSetpointMsg, AutopilotStatusMsg, CameraFrameMsg,
+                                      ClockMsg, CommandAckMsg, EventMsg, LockstepAckMsg,
                                       VehicleStateMsg, WorldTruthMsg)
 from services.common.service import ServiceContext, service_main
-from services.sim.sim_runtime import (CameraWorker, FrameSlots, PoseSnapshot, RateDivider,
-                                      RealTimePacer, ZenohLinkAutopilot, idle_setpoint,
-                                      setpoint_from_msg, start_position, state_to_fields,
-                                      vehicle_index)
+from services.common.camera_trigger import CameraTrigger
+from services.sim.lockstep_clock import CeilingPacer, LockstepGates
+from services.sim.sim_runtime import (CameraWorker, PoseSnapshot, RateDivider, RealTimePacer,
+                                      ZenohLinkAutopilot, idle_setpoint, setpoint_from_msg,
+                                      start_position, state_to_fields, vehicle_index)
 
 
 # ------------------------------------------------------------------------------ world, camera
@@ -121,9 +123,16 @@ class WorldAndCamera:
     def _publish_frame(self, frame) -> None:
         self.frame_pub.put(camera_frame_msg(frame), stamp=frame.sim_time)
 
-    def offer(self, snap: PoseSnapshot, missed: int) -> None:
+    def offer(self, snap: PoseSnapshot, missed: int) -> int | None:
+        return self.worker.offer(snap, missed) if self.worker is not None else None
+
+    def worker_lossless(self) -> None:
         if self.worker is not None:
-            self.worker.offer(snap, missed)
+            self.worker.lossless = True
+
+    def frames_done(self) -> int:
+        """Shots finished (rendered and published, or failed)."""
+        return self.worker.done if self.worker is not None else 0
 
     def stats(self) -> dict:
         return self.worker.stats() if self.worker is not None else {"camera": "off"}
@@ -144,11 +153,30 @@ def _state_msg(state, stamp: float, armed: bool, landed: bool) -> VehicleStateMs
                            **state_to_fields(state))
 
 
+def camera_trigger_command(trigger, params, t: float, pos_xy) -> str:
+    """The bus form of the trigger commands (AutopilotCommand "camera_trigger", params
+    [distance_m, interval_s]; both 0 = off), for the links that have no MAVLink autopilot.
+    Returns '' or why it was refused."""
+    dist = float(params[0]) if len(params) > 0 else 0.0
+    interval = float(params[1]) if len(params) > 1 else 0.0
+    if not (math.isfinite(dist) and math.isfinite(interval)) or dist < 0 or interval < 0:
+        return f"camera_trigger needs [distance_m >= 0, interval_s >= 0], got {list(params)!r}"
+    if dist > 0:
+        trigger.set_distance(dist, pos_xy, t)
+    elif interval > 0:
+        trigger.set_interval(interval, t)
+    else:
+        trigger.off()
+    return ""
+
+
 class ZenohLink:
     """sim.link = "zenoh": setpoints from the bus, state out, failsafe in the sim."""
 
-    def __init__(self, ctx: ServiceContext, quad):
+    def __init__(self, ctx: ServiceContext, quad, trigger):
         self.ctx = ctx
+        self.quad = quad
+        self.trigger = trigger
         self.autopilot = ZenohLinkAutopilot(quad, ctx.cfg.sim.failsafe)
         self.rejected = 0
         self._last_reject_log = 0.0
@@ -157,9 +185,15 @@ class ZenohLink:
         self._max_gap = 0.0
         self._last_arrival = None
         self._lock = threading.Lock()
+        self.arrived = threading.Event()
+        self.state_sent_t = -math.inf        # stamp of the newest state published
+        self.answered_t = -math.inf          # newest state stamp a setpoint answered
+        self._last_state: VehicleStateMsg | None = None
         ctx.bus.subscribe_topic("setpoint/attitude", self._on_setpoint, ctx.vehicle)
+        ctx.bus.subscribe_topic("autopilot/command", self._on_command, ctx.vehicle)
         self.state_pub = ctx.bus.publisher("state")
         self.status_pub = ctx.bus.publisher("autopilot/status")
+        self.ack_pub = ctx.bus.publisher("autopilot/ack")
 
     def _on_setpoint(self, key: str, msg: AttitudeSetpointMsg) -> None:
         try:
@@ -177,20 +211,49 @@ class ZenohLink:
                 self._max_gap = max(self._max_gap, now_w - self._last_arrival)
             self._last_arrival = now_w
             self._arrivals.append(now_w)
+            self.answered_t = max(self.answered_t, msg.ref_stamp)
         self.autopilot.setpoint_arrived(self._clock.now(), sp)
+        self.arrived.set()
+
+    def _on_command(self, key: str, msg) -> None:
+        if msg.command != "camera_trigger":
+            return   # arming is by stream on this link
+        why = camera_trigger_command(self.trigger, msg.params, self._clock.now(),
+                                     self.quad.measured().pos[:2])
+        self.ack_pub.put(CommandAckMsg(command_id=msg.command_id, command=msg.command,
+                                       accepted=not why, result=why or "ACCEPTED"),
+                         stamp=self._clock.now())
 
     def decide(self, t: float, dt: float):
         return self.autopilot.decide(t, dt)
 
+    def pump(self, timeout_s: float) -> None:
+        self.arrived.wait(timeout_s)
+        self.arrived.clear()
+
+    def lockstep_marks(self) -> tuple[float, float]:
+        """(newest state sent, newest state answered), sim seconds."""
+        return self.state_sent_t, self.answered_t
+
+    def resend_state(self) -> None:
+        if self._last_state is not None:
+            self.state_pub.put(self._last_state, stamp=self._last_state.stamp)
+
     def publish_state(self, quad, stamp: float) -> None:
-        self.state_pub.put(_state_msg(quad.measured(), stamp, self.autopilot.armed,
-                                      quad.on_ground), stamp=stamp)
+        msg = _state_msg(quad.measured(), stamp, self.autopilot.armed, quad.on_ground)
+        self.state_pub.put(msg, stamp=stamp)
+        self._last_state = msg
+        self.state_sent_t = stamp
 
     def publish_status(self, quad, stamp: float) -> None:
         with self._lock:
             now_w = time.monotonic()
-            self._arrivals = [a for a in self._arrivals if now_w - a <= 1.0]
-            hz = len(self._arrivals) / self._clock.speed   # per sim second
+            window = [a for a in self._arrivals if now_w - a <= 1.0]
+            self._arrivals = window
+            # per sim second: the arrivals of the last wall second over the sim time it held
+            span = max(window[-1] - window[0], 1e-3) if len(window) > 1 else 1.0
+            hz = (len(window) - 1) / span / max(self._clock.speed, 1e-3) if len(window) > 1 \
+                else 0.0
             gap, self._max_gap = self._max_gap, 0.0
         mode = self.autopilot.mode.value
         ap_mode = {"normal": "OFFBOARD", "hold": "AUTO_LOITER", "land": "AUTO_LAND",
@@ -216,7 +279,7 @@ class ZenohLink:
 class MavlinkLink:
     """sim.link = "mavlink": the PX4-like MAVLink endpoint decides the setpoint each tick."""
 
-    def __init__(self, ctx: ServiceContext, quad):
+    def __init__(self, ctx: ServiceContext, quad, trigger):
         try:
             from services.sim.mavlink_endpoint import SimMavlinkEndpoint
         except ModuleNotFoundError as exc:
@@ -230,6 +293,7 @@ class MavlinkLink:
             self.ep = SimMavlinkEndpoint(quad, ctx.cfg, vehicle_index(ctx.vehicle))
         except OSError as exc:   # a port taken (another sim of the same vehicle?)
             raise RuntimeError(f"{exc}: set mavlink_gateway ports or stop the other run") from None
+        self.ep.camera_trigger = trigger
         self.quad = quad
 
     @property
@@ -241,6 +305,17 @@ class MavlinkLink:
     def decide(self, t: float, dt: float):
         sp = self.ep.step(t, dt)
         return sp if sp is not None else idle_setpoint(self.quad.truth.q)
+
+    def pump(self, timeout_s: float) -> None:
+        self.ep.pump(timeout_s)
+
+    def resend_state(self) -> None:
+        self.ep.resend_state()
+
+    def lockstep_marks(self) -> tuple[float, float]:
+        ep = self.ep
+        return (ep.state_sent_ms * 1e-3 if ep.state_sent_ms >= 0 else -math.inf,
+                ep.answered_ms * 1e-3 if ep.answered_ms >= 0 else -math.inf)
 
     def publish_state(self, quad, stamp: float) -> None:
         pass   # the gateway publishes state from the endpoint's telemetry
@@ -257,7 +332,33 @@ class MavlinkLink:
 
 # ------------------------------------------------------------------------------ loops
 
-def _run_physics(ctx: ServiceContext, wc: WorldAndCamera) -> None:
+class _Outputs:
+    """What the physics loop publishes after each tick, in sim time."""
+
+    def __init__(self, ctx: ServiceContext, link, wc: "WorldAndCamera", trigger, t0: float):
+        sim = ctx.cfg.sim
+        self.link, self.wc, self.trigger = link, wc, trigger
+        self.truth_pub = ctx.bus.publisher("truth")
+        self.state_div = RateDivider(sim.state_pub_hz, t0)
+        self.truth_div = RateDivider(sim.truth_pub_hz, t0)
+        self.status_div = RateDivider(sim.status_pub_hz, t0)
+
+    def after_tick(self, quad, t: float) -> int | None:
+        """Publish what is due at t; returns the frame number of a shot taken, else None."""
+        link = self.link
+        if self.state_div.due(t):
+            link.publish_state(quad, t)
+        if self.truth_div.due(t):
+            self.truth_pub.put(_state_msg(quad.truth, t, link.armed, quad.on_ground), stamp=t)
+        if self.status_div.due(t):
+            link.publish_status(quad, t)
+        tr = quad.truth
+        if self.trigger.due(t, tr.pos[:2]):
+            return self.wc.offer(PoseSnapshot(t, tr.pos, tr.q, tr.omega, tr.vel), 0)
+        return None
+
+
+def _make_quad(ctx: ServiceContext):
     from services.sim.quadrotor import Quadrotor
     sim = ctx.cfg.sim
     index = vehicle_index(ctx.vehicle)
@@ -269,94 +370,288 @@ def _run_physics(ctx: ServiceContext, wc: WorldAndCamera) -> None:
     quad.reset(start, 0.0)
     quad.step(idle_setpoint(quad.truth.q), 1.0 / sim.control_hz)
     quad.reset(start, 0.0)
-    link = ZenohLink(ctx, quad) if sim.link == "zenoh" else MavlinkLink(ctx, quad)
-    truth_pub = ctx.bus.publisher("truth")
     dt = 1.0 / sim.control_hz
     steps = dt * quad.physics_hz
     if abs(steps - round(steps)) > 1e-6:
         raise ValueError(f"sim.control_hz {sim.control_hz} must divide sim.physics_hz "
                          f"{quad.physics_hz}")
-    clock = ctx.clock
-    # Physics starts at run sim time 0 when the run's epoch lies ahead (a bench sets it so:
-    # then the physics' own time is the run's sim time), else right away.
-    pacer = RealTimePacer(max(0.0, clock.now()), dt, sim.max_lag_s)
-    t_base0 = pacer.t_base
-    state_div = RateDivider(sim.state_pub_hz, t_base0)
-    truth_div = RateDivider(sim.truth_pub_hz, t_base0)
-    status_div = RateDivider(sim.status_pub_hz, t_base0)
-    slots = FrameSlots(sim.camera.rate_hz, t_base0)
-    info_div = RateDivider(1.0 / clock.speed, t_base0)   # every ~1 s wall
-    ticks = 0
-    busy_wall = 0.0
-    w0 = time.monotonic()
-    t_win = quad.t
-    ctx.log.info("physics up: %s at %s, link %s, %g Hz ticks, speed x%g", sim.airframe,
-                 start.tolist(), sim.link, sim.control_hz, clock.speed)
+    return quad, start, dt
+
+
+def _run_physics(ctx: ServiceContext, wc: WorldAndCamera) -> None:
+    sim = ctx.cfg.sim
+    quad, start, dt = _make_quad(ctx)
+    trigger = CameraTrigger.from_config(sim.camera)
+    link = ZenohLink(ctx, quad, trigger) if sim.link == "zenoh" else MavlinkLink(ctx, quad, trigger)
+    ctx.log.info("physics up: %s at %s, link %s, %g Hz ticks, %s clock, speed %s", sim.airframe,
+                 start.tolist(), sim.link, sim.control_hz, ctx.cfg.run.clock,
+                 f"x{ctx.cfg.run.speed:g}" if ctx.cfg.run.speed > 0 else "unlimited")
     try:
-        while not ctx.stopping.is_set():
-            now = clock.now()
-            n = pacer.owed(now, quad.t)
-            if n == 0:
-                wait = (pacer.next_due(quad.t) - clock.now()) / clock.speed
-                if wait > 0:
-                    ctx.stopping.wait(min(wait, 0.05))
-                continue
-            tb = time.perf_counter()
-            for _ in range(n):
-                t = pacer.t_base + quad.t          # run sim time at the start of this tick
-                sp = link.decide(t, dt)
-                quad.step(sp, dt)
-                ticks += 1
-                t = pacer.t_base + quad.t
-                if state_div.due(t):
-                    link.publish_state(quad, t)
-                if truth_div.due(t):
-                    truth_pub.put(_state_msg(quad.truth, t, link.armed, quad.on_ground), stamp=t)
-                if status_div.due(t):
-                    link.publish_status(quad, t)
-                missed = slots.check(t)
-                if missed is not None:
-                    tr = quad.truth
-                    wc.offer(PoseSnapshot(t, tr.pos, tr.q, tr.omega, tr.vel), missed)
-            busy_wall += time.perf_counter() - tb
-            if info_div.due(pacer.t_base + quad.t):
-                # figures over the window since the last report
-                w_now = time.monotonic()
-                wall = max(w_now - w0, 1e-6)
-                rtf = (quad.t - t_win) / wall
-                ctx.bus.info.update(
-                    link=sim.link, sim_t=round(quad.t, 3), t_base=round(pacer.t_base, 4),
-                    tick_hz_sim=round(ticks / (wall * clock.speed), 1),
-                    rtf=round(rtf, 3), busy_frac=round(busy_wall / wall, 3),
-                    lag_ms=round((clock.now() - pacer.t_base - quad.t) * 1e3, 1),
-                    max_lag_ms=round(pacer.max_lag_seen_s * 1e3, 1), overruns=pacer.overruns,
-                    dropped_s=round(pacer.dropped_s, 3), on_ground=quad.on_ground,
-                    **link.info(), **wc.stats())
-                pacer.max_lag_seen_s = 0.0
-                w0, t_win, ticks, busy_wall = w_now, quad.t, 0, 0.0
+        if ctx.clock.lockstep:
+            _loop_lockstep(ctx, wc, quad, link, trigger, dt)
+        else:
+            _loop_wall(ctx, wc, quad, link, trigger, dt)
     finally:
         link.close()
 
 
+def _loop_wall(ctx, wc, quad, link, trigger, dt) -> None:
+    """Real time x run.speed: catch up after a stall, drop (and count) a lag beyond max_lag_s."""
+    sim = ctx.cfg.sim
+    clock = ctx.clock
+    # Physics starts at run sim time 0 when the run's epoch lies ahead (a bench sets it so:
+    # then the physics' own time is the run's sim time), else right away.
+    pacer = RealTimePacer(max(0.0, clock.now()), dt, sim.max_lag_s)
+    out = _Outputs(ctx, link, wc, trigger, pacer.t_base)
+    info_div = RateDivider(1.0 / clock.speed, pacer.t_base)   # every ~1 s wall
+    ticks = 0
+    busy_wall = 0.0
+    w0 = time.monotonic()
+    t_win = quad.t
+    while not ctx.stopping.is_set():
+        now = clock.now()
+        n = pacer.owed(now, quad.t)
+        if n == 0:
+            wait = (pacer.next_due(quad.t) - clock.now()) / clock.speed
+            if wait > 0:
+                ctx.stopping.wait(min(wait, 0.05))
+            continue
+        tb = time.perf_counter()
+        for _ in range(n):
+            t = pacer.t_base + quad.t          # run sim time at the start of this tick
+            sp = link.decide(t, dt)
+            quad.step(sp, dt)
+            ticks += 1
+            out.after_tick(quad, pacer.t_base + quad.t)
+        busy_wall += time.perf_counter() - tb
+        if info_div.due(pacer.t_base + quad.t):
+            # figures over the window since the last report
+            w_now = time.monotonic()
+            wall = max(w_now - w0, 1e-6)
+            rtf = (quad.t - t_win) / wall
+            ctx.bus.info.update(
+                link=sim.link, clock="wall", sim_t=round(quad.t, 3), t_base=round(pacer.t_base, 4),
+                tick_hz_sim=round(ticks / (wall * clock.speed), 1),
+                rtf=round(rtf, 3), busy_frac=round(busy_wall / wall, 3),
+                lag_ms=round((clock.now() - pacer.t_base - quad.t) * 1e3, 1),
+                max_lag_ms=round(pacer.max_lag_seen_s * 1e3, 1), overruns=pacer.overruns,
+                dropped_s=round(pacer.dropped_s, 3), on_ground=quad.on_ground,
+                camera_trigger=trigger.describe(), **link.info(), **wc.stats())
+            pacer.max_lag_seen_s = 0.0
+            w0, t_win, ticks, busy_wall = w_now, quad.t, 0, 0.0
+
+
+class _LockstepWiring:
+    """The bus side of the gates: acks and liveliness in, this sim's own ack and the clock
+    out. Callbacks run on zenoh's threads; the gates are guarded by `lock`."""
+
+    def __init__(self, ctx: ServiceContext, gates: LockstepGates, owner: bool):
+        self.ctx, self.gates, self.owner = ctx, gates, owner
+        self.lock = threading.Lock()
+        self.changed = threading.Event()
+        self.t_now = 0.0
+        bus = ctx.bus
+        bus.subscribe_topic("lockstep/ack", self._on_ack, None if owner else ctx.vehicle)
+        self.ack_pub = bus.publisher("lockstep/ack")
+        self.clock_pub = bus.publisher("clock") if owner else None
+        watch = [tp.alive_key(ctx.vehicle, "detector"), tp.alive_key(tp.FLEET, "planner")]
+        if owner:
+            watch.append("sar/*/alive/sim")
+        self._live = []
+        for key in watch:
+            self._live.append(bus.session.liveliness().declare_subscriber(
+                key, self._on_alive, history=True))
+
+    def _member_name(self, vehicle: str, service: str) -> str | None:
+        if service == "sim":
+            return None if vehicle == self.ctx.vehicle or not self.owner else f"sim/{vehicle}"
+        if vehicle != self.ctx.vehicle:
+            return None
+        return service
+
+    def _on_ack(self, key: str, msg: LockstepAckMsg) -> None:
+        name = self._member_name(key.split("/")[1], msg.service)
+        if name is None:
+            return
+        with self.lock:
+            self.gates.ack(name, msg.stamp, msg.period_s, msg.frame_id, t_now=self.t_now)
+        self.changed.set()
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+        parts = str(sample.key_expr).split("/")
+        if len(parts) != 4:
+            return
+        vehicle, service = parts[1], parts[3]
+        name = (self._member_name(vehicle, service) if vehicle != tp.FLEET else service)
+        if name is None or sample.kind != zenoh.SampleKind.DELETE:
+            return
+        with self.lock:
+            self.gates.gone(name)
+        self.changed.set()
+
+    def publish_clock(self, t: float, dt: float, speed: float) -> None:
+        self.ctx.clock.advance(t)
+        if self.clock_pub is not None:
+            self.clock_pub.put(ClockMsg(tick_s=dt, speed_ceiling=speed), stamp=t)
+
+    def publish_ack(self, t: float) -> None:
+        self.ack_pub.put(LockstepAckMsg(service="sim", period_s=0.0), stamp=t)
+
+    def close(self) -> None:
+        for sub in self._live:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+
+
+def _loop_lockstep(ctx, wc, quad, link, trigger, dt) -> None:
+    """Lockstep: time moves a tick only when the gates open (services/sim/lockstep_clock.py).
+    The owner paces the run to at most run.speed and publishes the clock; every other sim
+    follows the clock and reports each tick it finished."""
+    sim = ctx.cfg.sim
+    lc = sim.lockstep
+    owner = ctx.vehicle == lc.owner
+    gates = LockstepGates.from_config(lc)
+    wiring = _LockstepWiring(ctx, gates, owner)
+    ceiling = ctx.cfg.run.speed
+    pacer = CeilingPacer(ceiling, lc.max_behind_s)
+    free_pacer = CeilingPacer(lc.free_speed, lc.max_behind_s)
+    clock = ctx.clock
+    out = _Outputs(ctx, link, wc, trigger, 0.0)
+    wc.worker_lossless()
+    events = ctx.bus.publisher("events")
+    k = 0           # tick k at run sim time k * dt (= physics time in lockstep)
+    t = 0.0
+    ticks = 0
+    w0 = time.monotonic()
+    t_win = t
+    info_w = w0
+    try:
+        while not ctx.stopping.is_set():
+            if not owner:
+                # a follower's tick t comes with the owner's clock
+                while not clock.wait_until(t - 1e-9, ctx.stopping, 0.05):
+                    link.pump(0.0)   # keep answering MAVLink commands while time stands
+                    if ctx.stopping.is_set():
+                        return
+            sp = link.decide(t, dt)                  # telemetry of state(t) goes out here
+            with wiring.lock:
+                wiring.t_now = t
+                gates.state_sent(link.lockstep_marks()[0])
+                in_sync = gates.controller_in_sync
+            if owner:
+                wait = (pacer if in_sync else free_pacer).wait_s(t)
+                if wait > 0:
+                    ctx.stopping.wait(wait)
+                wiring.publish_clock(t, dt, ceiling)
+            quad.step(sp, dt)
+            ticks += 1
+            shot = out.after_tick(quad, t + dt)
+            with wiring.lock:
+                if shot is not None:
+                    gates.frame(shot)
+            _wait_gates(ctx, gates, wiring, link, wc, t, events)
+            if not owner:
+                wiring.publish_ack(t)
+            k += 1
+            t = k * dt
+            w_now = time.monotonic()
+            if w_now - info_w >= 1.0:
+                wall = max(w_now - w0, 1e-6)
+                with wiring.lock:
+                    g = gates.info()
+                ctx.bus.info.update(
+                    link=sim.link, clock="lockstep", owner=owner, sim_t=round(t, 3),
+                    rtf=round((t - t_win) / wall, 3), ticks=ticks,
+                    ceiling=ceiling, late_ticks=pacer.late_ticks,
+                    max_late_ms=round(pacer.max_late_s * 1e3, 1), on_ground=quad.on_ground,
+                    camera_trigger=trigger.describe(), **g, **link.info(), **wc.stats())
+                w0, t_win, info_w = w_now, t, w_now
+    finally:
+        wiring.close()
+
+
+# A lockstep answer normally comes within a few ms; after this long (wall) the state is sent again
+RESEND_STATE_S = 0.05
+
+
+def _wait_gates(ctx, gates: LockstepGates, wiring: _LockstepWiring, link, wc, t: float,
+                events) -> None:
+    """Hold the tick at t until nobody blocks it (or the blocker stalls out)."""
+    since = None
+    who_prev = None
+    last_clock = last_resend = time.monotonic()
+    while not ctx.stopping.is_set():
+        with wiring.lock:
+            sent, answered = link.lockstep_marks()
+            gates.state_sent(sent)
+            if answered > gates.answer_t:
+                gates.answered(answered)
+            gates.rendered(wc.frames_done() - 1)
+            who = gates.blocker(t)
+        if who is None:
+            break
+        now = time.monotonic()
+        if who != who_prev:
+            if who_prev is not None and since is not None:
+                gates.waited_s[who_prev] += now - since
+            since, who_prev = now, who
+        if now - since > gates.stall_limit(who):
+            with wiring.lock:
+                stall = gates.stall(who, t, now - since)
+            gates.waited_s[who] += now - since
+            since, who_prev = None, None
+            text = (f"lockstep: {stall.who} held t={t:.2f} s for {stall.waited_s:.1f} s "
+                    f"({stall.detail}); going on without it until it catches up")
+            ctx.log.warning("%s", text)
+            events.put(EventMsg(level="warning", source=f"sim/{ctx.vehicle}", text=text),
+                       stamp=t)
+            continue
+        if now - last_clock > 0.1 and wiring.owner:
+            # a late joiner learns the time while it stands (and a lost tick is sent again)
+            wiring.publish_clock(t, 0.0, 0.0)
+            last_clock = now
+        if who == "controller" and now - max(since, last_resend) > RESEND_STATE_S:
+            link.resend_state()       # a state or its answer lost on the way: ask again
+            last_resend = now
+        if who == "controller":
+            link.pump(0.002)          # wakes at once when the answer's datagram comes
+        else:
+            link.pump(0.0)            # commands still get answered while time stands
+            wiring.changed.wait(0.002)
+            wiring.changed.clear()
+    if who_prev is not None and since is not None:
+        gates.waited_s[who_prev] += time.monotonic() - since
+
+
 def _run_camera_only(ctx: ServiceContext, wc: WorldAndCamera) -> None:
-    """Render from the state an external autopilot's gateway publishes."""
+    """Render from the state an external autopilot's gateway publishes (wall clock only)."""
     sim = ctx.cfg.sim
     offset = start_position(sim, vehicle_index(ctx.vehicle)) if sim.external_state_from_home \
         else np.zeros(3)
     latest = ctx.bus.latest("state")
-    slots = FrameSlots(sim.camera.rate_hz, ctx.clock.now())
-    period_wall = 1.0 / sim.camera.rate_hz / ctx.clock.speed
-    while not ctx.stopping.wait(min(period_wall / 4, 0.05)):
-        t = ctx.clock.now()
-        missed = slots.check(t)
-        if missed is None:
-            continue
+    trigger = CameraTrigger.from_config(sim.camera)
+
+    def on_command(_k, msg) -> None:
+        st = latest.get()
+        if msg.command == "camera_trigger" and st is not None:
+            why = camera_trigger_command(trigger, msg.params, ctx.clock.now(),
+                                         np.asarray(st.pos)[:2] + offset[:2])
+            if why:
+                ctx.log.warning("camera_trigger refused: %s", why)
+
+    ctx.bus.subscribe_topic("autopilot/command", on_command, ctx.vehicle)
+    while not ctx.stopping.wait(0.01):
         msg = latest.get()
         if msg is None or latest.age_s() * ctx.clock.speed > 1.0:
             continue   # no fresh pose: no frame
-        wc.offer(PoseSnapshot(msg.stamp, np.asarray(msg.pos) + offset, np.asarray(msg.q),
-                              np.asarray(msg.omega), np.asarray(msg.vel)), missed)
-        ctx.bus.info.update(link="camera_only", **wc.stats())
+        pos = np.asarray(msg.pos) + offset
+        if trigger.due(ctx.clock.now(), pos[:2]):
+            wc.offer(PoseSnapshot(msg.stamp, pos, np.asarray(msg.q),
+                                  np.asarray(msg.omega), np.asarray(msg.vel)), 0)
+        ctx.bus.info.update(link="camera_only", camera_trigger=trigger.describe(), **wc.stats())
 
 
 def run(ctx: ServiceContext) -> None:

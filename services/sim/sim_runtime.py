@@ -11,13 +11,14 @@
 - `RealTimePacer`: how many physics control ticks are owed at a sim-clock reading, catching up
   after a stall but never by more than max_lag_s (the rest is dropped and counted).
 - `RateDivider`: "is it time to publish" in sim time, for the state / truth / status streams.
-- `CameraWorker`: renders camera frames on its own thread from the newest pose offered; a frame
-  slot that comes while a render is still running is skipped (counted), never queued.
+- `CameraWorker`: renders camera frames on its own thread; on a wall clock a shot that comes
+  while a render is still running is skipped (counted), in lockstep every shot is rendered.
 
 All times are sim seconds.
 """
 from __future__ import annotations
 
+import collections
 import math
 import re
 import threading
@@ -183,20 +184,28 @@ class PoseSnapshot:
     q: np.ndarray            # body -> world
     omega: np.ndarray        # body rates (FLU)
     vel: np.ndarray          # world ENU
+    number: int = -1         # the shot's frame number (set by CameraWorker.offer)
 
 
 class CameraWorker:
-    """Renders on its own thread. `offer(snapshot)` at each frame slot: taken if the worker is
-    idle, else the slot is skipped (counted). `publish(captured_frame)` is called on the worker
-    thread. `camera` is a services.sim.camera.BodyCamera, or None until the world is ready."""
+    """Renders on its own thread; `publish(captured_frame)` is called on that thread. `camera`
+    is a services.sim.camera.BodyCamera, or None until the world is ready.
 
-    def __init__(self, publish: Callable, camera=None):
+    offer(snapshot) at each trigger. Wall clock: taken if the worker is idle, else the shot is
+    skipped (counted): a slow machine loses frames, never lags. Lockstep (`lossless`): every
+    shot is queued and rendered in order (the lockstep gates bound the queue: see
+    services.sim.lockstep_clock); offer returns the shot's frame number, None when not taken."""
+
+    def __init__(self, publish: Callable, camera=None, lossless: bool = False):
         self.camera = camera
         self._publish = publish
+        self.lossless = lossless
         self._cv = threading.Condition()
-        self._pending: PoseSnapshot | None = None
+        self._queue: collections.deque = collections.deque()
         self._busy = False
         self._stop = False
+        self.offered = 0          # shots taken (frame numbers 0 .. offered - 1)
+        self.done = 0             # shots finished (published or failed)
         self.rendered = 0
         self.skipped = 0
         self.errors = 0
@@ -210,19 +219,26 @@ class CameraWorker:
     # ground it is at or below the ground plane): no frame, and no error either.
     MIN_RENDER_ALT_M = 1.0
 
-    def offer(self, snap: PoseSnapshot, missed_slots: int = 0) -> bool:
+    def offer(self, snap: PoseSnapshot, missed_slots: int = 0) -> int | None:
         with self._cv:
             if self.camera is None:
-                return False   # world not generated yet: no camera, nothing skipped
+                return None   # world not generated yet: no camera, nothing skipped
             if snap.pos[2] < self.MIN_RENDER_ALT_M:
-                return False
+                return None
             self.skipped += missed_slots
-            if self._busy or self._pending is not None:
+            if not self.lossless and (self._busy or self._queue):
                 self.skipped += 1
-                return False
-            self._pending = snap
+                return None
+            snap.number = self.offered
+            self._queue.append(snap)
+            self.offered += 1
             self._cv.notify()
-            return True
+            return self.offered - 1
+
+    @property
+    def backlog(self) -> int:
+        """Shots taken and not finished yet."""
+        return self.offered - self.done
 
     def stats(self) -> dict:
         n = max(1, self.rendered)
@@ -234,13 +250,14 @@ class CameraWorker:
     def _run(self) -> None:
         while True:
             with self._cv:
-                self._cv.wait_for(lambda: self._pending is not None or self._stop)
+                self._cv.wait_for(lambda: bool(self._queue) or self._stop)
                 if self._stop:
                     return
-                snap, self._pending = self._pending, None
+                snap = self._queue.popleft()
                 self._busy = True
             try:
                 t0 = time.perf_counter()
+                self.camera.index = snap.number   # frame_id on the bus = the shot's number
                 frame = self.camera.capture(snap.t, snap.pos, snap.q, body_rates=snap.omega,
                                             velocity=snap.vel)
                 ms = (time.perf_counter() - t0) * 1e3
@@ -256,28 +273,13 @@ class CameraWorker:
             finally:
                 with self._cv:
                     self._busy = False
+                    self.done += 1
 
     def close(self) -> None:
         with self._cv:
             self._stop = True
             self._cv.notify()
         self._thread.join(timeout=2.0)
-
-
-class FrameSlots:
-    """The camera's frame slots in sim time (k / rate_hz): `check(t)` returns None when no slot
-    has come, else the number of slots that passed entirely unseen (physics lag) since the last."""
-
-    def __init__(self, rate_hz: float, t0: float = 0.0):
-        self.period = 1.0 / rate_hz
-        self.next_t = t0
-
-    def check(self, t: float) -> int | None:
-        if t + 1e-9 < self.next_t:
-            return None
-        missed = int(math.floor((t - self.next_t) / self.period + 1e-9))
-        self.next_t += (missed + 1) * self.period
-        return missed
 
 
 def state_to_fields(state: VehicleState) -> dict:

@@ -15,7 +15,7 @@ import socket
 import threading
 import time
 
-from services.mavlink_gateway.gateway import _grow_rx_buffer  # the gateway's own: 4 MiB
+from services.mavlink_gateway.link import grow_rx_buffer  # the gateway's own: 4 MiB
 
 
 class UdpRelay:
@@ -31,7 +31,7 @@ class UdpRelay:
         # datagrams the test did not mean to drop (a failsafe STATUSTEXT went missing once, in
         # the relay's buffer or the gateway's: both are 4 MiB now).
         for sock in (self.sim_side, self.gw_side):
-            _grow_rx_buffer(sock)
+            grow_rx_buffer(sock)
         self.listen_port = self.sim_side.getsockname()[1]
         self.loss = {"up": 0.0, "down": 0.0}
         self.delay_s = {"up": 0.0, "down": 0.0}
