@@ -28,7 +28,18 @@ from services.common.cli import add_common_run_args, config_from_args
 from services.common.config import SarConfig
 
 MATCH_RADIUS_M = 3.0
-DEMO_AREA_ENU = [[0.0, 0.0], [200.0, 0.0], [200.0, 150.0], [0.0, 150.0], [0.0, 0.0]]
+DEMO_AREA_M = (200.0, 150.0)
+
+
+def area_ring(w: float, h: float) -> list[list[float]]:
+    """The mission area: a w x h m rectangle from the world origin (ENU)."""
+    return [[0.0, 0.0], [w, 0.0], [w, h], [0.0, h], [0.0, 0.0]]
+
+
+def area_world_sets(w: float, h: float) -> list[str]:
+    """A world fitted to a w x h m search area: 30 m margin, objects 5 m inside the edges."""
+    return [f"sim.world.origin_m=[-30.0, -30.0]", f"sim.world.size_m=[{w + 60.0}, {h + 60.0}]",
+            f"sim.world.scatter_area_m=[5.0, 5.0, {w - 5.0}, {h - 5.0}]"]
 DEMO_DEFAULTS = [
     # the demo's world: 3 hidden persons and distractors inside the 200 x 150 m area
     "sim.world.n_persons=3",
@@ -239,7 +250,13 @@ def write_report(rec: MissionRecord, summary: dict, out_dir: Path) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     # every frame detection's ground point (stamp, x, y, score): what the detector saw
     (out_dir / "detections.json").write_text(json.dumps(
-        [[round(v, 2) for v in d] for d in rec.detection_points]))
+        [[round(v, 3) for v in d] for d in rec.detection_points]))
+    # the mission's event log (sim time stamp, source, level, text)
+    (out_dir / "events.json").write_text(json.dumps(
+        [[round(e.stamp, 3), e.source, e.level, e.text] for e in rec.events]))
+    # the flown path (truth at 10 Hz): stamp, x, y, z per vehicle
+    (out_dir / "track.json").write_text(json.dumps(
+        {v: [[round(c, 3) for c in row] for row in tr] for v, tr in rec.truth.items()}))
     fig, ax = plt.subplots(figsize=(8, 6.5))
     for v, plan in sorted(rec.plans.items()):
         if plan.area:
@@ -367,7 +384,7 @@ def _finished(rec: MissionRecord, v: str) -> bool:
 
 
 def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = False,
-                say=print) -> dict:
+                say=print, area_m: tuple[float, float] = DEMO_AREA_M) -> dict:
     """Start the stack, fly the default mission through the ground station's API, score it."""
     import httpx
 
@@ -388,7 +405,7 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
             raise RuntimeError("the ground station did not come up within 60 s")
         headers = {"Authorization": "Bearer dev-operator"}
         spec = {"name": f"demo-seed{cfg.run.seed}",
-                "area": {"type": "Polygon", "coordinates": [DEMO_AREA_ENU], "frame": "enu"},
+                "area": {"type": "Polygon", "coordinates": [area_ring(*area_m)], "frame": "enu"},
                 "altitude_m": 15.0, "vehicles": vehicles}
         r = httpx.post(f"{base}/api/v1/missions", json=spec, headers=headers, timeout=30)
         if r.status_code >= 300:
@@ -399,7 +416,8 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
         r = httpx.post(f"{base}/api/v1/missions/{mission_id}/start", headers=headers, timeout=30)
         if r.status_code >= 300:
             raise RuntimeError(f"mission start refused: {r.status_code} {r.text[:300]}")
-        say(f"mission {mission_id} started: {len(vehicles)} vehicle(s), 200 x 150 m at 15 m")
+        say(f"mission {mission_id} started: {len(vehicles)} vehicle(s), {area_m[0]:g} x "
+            f"{area_m[1]:g} m at 15 m")
         tty = sys.stdout.isatty()
         last_print = 0.0
         deadline = wall0 + timeout_s
@@ -449,8 +467,22 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
     return summary
 
 
+def demo_area(args) -> tuple[float, float]:
+    if not getattr(args, "area", None):
+        return DEMO_AREA_M
+    try:
+        w, h = (float(x) for x in args.area.split(","))
+    except ValueError:
+        raise ValueError(f"--area takes W,H in metres, got {args.area!r}") from None
+    if not (20.0 <= w <= 1000.0 and 20.0 <= h <= 1000.0):
+        raise ValueError(f"--area W,H must be 20..1000 m each, got {args.area!r}")
+    return w, h
+
+
 def demo_config(args) -> SarConfig:
-    args.set = DEMO_DEFAULTS + list(args.set or [])
+    area = demo_area(args)
+    world = area_world_sets(*area) if area != DEMO_AREA_M else []
+    args.set = DEMO_DEFAULTS + world + list(args.set or [])
     if args.realtime:
         args.speed = 1.0
     elif args.speed is None:
@@ -467,7 +499,7 @@ def cmd_demo(args) -> int:
     print(f"sar demo: {cfg.run.vehicles} vehicle(s), seed {cfg.run.seed}, speed x{cfg.run.speed:g}"
           f" (--realtime for x1); report in {out}/", flush=True)
     try:
-        s = run_mission(cfg, out, args.timeout)
+        s = run_mission(cfg, out, args.timeout, area_m=demo_area(args))
     except RuntimeError as exc:
         print(f"sar demo: {exc}", file=sys.stderr)
         return 1
@@ -537,6 +569,8 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--realtime", action="store_true", help="fly at x1 (default: --speed 2.5, x2.5/N for N vehicles, never below x1)")
     p.add_argument("--timeout", type=float, default=600.0, help="wall-clock limit [s]")
     p.add_argument("--out", help="report folder (default runs/demo-seed<S>-v<N>)")
+    p.add_argument("--area", help="search area W,H in metres (default 200,150; the world is "
+                                  "fitted around it)")
     p.set_defaults(func=cmd_demo)
 
     p = bench.add_parser("mission", help="demo missions over seeds, 1 and 3 vehicles")

@@ -432,6 +432,7 @@ class LockstepAckMsg(Message):
     service: str = ""            # detector | planner | sim
     period_s: float = 0.0        # [s] sim
     frame_id: int = -1
+    pending: int = 0             # commands it sent that take effect when answered (planner)
 
 
 # ---------------------------------------------------------------------------- health

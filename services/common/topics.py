@@ -8,7 +8,8 @@ issue #2584 shows BLOCK and DROP traffic on the same priority stalling each othe
   REAL_TIME        control setpoints               DROP, express  (a late setpoint is useless)
   INTERACTIVE_HIGH state, reference                DROP, express
   INTERACTIVE_LOW  mission commands, events        BLOCK          (must not be lost)
-  DATA_HIGH        detections, persons, plans      BLOCK          (a found person is never lost)
+  DATA_HIGH        detections, persons, plans,     BLOCK          (a found person is never lost;
+                   lockstep acks                                  an ack follows its results)
   DATA             mission/autopilot status        DROP           (next one supersedes it)
   DATA_LOW         camera frames                   DROP           (stale frames are worthless,
                                                                    and never queue ahead of control)
@@ -59,6 +60,10 @@ CONTROL = QoS(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.DROP, True)
 STATE = QoS(zenoh.Priority.INTERACTIVE_HIGH, zenoh.CongestionControl.DROP, True)
 COMMAND = QoS(zenoh.Priority.INTERACTIVE_LOW, zenoh.CongestionControl.BLOCK)
 RESULT = QoS(zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.BLOCK)
+# Lockstep progress: on the results' priority and FIFO behind them, so that a detector's
+# persons reach the bus before the ack that lets time move past their frame; express (no
+# batching delay: every lockstep tick waits for some ack)
+LOCKSTEP = QoS(zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.BLOCK, True)
 STATUS = QoS(zenoh.Priority.DATA, zenoh.CongestionControl.DROP)
 BULK = QoS(zenoh.Priority.DATA_LOW, zenoh.CongestionControl.DROP)
 HEALTH = QoS(zenoh.Priority.BACKGROUND, zenoh.CongestionControl.DROP)
@@ -119,11 +124,11 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
     Topic("world/truth", m.WorldTruthMsg, RESULT, "fleet", "sim", "demo scoring only",
           "on start + zenoh get", "ENU"),
     # Lockstep time (run.clock = "lockstep"): the sim owns the clock; the members that hold it
-    # back report how far they got. CONTROL QoS: each message supersedes the last, and a late
-    # one holds the whole run back.
+    # back report how far they got. The clock on CONTROL QoS (each tick supersedes the last,
+    # and a late one holds the whole run back).
     Topic("clock", m.ClockMsg, CONTROL, "fleet", "sim (clock owner)", "every service",
-          "per control tick (100 Hz sim)", "-"),
-    Topic("lockstep/ack", m.LockstepAckMsg, CONTROL, "vehicle", "detector, planner, sim",
+          "50 Hz sim, and when a member is due", "-"),
+    Topic("lockstep/ack", m.LockstepAckMsg, LOCKSTEP, "vehicle", "detector, planner, sim",
           "sim (clock owner: its vehicle's and the other sims')",
           "per frame / tick, 1 Hz wall idle", "-"),
 ]}

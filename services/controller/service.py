@@ -25,6 +25,7 @@ Health info: loop rate achieved, publish rate, compute time per update, overruns
 """
 from __future__ import annotations
 
+import collections
 import math
 import threading
 import time
@@ -171,6 +172,10 @@ def _add_args(parser) -> None:
                         help="position law (default: controller.law from the config)")
 
 
+# lockstep: how long (wall s) a state waits for the reference it must be answered with
+REF_WAIT_WALL_S = 0.05
+
+
 class ControllerLoop:
     """The service's timing around ControlCore: when to tick, with which inputs, and the
     health figures. With controller.sync_to_state each new state is answered at once on the
@@ -188,7 +193,13 @@ class ControllerLoop:
         self.sync = sync
         self.lock = threading.Lock()
         self.state_msg: VehicleStateMsg | None = None
-        self.ref = ctx.bus.latest("reference")
+        # the last few references: in lockstep a state at T is answered with the newest one
+        # stamped before T (the planner's tick at T may or may not have arrived: a race)
+        self.refs: collections.deque = collections.deque(maxlen=4)
+        self.ref_cv = threading.Condition()
+        self.lockstep = bool(ctx.clock.lockstep)
+        self.ref_period = 1.0 / ctx.cfg.planner.service.tick_hz
+        ctx.bus.subscribe_topic("reference", self.on_reference, ctx.vehicle)
         self.pub = ctx.bus.publisher("setpoint/attitude")
         self.last_tick = -math.inf
         self.last_sp: AttitudeSetpointMsg | None = None
@@ -197,6 +208,28 @@ class ControllerLoop:
         self.comp_n = 0
         self.last_mode = None
         self.state_age = math.inf
+
+    def on_reference(self, _key, ref: ReferenceMsg) -> None:
+        with self.ref_cv:
+            self.refs.append(ref)
+            self.ref_cv.notify_all()
+
+    def _reference_for(self, stamp: float) -> ReferenceMsg | None:
+        """Wall clock: the newest reference. Lockstep: the planner's tick just before the
+        state's stamp; it has always been sent before that state, but the bus may hand the two
+        to their callbacks in either order, so wait for it (briefly: a planner that stopped
+        publishing is not waited for)."""
+        with self.ref_cv:
+            if not self.refs:
+                return None
+            if not self.lockstep:
+                return self.refs[-1]
+            needed = math.floor((stamp - 1e-6) / self.ref_period) * self.ref_period
+            if self.refs[-1].stamp < needed - 1e-6 and stamp - self.refs[-1].stamp < 1.0:
+                self.ref_cv.wait_for(lambda: self.refs[-1].stamp >= needed - 1e-6,
+                                     REF_WAIT_WALL_S)
+            older = [r for r in self.refs if r.stamp < stamp - 1e-6]
+            return older[-1] if older else self.refs[0]
 
     def on_state(self, _key, st: VehicleStateMsg) -> None:
         with self.lock:
@@ -235,7 +268,7 @@ class ControllerLoop:
 
     def _tick(self, now: float, st) -> None:
         self.ticks += 1
-        r = self.ref.get()
+        r = self._reference_for(st.stamp if st is not None else now)
         # ages in sim seconds, from the messages' own stamps (the run's clock)
         self.state_age = max(0.0, now - st.stamp) if st is not None else math.inf
         ref_age = max(0.0, now - r.stamp) if r is not None else math.inf

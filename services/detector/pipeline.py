@@ -9,7 +9,7 @@ Per frame (a services.common.messages.CameraFrameMsg):
 2. tile by altitude: the expected body width in px from cam_pos z, the optical axis' angle off
    nadir and fx (tiling.person_width_px), so a person is `target_person_px` wide at model input;
 3. detect (all tiles batched, merged across tiles), geolocate each box on the ground plane
-   z = 0 with its uncertainty (geolocate.py; velocity and body rate from the newest state, if
+   z = 0 with its uncertainty (geolocate.py; velocity and body rate from the state at the frame's capture, if
    any, for the time-skew term), cut a small JPEG crop;
 4. confirm across frames (confirm.Confirmer: >= 3 detections within 3 m over >= 2 frames).
 

@@ -28,9 +28,11 @@
 """
 from __future__ import annotations
 
+import collections
 import math
 import os
 import sys
+import threading
 import time
 
 import numpy as np
@@ -52,9 +54,31 @@ def _home(cfg, status_latest) -> tuple[float, float, float] | None:
     return None
 
 
-def _motion(state_latest) -> tuple[np.ndarray, np.ndarray]:
-    """Velocity (ENU) and angular velocity (world) of the newest state, zeros if none."""
-    st = state_latest.get()
+class StateHistory:
+    """The vehicle's recent states, so a frame is geolocated with the motion at its own capture
+    time (the newest state would depend on when the frame got processed)."""
+
+    def __init__(self, maxlen: int = 400):
+        self._lock = threading.Lock()
+        self._states: collections.deque = collections.deque(maxlen=maxlen)
+
+    def put(self, _key, msg) -> None:
+        with self._lock:
+            self._states.append(msg)
+
+    def at(self, stamp: float):
+        """The newest state stamped at or before `stamp` (else the oldest; None if none)."""
+        with self._lock:
+            if not self._states:
+                return None
+            for st in reversed(self._states):
+                if st.stamp <= stamp + 1e-6:
+                    return st
+            return self._states[0]
+
+
+def _motion(st) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity (ENU) and angular velocity (world) of a state, zeros if none."""
     if st is None:
         return np.zeros(3), np.zeros(3)
     try:
@@ -75,7 +99,8 @@ class _VehicleLane:
         cfg = ctx.cfg.detector
         self.vehicle = vehicle
         self.frames = ctx.bus.queue("camera/frame", cfg.queue_len, vehicle, notify=ready)
-        self.state = ctx.bus.latest("state", vehicle)
+        self.states = StateHistory()
+        ctx.bus.subscribe_topic("state", self.states.put, vehicle)
         self.status = ctx.bus.latest("autopilot/status", vehicle)
         self.pub_det = ctx.bus.publisher("detections", vehicle)
         self.pub_person = ctx.bus.publisher("persons", vehicle)
@@ -89,7 +114,7 @@ class _VehicleLane:
 
     def process(self, ctx: ServiceContext, msg) -> None:
         cfg = ctx.cfg.detector
-        vel, omega = _motion(self.state)
+        vel, omega = _motion(self.states.at(getattr(msg, "stamp", math.inf)))
         t_rx = time.perf_counter()
         batch, persons = self.pipeline.process(msg, home=_home(cfg, self.status), velocity=vel,
                                                ang_vel_world=omega)
@@ -138,8 +163,6 @@ def served_vehicles(ctx: ServiceContext) -> list[str]:
 
 
 def run(ctx: ServiceContext) -> None:
-    import threading
-
     from services.detector.detect import PersonDetector
     from services.detector.weights import load_detector
 

@@ -266,7 +266,7 @@ class Gateway:
                     self.rx_lost += missing
             self._rx_seq[src] = seq
             self.rx_received += 1
-            self._rx_times.append(now)
+            _append_windowed(self._rx_times, now, self.cfg.health_window_s)
 
     def rx_figures(self, window_s: float | None = None) -> dict:
         """Largest gap [ms] between the autopilot's messages over the window (the silence now
@@ -458,7 +458,7 @@ class Gateway:
             if not self._streaming:
                 self._streaming = True
                 self._stream_start = self.sim_now()
-            self._send_times.append(now)
+            _append_windowed(self._send_times, now, self.cfg.health_window_s)
             self.setpoints_sent += 1
             self._last_send_wall, self._last_send_sim = now, self.sim_now()
             return True
@@ -553,13 +553,13 @@ class Gateway:
             # At status_hz, and at once when the mode, armed flag, failsafe or link changes: an
             # offboard-loss HOLD that the autopilot leaves again within half a second must still
             # reach the planner and the ground station.
-            st = self.status()
-            key = (st.connected, st.armed, st.mode, st.failsafe, st.landed)
+            tel = self.tel
+            key = (conn, tel.armed and conn, tel.custom_mode, tel.system_status, tel.landed)
             if now >= next_status or key != last_key:
                 next_status = now + 1.0 / self.cfg.status_hz
                 last_key = key
                 try:
-                    self.on_status(st)
+                    self.on_status(self.status())
                 except Exception:
                     log.exception("status callback failed")
 
@@ -797,6 +797,13 @@ class Gateway:
         if not self.controller_alive():
             return "refused: controller silent, no setpoint stream to enter OFFBOARD with"
         return f"refused: setpoint stream not running for {need:g} s"
+
+
+def _append_windowed(times: collections.deque, now: float, window_s: float) -> None:
+    """Append a wall time stamp and forget those older than the figures' window."""
+    times.append(now)
+    while times and now - times[0] > window_s:
+        times.popleft()
 
 
 def _env_flag(name: str) -> bool:

@@ -101,6 +101,10 @@ class PlannerServiceSettings(BaseModel):
                                       "(no lane counts as flown, the reference waits)")
     status_timeout_wall_s: float = Field(3.0, gt=0, description="autopilot/status older than "
                                          "this [wall s] does not count as connected")
+    # lockstep: a started mission streams from the next multiple of this (sim s), so it keeps
+    # one phase against the autopilot's periodic telemetry (the slowest, HOME_POSITION at
+    # 0.5 Hz, is on a 2 s grid) and the same seed flies the same flight; 0 = at once
+    start_grid_s: float = Field(2.0, ge=0)
     offboard_stream_s: float = Field(1.5, ge=0, description="stream the ground reference this "
                                      "long before asking for OFFBOARD (PX4 needs > 1 s)")
     ack_timeout_wall_s: float = Field(10.0, gt=0, description="no autopilot/ack this long "

@@ -51,6 +51,10 @@ from services.planner.service_mission import (MissionSpec, parse_vehicles, geode
                                               parse_mission, plan_vehicles)
 
 SERVICE_COMMANDS = ("load", *COMMANDS)
+# lockstep: how long (wall s) time stands for one unanswered autopilot command at most
+PENDING_HOLD_WALL_S = 3.0
+# lockstep: how long (wall s) a tick waits for the vehicles' states of the sim tick before it
+STATE_WAIT_WALL_S = 0.05
 ALIASES = {"hold": "pause"}
 # States in which a vehicle can take over another's lanes.
 TAKERS = {State.TAKEOFF, State.TRANSIT, State.SEARCH, State.RESUME, State.INSPECT, State.HOLD}
@@ -131,7 +135,24 @@ class PlannerService:
         px4 = ctx.cfg.sim.px4
         self.world_origin = GeoPoint(px4.home_lat, px4.home_lon, px4.home_alt_m)
         self.lock = threading.Lock()
+        self.state_cv = threading.Condition(self.lock)
         self.states: dict[str, tuple[VehicleStateMsg, float]] = {}
+        # lockstep: the last few states per vehicle, so a tick at T reads the state of the tick
+        # before T whether or not the state of T itself has arrived yet (a race otherwise)
+        self.state_history: dict[str, collections.deque] = collections.defaultdict(
+            lambda: collections.deque(maxlen=8))
+        self.lockstep = bool(ctx.clock.lockstep)
+        self.sim_dt = 1.0 / ctx.cfg.sim.control_hz
+        self._t_tick = math.inf
+        # lockstep: persons are taken at report stamp + detection_latency_s of sim time (the
+        # sim has the detector finish each frame by then), wherever the wall clock stands
+        self.held_persons: list[tuple[float, str, ConfirmedPersonMsg]] = []
+        self.latency_s = ctx.cfg.sim.lockstep.detection_latency_s
+        # lockstep: autopilot commands sent and not answered yet (the sim holds time for them,
+        # so a command takes effect at the tick it was sent; one still unanswered after
+        # PENDING_HOLD_WALL_S no longer holds it)
+        self.pending_cmds: dict[str, float] = {}
+        self.pending_changed = threading.Event()
         self.status: dict[str, tuple[AutopilotStatusMsg, float]] = {}
         self.alive: dict[str, set[str]] = collections.defaultdict(set)
         self.gone_since: dict[str, float] = {}
@@ -153,14 +174,40 @@ class PlannerService:
         b.subscribe_topic("mission/command", lambda k, m: self.commands.put(m))
         b.subscribe_topic("state", self._on_state)
         b.subscribe_topic("autopilot/status", self._on_status)
-        b.subscribe_topic("autopilot/ack", lambda k, m: self.acks.put((_vehicle_of(k), m)))
+        b.subscribe_topic("autopilot/ack", self._on_ack)
         b.subscribe_topic("persons", lambda k, m: self.persons_in.put((_vehicle_of(k), m)))
         self._live_sub = b.session.liveliness().declare_subscriber(
             tp.ALIVE_WILDCARD, self._on_alive, history=True)
 
     def _on_state(self, key: str, msg: VehicleStateMsg) -> None:
+        v = _vehicle_of(key)
         with self.lock:
-            self.states[_vehicle_of(key)] = (msg, time.monotonic())
+            self.states[v] = (msg, time.monotonic())
+            if self.lockstep:
+                self.state_history[v].append((msg, time.monotonic()))
+                self.state_cv.notify_all()
+
+    def _await_states(self, t: float) -> None:
+        """Lockstep: before the tick at t, the state of the sim tick before t from every
+        vehicle that streams. It was sent before the clock reached t, but the bus may hand
+        the clock and the state to their callbacks in either order (briefly waited for: a
+        vehicle that stopped streaming is not)."""
+        need = t - self.sim_dt - 1e-6
+        deadline = time.monotonic() + STATE_WAIT_WALL_S
+        with self.lock:
+            for hist in self.state_history.values():
+                if not hist or t - hist[-1][0].stamp > 1.0:
+                    continue
+                while hist[-1][0].stamp < need:
+                    left = deadline - time.monotonic()
+                    if left <= 0 or not self.state_cv.wait(left):
+                        break
+
+    def _on_ack(self, key: str, msg: CommandAckMsg) -> None:
+        self.acks.put((_vehicle_of(key), msg))
+        with self.lock:
+            if self.pending_cmds.pop(msg.command_id, None) is not None:
+                self.pending_changed.set()
 
     def _state_age(self, v: str, t: float, wall: float) -> float:
         """How old the vehicle's newest state is: sim seconds in lockstep (time stands while
@@ -170,8 +217,9 @@ class PlannerService:
             item = self.states.get(v)
         if item is None:
             return math.inf
-        if self.ctx.clock.lockstep:
-            return max(0.0, t - item[0].stamp)
+        if self.lockstep:
+            item = self._state_item(v)
+            return max(0.0, t - item[0].stamp) if item else math.inf
         return wall - item[1]
 
     def _on_status(self, key: str, msg: AutopilotStatusMsg) -> None:
@@ -253,12 +301,22 @@ class PlannerService:
             return None
         return item[0]
 
-    def _state(self, v: str) -> VehicleStateMsg | None:
+    def _state_item(self, v: str) -> tuple[VehicleStateMsg, float] | None:
         with self.lock:
-            item = self.states.get(v)
+            if self.lockstep:
+                hist = self.state_history.get(v)
+                older = [it for it in hist if it[0].stamp < self._t_tick - 1e-6] if hist else []
+                return older[-1] if older else (hist[0] if hist else None)
+            return self.states.get(v)
+
+    def _state(self, v: str) -> VehicleStateMsg | None:
+        item = self._state_item(v)
         return item[0] if item else None
 
     def send_autopilot(self, v: str, req: Request) -> None:
+        if self.lockstep:
+            with self.lock:
+                self.pending_cmds[req.command_id] = time.monotonic()
         self.bus.publish("autopilot/command", AutopilotCommandMsg(
             stamp=self.ctx.clock.now(), command=req.command, command_id=req.command_id,
             issued_by="planner", params=[float(x) for x in req.params]), vehicle=v)
@@ -379,7 +437,7 @@ class PlannerService:
             res = slot.mm.command("start")
             if res.accepted:
                 slot.started = True
-                slot.arm = ArmSequence(v, self.s)
+                slot.arm = ArmSequence(v, self.s, self.s.start_grid_s if self.lockstep else 0.0)
             out.append(f"{v}: {res.reason}" if res.accepted else f"{v}: refused ({res.reason})")
         return head + f"mission {m.mission_id!r} started: " + "; ".join(out)
 
@@ -456,10 +514,11 @@ class PlannerService:
     def tick(self, t: float | None = None) -> None:
         m = self.mission
         t = self.ctx.clock.now() if t is None else t
+        self._t_tick = t if self.lockstep else math.inf
         wall = time.monotonic()
         self._watch_bus(wall)
         self._drain_acks(m, t)
-        self._drain_persons(m)
+        self._drain_persons(m, t)
         if m is None:
             return
         for v, slot in m.slots.items():
@@ -500,12 +559,25 @@ class PlannerService:
                     self.event(f"{v}: camera trigger refused ({ack.result}): frames as the "
                                "autopilot's own trigger takes them", "warning")
 
-    def _drain_persons(self, m: Mission | None) -> None:
+    def _persons_due(self, t: float) -> list:
+        """Reports to take now: all of them on a wall clock; in lockstep those whose stamp +
+        detection_latency_s has come, in stamp order (the same tick whatever the machine)."""
         while True:
             try:
                 v, p = self.persons_in.get_nowait()
             except queue.Empty:
-                return
+                break
+            if not self.lockstep:
+                self.held_persons.append((-math.inf, v, p))
+            else:
+                self.held_persons.append((p.stamp + self.latency_s, v, p))
+        due = sorted((h for h in self.held_persons if h[0] <= t + 1e-6),
+                     key=lambda h: (h[0], h[1], h[2].person_id))
+        self.held_persons = [h for h in self.held_persons if h[0] > t + 1e-6]
+        return [(v, p) for _, v, p in due]
+
+    def _drain_persons(self, m: Mission | None, t: float) -> None:
+        for v, p in self._persons_due(t):
             slot = m.slots.get(v) if m is not None else None
             if slot is None or not all(math.isfinite(c) for c in p.world_pos[:2]):
                 continue
@@ -908,7 +980,8 @@ class PlannerService:
 
     def _run_lockstep(self) -> None:
         """A tick at every 1/tick_hz of sim time, reported on `lockstep/ack` for each vehicle:
-        the sim does not move past a tick time before this planner has done it."""
+        the sim does not move past a tick time before this planner has done it, nor while a
+        command it sent is unanswered (so it takes effect at the tick it was sent)."""
         clock = self.ctx.clock
         dt = 1.0 / self.s.tick_hz
         acks = {v: self.bus.publisher("lockstep/ack", v) for v in self.run_vehicles}
@@ -923,22 +996,35 @@ class PlannerService:
 
         def ack(t: float) -> None:
             nonlocal last_ack
+            with self.lock:
+                # unanswered for this long (the gateway busy with another command, say): time
+                # must not stand for it any longer
+                stale = [c for c, w in self.pending_cmds.items()
+                         if time.monotonic() - w > PENDING_HOLD_WALL_S]
+                for c in stale:
+                    del self.pending_cmds[c]
+                pending = len(self.pending_cmds)
             for pub in acks.values():
-                pub.put(LockstepAckMsg(service="planner", period_s=dt), stamp=t)
+                pub.put(LockstepAckMsg(service="planner", period_s=dt, pending=pending),
+                        stamp=t)
             last_ack = time.monotonic()
 
         while not self.ctx.stopping.is_set():
-            if not clock.wait_until(t_next - 1e-9, self.ctx.stopping, 0.05):
+            if not clock.wait_until(t_next - 1e-9, self.ctx.stopping, 0.02):
                 self._drain_commands()    # commands are taken while time stands still too
-                if time.monotonic() - last_ack > 0.2 and t_done > -math.inf:
-                    ack(t_done)           # a lost ack costs 0.2 s, not a stall
+                changed = self.pending_changed.is_set()
+                self.pending_changed.clear()
+                if t_done > -math.inf and (changed or time.monotonic() - last_ack > 0.2):
+                    ack(t_done)           # an answered command, or a lost ack: say so again
                 continue
             self._drain_commands()
+            self._await_states(t_next)
             self.tick(t_next)
             if t_next >= next_status - 1e-9:
                 self.publish_status()
                 next_status = t_next + status_dt
             t_done = t_next
+            self.pending_changed.clear()
             ack(t_done)
             # the clock cannot pass an unacknowledged tick, but it may have started ahead of us
             k_next = max(k_next + 1, math.ceil(clock.now() / dt - 1e-6))

@@ -13,6 +13,7 @@ auto-disarm), then disarm if the vehicle stays armed past disarm_timeout_s.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 from services.planner.config import PlannerServiceSettings
@@ -86,10 +87,17 @@ class _CommandStep:
 
 
 class ArmSequence:
-    def __init__(self, vehicle: str, settings: PlannerServiceSettings):
+    """grid_s > 0 (lockstep): the stream starts at the next multiple of grid_s of sim time
+    once the autopilot and services are ready, so the whole flight keeps the same phase
+    against the autopilot's periodic messages (HEARTBEAT, ...) whenever the mission was
+    started: the same seed then flies the same flight."""
+
+    def __init__(self, vehicle: str, settings: PlannerServiceSettings, grid_s: float = 0.0):
         self.vehicle, self.s = vehicle, settings
+        self.grid_s = grid_s
         self.phase = "wait"
         self.stream_t0 = 0.0
+        self._t = -math.inf
         self.steps = {c: _CommandStep(vehicle, c, settings) for c in ("offboard", "arm")}
         self.failure = ""
         self.notes: list[str] = []  # what happened, for events (drained by the service)
@@ -97,7 +105,8 @@ class ArmSequence:
     @property
     def streaming(self) -> bool:
         """Whether the ground reference must be streamed now."""
-        return self.phase in ("stream", "offboard", "arm", "ready")
+        return self.phase in ("stream", "offboard", "arm", "ready") and \
+            self._t >= self.stream_t0 - 1e-6
 
     @property
     def ready(self) -> bool:
@@ -109,18 +118,20 @@ class ArmSequence:
 
     def step(self, t: float, wall: float, *, connected: bool, services_ok: bool,
              mode: str = "", armed: bool = False) -> Request | None:
+        self._t = t
         if self.phase in ("ready", "failed"):
             return None
         if self.phase == "wait":
             if not (connected and services_ok):
                 return None
-            self.phase, self.stream_t0 = "stream", t
+            t0 = t if self.grid_s <= 0 else math.ceil(t / self.grid_s - 1e-6) * self.grid_s
+            self.phase, self.stream_t0 = "stream", t0
             self.notes.append("autopilot connected and services alive: streaming the ground "
                               "reference")
         if not connected:
             return None  # link dropped mid-sequence: wait for it (PREFLIGHT times out)
         if self.phase == "stream":
-            if t - self.stream_t0 < self.s.offboard_stream_s:
+            if t - self.stream_t0 < self.s.offboard_stream_s - 1e-6:
                 return None
             self.phase = "offboard"
         if self.phase == "offboard":

@@ -141,8 +141,15 @@ class LockstepConfig(BaseModel):
     the fault tests' failsafes still fire). Stall times are wall seconds."""
     model_config = ConfigDict(extra="forbid")
     owner: str = Field("v0", description="vehicle whose sim owns the clock")
-    max_frames_in_flight: int = Field(2, ge=1, le=16,
+    max_frames_in_flight: int = Field(3, ge=1, le=16,
                                       description="camera frames triggered, not yet detected")
+    # The detector's latency as the run models it: each frame is done before sim time passes
+    # its capture time + this, and the planner takes a person report at its stamp + this (the
+    # same tick whatever the machine); meanwhile the vehicle flies on (frames in flight).
+    detection_latency_s: float = Field(1.0, gt=0.0, le=30.0)
+    # `clock` goes out at this rate of sim time (and whenever a member is due): every process
+    # decodes each one, so not at every control tick
+    clock_hz: float = Field(50.0, gt=0.0, le=1000.0)
     controller_stall_s: float = Field(2.0, gt=0.0, description="wall s without the answer")
     detector_stall_s: float = Field(30.0, gt=0.0, description="wall s without a frame done")
     planner_stall_s: float = Field(10.0, gt=0.0, description="wall s without its tick")

@@ -42,6 +42,7 @@ class Member:
     alive: bool = True          # its liveliness token (when watched)
     stalled: bool = False
     joined: bool = False
+    pending: int = 0            # its commands in flight (time stands until they are answered)
 
 
 @dataclass
@@ -67,6 +68,8 @@ class LockstepGates:
     # camera
     frame_triggered: int = -1
     frame_rendered: int = -1
+    detection_latency_s: float = 1.0
+    frame_times: dict = field(default_factory=dict)   # frame number -> capture sim time
     members: dict = field(default_factory=dict)    # name -> Member ("detector", "planner", "sim/v1")
     waited_s: collections.Counter = field(default_factory=collections.Counter)
     stalls: list = field(default_factory=list)
@@ -76,6 +79,7 @@ class LockstepGates:
     def from_config(cls, lc) -> "LockstepGates":
         return cls(max_frames_in_flight=lc.max_frames_in_flight,
                    controller_join_s=lc.controller_join_s,
+                   detection_latency_s=lc.detection_latency_s,
                    stall_s={"controller": lc.controller_stall_s, "detector": lc.detector_stall_s,
                             "planner": lc.planner_stall_s, "sim": lc.sim_stall_s,
                             "camera": lc.detector_stall_s})
@@ -92,14 +96,16 @@ class LockstepGates:
             self.controller_in_sync = True
             self.joins.append((t, "controller"))
 
-    def frame(self, frame_id: int) -> None:
+    def frame(self, frame_id: int, t: float | None = None) -> None:
         self.frame_triggered = max(self.frame_triggered, frame_id)
+        if t is not None:
+            self.frame_times[frame_id] = t
 
     def rendered(self, frame_id: int) -> None:
         self.frame_rendered = max(self.frame_rendered, frame_id)
 
     def ack(self, name: str, t_done: float, period_s: float = 0.0, frame_id: int = -1,
-            wall: float | None = None, t_now: float | None = None) -> None:
+            wall: float | None = None, t_now: float | None = None, pending: int = 0) -> None:
         m = self.members.get(name)
         if m is None or not m.alive:
             m = m or Member(name)
@@ -109,6 +115,8 @@ class LockstepGates:
             m.joined = False
             self.members[name] = m
         m.period_s = max(0.0, period_s)
+        if t_done >= m.t_done:
+            m.pending = max(0, pending)
         m.t_done = max(m.t_done, t_done)
         m.frame_id = max(m.frame_id, frame_id)
         m.last_ack_wall = time.monotonic() if wall is None else wall
@@ -130,12 +138,27 @@ class LockstepGates:
     def _member_blocks(self, m: Member, t_now: float) -> bool:
         if m.service == "detector":
             done = max(m.frame_id, m.frame_base)
-            return self.frame_triggered - done > self.max_frames_in_flight
+            for k in [k for k in self.frame_times if k <= done]:
+                del self.frame_times[k]
+            if self.frame_triggered - done > self.max_frames_in_flight:
+                return True
+            # the oldest frame not done must be done before its capture + the latency
+            oldest = min(self.frame_times.values(), default=math.inf)
+            return t_now + EPS >= oldest + self.detection_latency_s
         if m.service.startswith("sim/"):
             return m.t_done < t_now - EPS
         # periodic members (the planner): due again at t_done + period; the clock may reach
-        # that time but not pass it before the member has done it
-        return m.period_s > 0 and t_now + EPS >= m.t_done + m.period_s
+        # that time but not pass it before the member has done it, nor while a command it
+        # sent is unanswered
+        return m.pending > 0 or (m.period_s > 0 and t_now + EPS >= m.t_done + m.period_s)
+
+    def due_at(self, t: float) -> bool:
+        """A periodic member's work falls due at t (the clock must be published there)."""
+        for m in self.members.values():
+            if m.alive and not m.stalled and m.period_s > 0 and \
+                    abs(m.t_done + m.period_s - t) < EPS * 10:
+                return True
+        return False
 
     def blocker(self, t_now: float) -> str | None:
         """Who holds the tick from t_now to the next one back (None: nobody)."""

@@ -326,6 +326,7 @@ class SimMavlinkEndpoint:
                 return RESULT_DENIED, "trigger distance must be >= 0 m"
             self.camera_trigger.set_distance(p[0], self.quad.measured().pos[:2], t,
                                              now=p[2] > 0.5)
+            log.info("camera trigger %s at t=%.3f s", self.camera_trigger.describe(), t)
             return RESULT_ACCEPTED, ""
         if cmd == mavlink.MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL:
             if not math.isfinite(p[0]):
@@ -334,6 +335,7 @@ class SimMavlinkEndpoint:
                 self.camera_trigger.off()
             else:
                 self.camera_trigger.set_interval(p[0] * 1e-3, t)
+            log.info("camera trigger %s at t=%.3f s", self.camera_trigger.describe(), t)
             return RESULT_ACCEPTED, ""
         if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._requested.append((link, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
@@ -378,21 +380,23 @@ class SimMavlinkEndpoint:
             link.send(msg)
 
     def _send_telemetry(self) -> None:
+        """Each stream on the grid of its interval in sim time (multiples of it, whenever the
+        interval was set): which ticks carry a state is then the same in every run, not a
+        matter of float sums or of when a SET_MESSAGE_INTERVAL came in."""
         t = self._t
         budget = self.px4cfg.max_messages_per_step
         for name, interval in self.interval.items():
             if not math.isfinite(interval):
                 continue
             due = self.next_due[name]
-            n = 0
-            while due <= t and n < budget:
+            if t + 1e-9 < due:
+                continue
+            # a faster stream than the tick rate sends several per tick, up to the budget
+            n = min(int((t + 1e-9 - due) / interval) + 1, budget)
+            for _ in range(n):
                 self._send_all(self._build(name))
-                self.counters["telemetry_sent"] += 1
-                due += interval
-                n += 1
-            if due <= t:   # far behind (a pause): do not burst to catch up
-                due = t + interval
-            self.next_due[name] = due
+            self.counters["telemetry_sent"] += n
+            self.next_due[name] = (math.floor((t + 1e-9) / interval) + 1) * interval
         self._send_pending()
 
     def _send_pending(self) -> None:

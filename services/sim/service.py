@@ -474,7 +474,8 @@ class _LockstepWiring:
         if name is None:
             return
         with self.lock:
-            self.gates.ack(name, msg.stamp, msg.period_s, msg.frame_id, t_now=self.t_now)
+            self.gates.ack(name, msg.stamp, msg.period_s, msg.frame_id, t_now=self.t_now,
+                           pending=msg.pending)
         self.changed.set()
 
     def _on_alive(self, sample) -> None:
@@ -522,6 +523,7 @@ def _loop_lockstep(ctx, wc, quad, link, trigger, dt) -> None:
     out = _Outputs(ctx, link, wc, trigger, 0.0)
     wc.worker_lossless()
     events = ctx.bus.publisher("events")
+    clock_every = max(1, int(round(1.0 / (lc.clock_hz * dt))))
     k = 0           # tick k at run sim time k * dt (= physics time in lockstep)
     t = 0.0
     ticks = 0
@@ -545,13 +547,16 @@ def _loop_lockstep(ctx, wc, quad, link, trigger, dt) -> None:
                 wait = (pacer if in_sync else free_pacer).wait_s(t)
                 if wait > 0:
                     ctx.stopping.wait(wait)
-                wiring.publish_clock(t, dt, ceiling)
+                with wiring.lock:
+                    due = gates.due_at(t)
+                if due or k % clock_every == 0:
+                    wiring.publish_clock(t, dt, ceiling)
             quad.step(sp, dt)
             ticks += 1
             shot = out.after_tick(quad, t + dt)
             with wiring.lock:
                 if shot is not None:
-                    gates.frame(shot)
+                    gates.frame(shot, t + dt)
             _wait_gates(ctx, gates, wiring, link, wc, t, events)
             if not owner:
                 wiring.publish_ack(t)
