@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 
 class CameraTrigger:
     def __init__(self, mode: str = "off", interval_s: float = 0.1, distance_m: float = 0.0):
@@ -28,7 +26,7 @@ class CameraTrigger:
         self.interval_s = interval_s
         self.distance_m = distance_m
         self._next_t = -math.inf
-        self._last_xy: np.ndarray | None = None
+        self._last_xy: tuple[float, float] | None = None
         self._pending_now = False
         self.fired = 0
         if mode == "interval":
@@ -56,7 +54,7 @@ class CameraTrigger:
             self.off()
             return
         self.mode, self.distance_m = "distance", float(distance_m)
-        self._last_xy = None if pos_xy is None else np.asarray(pos_xy, float)[:2].copy()
+        self._last_xy = None if pos_xy is None else (float(pos_xy[0]), float(pos_xy[1]))
         self._pending_now = now
 
     def off(self) -> None:
@@ -72,15 +70,15 @@ class CameraTrigger:
                 # the schedule, not t: a late tick does not shift every later shot
                 self._next_t = max(self._next_t + self.interval_s, t - self.interval_s / 2)
         elif self.mode == "distance":
-            xy = np.asarray(pos_xy, float)[:2]
+            x, y = float(pos_xy[0]), float(pos_xy[1])
             if self._last_xy is None:
-                self._last_xy = xy.copy()
+                self._last_xy = (x, y)
             if self._pending_now:
                 fire, self._pending_now = True, False
-                self._last_xy = xy.copy()
-            elif float(np.hypot(*(xy - self._last_xy))) >= self.distance_m:
+                self._last_xy = (x, y)
+            elif math.hypot(x - self._last_xy[0], y - self._last_xy[1]) >= self.distance_m:
                 fire = True
-                self._last_xy = xy.copy()
+                self._last_xy = (x, y)
         if fire:
             self.fired += 1
         return fire

@@ -44,6 +44,8 @@ DEMO_DEFAULTS = [
     # the demo's world: 3 hidden persons and distractors inside the 200 x 150 m area
     "sim.world.n_persons=3",
     "sim.world.n_distractors=12",
+    # ground truth for the report at 10 Hz (the monitor keeps 10 Hz of it anyway)
+    "sim.truth_pub_hz=10",
 ]
 # Speed x2.5 for one vehicle: in the 10-seed mission bench (2026-12-15, README "Measured") a run
 # took 292-315 s of wall time (seed 0: 311 s, about 10 s over the 5-minute goal since the

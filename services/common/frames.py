@@ -112,15 +112,32 @@ def quat_to_euler(q) -> tuple[float, float, float]:
 
 
 # Rotation taking FRD-body/NED-world attitude to FLU-body/ENU-world attitude:
-# R_enu_flu = C_enu_ned @ R_ned_frd @ C_frd_flu.
+# R_enu_flu = C_enu_ned @ R_ned_frd @ C_frd_flu. As quaternions: C_enu_ned is the half turn
+# about (x + y)/sqrt(2), C_frd_flu the half turn about x, so q_enu_flu = c (x) q (x) f with
+# c = [0, s, s, 0] (s = 1/sqrt(2)) and f = [0, 1, 0, 0]; multiplied out by hand (these run for
+# every MAVLink state and setpoint). Sign: w >= 0, as rotmat_to_quat gives.
+_S = math.sqrt(0.5)
+
+
+def _swap_frames(q) -> np.ndarray:
+    w, x, y, z = (float(v) for v in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if n == 0.0 or not math.isfinite(n):
+        raise ValueError(f"cannot normalize quaternion {q!r}")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    # (c (x) q) (x) f = -[s (w + z), s (x + y), s (x - y), s (w - z)]: the same rotation
+    out = [_S * (w + z), _S * (x + y), _S * (x - y), _S * (w - z)]
+    if out[0] < 0:
+        out = [-v for v in out]
+    return np.array(out)
+
+
 def quat_ned_frd_to_enu_flu(q_ned) -> np.ndarray:
-    r = _ENU_NED @ quat_to_rotmat(quat_normalize(q_ned)) @ _FLU_FRD
-    return rotmat_to_quat(r)
+    return _swap_frames(q_ned)
 
 
 def quat_enu_flu_to_ned_frd(q_enu) -> np.ndarray:
-    r = _ENU_NED @ quat_to_rotmat(quat_normalize(q_enu)) @ _FLU_FRD
-    return rotmat_to_quat(r)
+    return _swap_frames(q_enu)
 
 
 def yaw_enu_to_ned(yaw_enu: float) -> float:

@@ -103,6 +103,7 @@ class Gateway:
         self.target_system = cfg.system_id + vehicle_index
         self.conn_str = connection or connection_string(cfg, vehicle_index)
         self.origin = origin        # (lat, lon, alt) of the project's ENU origin, or None
+        self._home_offset: tuple = (None, np.zeros(3))
         self.on_state = on_state or (lambda msg: None)
         self.on_status = on_status or (lambda msg: None)
         self.on_event = on_event or (lambda level, text: None)
@@ -391,12 +392,16 @@ class Gateway:
         self.on_state(msg)
 
     def _home_offset_enu(self) -> np.ndarray:
-        """Where this vehicle's home is in the project's ENU frame (origin: self.origin)."""
+        """Where this vehicle's home is in the project's ENU frame (origin: self.origin);
+        computed again only when the home moves."""
         if self.origin is None or not math.isfinite(self.tel.home_geo[0]):
             return np.zeros(3)
-        import pymap3d
-        lat, lon, alt = self.tel.home_geo
-        return np.array(pymap3d.geodetic2enu(lat, lon, alt, *self.origin))
+        if self._home_offset[0] != self.tel.home_geo:
+            import pymap3d
+            lat, lon, alt = self.tel.home_geo
+            self._home_offset = (self.tel.home_geo,
+                                 np.array(pymap3d.geodetic2enu(lat, lon, alt, *self.origin)))
+        return self._home_offset[1]
 
     # ------------------------------------------------------------------ setpoints
     def set_attitude_setpoint(self, sp: AttitudeSetpointMsg) -> None:

@@ -30,6 +30,10 @@ from services.planner.plan import MissionPlan, route_legs, search_yaw
 from services.planner.trajectory import Leg, Trajectory
 
 
+# the energy reserve against the cost of the way home, every this many sim seconds
+ENERGY_CHECK_S = 0.5
+
+
 class State(str, Enum):
     IDLE = "IDLE"
     PREFLIGHT = "PREFLIGHT"
@@ -128,6 +132,7 @@ class MissionManager:
         # the autopilot's camera trigger rule, run here on the flown poses: coverage counts the
         # shots the commanded trigger takes
         self.shutter = CameraTrigger()
+        self._next_energy_check = -math.inf
         self.camera_mode: tuple[str, float] = ("off", 0.0)
         self._transitions: list[tuple[State, State, str]] = []
         self._reports: list[dict] = []
@@ -276,8 +281,13 @@ class MissionManager:
                 i = self.search_leg0 + k
                 if lane >= 0 and i < len(traj.legs) and traj.leg_end_t[i] <= tau:
                     self.lanes_done.add(lane)
-        # Energy reserve.
-        if s in INTERRUPTIBLE and self.monitor.must_return(vehicle.pos, self.plan.home_xy):
+        # Energy reserve (a slow quantity: checked every ENERGY_CHECK_S of sim time).
+        if s in INTERRUPTIBLE and self.t >= self._next_energy_check:
+            self._next_energy_check = self.t + ENERGY_CHECK_S
+            must = self.monitor.must_return(vehicle.pos, self.plan.home_xy)
+        else:
+            must = False
+        if must:
             self._leave_search()
             self._start_rtl("energy reserve reached")
             return

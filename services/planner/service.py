@@ -164,6 +164,8 @@ class PlannerService:
         # The planner's own link to the bus (see _watch_bus): when it is down, every vehicle's
         # tokens and statuses are gone at once, which says nothing about the vehicles.
         self._bus_seen_up = False
+        self._bus_checked = -math.inf
+        self._info_wall = -math.inf
         self.bus_down_since: float | None = None
         self.bus_back_at = -math.inf
         self._subscribe()
@@ -265,6 +267,9 @@ class PlannerService:
         it is back (each client reconnects on its own retry schedule), nobody counts as lost;
         the autopilot's own failsafe keeps the vehicles safe meanwhile, and the failsafe
         recovery takes them back to the search."""
+        if wall - self._bus_checked < 0.2:
+            return   # a zenoh query: a few times a second is plenty
+        self._bus_checked = wall
         info = self.bus.session.info
         up = bool(info.routers_zid()) or bool(info.peers_zid())
         if up:
@@ -538,8 +543,11 @@ class PlannerService:
                           + ", ".join(f"ENU ({q.xy[0]:.1f}, {q.xy[1]:.1f}) best score "
                                       f"{q.best_score:.2f}" for q in unverified)
                           if unverified else ""))
-        self.bus.info = {"mission_id": m.mission_id, "coverage": round(m.coverage.fraction, 4),
-                         "states": {v: self.display_state(s) for v, s in m.slots.items()}}
+        if wall - self._info_wall >= 1.0:   # health goes out once a second anyway
+            self._info_wall = wall
+            self.bus.info = {"mission_id": m.mission_id,
+                             "coverage": round(m.coverage.fraction, 4),
+                             "states": {v: self.display_state(s) for v, s in m.slots.items()}}
 
     def _drain_acks(self, m: Mission | None, t: float) -> None:
         while True:

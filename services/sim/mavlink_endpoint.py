@@ -136,6 +136,8 @@ class SimMavlinkEndpoint:
         self.default_interval["HEARTBEAT"] = 1.0
         self.interval = dict(self.default_interval)
         self.next_due = {n: 0.0 for n in self.interval}
+        self.next_due_gcs: dict[str, float] = {}
+        self._gcs_interval = 1.0 / self.px4cfg.gcs_max_hz
         self._t = 0.0
         self._t_wall = time.monotonic()
         self._origin_world = np.asarray(quad.measured().pos, dtype=float).copy()
@@ -148,6 +150,8 @@ class SimMavlinkEndpoint:
         self.state_sent_ms = -1        # time_boot_ms of the newest LOCAL_POSITION_NED sent
         self.answered_ms = -1          # newest state time_boot_ms a setpoint answered
         self.camera_trigger = CameraTrigger()   # the sim service shares its own
+        self._ned_key = None
+        self._ned = None
         self._closed = False
 
     # ------------------------------------------------------------------ the tick
@@ -393,8 +397,16 @@ class SimMavlinkEndpoint:
                 continue
             # a faster stream than the tick rate sends several per tick, up to the budget
             n = min(int((t + 1e-9 - due) / interval) + 1, budget)
+            msg = self._build(name)
+            gcs = max(interval, self._gcs_interval)
+            to_gcs = t + 1e-9 >= self.next_due_gcs.get(name, 0.0)
+            if to_gcs:
+                self.next_due_gcs[name] = (math.floor((t + 1e-9) / gcs) + 1) * gcs
             for _ in range(n):
-                self._send_all(self._build(name))
+                for link in self.links:
+                    if link.name == "onboard" or to_gcs:
+                        link.send(msg)
+                to_gcs = False
             self.counters["telemetry_sent"] += n
             self.next_due[name] = (math.floor((t + 1e-9) / interval) + 1) * interval
         self._send_pending()
@@ -429,8 +441,7 @@ class SimMavlinkEndpoint:
             return mavlink.MAVLink_autopilot_version_message(
                 _CAPABILITIES, 0x010E0000, 0, 0, 0, b"\0" * 8, b"\0" * 8, b"\0" * 8, 0, 0,
                 1000 + self.sysid)
-        pos_n, vel_n, q_n, w_n = convert.state_to_ned(s.pos - self._origin_world, s.vel, s.q,
-                                                      s.omega)
+        pos_n, vel_n, q_n, w_n = self._state_ned(s)
         if name == "ATTITUDE_QUATERNION":
             return mavlink.MAVLink_attitude_quaternion_message(tb, *[float(v) for v in q_n],
                                                                *[float(v) for v in w_n])
@@ -482,6 +493,14 @@ class SimMavlinkEndpoint:
         if name == "SYSTEM_TIME":
             return mavlink.MAVLink_system_time_message(int(time.time() * 1e6), tb)
         raise ValueError(f"no builder for telemetry message {name}")
+
+    def _state_ned(self, s):
+        """The measured state in PX4's frames, once per tick (several messages carry it)."""
+        key = (self._t, id(s))
+        if self._ned_key != key:
+            self._ned_key = key
+            self._ned = convert.state_to_ned(s.pos - self._origin_world, s.vel, s.q, s.omega)
+        return self._ned
 
     def _prearm_ok(self) -> bool:
         """Would an (unforced) arm be accepted now? The checks of Px4LikeAutopilot.command_arm."""

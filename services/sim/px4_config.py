@@ -41,4 +41,8 @@ class Px4SitlConfig(BaseModel):
     bat_low_thr: float = Field(0.15, ge=0.0, le=1.0, description="BAT_LOW_THR")
     bat_crit_thr: float = Field(0.07, ge=0.0, le=1.0, description="BAT_CRIT_THR (arming refused)")
     # Telemetry rates come from [mavlink_gateway.rates]; HEARTBEAT is always 1 Hz.
+    # The ground link (QGroundControl, MAVProxy) streams each telemetry message at most this
+    # often, as PX4's "normal" link mode streams slower than its "onboard" one: a GCS display
+    # needs no 100 Hz state, and a sim with nobody on 14550 should not pay for it.
+    gcs_max_hz: float = Field(10.0, gt=0.0, le=500.0)
     max_messages_per_step: int = Field(64, ge=1, description="telemetry burst cap per control tick")

@@ -217,6 +217,13 @@ class Quadrotor:
         return self._t
 
     @property
+    def position(self) -> np.ndarray:
+        """The true position (ENU, m): a read-only view, no copy."""
+        v = self._x[0:3]
+        v.flags.writeable = False
+        return v
+
+    @property
     def truth(self) -> VehicleState:
         x = self._x
         return VehicleState(t=self._t, pos=x[0:3].copy(), vel=x[3:6].copy(), q=x[6:10].copy(),

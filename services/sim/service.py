@@ -352,8 +352,8 @@ class _Outputs:
             self.truth_pub.put(_state_msg(quad.truth, t, link.armed, quad.on_ground), stamp=t)
         if self.status_div.due(t):
             link.publish_status(quad, t)
-        tr = quad.truth
-        if self.trigger.due(t, tr.pos[:2]):
+        if self.trigger.mode != "off" and self.trigger.due(t, quad.position):
+            tr = quad.truth
             return self.wc.offer(PoseSnapshot(t, tr.pos, tr.q, tr.omega, tr.vel), 0)
         return None
 
