@@ -34,8 +34,12 @@ def free_udp_port() -> int:
 
 
 def bus_config(endpoint: str, **overrides) -> SarConfig:
-    """A config whose services connect to (and whose router listens on) `endpoint`."""
+    """A config whose services connect to (and whose router listens on) `endpoint`. Sim time
+    on the wall clock unless the overrides say run.clock: the tests of the bus, launcher and
+    ground station run no clock owner; the ones that fly the sim ask for lockstep."""
     sets = [f'bus.connect=["{endpoint}"]', f'bus.router_listen=["{endpoint}"]']
+    if "run.clock" not in overrides:
+        sets.append('run.clock="wall"')
     sets += [f"{k}={v}" for k, v in overrides.items()]
     return load_config(overrides=sets, env={})
 

@@ -22,7 +22,7 @@ PUBLISHER = textwrap.dedent("""
     from services.common.bus import Bus, open_session
     from services.common.messages import VehicleStateMsg
     mode, endpoint, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-    cfg = load_config(overrides=[f'bus.connect=["{endpoint}"]'], env={})
+    cfg = load_config(overrides=[f'bus.connect=["{endpoint}"]', 'run.clock="wall"'], env={})
     if mode == "peer":
         session = open_session(cfg.bus, mode="peer", listen=[endpoint], connect=[])
         bus = Bus(cfg, "sim", "v0", session=session)

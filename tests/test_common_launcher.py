@@ -206,7 +206,12 @@ def test_record_then_replay_reproduces_the_sequence(cfg, tmp_path):
     sub_session.close()
     pub_session.close()
     assert n >= 24
-    assert [g for g in got if "/health/" not in g[0]] == recorded
+    # per key, the same payloads in the same order; across keys the catalog's priorities
+    # apply on the way (a state may overtake a detection batch), as they did when recorded
+    replayed = [g for g in got if "/health/" not in g[0]]
+    for key in {k for k, _ in recorded}:
+        assert [p for k, p in replayed if k == key] == [p for k, p in recorded if k == key]
+    assert len(replayed) == len(recorded)
     decoded = [m.decode_any(p) for k, p in recorded if k.endswith("/state")]
     assert [d.pos[0] for d in decoded] == [float(i) for i in range(20)]
 

@@ -1,6 +1,6 @@
 """The flight services' logic without the bus: the controller's ControlCore (mode changes,
 staleness, idle, extrapolation) and the sim runtime's parts (setpoint validation, the zenoh-link
-autopilot's failsafe on the real simulator, the real-time pacer, frame slots, camera worker)."""
+autopilot's failsafe on the real simulator, the real-time pacer, rate divider, camera worker)."""
 import math
 import threading
 import time
@@ -12,9 +12,11 @@ from services.common.config import SarConfig
 from services.common.messages import AttitudeSetpointMsg, ReferenceMsg, VehicleStateMsg
 from services.controller.service import ControlCore, reference_at, vehicle_limits
 from services.sim.failsafe import FailsafeMode
-from services.sim.sim_runtime import (CameraWorker, FrameSlots, PoseSnapshot, RateDivider,
-                                      RealTimePacer, ZenohLinkAutopilot, setpoint_from_msg,
-                                      start_position, vehicle_index)
+from services.sim.sim_runtime import (CameraWorker, PoseSnapshot, RateDivider, RealTimePacer,
+                                      ZenohLinkAutopilot, setpoint_from_msg, start_position,
+                                      vehicle_index)
+
+from conftest import wait_until
 
 CFG = SarConfig()
 
@@ -170,37 +172,59 @@ def test_pacer_catches_up_then_drops_long_lags():
     assert p.next_due(0.0) == pytest.approx(100.76)
 
 
-def test_rate_divider_and_frame_slots_skip_missed_periods():
+def test_rate_divider_skips_missed_periods():
     d = RateDivider(10.0)
     assert d.due(0.0) and not d.due(0.05) and d.due(0.1)
     assert d.due(0.55) and not d.due(0.58) and d.due(0.6)
-    s = FrameSlots(10.0)
-    assert s.check(0.0) == 0 and s.check(0.05) is None
-    assert s.check(0.42) == 3                   # slots 0.1, 0.2, 0.3 passed unseen
-    assert s.check(0.45) is None and s.check(0.5) == 0
 
 
-def test_camera_worker_skips_instead_of_queueing():
-    gate = threading.Event()
+class _GatedCamera:
+    """A camera whose captures wait for `gate` (a render slower than the trigger)."""
+
+    def __init__(self):
+        self.gate = threading.Event()
+        self.index = 0
+        self.started = threading.Event()
+
+    def capture(self, t, pos, q, body_rates, velocity):
+        self.started.set()
+        self.gate.wait(5.0)
+        return (self.index, t)
+
+
+def _snap(t=0.0):
+    return PoseSnapshot(t, np.array([0.0, 0.0, 15.0]), np.array([1.0, 0, 0, 0]), np.zeros(3),
+                        np.zeros(3))
+
+
+def test_camera_worker_on_a_wall_clock_skips_instead_of_queueing():
     published = []
-
-    class SlowCamera:
-        def capture(self, t, pos, q, body_rates, velocity):
-            gate.wait(2.0)
-            return t
-
     w = CameraWorker(published.append, camera=None)
-    snap = PoseSnapshot(0.0, np.array([0.0, 0.0, 15.0]), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3))
-    assert not w.offer(snap) and w.skipped == 0   # no world yet: nothing rendered or counted
-    w.camera = SlowCamera()
-    assert w.offer(snap)
-    time.sleep(0.05)
+    assert w.offer(_snap()) is None and w.skipped == 0   # no world yet: nothing rendered or counted
+    cam = w.camera = _GatedCamera()
+    assert w.offer(_snap()) == 0
+    assert cam.started.wait(5.0)
     for _ in range(5):
-        assert not w.offer(snap)
-    assert w.skipped == 5
-    gate.set()
-    deadline = time.monotonic() + 2
-    while not published and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert published == [0.0] and w.stats()["frames"] == 1
+        assert w.offer(_snap()) is None
+    assert w.skipped == 5 and w.backlog == 1
+    cam.gate.set()
+    assert wait_until(lambda: len(published) == 1, 5)
+    assert published == [(0, 0.0)] and w.stats()["frames"] == 1
+    assert wait_until(lambda: w.backlog == 0, 5)
+    w.close()
+
+
+def test_camera_worker_in_lockstep_renders_every_shot_in_order():
+    published = []
+    w = CameraWorker(published.append, camera=None, lossless=True)
+    cam = w.camera = _GatedCamera()
+    numbers = [w.offer(_snap(0.1 * k)) for k in range(4)]
+    assert numbers == [0, 1, 2, 3] and w.skipped == 0 and w.backlog == 4
+    cam.gate.set()
+    assert wait_until(lambda: w.done == 4, 5)
+    # each frame carries its shot's number, whatever the camera counted before
+    assert published == [(k, pytest.approx(0.1 * k)) for k in range(4)]
+    low = PoseSnapshot(0.0, np.array([0.0, 0.0, 0.5]), np.array([1.0, 0, 0, 0]), np.zeros(3),
+                       np.zeros(3))
+    assert w.offer(low) is None and w.offered == 4      # on the ground: no shot at all
     w.close()

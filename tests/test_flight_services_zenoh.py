@@ -1,7 +1,8 @@
 """The sim and controller services as real processes over a real Zenoh router (sim.link "zenoh"):
-hover step to a target, camera frames and world truth, the sim's setpoint-loss failsafe when
-the controller is SIGKILLed (hold, then land, then disarm), malformed setpoints dropped and
-counted while the sim keeps running, camera_only rendering from a published state, and the
+hover step to a target in lockstep, camera frames and world truth, the sim's setpoint-loss
+failsafe when the controller is SIGKILLed (the lockstep goes on without it; hold, then land,
+then disarm), malformed setpoints dropped and counted while the sim keeps running,
+camera_only rendering from a published state (wall clock: an external autopilot), and the
 mavlink link's start-up. The tests publish the reference themselves (no planner)."""
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ import msgpack
 import numpy as np
 
 from conftest import REPO, bus_config, free_udp_port, wait_until
+from support.lockstep_reference import LockstepReference
 from services.common import topics as tp
 from services.common.bus import Bus
 from services.common.messages import (AttitudeSetpointMsg, AutopilotStatusMsg, ReferenceMsg,
@@ -37,7 +39,7 @@ SMALL_WORLD = {  # a 60 x 60 m world and a 160 x 90 camera: fast to build and re
 
 def flight_config(endpoint: str, link: str = "zenoh", **extra):
     over = {"run.speed": SPEED, "sim.link": f'"{link}"', "sim.failsafe.hold_s": 2.0,
-            **SMALL_WORLD, **extra}
+            "sim.camera.trigger": '"interval"', **SMALL_WORLD, **extra}
     cfg = bus_config(endpoint, **over)
     cfg.run.epoch = time.time()   # one sim clock for every process of the run (as the launcher)
     return cfg
@@ -102,11 +104,12 @@ class Health:
 
 
 def test_hover_step_camera_world_truth_then_failsafe_on_controller_kill(router, tmp_path):
-    cfg = flight_config(router.endpoint)
+    cfg = flight_config(router.endpoint, **{"run.clock": '"lockstep"'})
     svc = Services(cfg, tmp_path)
     bus = Bus(cfg, "test", "v0", liveliness=False, health=False)
+    bus.clock.attach(bus)
     target = np.array([1.0, 0.5, 3.0])
-    refpub = ReferencePublisher(bus, target)
+    refpub = LockstepReference(bus, target)
     try:
         truth = bus.latest("truth")
         states: list[VehicleStateMsg] = []
@@ -127,21 +130,25 @@ def test_hover_step_camera_world_truth_then_failsafe_on_controller_kill(router, 
             m = truth.get()
             return m is not None and np.linalg.norm(np.array(m.pos) - target) < 0.15 \
                 and np.linalg.norm(m.vel) < 0.3
-        assert wait_until(near, 25.0), f"never reached the target: {truth.get()}\n{svc.logs()}"
+        assert wait_until(near, 120.0), f"never reached the target: {truth.get()}\n{svc.logs()}"
         # it got there by flying: the sim armed on the controller's stream, took off
         assert any(s.armed and not s.landed for s in states)
         # a full health window in flight (the first one spans the start-up)
         assert wait_until(lambda: health.info.get("controller", {}).get("publish_hz", 0) > 80,
-                          5.0), health.info
-        assert wait_until(lambda: health.info.get("sim", {}).get("setpoints_used", 0) > 100, 5.0)
+                          10.0), health.info
+        assert wait_until(lambda: health.info.get("sim", {}).get("setpoints_used", 0) > 100, 10.0)
         ci, si = health.info["controller"], health.info["sim"]
+        # per sim second, whatever the machine: lockstep answers every state
         assert 85.0 <= ci["loop_hz"] <= 105.0 and ci["mode"] == "track", ci
         assert ci["compute_us_mean"] > 0
         assert si["failsafe"] == "normal" and si["armed"] and si["setpoints_used"] > 100, si
-        # real time x speed (generous: other processes share the 2 cores)
-        assert abs(si["rtf"] - SPEED) < 0.15 * SPEED and si["dropped_s"] < 1.0, si
+        # lockstep: never faster than the ceiling, the controller and the planner stand-in in
+        # the lockstep, nobody stalled
+        assert si["clock"] == "lockstep" and si["rtf"] <= SPEED * 1.1, si
+        assert si["controller_in_sync"] and si["lockstep_stalls"] == 0, si
+        assert "planner" in si["members"], si
 
-        # camera: frames at 10 Hz sim, rendered from the true pose, with intrinsics
+        # camera: frames at 10 Hz sim, every one of them, rendered from the true pose
         got = []
         while len(frames):
             got.append(frames.get()[1])
@@ -152,7 +159,8 @@ def test_hover_step_camera_world_truth_then_failsafe_on_controller_kill(router, 
         assert abs(f.cam_pos[2] - 3.0) < 0.3     # camera 5 cm below the body at ~3 m
         stamps = [g.stamp for g in got]
         assert all(b > a for a, b in zip(stamps, stamps[1:]))
-        assert abs(np.median(np.diff(stamps)) - 0.1) < 0.011
+        assert np.allclose(np.diff(stamps), 0.1, atol=1e-6)
+        assert [g.frame_id for g in got] == list(range(got[0].frame_id, got[0].frame_id + len(got)))
         # world truth: published on start, and answered on request
         assert wait_until(lambda: world, 5.0)
         replies = list(bus.session.get(tp.TOPICS["world/truth"].key(), timeout=5.0))
@@ -160,27 +168,32 @@ def test_hover_step_camera_world_truth_then_failsafe_on_controller_kill(router, 
         assert len(wt.persons) == 3 and wt.persons == world[0].persons
         assert wt.world_seed == cfg.run.seed
 
-        # SIGKILL the controller: the sim holds after COM_OF_LOSS_T, then lands and disarms
+        # SIGKILL the controller: the lockstep goes on without it once it has stalled, and the
+        # sim's autopilot holds after COM_OF_LOSS_T of sim time, then lands and disarms
         hold_pos = np.array(truth.get().pos)
         svc.procs["controller"].send_signal(signal.SIGKILL)
         t_kill = bus.clock.now()
-        assert wait_until(lambda: statuses and statuses[-1].failsafe == "offboard_loss", 5.0)
+        assert wait_until(lambda: statuses and statuses[-1].failsafe == "offboard_loss", 30.0)
         t_hold = statuses[-1].stamp
         assert statuses[-1].mode == "AUTO_LOITER"
-        assert t_hold - t_kill < cfg.sim.failsafe.loss_timeout_s + 1.0
-        # holding: stays put for hold_s (the last setpoint was flown until COM_OF_LOSS_T, as
-        # PX4 does, so it may have drifted a little before the hold caught it)
-        for _ in range(5):
-            time.sleep(0.3 / SPEED)
+        # (the status that shows it comes at sim.status_pub_hz, 2 Hz of sim time)
+        assert cfg.sim.failsafe.loss_timeout_s - 0.05 <= t_hold - t_kill < \
+            cfg.sim.failsafe.loss_timeout_s + 1.0 / cfg.sim.status_pub_hz + 0.1
+        assert wait_until(lambda: health.info.get("sim", {}).get("lockstep_stalls", 0) >= 1, 10)
+        # holding: stays put through hold_s of sim time (the last setpoint was flown until
+        # COM_OF_LOSS_T, as PX4 does, so it may have drifted a little before the hold)
+        t = t_hold
+        while t < t_hold + cfg.sim.failsafe.hold_s - 0.3:
+            t += 0.3
+            assert bus.clock.wait_until(t, max_wall_s=10.0)
             assert np.linalg.norm(np.array(truth.get().pos) - hold_pos) < 1.0
-        assert wait_until(lambda: statuses[-1].mode == "AUTO_LAND", 4.0)
-        assert wait_until(lambda: states[-1].landed and not states[-1].armed, 15.0), \
+        assert wait_until(lambda: statuses[-1].mode == "AUTO_LAND", 10.0)
+        assert wait_until(lambda: states[-1].landed and not states[-1].armed, 30.0), \
             f"did not land: {truth.get()}"
         assert truth.get().pos[2] < 0.05
         assert np.linalg.norm(np.array(truth.get().pos[:2]) - hold_pos[:2]) < 1.0
     finally:
-        refpub.stop_ev.set()
-        refpub.join(1.0)
+        refpub.stop()
         bus.close()
         svc.stop()
 

@@ -12,7 +12,7 @@ import pytest
 
 from conftest import wait_until
 from services.mavlink_gateway.bench import fuzz_frames, fuzz_udp
-from services.mavlink_gateway.link import FrameStats, new_parser, parse_datagram
+from services.mavlink_gateway.link import FrameStats, mavlink, new_parser, parse_datagram
 from services.sim.px4_runner import EndpointRunner
 
 from test_mavlink_link import link_cfg, make_gateway
@@ -33,23 +33,55 @@ def test_parser_counts_bad_frames_and_never_raises():
 
 
 def test_fuzz_endpoint_and_gateway_over_udp():
+    """Seeded fuzz into both ends, then what must hold whatever the fuzz changed (it may switch
+    modes, arm, change message rates; it sends no PARAM_SET, so parameters keep their values):
+    neither end crashed, every datagram taken off a socket was parsed or counted as bad, the
+    link is up (HEARTBEAT cannot be switched off), a parameter reads and a command is answered.
+    The counts are of what each end received: how many datagrams the kernel delivers at 5 kHz
+    depends on the machine, not on the code."""
     cfg = link_cfg()
     runner = EndpointRunner(cfg, gcs_link=False).start()
     gw = make_gateway(cfg)
     try:
         assert gw.wait_connected(5)
         g = cfg.mavlink_gateway
+        before = [runner.ep.stats.snapshot(), gw.stats.snapshot()]
         fuzz_udp((g.host, g.autopilot_port), 3000, seed=1, rate_hz=5000)
         fuzz_udp((g.host, g.gateway_port), 3000, seed=2, rate_hz=5000)
         assert runner.error is None and all(t.is_alive() for t in gw._threads)
-        assert runner.ep.stats.bad_frames > 1000 and gw.stats.bad_frames > 1000
-        # both ends still work: the fuzzer's hostile commands may have changed the mode; the
-        # link, parameters and commands still answer
-        # (a fuzzed HEARTBEAT may have drawn the endpoint's stream away: the gateway's next
-        # 1 Hz HEARTBEAT draws it back)
-        assert wait_until(lambda: gw.read_params(["MPC_THR_HOVER"], 0.2).get("MPC_THR_HOVER", 0) > 0, 5)
-        assert wait_until(lambda: gw.connected, 3)
-        assert gw.command("land").accepted
+        for stats, b in zip((runner.ep.stats, gw.stats), before):
+            assert wait_until(lambda: stats.snapshot()["datagrams"] - b["datagrams"] >= 500, 5)
+            snap = stats.snapshot()
+            got = snap["datagrams"] - b["datagrams"]
+            # a third is random bytes, most mutated frames break: at least a third is bad
+            assert snap["bad_frames"] - b["bad_frames"] >= got / 3 - 50, snap
+        assert wait_until(lambda: gw.connected, 5)
+        assert gw.read_params(["MPC_THR_HOVER"], 10).get("MPC_THR_HOVER", 0) > 0
+        ack = gw.command("land")                 # accepted, or refused with a reason
+        assert ack.result and not ack.result.startswith("TIMEOUT"), ack.result
+    finally:
+        gw.close()
+        runner.stop()
+
+
+def test_heartbeat_interval_cannot_be_switched_off():
+    """A SET_MESSAGE_INTERVAL for HEARTBEAT (a fuzzed or hostile one) is denied: the link's
+    presence rests on it."""
+    cfg = link_cfg()
+    runner = EndpointRunner(cfg, gcs_link=False).start()
+    gw = make_gateway(cfg)
+    try:
+        assert gw.wait_connected(5)
+        # the gateway's own stream set-up sends SET_MESSAGE_INTERVAL too (acks carry no id)
+        assert gw.configured.wait(20)
+        res, _ = gw._command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                  [mavlink.MAVLINK_MSG_ID_HEARTBEAT, -1])
+        assert res == mavlink.MAV_RESULT_DENIED
+        res, _ = gw._command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                  [mavlink.MAVLINK_MSG_ID_ATTITUDE, float("nan")])
+        assert res == mavlink.MAV_RESULT_DENIED
+        t0 = gw.tel.last_heartbeat
+        assert wait_until(lambda: gw.tel.last_heartbeat > t0, 3)
     finally:
         gw.close()
         runner.stop()

@@ -12,7 +12,7 @@ import pytest
 
 from conftest import free_udp_port, wait_until
 from services.common import frames
-from services.common.bus import SimClock
+from services.common.clock import WallClock
 from services.common.config import load_config
 from services.common.flight import GRAVITY
 from services.common.messages import AttitudeSetpointMsg
@@ -28,13 +28,13 @@ def link_cfg(*sets, speed=1.0):
     ports = [free_udp_port() for _ in range(4)]
     base = [f"mavlink_gateway.gateway_port={ports[0]}", f"mavlink_gateway.autopilot_port={ports[1]}",
             f"mavlink_gateway.gcs_port={ports[2]}", f"mavlink_gateway.gcs_bind_port={ports[3]}",
-            f"run.speed={speed}", "mavlink_gateway.command_timeout_s=0.5"]
+            f"run.speed={speed}", "run.clock=\"wall\"", "mavlink_gateway.command_timeout_s=0.5"]
     return load_config(overrides=base + list(sets), env={})
 
 
 def make_gateway(cfg, events=None):
     ev = events if events is not None else []
-    gw = Gateway(cfg.mavlink_gateway, 0, clock=SimClock(cfg.run.speed), speed=cfg.run.speed,
+    gw = Gateway(cfg.mavlink_gateway, 0, clock=WallClock(cfg.run.speed),
                  mass_kg=get_airframe(cfg.sim.airframe).mass_kg,
                  on_event=lambda lvl, text: ev.append((lvl, text)))
     return gw.start()
@@ -199,14 +199,14 @@ def test_offboard_waits_while_mpc_thr_hover_is_being_read():
     spent the planner's OFFBOARD attempts while a loaded machine was still reading it."""
     cfg = link_cfg()
     runner = EndpointRunner(cfg, gcs_link=False).start()
-    gw = Gateway(cfg.mavlink_gateway, 0, clock=SimClock(cfg.run.speed), speed=cfg.run.speed,
+    gw = Gateway(cfg.mavlink_gateway, 0, clock=WallClock(cfg.run.speed),
                  mass_kg=get_airframe(cfg.sim.airframe).mass_kg)
     read = gw.read_params
 
-    def late_read(names, timeout_s=None):
+    def late_read(names, deadline_s=None):
         if px4.PARAM_MPC_THR_HOVER in names:
             time.sleep(1.0)   # the parameter's answer comes late (a loaded machine)
-        return read(names, timeout_s)
+        return read(names, deadline_s)
 
     gw.read_params = late_read
     gw.start()
@@ -305,8 +305,11 @@ class FakeAutopilot:
     """Heartbeats and COMMAND_ACKs on demand: drops the first `drop` commands; never answers
     if drop < 0."""
 
-    def __init__(self, cfg, drop=0, key=None):
+    def __init__(self, cfg, drop=0, key=None, params=None, param_drop=0):
         g = cfg.mavlink_gateway
+        # parameters it answers PARAM_REQUEST_READ for, after ignoring the first param_drop
+        # requests (a lossy or busy link); None: answers none
+        self.params, self.param_drop, self.param_requests = params, param_drop, []
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((g.host, g.autopilot_port))
         self.sock.settimeout(0.02)
@@ -332,6 +335,13 @@ class FakeAutopilot:
             except socket.timeout:
                 continue
             for m in parse_datagram(self.mav, data, self.stats):
+                if m.get_type() == "PARAM_REQUEST_READ" and self.params is not None:
+                    name = px4.param_id_str(m.param_id)
+                    self.param_requests.append((time.monotonic(), name))
+                    if len(self.param_requests) > self.param_drop and name in self.params:
+                        self.sock.sendto(mavlink.MAVLink_param_value_message(
+                            name.encode(), self.params[name], mavlink.MAV_PARAM_TYPE_REAL32,
+                            len(self.params), 0).pack(self.mav), self.remote)
                 if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_NAV_LAND:
                     self.commands.append(m.confirmation)
                     if 0 <= self.drop < len(self.commands):
@@ -343,6 +353,57 @@ class FakeAutopilot:
         self.stop_ev.set()
         self.th.join()
         self.sock.close()
+
+
+def test_parameter_read_backs_off_until_answered():
+    """PARAM_REQUEST_READ is re-sent after 0.1, 0.2, 0.4 ... s (wall) until the answer comes:
+    the first five requests are lost and the read still succeeds, well within its deadline."""
+    cfg = link_cfg("mavlink_gateway.param_timeout_s=0.1", "mavlink_gateway.param_retry_max_s=1.0",
+                   "mavlink_gateway.thr_hover=0.5")
+    ap = FakeAutopilot(cfg, params={"MPC_THR_HOVER": 0.42, "COM_OF_LOSS_T": 1.0},
+                       param_drop=1000)
+    gw = make_gateway(cfg)
+    try:
+        assert gw.wait_connected(3)
+        ap.param_requests.clear()
+        ap.param_drop = 5
+        t0 = time.monotonic()
+        got = gw.read_params(["MPC_THR_HOVER"], deadline_s=20.0)
+        assert got == {"MPC_THR_HOVER": pytest.approx(0.42)}
+        tries = [t for t, n in ap.param_requests if n == "MPC_THR_HOVER"]
+        assert len(tries) == 6 and time.monotonic() - t0 < 10.0
+        # backing off: 0.1 + 0.2 + 0.4 + 0.8 + 1.0 s between the six tries (not 6 x 0.1 s)
+        assert tries[-1] - tries[0] > 2.0 and tries[-1] - tries[-2] > 0.8
+        # never answered: the read gives up at its deadline, empty-handed
+        ap.param_drop = 10 ** 6
+        t0 = time.monotonic()
+        assert gw.read_params(["MPC_THR_HOVER"], deadline_s=1.0) == {}
+        assert 0.9 < time.monotonic() - t0 < 3.0
+    finally:
+        gw.close()
+        ap.close()
+
+
+def test_mpc_thr_hover_read_goes_on_after_its_deadline():
+    """The configuration's MPC_THR_HOVER read ran out of its deadline (every request lost):
+    the gateway reports it and keeps reading in the background, so the answer that finally
+    comes still enables attitude setpoints (a busy machine delays a mission, it does not
+    keep it from starting)."""
+    cfg = link_cfg("mavlink_gateway.param_timeout_s=0.1", "mavlink_gateway.param_retry_max_s=0.3",
+                   "mavlink_gateway.param_deadline_s=1.0")
+    events = []
+    ap = FakeAutopilot(cfg, params={"MPC_THR_HOVER": 0.42}, param_drop=10 ** 6)
+    gw = make_gateway(cfg, events)
+    try:
+        assert gw.wait_connected(3)
+        assert wait_until(lambda: any("still trying" in t for _, t in events), 10)
+        assert gw.thrust_model is None
+        ap.param_drop = 0
+        assert wait_until(lambda: gw.thrust_model is not None, 10)
+        assert gw.thrust_model.thr_hover == pytest.approx(0.42)
+    finally:
+        gw.close()
+        ap.close()
 
 
 def test_command_retries_and_timeout():

@@ -230,9 +230,14 @@ def test_preflight_waits_then_times_out():
 
 
 def test_energy_reserve_triggers_rtl():
+    """The reserve is checked every ENERGY_CHECK_S of sim time: RTL within that of the low
+    reading."""
+    from services.planner.mission import ENERGY_CHECK_S
     s = reach(State.SEARCH)
-    s.step(MissionInputs(battery_remaining_wh=s.m.plan.energy.reserve_wh + 0.05))
-    assert s.m.state == State.RTL and s.log[-1][2] == "energy reserve reached"
+    low = MissionInputs(battery_remaining_wh=s.m.plan.energy.reserve_wh + 0.05)
+    t0 = s.t
+    s.run_until(lambda x: x.m.state == State.RTL, ENERGY_CHECK_S + 2 * DT, lambda x: low)
+    assert s.t - t0 <= ENERGY_CHECK_S + DT and s.log[-1][2] == "energy reserve reached"
 
 
 def test_pause_resume_continues_the_search_where_it_stopped():

@@ -107,9 +107,11 @@ def run_fleet(n: int, base_cfg, warmup_s: float, window_s: float, camera_hz: flo
     ep = f"tcp/127.0.0.1:{port}"
     cfg = base_cfg.model_copy(deep=True)
     cfg.run.vehicles = n
+    cfg.run.clock = "wall"   # what it measures: how many vehicles keep real time
     cfg.run.epoch = time.time()
     cfg.bus.connect, cfg.bus.router_listen = [ep], [ep]
     cfg.sim.camera.rate_hz = camera_hz
+    cfg.sim.camera.trigger = "interval"   # no planner here to command it
     # each vehicle its own block of MAVLink UDP ports (+ index), clear of a running `sar up`
     gw = cfg.mavlink_gateway
     base = 20000 + (port % 1000) * 20

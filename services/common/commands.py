@@ -40,7 +40,7 @@ def cmd_up(args) -> int:
         # fly a real PX4 (SITL or hardware): the gateway talks to it, the sim only renders the
         # camera from the gateway's state
         args.set = list(args.set or []) + [f'mavlink_gateway.connection="{args.autopilot}"',
-                                           'sim.link="camera_only"']
+                                           'sim.link="camera_only"', 'run.clock="wall"']
     cfg = config_from_args(args)
     only = [x for x in (args.only or "").split(",") if x]
     launcher = Launcher(cfg, services=stack_services(cfg, only or None))

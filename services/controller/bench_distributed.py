@@ -61,6 +61,7 @@ def distributed_flight(cfg, law: str, scenario: str, seed: int, duration_s: floa
     run_cfg = cfg.model_copy(deep=True)
     run_cfg.bus.connect = [endpoint]
     run_cfg.bus.router_listen = [endpoint]
+    run_cfg.run.clock = "wall"   # this bench measures the services in real time (x speed)
     run_cfg.run.speed = float(speed)
     run_cfg.run.seed = int(seed)
     run_cfg.run.vehicles = 1

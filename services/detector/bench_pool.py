@@ -55,6 +55,7 @@ def run_mode(n_vehicles: int, workers: int, base_cfg, frames, camera_hz: float,
     ep = f"tcp/127.0.0.1:{port}"
     cfg = base_cfg.model_copy(deep=True)
     cfg.run.vehicles = n_vehicles
+    cfg.run.clock = "wall"   # detectors alone against a real-time camera stream
     cfg.run.speed = 1.0
     cfg.run.epoch = time.time()
     cfg.bus.connect, cfg.bus.router_listen = [ep], [ep]

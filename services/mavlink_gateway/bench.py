@@ -132,6 +132,7 @@ def run_bench(duration_s: float = 10.0, warmup_s: float = 3.0, fuzz: int = 0) ->
             f"mavlink_gateway.gateway_port={ports[0]}", f"mavlink_gateway.autopilot_port={ports[1]}",
             f"mavlink_gateway.gcs_port={ports[2]}", f"mavlink_gateway.gcs_bind_port={ports[3]}"]
     sets += [f"mavlink_gateway.rates.{k}={v}" for k, v in FLOOD_RATES.items()]
+    sets.append('run.clock="wall"')   # the link in real time, the endpoint on this thread
     cfg = load_config(overrides=sets, env={})
     env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
     env.update(SAR_CONFIG_JSON=cfg.model_dump_json(), PYTHONUNBUFFERED="1", SAR_LOG_LEVEL="WARNING")

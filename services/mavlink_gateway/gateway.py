@@ -783,11 +783,11 @@ class Gateway:
         machine reads a parameter."""
         need = self.cfg.offboard_prestream_s
         limit = time.monotonic() + self.cfg.param_deadline_s
-        attitude = lambda: self._sp is not None and self._sp[0] == "attitude"
-        while self.thrust_model is None and attitude() and time.monotonic() < limit and \
+        position = lambda: self._sp is not None and self._sp[0] == "position"
+        while self.thrust_model is None and not position() and time.monotonic() < limit and \
                 not self._stop.is_set():
             time.sleep(0.01)
-        if self.thrust_model is None and attitude():
+        if self.thrust_model is None and not position():
             return "refused: MPC_THR_HOVER unknown, attitude setpoints withheld"
         # the stream's age is sim time; how long that takes in wall time is the clock's affair
         # (a lockstep run on a loaded machine runs slower): bounded in wall seconds only as a

@@ -120,7 +120,7 @@ class LockstepGates:
         m.t_done = max(m.t_done, t_done)
         m.frame_id = max(m.frame_id, frame_id)
         m.last_ack_wall = time.monotonic() if wall is None else wall
-        if m.stalled and t_now is not None and not self._member_blocks(m, t_now):
+        if m.stalled and t_now is not None and self._caught_up(m, t_now):
             m.stalled = False
             self.joins.append((t_now, name))
         if not m.joined:
@@ -135,6 +135,13 @@ class LockstepGates:
             m.alive = False
 
     # -------------------------------------------------------------- the question
+    def _caught_up(self, m: Member, t_now: float) -> bool:
+        """A stalled member may join again: it is at the clock (its work due now at most)."""
+        if m.service == "detector" or m.service.startswith("sim/"):
+            return not self._member_blocks(m, t_now) or \
+                (m.service.startswith("sim/") and m.t_done >= t_now - 0.1)
+        return m.pending == 0 and m.t_done + m.period_s >= t_now - EPS
+
     def _member_blocks(self, m: Member, t_now: float) -> bool:
         if m.service == "detector":
             done = max(m.frame_id, m.frame_base)

@@ -181,7 +181,7 @@ class ZenohLink:
         self.rejected = 0
         self._last_reject_log = 0.0
         self._clock = ctx.clock
-        self._arrivals: list[float] = []     # wall receipt times in the last status window
+        self._arrivals: list[float] = []     # sim receipt times in the last sim second
         self._max_gap = 0.0
         self._last_arrival = None
         self._lock = threading.Lock()
@@ -210,7 +210,7 @@ class ZenohLink:
             if self._last_arrival is not None:
                 self._max_gap = max(self._max_gap, now_w - self._last_arrival)
             self._last_arrival = now_w
-            self._arrivals.append(now_w)
+            self._arrivals.append(self._clock.now())
             self.answered_t = max(self.answered_t, msg.ref_stamp)
         self.autopilot.setpoint_arrived(self._clock.now(), sp)
         self.arrived.set()
@@ -247,13 +247,10 @@ class ZenohLink:
 
     def publish_status(self, quad, stamp: float) -> None:
         with self._lock:
-            now_w = time.monotonic()
-            window = [a for a in self._arrivals if now_w - a <= 1.0]
+            # setpoints per sim second over the last sim second (sim receipt times)
+            window = [a for a in self._arrivals if stamp - a <= 1.0]
             self._arrivals = window
-            # per sim second: the arrivals of the last wall second over the sim time it held
-            span = max(window[-1] - window[0], 1e-3) if len(window) > 1 else 1.0
-            hz = (len(window) - 1) / span / max(self._clock.speed, 1e-3) if len(window) > 1 \
-                else 0.0
+            hz = float(len(window))
             gap, self._max_gap = self._max_gap, 0.0
         mode = self.autopilot.mode.value
         ap_mode = {"normal": "OFFBOARD", "hold": "AUTO_LOITER", "land": "AUTO_LAND",

@@ -21,9 +21,10 @@ CHAIN = ("sim", "mavlink_gateway", "controller", "planner")
 
 
 def chain_config(endpoint: str | None = None, speed: float = 3.0, **sets):
-    """A run config for the chain: camera off, own MAVLink ports, sim time from now."""
+    """A run config for the chain: lockstep sim time (as `sar up` flies it; speed is its
+    ceiling), camera off, own MAVLink ports."""
     ep = endpoint or f"tcp/127.0.0.1:{free_port()}"
-    over = {"run.speed": speed, "run.epoch": time.time(),
+    over = {"run.clock": '"lockstep"', "run.speed": speed, "run.epoch": time.time(),
             "planner.preflight_timeout_s": 600.0, "sim.camera_enabled": "false",
             "mavlink_gateway.gateway_port": free_udp_port(),
             "mavlink_gateway.autopilot_port": free_udp_port(),
