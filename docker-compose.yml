@@ -3,7 +3,8 @@
 # this file and that list in step, and validates it with the Docker Compose v2 binary).
 #
 #   docker compose up                       # simulated vehicle v0 (profile "sim", from .env)
-#   COMPOSE_PROFILES=px4 docker compose up  # external PX4 over UDP, sim renders the camera only
+#   COMPOSE_PROFILES=px4 SAR_CLOCK=wall docker compose up   # external PX4 over UDP, sim renders
+#                                           # the camera only; a real autopilot runs in wall time
 #   COMPOSE_PROFILES=sim,fleet SAR_VEHICLES=3 docker compose up   # vehicles v0, v1, v2
 #
 # Configuration: environment variables SAR_<SECTION>__<FIELD> map onto the one config
@@ -21,6 +22,8 @@ x-sar-env: &sar-env
   SAR_BUS__SECURITY__PROFILE: ${SAR_SECURITY:-none}
   SAR_RUN__VEHICLES: ${SAR_VEHICLES:-1}
   SAR_RUN__SPEED: ${SAR_SPEED:-1.0}
+  # lockstep: the sim owns the clock (sar/fleet/clock); wall: an external autopilot's real time
+  SAR_RUN__CLOCK: ${SAR_CLOCK:-lockstep}
   SAR_RUN__SEED: ${SAR_SEED:-0}
   SAR_RUN__LOG_DIR: /data/logs
   SAR_LOG_LEVEL: ${SAR_LOG_LEVEL:-INFO}

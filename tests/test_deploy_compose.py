@@ -20,6 +20,8 @@ from services.common.security import PROFILES
 
 INFRA = {"zenoh", "run-epoch"}  # compose services that are not launcher services
 PROFILE_SETS = {"default": None, "sim": "sim", "px4": "px4", "fleet": "sim,fleet"}
+# a real autopilot runs in wall time (docker-compose.yml's header, docs/DEPLOYMENT.md)
+PROFILE_ENV = {"px4": {"SAR_CLOCK": "wall"}}
 
 
 def compose_binary() -> Path:
@@ -92,7 +94,7 @@ def test_compose_matches_launcher_services(name):
 
 @pytest.mark.parametrize("name", ["default", "px4", "fleet"])
 def test_compose_services_are_deployable(name):
-    m = model(PROFILE_SETS[name])
+    m = model(PROFILE_SETS[name], **PROFILE_ENV.get(name, {}))
     for (svc, vehicle), (cname, c) in sar_services(m).items():
         env = c["environment"]
         assert json.loads(env["SAR_BUS__CONNECT"]) == ["tcp/zenoh:7447"], cname
@@ -113,6 +115,17 @@ def test_compose_services_are_deployable(name):
     router = m["services"]["zenoh"]
     assert "health-check" not in json.dumps(router["healthcheck"]["test"])
     assert "/@/" in " ".join(router["healthcheck"]["test"])  # an admin-space query
+
+
+def test_px4_profile_refuses_the_lockstep_clock():
+    """Without SAR_CLOCK=wall the camera-only sim's config is invalid, with a message that
+    says what to set (rather than services waiting for a clock nobody publishes)."""
+    env = model("px4")["services"]["sim-px4"]["environment"]
+    assert env["SAR_RUN__CLOCK"] == "lockstep"
+    with pytest.raises(ValueError, match="run.clock = 'wall'"):
+        load_config(env={k: v for k, v in env.items() if k.startswith("SAR_")})
+    m = model("sim")["services"]
+    assert m["sim"]["environment"]["SAR_RUN__CLOCK"] == "lockstep"
 
 
 def test_compose_profiles_specifics():

@@ -112,6 +112,8 @@ def test_hover_step_camera_world_truth_then_failsafe_on_controller_kill(router, 
     refpub = LockstepReference(bus, target)
     try:
         truth = bus.latest("truth")
+        truths: list[VehicleStateMsg] = []
+        bus.subscribe_topic("truth", lambda k, m: truths.append(m), "v0")
         states: list[VehicleStateMsg] = []
         statuses: list[AutopilotStatusMsg] = []
         bus.subscribe_topic("state", lambda k, m: states.append(m), "v0")
@@ -182,12 +184,13 @@ def test_hover_step_camera_world_truth_then_failsafe_on_controller_kill(router, 
         assert wait_until(lambda: health.info.get("sim", {}).get("lockstep_stalls", 0) >= 1, 10)
         # holding: stays put through hold_s of sim time (the last setpoint was flown until
         # COM_OF_LOSS_T, as PX4 does, so it may have drifted a little before the hold)
-        t = t_hold
-        while t < t_hold + cfg.sim.failsafe.hold_s - 0.3:
-            t += 0.3
-            assert bus.clock.wait_until(t, max_wall_s=10.0)
-            assert np.linalg.norm(np.array(truth.get().pos) - hold_pos) < 1.0
-        assert wait_until(lambda: statuses[-1].mode == "AUTO_LAND", 10.0)
+        # (judged from the truth history: the clock runs on without the test once the
+        # controller has stalled)
+        assert wait_until(lambda: statuses[-1].mode == "AUTO_LAND", 30.0)
+        held = [m for m in list(truths)
+                if t_hold <= m.stamp <= t_hold + cfg.sim.failsafe.hold_s - 0.3]
+        assert len(held) >= 5, [m.stamp for m in list(truths)[-5:]]
+        assert max(np.linalg.norm(np.array(m.pos) - hold_pos) for m in held) < 1.0
         assert wait_until(lambda: states[-1].landed and not states[-1].armed, 30.0), \
             f"did not land: {truth.get()}"
         assert truth.get().pos[2] < 0.05

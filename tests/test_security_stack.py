@@ -31,6 +31,8 @@ def test_sim_and_controller_fly_under_acl(tmp_path):
     try:
         planner = Bus(cfg, "planner", "fleet", liveliness=False, health=False)
         intruder = Bus(cfg, "detector", "v0", liveliness=False, health=False)
+        for b in (planner, intruder):    # references stamped in the sim's (lockstep) time
+            b.clock.attach(b)
         op_cfg = cfg.model_copy(deep=True)
         op_cfg.bus.security.user = security.OPERATOR_USER
         operator = Bus(op_cfg, "status", "fleet", liveliness=False, health=False)
@@ -49,13 +51,15 @@ def test_sim_and_controller_fly_under_acl(tmp_path):
         assert all(r.mode == "track" for r in refs)
         # the detector may not publish references: its "land" never arrives, the hover holds
         n_before = len(refs)
-        for _ in range(50):
+        # for 5 s of sim time (the step's overshoot settles meanwhile)
+        t_end, wall_end = truth.get().stamp + 5.0, time.monotonic() + 60.0
+        while truth.get().stamp < t_end and time.monotonic() < wall_end:
             intruder.publish("reference", ReferenceMsg(pos=[0.0, 0.0, 0.0], mode="idle"),
                              vehicle="v0")
             planner.publish("reference", ReferenceMsg(pos=target, mode="track"), vehicle="v0")
             time.sleep(0.02)
         assert len(refs) > n_before and all(r.mode == "track" for r in refs)
-        assert np.isclose(truth.get().pos[2], target[2], atol=0.3)
+        assert np.isclose(truth.get().pos[2], target[2], atol=0.3), (truth.get(), launcher.log_dir)
         assert sum(c.restarts for c in launcher.children) == 0
     finally:
         for b in (planner, intruder, operator):

@@ -126,8 +126,8 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
     # Lockstep time (run.clock = "lockstep"): the sim owns the clock; the members that hold it
     # back report how far they got. The clock on CONTROL QoS (each tick supersedes the last,
     # and a late one holds the whole run back).
-    Topic("clock", m.ClockMsg, CONTROL, "fleet", "sim (clock owner)", "every service",
-          "50 Hz sim, and when a member is due", "-"),
+    Topic("clock", m.ClockMsg, CONTROL, "fleet", "sim", "every service",
+          "50 Hz sim and when a member is due (the sim of sim.lockstep.owner)", "-"),
     Topic("lockstep/ack", m.LockstepAckMsg, LOCKSTEP, "vehicle", "detector, planner, sim",
           "sim (clock owner: its vehicle's and the other sims')",
           "per frame / tick, 1 Hz wall idle", "-"),

@@ -313,7 +313,12 @@ def run(ctx: ServiceContext) -> None:
                  cfg.run.clock)
     ctx.bus.subscribe_topic("state", loop.on_state, ctx.vehicle)
     w_last = time.monotonic()
-    t_last = clock.now()
+
+    def sim_now() -> float:
+        # answering states: the last state's stamp is exact; the lockstep clock's last tick
+        # may trail it by a whole publish period
+        return loop.last_tick if sync and math.isfinite(loop.last_tick) else clock.now()
+    t_last = sim_now()
     while not ctx.stopping.is_set():
         if sync:
             ctx.stopping.wait(0.5 * loop.dt / max(clock.speed, 1.0) if not clock.lockstep
@@ -324,8 +329,8 @@ def run(ctx: ServiceContext) -> None:
             loop.timer_tick()
         w = time.monotonic()
         if w - w_last >= 1.0:
-            loop.report(max(clock.now() - t_last, 1e-9))
-            w_last, t_last = w, clock.now()
+            loop.report(max(sim_now() - t_last, 1e-9))
+            w_last, t_last = w, sim_now()
 
 
 if __name__ == "__main__":
