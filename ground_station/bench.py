@@ -79,7 +79,8 @@ def _pct(x, q) -> float | None:
 
 def run_bench(clients: int = 20, stalled: int = 1, vehicles: int = 2, duration_s: float = 10.0,
               rate_hz: float = 50.0, workdir: str | None = None, **gs_overrides) -> dict:
-    base = load_config(env={})
+    # no sim owns a lockstep clock here: the fake vehicles stamp in the run's wall time
+    base = load_config(env={}, overrides=['run.clock="wall"'])
     base.run.epoch = time.time()
     tmp = Path(workdir or tempfile.mkdtemp(prefix="sar_bench_gs_"))
     router = RouterProc(base).start()

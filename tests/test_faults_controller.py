@@ -14,12 +14,13 @@ from support.fault_stack import SIGCONT, SIGKILL, SIGSTOP, Chain, chain_config, 
 
 
 def test_controller_sigkill_mid_search_holds_restarts_and_completes(tmp_path):
-    cfg = chain_config(speed=3.0)
-    # The launcher's first restart comes 0.5 s after an exit, and a controller starts in under
-    # 0.5 s on a fast machine: the hold then lasted less than one HEARTBEAT (1 Hz sim) and the
-    # test saw no HOLD at all (CI, 2026-12-15). A 1 s wall backoff (3 s sim at x3, inside the 5 s
-    # hold before LAND) makes the hold this test is about last long enough to be seen.
-    cfg.launcher.restart_backoff_s = [1.0]
+    # In lockstep the sim waits controller_stall_s (wall) for a dead controller's answer before
+    # time goes on without it; a restart inside that wait would never be seen by the autopilot.
+    # So: a 0.5 s stall, the restart 1.5 s (wall) after the exit, and a hold (15 s sim, x3)
+    # long enough for the restarted controller to be streaming again before LAND.
+    cfg = chain_config(speed=3.0, **{"sim.lockstep.controller_stall_s": 0.5,
+                                     "sim.failsafe.hold_s": 15.0})
+    cfg.launcher.restart_backoff_s = [1.5]
     with Chain(cfg, tmp_path) as ch:
         rec = ch.rec
         ch.start_mission()

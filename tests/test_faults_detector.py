@@ -31,7 +31,7 @@ ALT_M = 15.0
 def _config(tmp_path):
     cfg = bus_config(f"tcp/127.0.0.1:{free_port()}", **{
         "run.speed": 1.0, "run.epoch": time.time(), "run.seed": 3,
-        "sim.link": '"camera_only"', "sim.camera.rate_hz": 2.0,
+        "sim.link": '"camera_only"', "sim.camera.rate_hz": 2.0, "sim.camera.trigger": '"interval"',
         "sim.world.size_m": "[40.0, 40.0]", "sim.world.origin_m": "[-20.0, -20.0]",
         "sim.world.scatter_area_m": "[-4.0, -4.0, 4.0, 4.0]", "sim.world.n_persons": 1,
         "sim.world.person_pose_weights": "[0.0, 0.0, 1.0]", "sim.world.n_distractors": 0,

@@ -35,8 +35,11 @@ def test_mavlink_loss_delay_flagged_and_failsafe_at_threshold(tmp_path):
     # half-threshold cut 0.25 s) a stall of a quarter second anywhere in the chain on a loaded
     # machine (relay, gateway, controller) added to the test's own cuts and tripped the failsafe
     # where the test says it must not; the threshold is what is tested, not its value.
+    # Wall clock: a lossy, delayed link is a real autopilot's radio (in lockstep the sim would
+    # stand still through the cuts and ask again, and no loss would ever reach the failsafe).
     cfg = chain_config(speed=SPEED, **{"mavlink_gateway.connection": f"udpin:127.0.0.1:{gw_port}",
-                                       "sim.failsafe.loss_timeout_s": 2.0})
+                                       "sim.failsafe.loss_timeout_s": 2.0,
+                                       "run.clock": '"wall"'})
     ap = cfg.mavlink_gateway
     relay = UdpRelay((ap.host, ap.autopilot_port), ("127.0.0.1", gw_port), seed=1)
     cfg.mavlink_gateway.gateway_port = relay.listen_port     # the sim sends to the relay

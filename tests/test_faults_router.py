@@ -14,7 +14,13 @@ from support.fault_stack import SIGKILL, Chain, chain_config
 
 
 def test_router_killed_mid_search_vehicle_safe_services_reconnect(tmp_path):
-    cfg = chain_config(speed=3.0)
+    # The outage (the router's restart 3 s after its death) outlasts the lockstep's waits for
+    # the members that cannot answer without the bus: the controller, then the planner.
+    # The failsafe's hold (20 s sim, ~7 s wall at x3) outlasts the outage: the search resumes.
+    cfg = chain_config(speed=3.0, **{"sim.lockstep.controller_stall_s": 0.5,
+                                     "sim.lockstep.planner_stall_s": 1.0,
+                                     "sim.failsafe.hold_s": 20.0})
+    cfg.launcher.restart_backoff_s = [3.0]
     with Chain(cfg, tmp_path) as ch:
         rec = ch.rec
         ch.start_mission()
@@ -26,7 +32,12 @@ def test_router_killed_mid_search_vehicle_safe_services_reconnect(tmp_path):
         assert wait_until(lambda: any("router exited (signal 9)" in c for c in ch.console), 10), \
             ch.console
         assert wait_until(lambda: router.proc.pid != pid0, 10), ch.console
-        # the vehicle is kept safe by the autopilot while the bus is down
+        # The vehicle is safe while the bus is down: in lockstep the sim holds time for the
+        # controller's answer, which cannot come, and after controller_stall_s (wall) goes on
+        # without it (the planner's wait as well), so the autopilot's offboard-loss failsafe
+        # holds it
+        assert wait_until(lambda: any("controller held" in c for c in ch.console), 20), \
+            ch.console
         assert wait_until(lambda: any("Failsafe: offboard lost" in c for c in ch.console), 20), \
             ch.console
         # every session comes back: fresh autopilot status and mission status reach the test

@@ -104,14 +104,18 @@ def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path
     plan = obs.plans["v0"][0]
     assert plan.lanes == 4 and len(plan.path) > 8 and plan.altitude_m == 15.0
     # PX4 order: setpoints stream before OFFBOARD is asked for; arm after; land at the end.
-    cmds = [c.command for c in ap_cmds.snapshot()]
+    all_cmds = ap_cmds.snapshot()
+    cmds = [c.command for c in all_cmds if c.command != "camera_trigger"]
     assert cmds[:3] == ["offboard", "arm", "arm"], cmds
+    # the camera: by distance while searching, by interval while inspecting
+    cam = [list(c.params) for c in all_cmds if c.command == "camera_trigger"]
+    assert any(p[0] > 0 for p in cam) and any(p[0] == 0 and p[1] > 0 for p in cam), cam
     # resume after the autopilot's hold asks for OFFBOARD again (hold itself did not)
     i_hold = cmds.index("hold")
     assert cmds[i_hold + 1] == "offboard", cmds
     assert "land" in cmds[i_hold + 2:], cmds
     r = refs.snapshot()
-    first_offboard_stamp = ap_cmds.snapshot()[0].stamp
+    first_offboard_stamp = next(c.stamp for c in all_cmds if c.command == "offboard")
     assert r[0].stamp < first_offboard_stamp - 1.0 and r[0].mode == "idle"
     track = [m for m in r if m.mode == "track"]
     assert max(m.pos[2] for m in track) >= 14.5

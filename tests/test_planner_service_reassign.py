@@ -193,7 +193,7 @@ def test_own_bus_outage_is_not_a_vehicle_loss():
     s = PlannerServiceSettings(bus_back_grace_wall_s=10.0)
     p = SimpleNamespace(bus=SimpleNamespace(session=SimpleNamespace(info=info)), s=s,
                         log=logging.getLogger("test"), _bus_seen_up=False,
-                        bus_down_since=None, bus_back_at=-math.inf)
+                        _bus_checked=-math.inf, bus_down_since=None, bus_back_at=-math.inf)
 
     def at(wall):
         PlannerService._watch_bus(p, wall)

@@ -82,6 +82,26 @@ def test_controller_joins_when_it_answers_a_recent_state_then_every_state_waits(
     assert g.controller_in_sync and g.joins[-1] == (4.95, "controller")
 
 
+def test_controller_leaves_without_a_stall_while_the_autopilot_flies_an_auto_mode():
+    """The planner's hand-over to AUTO.LAND: the controller may stop answering, nobody waits."""
+    g = _gates()
+    g.state_sent(1.0)
+    g.answered(1.0)
+    assert g.controller_in_sync
+    g.state_sent(1.01)                            # (the sim's order: state out, then the mode)
+    g.setpoints_wanted(False)
+    assert g.blocker(1.01) is None and not g.stalls and g.leaves == [1.01]
+    g.answered(1.01)                              # answers in AUTO modes do not join
+    assert not g.controller_in_sync
+    g.setpoints_wanted(True)
+    g.state_sent(1.02)
+    assert g.blocker(1.02) is None                # back by answering, not by the mode alone
+    g.answered(1.02)
+    assert g.controller_in_sync
+    g.state_sent(1.03)
+    assert g.blocker(1.03) == "controller"
+
+
 def test_detector_frames_in_flight_and_the_detection_latency():
     g = _gates(frames=2, latency=1.0)
     g.ack("detector", 0.0, frame_id=-1, t_now=0.0)     # a detector is here: its frames count

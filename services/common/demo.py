@@ -461,6 +461,9 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
                                                  "frames_triggered", "late_ticks", "rtf")}
                      for v, i in rec.sim_info.items()},
         "rmse_m": tracking_rmse(rec), "detections": rec.n_detections,
+        # the gateway stops streaming when the controller's setpoints stop: it must not happen
+        "controller_silent_events": sum(1 for e in rec.events
+                                        if e.text.startswith("controller silent")),
         "logs": str(launcher.log_dir),
     })
     summary["success"] = (not timed_out and summary["persons"] > 0
@@ -519,6 +522,7 @@ def cmd_demo(args) -> int:
     for v, d in s.get("detector", {}).items():
         print(f"  detector {v}: {d['frames_processed']} frames processed, "
               f"{d['frames_dropped_queue']} dropped behind the camera, last {d['last_frame_ms']} ms")
+    print(f"  controller silent (setpoint stream stopped): {s['controller_silent_events']} times")
     for v, d in s.get("lockstep", {}).items():
         if d.get("clock") == "lockstep":
             print(f"  lockstep {v}: {d['frames_triggered']} frames triggered, stalls "

@@ -195,6 +195,9 @@ def run_bench(duration_s: float = 10.0, warmup_s: float = 3.0, fuzz: int = 0) ->
                           "max": round(float(gaps.max()), 2)},
                "loop_latency_ms": {"median": round(float(np.median(lat)), 2) if lat.size else None,
                                    "p99": round(float(np.percentile(lat, 99)), 2) if lat.size else None},
+               # gaps the gateway would take for a silent controller (it stops streaming)
+               "controller_timeout_ms": round(cfg.mavlink_gateway.controller_timeout_s * 1e3),
+               "gaps_over_timeout": int((gaps > cfg.mavlink_gateway.controller_timeout_s * 1e3).sum()),
                "telemetry_msg_s": round(telemetry_hz, 1), "duration_s": duration_s,
                "sim_overruns": runner.overruns}
         if fuzz:

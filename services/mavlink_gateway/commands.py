@@ -6,15 +6,24 @@ import json
 
 
 def _bench(args: argparse.Namespace) -> int:
+    from services.common.cpu_hog import cpu_hog
     from services.mavlink_gateway.bench import run_bench
-    res = run_bench(duration_s=args.duration, fuzz=args.fuzz)
+    runs = {"quiet": run_bench(duration_s=args.duration, fuzz=args.fuzz)}
+    if args.hog:
+        # side by side in one run: the same chain beside `--hog` busy-loop processes
+        with cpu_hog(args.hog):
+            runs[f"hog{args.hog}"] = run_bench(duration_s=args.duration, fuzz=args.fuzz)
+    res = runs["quiet"] if not args.hog else dict(runs, hog_processes=args.hog)
     if args.json:
         print(json.dumps(res))
-    else:
-        g, lat = res["gap_ms"], res["loop_latency_ms"]
-        print(f"setpoints {res['setpoint_hz']} Hz at the autopilot under {res['telemetry_msg_s']} "
-              f"telemetry msg/s; gaps median {g['median']} / p99 {g['p99']} / max {g['max']} ms; "
-              f"state->setpoint loop median {lat['median']} / p99 {lat['p99']} ms")
+        return 0
+    for name, r in runs.items():
+        g, lat = r["gap_ms"], r["loop_latency_ms"]
+        print(f"{name}: setpoints {r['setpoint_hz']} Hz at the autopilot under "
+              f"{r['telemetry_msg_s']} telemetry msg/s; gaps median {g['median']} / p99 {g['p99']}"
+              f" / max {g['max']} ms (silent after {r['controller_timeout_ms']} ms: "
+              f"{r['gaps_over_timeout']} times); state->setpoint loop median {lat['median']} / "
+              f"p99 {lat['p99']} ms")
     return 0
 
 
@@ -58,6 +67,8 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--duration", type=float, default=10.0, help="measured wall seconds")
     p.add_argument("--fuzz", type=int, default=0, metavar="N",
                    help="also fire N fuzz frames at the gateway during the measurement")
+    p.add_argument("--hog", type=int, default=0, metavar="N",
+                   help="measure again beside N busy-loop processes (side by side in one run)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_bench)
 

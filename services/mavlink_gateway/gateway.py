@@ -88,6 +88,10 @@ class _Telemetry:
     battery_frac: float = math.nan
 
 
+# accepted, these leave the controller's setpoints unused: a stream stopping after them is intended
+HANDOVER_COMMANDS = ("land", "rtl", "hold")
+
+
 class Gateway:
     def __init__(self, cfg: GatewayConfig, vehicle_index: int = 0, *, clock=None,
                  mass_kg: float = 1.5, origin: tuple | None = None,
@@ -99,6 +103,8 @@ class Gateway:
         # In lockstep the sim's autopilot keeps the run's own sim time (its time_boot_ms is
         # run time), so the offset is exactly 0 and TIMESYNC only measures the link.
         self.lockstep = bool(getattr(self.clock, "lockstep", False))
+        self._ap_time_s = -math.inf     # lockstep: the newest state's time_boot_ms [s]
+        self._handed_over = False       # a land / rtl / hold accepted since the last offboard
         self.mass_kg = float(cfg.mass_kg or mass_kg)
         self.target_system = cfg.system_id + vehicle_index
         self.conn_str = connection or connection_string(cfg, vehicle_index)
@@ -183,7 +189,11 @@ class Gateway:
                 pass
 
     def sim_now(self) -> float:
-        return self.clock.now()
+        """The run's time. In lockstep also the autopilot's own (its states' time_boot_ms):
+        with the bus down the clock topic stands, yet the sim's time goes on once it stops
+        waiting, and a silent controller must still be noticed."""
+        t = self.clock.now()
+        return max(t, self._ap_time_s) if self.lockstep else t
 
     @property
     def connected(self) -> bool:
@@ -378,6 +388,8 @@ class Gateway:
     def _publish_state(self, m) -> None:
         tel = self.tel
         remote_s = m.time_boot_ms * 1e-3
+        if self.lockstep:
+            self._ap_time_s = max(self._ap_time_s, remote_s)
         if math.isnan(self.offset_s):   # until TIMESYNC has answered
             self.offset_s = self.sim_now() - remote_s
         stamp = remote_s + self.offset_s
@@ -448,8 +460,14 @@ class Gateway:
             if not self.controller_alive():
                 if self._streaming:
                     self._streaming = False
-                    self.on_event("warning", "controller silent: setpoint stream stopped, the "
-                                             "autopilot's offboard-loss failsafe takes over")
+                    mode = px4.mode_name(self.tel.custom_mode)
+                    if mode == "OFFBOARD" and not self._handed_over:
+                        self.on_event("warning", "controller silent: setpoint stream stopped, "
+                                                 "the autopilot's offboard-loss failsafe takes over")
+                    else:   # a hand-over (the planner's land, RTL): nothing flies on them
+                        self.on_event("info", "setpoint stream stopped: the controller is idle "
+                                              "while the autopilot flies on its own ("
+                                              f"{mode if mode != 'OFFBOARD' else 'handed over'})")
                 return False
             with self._sp_lock:
                 kind, sp = self._sp
@@ -769,6 +787,11 @@ class Gateway:
             ack.result = f"TIMEOUT: no COMMAND_ACK after {tries} tries"
         elif result == mavlink.MAV_RESULT_ACCEPTED:
             ack.accepted, ack.result = True, "ACCEPTED"
+            if name in HANDOVER_COMMANDS:
+                # the autopilot flies on its own now; its HEARTBEAT (1 Hz) may still say OFFBOARD
+                self._handed_over = True
+            elif name == "offboard":
+                self._handed_over = False
         else:
             time.sleep(0.05)   # the autopilot's STATUSTEXT explaining it may trail the ack
             text = self._refusal_text(t0)

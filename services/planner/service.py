@@ -1020,6 +1020,7 @@ class PlannerService:
         while not self.ctx.stopping.is_set():
             if not clock.wait_until(t_next - 1e-9, self.ctx.stopping, 0.02):
                 self._drain_commands()    # commands are taken while time stands still too
+                self._watch_bus(time.monotonic())   # (time stands when the bus is down)
                 changed = self.pending_changed.is_set()
                 self.pending_changed.clear()
                 if t_done > -math.inf and (changed or time.monotonic() - last_ack > 0.2):

@@ -157,9 +157,10 @@ class LockstepConfig(BaseModel):
     # A controller whose setpoint answers a state at most this old (sim s) joins the lockstep
     # (from then on every state waits for its answer).
     controller_join_s: float = Field(0.1, gt=0.0)
-    # While no controller is in the lockstep (before the mission streams, after it lands) no
-    # answer paces the ticks: the sim then runs at most this fast (x), so its telemetry does
-    # not flood the link; with a controller in, run.speed alone is the ceiling.
+    # While no controller is in the lockstep (before the mission streams, after it lands, after
+    # a stall) no answer paces the ticks: the sim then runs at most this fast (x) and never
+    # above run.speed, so its telemetry does not flood the link (it matters with run.speed = 0,
+    # no ceiling).
     free_speed: float = Field(10.0, gt=0.0)
     # Ceiling pacing: a run behind its ceiling by more than this (wall s) restarts the pacing
     # from now rather than bursting to catch up.

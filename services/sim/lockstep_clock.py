@@ -65,6 +65,8 @@ class LockstepGates:
     state_t: float = -math.inf
     answer_t: float = -math.inf
     controller_in_sync: bool = False
+    controller_wanted: bool = True
+    leaves: list = field(default_factory=list)   # sim times the controller left on purpose
     # camera
     frame_triggered: int = -1
     frame_rendered: int = -1
@@ -88,11 +90,22 @@ class LockstepGates:
     def state_sent(self, t: float) -> None:
         self.state_t = max(self.state_t, t)
 
+    def setpoints_wanted(self, wanted: bool) -> None:
+        """Whether the autopilot flies the controller's setpoints now. Armed in an AUTO mode
+        (AUTO.LAND after the planner's hand-over, RTL, a failsafe's loiter) it does not: the
+        controller leaves the lockstep without a stall, and joins again by answering once
+        its setpoints count."""
+        if not wanted and self.controller_in_sync:
+            self.controller_in_sync = False
+            self.leaves.append(self.state_t)
+        self.controller_wanted = wanted
+
     def answered(self, t: float) -> None:
         """A setpoint answering the state of sim time t arrived."""
         if t > self.answer_t:
             self.answer_t = t
-        if not self.controller_in_sync and t >= self.state_t - self.controller_join_s - EPS:
+        if self.controller_wanted and not self.controller_in_sync and \
+                t >= self.state_t - self.controller_join_s - EPS:
             self.controller_in_sync = True
             self.joins.append((t, "controller"))
 

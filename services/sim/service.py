@@ -235,6 +235,9 @@ class ZenohLink:
         """(newest state sent, newest state answered), sim seconds."""
         return self.state_sent_t, self.answered_t
 
+    def setpoints_wanted(self) -> bool:
+        return True   # the sim's failsafe goes back to NORMAL on the next setpoint
+
     def resend_state(self) -> None:
         if self._last_state is not None:
             self.state_pub.put(self._last_state, stamp=self._last_state.stamp)
@@ -308,6 +311,12 @@ class MavlinkLink:
 
     def resend_state(self) -> None:
         self.ep.resend_state()
+
+    def setpoints_wanted(self) -> bool:
+        """PX4 ignores offboard setpoints when armed in an AUTO mode."""
+        from services.mavlink_gateway import px4
+        ap = self.ep.ap
+        return not (ap.armed and ap.main == px4.MAIN_AUTO)
 
     def lockstep_marks(self) -> tuple[float, float]:
         ep = self.ep
@@ -515,7 +524,9 @@ def _loop_lockstep(ctx, wc, quad, link, trigger, dt) -> None:
     wiring = _LockstepWiring(ctx, gates, owner)
     ceiling = ctx.cfg.run.speed
     pacer = CeilingPacer(ceiling, lc.max_behind_s)
-    free_pacer = CeilingPacer(lc.free_speed, lc.max_behind_s)
+    # nobody's answers pace the ticks: free_speed, never above the ceiling
+    free_pacer = CeilingPacer(min(lc.free_speed, ceiling) if ceiling > 0 else lc.free_speed,
+                              lc.max_behind_s)
     clock = ctx.clock
     out = _Outputs(ctx, link, wc, trigger, 0.0)
     wc.worker_lossless()
@@ -539,6 +550,7 @@ def _loop_lockstep(ctx, wc, quad, link, trigger, dt) -> None:
             with wiring.lock:
                 wiring.t_now = t
                 gates.state_sent(link.lockstep_marks()[0])
+                gates.setpoints_wanted(link.setpoints_wanted())
                 in_sync = gates.controller_in_sync
             if owner:
                 wait = (pacer if in_sync else free_pacer).wait_s(t)
