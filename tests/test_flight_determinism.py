@@ -30,7 +30,7 @@ def _mission(tmp: Path, name: str) -> tuple[dict, dict]:
             "sim.world.n_distractors=4"]
     sets += [f"mavlink_gateway.{k}={free_udp_port()}"
              for k in ("gateway_port", "autopilot_port", "gcs_port", "gcs_bind_port")]
-    args = argparse.Namespace(config=None, set=sets, vehicles=1, speed=4.0, seed=3,
+    args = argparse.Namespace(config=None, set=sets, vehicles=1, speed=4.0, seed=1,
                               realtime=False, area=f"{AREA_M[0]:g},{AREA_M[1]:g}")
     cfg = demo_config(args)
     out = tmp / name / "report"
