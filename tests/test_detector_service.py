@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from conftest import REPO, wait_until
 from services.common import topics as tp
@@ -155,6 +156,9 @@ def test_pool_worker_serves_each_vehicle_apart(cfg):
     assert proc.returncode == 0, out[-2000:]
 
 
+# slow (make test-all): the pool bench end to end (~20 s); test_pool_worker_serves_each_vehicle_apart
+# keeps the pool itself in make test
+@pytest.mark.slow
 def test_bench_detector_pool_json(capsys):
     """The pool-vs-per-vehicle bench end to end, tiny: both modes, real processes."""
     from services.common.cli import main

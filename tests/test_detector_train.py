@@ -101,6 +101,9 @@ def test_clutter_scenes_and_hard_negative_mining():
         finetune(model, cfg, n_frames=1, epochs=1, altitude_m=(20.0, 10.0))
 
 
+# slow (make test-all): the bench's JSON shape over every backend (~30 s); the backends'
+# figures themselves are tested in test_detector_runtime.py
+@pytest.mark.slow
 def test_bench_detector_json_shape(capsys):
     fetch_pretrained(DetectorConfig().cache_dir, log=lambda m: None)
     assert main(["bench", "detector", "--json", "--scenes", "1", "--frames-per-altitude", "1",

@@ -1,6 +1,6 @@
 """Lockstep determinism: the same seed flies the same mission whatever else the machine does.
 
-A short full mission (the demo's whole stack as processes, 40 x 30 m, one hidden person) is flown
+A short full mission (the demo's whole stack as processes, 30 x 24 m, one hidden person) is flown
 twice with the same seed: once alone and once beside a busy-loop process taking a core. Sim time
 is the lockstep clock, so the busy loop may only slow the run down: the person found, where it
 was reported, the coverage, the lanes, the mission's sim duration and the true track must match.
@@ -18,7 +18,7 @@ from conftest import free_port, free_udp_port
 from services.common.cpu_hog import cpu_hog
 from services.common.demo import demo_config, run_mission
 
-AREA_M = (40.0, 30.0)
+AREA_M = (30.0, 24.0)
 
 
 def _mission(tmp: Path, name: str) -> tuple[dict, dict]:

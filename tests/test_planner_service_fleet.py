@@ -3,6 +3,8 @@ split between them; SIGKILLing one mid-search hands its unflown lanes to the oth
 flies them, and the mission completes with the whole area covered."""
 from __future__ import annotations
 
+import pytest
+
 import threading
 
 from conftest import wait_until
@@ -62,6 +64,9 @@ def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_pat
           f"coverage {s0.coverage:.3f}; {done}")
 
 
+# slow (make test-all): a second fleet mission (~15 s); the reserve's rule is tested without
+# processes in test_planner_mission.py, the lane hand-over by the lost-vehicle test here
+@pytest.mark.slow
 def test_energy_reserve_rtl_hands_lanes_over(router, tmp_path):
     """v1's battery drains fast: it returns at the reserve (RTL), lands, and v0 flies the lanes it
     left."""

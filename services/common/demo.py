@@ -47,18 +47,16 @@ DEMO_DEFAULTS = [
     # ground truth for the report at 10 Hz (the monitor keeps 10 Hz of it anyway)
     "sim.truth_pub_hz=10",
 ]
-# Speed x2.5 for one vehicle: in the 10-seed mission bench (2026-12-15, README "Measured") a run
-# took 292-315 s of wall time (seed 0: 311 s, about 10 s over the 5-minute goal since the
-# inspection's four oblique views), found 29 of 30 persons, dropped up to 7 % of the frames.
-# Faster does not fit 2 cores: x2.7 (273 s) dropped 124 of 1276 frames and missed seed 0's
-# camouflaged person; x3 dropped 13-25 %. On a busier machine use `--speed 2`.
-# A fleet of N shares the same two cores N times over (sims, gateways, controllers,
-# detectors), so it flies at x2.5/N (never below x1); each vehicle's share of the area is ~1/N.
-DEMO_SPEED = 2.5
+# The demo's speed is a ceiling (lockstep: "no faster than x"): the run goes as fast as the
+# machine allows up to it and its result does not depend on how fast that is. x4 keeps a fast
+# machine's run watchable; a 2-core machine is slower than that (README "Measured").
+DEMO_SPEED = 4.0
 
 
 def demo_speed(vehicles: int) -> float:
-    return max(1.0, DEMO_SPEED / max(1, vehicles))
+    """The same ceiling for any fleet: a larger fleet is slower on the same cores, never
+    different (each vehicle's sim, controller and detector hold the shared clock)."""
+    return DEMO_SPEED
 
 
 @dataclass
@@ -455,7 +453,8 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
                                 - min(rec.search_started.values(), default=0.0), 1),
         "wall_s": round(time.monotonic() - wall0, 1),
         "detector": {v: {k: i.get(k) for k in ("frames_processed", "frames_dropped_queue",
-                                                  "frames_rejected", "last_frame_ms", "fps")}
+                                                  "frames_rejected", "last_frame_ms", "fps",
+                                                  "cpu_s")}
                      for v, i in rec.detector_info.items()},
         "lockstep": {v: {k: i.get(k) for k in ("clock", "lockstep_waited_s", "lockstep_stalls",
                                                  "frames_triggered", "late_ticks", "rtf")}
@@ -521,12 +520,14 @@ def cmd_demo(args) -> int:
               f"{c['best_score']}{', near a person' if c['near_a_person'] else ''})")
     for v, d in s.get("detector", {}).items():
         print(f"  detector {v}: {d['frames_processed']} frames processed, "
-              f"{d['frames_dropped_queue']} dropped behind the camera, last {d['last_frame_ms']} ms")
+              f"{d['frames_dropped_queue']} dropped behind the camera, last {d['last_frame_ms']} ms"
+              f", {d.get('cpu_s')} CPU s")
     print(f"  controller silent (setpoint stream stopped): {s['controller_silent_events']} times")
     for v, d in s.get("lockstep", {}).items():
         if d.get("clock") == "lockstep":
             print(f"  lockstep {v}: {d['frames_triggered']} frames triggered, stalls "
-                  f"{d['lockstep_stalls']}, wall seconds waited for {d['lockstep_waited_s']}")
+                  f"{d['lockstep_stalls']}, wall seconds waited for {d['lockstep_waited_s']}, "
+                  f"ticks behind the x{s['speed']:g} ceiling {d['late_ticks']}")
     print(f"report: {s['report']}")
     return 0 if s["success"] else 1
 
@@ -559,6 +560,19 @@ def cmd_bench_mission(args) -> int:
             "geo_err_m": {"median": round(statistics.median(errs), 2) if errs else None},
             "coverage": round(statistics.mean(s["coverage_pct"] for s in runs) / 100, 3),
             "rmse_m": [round(statistics.mean(r[i] for r in rmses), 3) for i in range(3)] if rmses else None,
+            "frames_per_mission": round(statistics.median(
+                sum(d.get("frames_processed") or 0 for d in s["detector"].values()) for s in runs)),
+            "frames_dropped": sum(d.get("frames_dropped_queue") or 0
+                                  for s in runs for d in s["detector"].values()),
+            "detector_cpu_s_per_mission": round(statistics.median(
+                sum(d.get("cpu_s") or 0 for d in s["detector"].values()) for s in runs), 1),
+            "lockstep_stalls": sum(d.get("lockstep_stalls") or 0
+                                   for s in runs for d in s["lockstep"].values()),
+            "wall_s": {"median": round(statistics.median(s["wall_s"] for s in runs), 1)},
+            "per_seed": {str(s["seed"]): {"found": s["found"], "persons": s["persons"],
+                                          "geo_err_m": s["geo_err_m"],
+                                          "mission_time_s": s["mission_time_s"]}
+                         for s in runs},
         }
     if len(fleets) > 1:
         a, b = out["vehicles"][str(fleets[0])], out["vehicles"][str(fleets[-1])]
@@ -572,7 +586,7 @@ def cmd_bench_mission(args) -> int:
 def add_commands(sub, bench) -> None:
     p = sub.add_parser("demo", help="fly a full simulated SAR mission and write a report")
     add_common_run_args(p)
-    p.add_argument("--realtime", action="store_true", help="fly at x1 (default: --speed 2.5, x2.5/N for N vehicles, never below x1)")
+    p.add_argument("--realtime", action="store_true", help="fly at x1 and count the ticks behind it (default: --speed 4, a ceiling)")
     p.add_argument("--timeout", type=float, default=600.0, help="wall-clock limit [s]")
     p.add_argument("--out", help="report folder (default runs/demo-seed<S>-v<N>)")
     p.add_argument("--area", help="search area W,H in metres (default 200,150; the world is "

@@ -231,4 +231,6 @@ class FramePipeline:
         return {"frames_processed": self.processed, "frames_rejected": dict(self.rejected),
                 "frames_below_min_altitude": self.skipped_low,
                 "detections": self.detections_total, "confirmed_persons": len(self.persons),
-                "last_frame_ms": round(self.last_ms, 1)}
+                "last_frame_ms": round(self.last_ms, 1),
+                # the detector process's CPU seconds so far (all threads): what a mission costs
+                "cpu_s": round(time.process_time(), 1)}
