@@ -196,3 +196,17 @@ def test_interval_trigger_keeps_its_schedule():
     assert CameraTrigger.from_config(cfg.sim.camera).mode == "off"      # "commanded"
     cfg = load_config(env={}, overrides=["sim.camera.trigger=\"interval\""])
     assert CameraTrigger.from_config(cfg.sim.camera).mode == "interval"
+
+
+def test_a_fixed_interval_camera_refuses_the_missions_trigger_commands():
+    """sim.camera.trigger = "interval" is PX4's TRIG_MODE 2 (always on): the baseline camera the
+    distance trigger is measured against keeps its rate whatever the planner asks."""
+    from services.sim.service import camera_trigger_command
+    cfg = load_config(env={}, overrides=['sim.camera.trigger="interval"', "sim.camera.rate_hz=10"])
+    trig = CameraTrigger.from_config(cfg.sim.camera)
+    assert trig.fixed and trig.mode == "interval"
+    why = camera_trigger_command(trig, [2.5, 0.0], 1.0, (0.0, 0.0))
+    assert "fixed at 10 Hz" in why and trig.mode == "interval" and trig.interval_s == 0.1
+    free = CameraTrigger.from_config(load_config(env={}).sim.camera)
+    assert not free.fixed and free.mode == "off"
+    assert camera_trigger_command(free, [2.5, 0.0], 1.0, (0.0, 0.0)) == "" and free.mode == "distance"

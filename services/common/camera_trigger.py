@@ -13,7 +13,8 @@ as PX4 measures it) since the last shot, and once at once when switched on; inte
 every `interval_s` of sim time. `sim.camera.trigger` picks the mode at start: "commanded" (off
 until the mission commands it, PX4's TRIG_MODE 4 "on command"; what the planner does: distance
 while it searches, interval while it inspects) or "interval" (always on at rate_hz, TRIG_MODE 2:
-the benches and tests that want a plain frame stream).
+the benches and tests that want a plain frame stream, and the fixed-rate camera the distance
+trigger is measured against). A fixed trigger refuses the mission's commands (`fixed`).
 """
 from __future__ import annotations
 
@@ -21,7 +22,9 @@ import math
 
 
 class CameraTrigger:
-    def __init__(self, mode: str = "off", interval_s: float = 0.1, distance_m: float = 0.0):
+    def __init__(self, mode: str = "off", interval_s: float = 0.1, distance_m: float = 0.0,
+                 fixed: bool = False):
+        self.fixed = fixed
         self.mode = "off"
         self.interval_s = interval_s
         self.distance_m = distance_m
@@ -37,7 +40,7 @@ class CameraTrigger:
     @classmethod
     def from_config(cls, camera_cfg) -> "CameraTrigger":
         if camera_cfg.trigger == "interval":
-            return cls("interval", interval_s=1.0 / camera_cfg.rate_hz)
+            return cls("interval", interval_s=1.0 / camera_cfg.rate_hz, fixed=True)
         return cls("off", interval_s=1.0 / camera_cfg.rate_hz)
 
     def set_interval(self, interval_s: float, t: float) -> None:

@@ -545,7 +545,7 @@ def cmd_bench_mission(args) -> int:
             args.speed, args.set = speed0, list(sets0)
             cfg = demo_config(args)
             s = run_mission(cfg, Path(f"runs/bench-mission/v{n}-seed{seed}"), args.timeout,
-                            quiet=True, say=lambda *_: None)
+                            quiet=True, say=lambda *_: None, area_m=demo_area(args))
             runs.append(s)
             print(f"vehicles {n} seed {seed}: found {s['found']}/{s['persons']}, "
                   f"fa {s['false_alarms']}, wall {s['wall_s']} s", file=sys.stderr)
@@ -598,6 +598,7 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--fleets", default="1,3", help="comma-separated fleet sizes")
+    p.add_argument("--area", help="search area W,H in metres (default: the demo's 200,150)")
     p.add_argument("--realtime", action="store_true")
     p.add_argument("--timeout", type=float, default=900.0)
     p.add_argument("--json", action="store_true")
