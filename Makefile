@@ -8,7 +8,7 @@ SAR := $(VENV)/bin/sar
 LOCK := requirements/lock.txt
 PIP_TOOLS := pip-tools==7.7.0
 
-.PHONY: run test test-all venv lock clean
+.PHONY: test-fast run test test-all venv lock clean
 
 venv: $(STAMP)
 
@@ -39,11 +39,16 @@ lock:
 run: $(STAMP)
 	$(SAR) demo
 
+# --durations: the slowest tests (mostly those marked `processes`) with their times
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest -q -m "not slow"
+	$(VENV)/bin/python -m pytest -q -m "not slow" --durations=15
 
 test-all: $(STAMP)
-	SAR_FUZZ_EXAMPLES=2000 $(VENV)/bin/python -m pytest -q
+	SAR_FUZZ_EXAMPLES=2000 $(VENV)/bin/python -m pytest -q --durations=25
+
+# the in-process tests only (no router, service or browser processes): a quick loop while editing
+test-fast: $(STAMP)
+	$(VENV)/bin/python -m pytest -q -m "not slow and not processes"
 
 clean:
 	rm -rf $(VENV) logs runs .pytest_cache

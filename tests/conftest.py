@@ -97,3 +97,29 @@ def stop_process(proc: subprocess.Popen, timeout: float = 5.0) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+# ---------------------------------------------------------------- tests that start processes
+# Every test that starts an OS process (a router, a service, a browser, a bench's children)
+# carries the `processes` marker (`pytestmark = pytest.mark.processes` in its module), so that
+# `pytest -m "not processes"` is the in-process suite and `--durations` shows what they cost.
+# A test that spawns without the marker fails here.
+_SPAWNED = [0]
+_popen_init = subprocess.Popen.__init__
+
+
+def _counting_popen_init(self, *args, **kwargs):
+    _SPAWNED[0] += 1
+    _popen_init(self, *args, **kwargs)
+
+
+subprocess.Popen.__init__ = _counting_popen_init
+
+
+@pytest.fixture(autouse=True)
+def _processes_are_marked(request):
+    n0 = _SPAWNED[0]
+    yield
+    if _SPAWNED[0] > n0 and request.node.get_closest_marker("processes") is None:
+        pytest.fail(f"{request.node.nodeid} started {_SPAWNED[0] - n0} OS process(es) without "
+                    f"the `processes` marker (pytestmark = pytest.mark.processes)", pytrace=False)

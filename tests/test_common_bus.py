@@ -16,6 +16,8 @@ from services.common import messages as m
 from services.common import topics as tp
 from services.common.bus import Bus, open_session
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 PUBLISHER = textwrap.dedent("""
     import sys, time
     from services.common.config import load_config

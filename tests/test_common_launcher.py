@@ -20,6 +20,8 @@ from services.common.config import load_config
 from services.common.launcher import Launcher, ServiceSpec
 from services.common.recording import Recorder, read_recording, replay
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 SUPPORT = str(REPO / "tests" / "support")
 
 

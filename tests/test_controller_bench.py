@@ -10,6 +10,8 @@ from services.controller.config import ControllerConfig
 from services.controller.metrics import rdp, tracking_metrics
 from services.controller.trajectories import FigureEight, bench_trajectory
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 
 def test_bench_trajectory_shape_and_smoothness():
     tr = bench_trajectory()

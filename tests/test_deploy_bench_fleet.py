@@ -5,6 +5,8 @@ import pytest
 
 from services.common.cli import main
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 
 @pytest.mark.parametrize("argv", [["--n", "0"], ["--n", "1,x"], ["--n", "1", "--window", "0"]])
 def test_bench_fleet_rejects_bad_arguments(argv, capsys):

@@ -18,6 +18,8 @@ from services.common.config import load_config
 from services.common.launcher import SERVICES
 from services.common.security import PROFILES
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 INFRA = {"zenoh", "run-epoch"}  # compose services that are not launcher services
 PROFILE_SETS = {"default": None, "sim": "sim", "px4": "px4", "fleet": "sim,fleet"}
 # a real autopilot runs in wall time (docker-compose.yml's header, docs/DEPLOYMENT.md)

@@ -9,6 +9,9 @@ import time
 
 from conftest import REPO, free_port
 from services.common.bus import Bus
+import pytest
+
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 
 def health_check(endpoint: str, *args: str) -> subprocess.CompletedProcess:

@@ -8,6 +8,8 @@ from services.common.cli import main
 from services.detector.config import DetectorConfig
 from services.detector.weights import fetch_pretrained
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 FIX = Path(__file__).parent / "fixtures" / "detector"
 
 

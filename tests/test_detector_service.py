@@ -21,6 +21,8 @@ from services.sim.world import generate_world
 
 import cv2
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 
 def _start(cfg, *args, vehicle="v0"):
     env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}

@@ -15,6 +15,8 @@ from services.detector.train import (build_tiles, encode_boxes, finetune, match_
                                      split_point, ssd_loss)
 from services.detector.weights import fetch_pretrained, load_detector
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 
 @pytest.fixture(scope="module")
 def anchors():

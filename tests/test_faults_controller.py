@@ -12,6 +12,8 @@ import pytest
 from conftest import wait_until
 from support.fault_stack import SIGCONT, SIGKILL, SIGSTOP, Chain, chain_config, wait_mode
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 
 def test_controller_sigkill_mid_search_holds_restarts_and_completes(tmp_path):
     # In lockstep the sim waits controller_stall_s (wall) for a dead controller's answer before

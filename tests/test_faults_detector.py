@@ -22,6 +22,9 @@ from services.common import messages as m
 from services.common import topics as tp
 from support.fault_stack import SIGKILL, Chain
 from test_planner_service_support import SMALL_AREA
+import pytest
+
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 SERVICES = ("sim", "detector", "planner", "ground_station")
 OP = {"Authorization": "Bearer dev-operator"}

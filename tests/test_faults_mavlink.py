@@ -11,6 +11,9 @@ from conftest import free_udp_port, wait_until
 from services.common.messages import ServiceHealthMsg
 from support.fault_relay import UdpRelay
 from support.fault_stack import Chain, chain_config
+import pytest
+
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 SPEED = 2.0
 

@@ -11,6 +11,9 @@ import time
 
 from conftest import wait_until
 from support.fault_stack import SIGKILL, Chain, chain_config
+import pytest
+
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 
 def test_router_killed_mid_search_vehicle_safe_services_reconnect(tmp_path):

@@ -18,6 +18,8 @@ from conftest import free_port, free_udp_port
 from services.common.cpu_hog import cpu_hog
 from services.common.demo import demo_config, run_mission
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 AREA_M = (30.0, 24.0)
 
 

@@ -8,6 +8,8 @@ import pytest
 from services.common.config import SarConfig
 from services.controller.bench_distributed import run_distributed_bench
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 
 def _check(res):
     assert res["distributed"]["coverage"] > 0.9, res["distributed"]

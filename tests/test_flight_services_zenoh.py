@@ -26,6 +26,9 @@ from services.common import topics as tp
 from services.common.bus import Bus
 from services.common.messages import (AttitudeSetpointMsg, AutopilotStatusMsg, ReferenceMsg,
                                       ServiceHealthMsg, VehicleStateMsg, WorldTruthMsg)
+import pytest
+
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 SPEED = 3.0
 STARTUP_S = 90.0   # wall seconds a service may take to come up (generous: shared 2-core box)

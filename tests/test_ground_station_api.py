@@ -17,6 +17,8 @@ from conftest import REPO, RouterProcess, bus_config, wait_until
 from ground_station.harness import GroundStationProcess, fake_vehicle, gs_config
 from services.common.bus import Bus
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 OP = {"Authorization": "Bearer dev-operator"}
 VIEW = {"Authorization": "Bearer dev-viewer"}
 MEADOW = json.loads((REPO / "services/planner/areas/meadow.geojson").read_text())

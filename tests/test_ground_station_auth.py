@@ -11,6 +11,8 @@ from conftest import REPO
 from ground_station.auth import TokenAuth, digest
 from ground_station.config import GroundStationConfig
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 
 def test_minted_token_in_file_has_role_and_secret_is_not_stored(tmp_path):
     f = tmp_path / "tokens.txt"

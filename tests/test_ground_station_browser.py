@@ -17,9 +17,12 @@ from ground_station.harness import GroundStationProcess, fake_vehicle, gs_config
 from services.common.bus import Bus
 
 CHROMIUM, DRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
-pytestmark = pytest.mark.skipif(
-    not os.path.exists(CHROMIUM),
-    reason="needs Debian's chromium + chromium-driver: apt-get install -y chromium chromium-driver")
+pytestmark = [
+    pytest.mark.processes,  # starts OS processes (tests/conftest.py checks)
+    pytest.mark.skipif(
+        not os.path.exists(CHROMIUM),
+        reason="needs Debian's chromium + chromium-driver: apt-get install -y chromium chromium-driver"),
+]
 
 
 @pytest.fixture

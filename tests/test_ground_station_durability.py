@@ -16,6 +16,8 @@ from conftest import RouterProcess, bus_config, wait_until
 from ground_station.harness import GroundStationProcess, fake_vehicle, gs_config
 from services.common.bus import Bus
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 OP = {"Authorization": "Bearer dev-operator"}
 BOX = {"type": "FeatureCollection", "frame": "enu", "features": [
     {"type": "Feature", "properties": {"role": "search_area"}, "geometry": {

@@ -9,6 +9,8 @@ from hypothesis import HealthCheck, settings
 from conftest import RouterProcess, bus_config
 from ground_station.harness import GroundStationProcess, fake_vehicle, gs_config
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 schemathesis = pytest.importorskip("schemathesis", reason="pip install schemathesis (dev deps)")
 
 EXAMPLES_PER_OPERATION = 10

@@ -5,6 +5,9 @@ dropped (keepalive pings shortened here so that happens within the test)."""
 from __future__ import annotations
 
 from ground_station.bench import run_bench
+import pytest
+
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 
 def test_twenty_clients_fresh_while_one_never_reads(tmp_path):

@@ -17,6 +17,8 @@ from services.sim.px4_runner import EndpointRunner
 
 from test_mavlink_link import link_cfg, make_gateway
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 REPO = Path(__file__).resolve().parents[1]
 
 

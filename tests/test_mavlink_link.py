@@ -23,6 +23,8 @@ from services.mavlink_gateway.link import (FrameStats, mavlink, new_parser, pars
 from services.sim.airframes import get_airframe
 from services.sim.px4_runner import EndpointRunner
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 
 def link_cfg(*sets, speed=1.0):
     ports = [free_udp_port() for _ in range(4)]

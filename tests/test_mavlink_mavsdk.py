@@ -40,6 +40,8 @@ from mavsdk import System  # noqa: E402
 from mavsdk.action import ActionError  # noqa: E402
 from mavsdk.offboard import OffboardError, PositionNedYaw  # noqa: E402
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 STARTUP_S = 60.0          # wall seconds for the sim / mavsdk_server to come up (loaded 2-core box)
 FLIGHT_S = 60.0           # the whole MAVSDK session, connect to disarmed
 CLIMB = (0.0, 0.0, -3.0)  # NED from the EKF origin (where the vehicle starts)

@@ -16,6 +16,8 @@ from services.planner.coverage import trajectory_coverage
 from services.planner.fleet import partition_area, reassign_lanes
 from services.planner.plan import build_plan
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 CFG = PlannerConfig()
 AREAS = bench_areas()
 

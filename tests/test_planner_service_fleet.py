@@ -11,6 +11,8 @@ from conftest import wait_until
 from services.common.messages import VehicleStateMsg
 from test_planner_service_support import SMALL_AREA, Observer, Proc, run_config
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 PLANNER = "services.planner.service"
 VEHICLE = "services.planner.service_pointmass"
 

@@ -11,6 +11,9 @@ import pymap3d
 from conftest import wait_until
 from services.common.messages import AutopilotCommandMsg, ConfirmedPersonMsg, ServiceHealthMsg
 from test_planner_service_support import SMALL_AREA, Observer, Proc, run_config
+import pytest
+
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 PLANNER = "services.planner.service"
 VEHICLE = "services.planner.service_pointmass"

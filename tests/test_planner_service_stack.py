@@ -13,6 +13,8 @@ from conftest import bus_config, free_port, free_udp_port, wait_until
 from services.common.launcher import SERVICES, Launcher
 from test_planner_service_support import SMALL_AREA, Observer
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 
 @pytest.mark.slow
 def test_mission_through_sim_gateway_controller(tmp_path):

@@ -15,6 +15,9 @@ from pathlib import Path
 from conftest import REPO, bus_config, wait_until
 from services.common.bus import Bus
 from services.common.messages import MissionCommandMsg
+import pytest
+
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 SPEED = 10.0
 SMALL_AREA = {"type": "Polygon",

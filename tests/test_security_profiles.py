@@ -21,6 +21,8 @@ from services.common.certs import make_dev_certs
 from services.common.config import load_config
 from services.common.messages import DetectionBatchMsg, MissionCommandMsg
 
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+
 TIMEOUT_MS = 1500
 
 

@@ -13,6 +13,9 @@ from services.common.bus import Bus
 from services.common.config import load_config
 from services.common.launcher import SERVICES, Launcher
 from services.common.messages import ReferenceMsg
+import pytest
+
+pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 
 def test_sim_and_controller_fly_under_acl(tmp_path):
