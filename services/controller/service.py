@@ -172,8 +172,11 @@ def _add_args(parser) -> None:
                         help="position law (default: controller.law from the config)")
 
 
-# lockstep: how long (wall s) a state waits for the reference it must be answered with
-REF_WAIT_WALL_S = 0.05
+# lockstep: how long (wall s) a state waits for the reference it must be answered with. It is
+# on its way (the planner ticked before the sim moved on); a loaded machine can delay it by tens
+# of ms, and an answer with an older reference would make the run depend on the machine. After
+# one such wait ran out (a planner gone) no state waits again until a reference comes.
+REF_WAIT_WALL_S = 1.0
 
 
 class ControllerLoop:
@@ -197,6 +200,8 @@ class ControllerLoop:
         # stamped before T (the planner's tick at T may or may not have arrived: a race)
         self.refs: collections.deque = collections.deque(maxlen=4)
         self.ref_cv = threading.Condition()
+        self.ref_late = False   # a reference wait ran out (see REF_WAIT_WALL_S)
+        self.waiting: tuple | None = None   # (state, wall) held for its reference
         self.lockstep = bool(ctx.clock.lockstep)
         self.ref_period = 1.0 / ctx.cfg.planner.service.tick_hz
         ctx.bus.subscribe_topic("reference", self.on_reference, ctx.vehicle)
@@ -212,22 +217,31 @@ class ControllerLoop:
     def on_reference(self, _key, ref: ReferenceMsg) -> None:
         with self.ref_cv:
             self.refs.append(ref)
-            self.ref_cv.notify_all()
+            self.ref_late = False
+        with self.lock:
+            w = self.waiting
+            if w is not None and self._reference_ready(w[0].stamp):
+                self.waiting = None
+                self._answer(w[0])
+
+    def _reference_ready(self, stamp: float) -> bool:
+        """Lockstep: the planner's tick just before the state's stamp has arrived (it was
+        sent before that state, but the bus may deliver the two in either order), or none
+        is coming (no planner yet, one that stopped, a wait that ran out)."""
+        with self.ref_cv:
+            if not self.lockstep or not self.refs or self.ref_late:
+                return True
+            needed = math.floor((stamp - 1e-6) / self.ref_period) * self.ref_period
+            return self.refs[-1].stamp >= needed - 1e-6 or stamp - self.refs[-1].stamp >= 1.0
 
     def _reference_for(self, stamp: float) -> ReferenceMsg | None:
-        """Wall clock: the newest reference. Lockstep: the planner's tick just before the
-        state's stamp; it has always been sent before that state, but the bus may hand the two
-        to their callbacks in either order, so wait for it (briefly: a planner that stopped
-        publishing is not waited for)."""
+        """Wall clock: the newest reference. Lockstep: the newest one stamped before the
+        state (the planner's tick before it)."""
         with self.ref_cv:
             if not self.refs:
                 return None
             if not self.lockstep:
                 return self.refs[-1]
-            needed = math.floor((stamp - 1e-6) / self.ref_period) * self.ref_period
-            if self.refs[-1].stamp < needed - 1e-6 and stamp - self.refs[-1].stamp < 1.0:
-                self.ref_cv.wait_for(lambda: self.refs[-1].stamp >= needed - 1e-6,
-                                     REF_WAIT_WALL_S)
             older = [r for r in self.refs if r.stamp < stamp - 1e-6]
             return older[-1] if older else self.refs[0]
 
@@ -241,14 +255,33 @@ class ControllerLoop:
                 return
             if st.stamp < self.last_tick + 0.9 * self.dt:
                 return
-            if st.stamp - self.last_tick > 5 * self.dt and self.last_tick > -math.inf:
-                self.overruns += 1
-            self.last_tick = st.stamp
-            self._tick(max(st.stamp, self.clock.now()), st)
+            if not self._reference_ready(st.stamp):
+                # answered when its reference comes (on_reference), never by blocking this
+                # thread: the bus delivers the reference on it too
+                self.waiting = (st, time.monotonic())
+                return
+            self.waiting = None
+            self._answer(st)
+
+    def _answer(self, st: VehicleStateMsg) -> None:
+        if st.stamp - self.last_tick > 5 * self.dt and self.last_tick > -math.inf:
+            self.overruns += 1
+        self.last_tick = st.stamp
+        self._tick(max(st.stamp, self.clock.now()), st)
 
     def check_stale(self) -> None:
-        """Main thread: a tick when states have stopped for 1.5 periods of sim time."""
+        """Main thread: a state whose reference did not come within REF_WAIT_WALL_S is
+        answered with the one there is; a tick when states have stopped for 1.5 periods of
+        sim time."""
         with self.lock:
+            w = self.waiting
+            if w is not None:
+                if time.monotonic() - w[1] > REF_WAIT_WALL_S:
+                    with self.ref_cv:
+                        self.ref_late = True
+                    self.waiting = None
+                    self._answer(w[0])
+                return
             now = self.clock.now()
             if now >= self.last_tick + 1.5 * self.dt:
                 self.last_tick = now

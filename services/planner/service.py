@@ -53,8 +53,11 @@ from services.planner.service_mission import (MissionSpec, parse_vehicles, geode
 SERVICE_COMMANDS = ("load", *COMMANDS)
 # lockstep: how long (wall s) time stands for one unanswered autopilot command at most
 PENDING_HOLD_WALL_S = 3.0
-# lockstep: how long (wall s) a tick waits for the vehicles' states of the sim tick before it
-STATE_WAIT_WALL_S = 0.05
+# lockstep: how long (wall s) a tick waits for a vehicle's state of the sim tick before it. It
+# is on its way (sent before the clock moved); a loaded machine can delay it by tens of ms, and
+# a tick that went on without it would make the run depend on the machine. After one such wait
+# ran out the vehicle is not waited for again until its next state comes.
+STATE_WAIT_WALL_S = 2.0
 ALIASES = {"hold": "pause"}
 # States in which a vehicle can take over another's lanes.
 TAKERS = {State.TAKEOFF, State.TRANSIT, State.SEARCH, State.RESUME, State.INSPECT, State.HOLD}
@@ -139,6 +142,7 @@ class PlannerService:
         self.states: dict[str, tuple[VehicleStateMsg, float]] = {}
         # lockstep: the last few states per vehicle, so a tick at T reads the state of the tick
         # before T whether or not the state of T itself has arrived yet (a race otherwise)
+        self.states_late: set[str] = set()   # lockstep: a state wait ran out (see STATE_WAIT_WALL_S)
         self.state_history: dict[str, collections.deque] = collections.defaultdict(
             lambda: collections.deque(maxlen=8))
         self.lockstep = bool(ctx.clock.lockstep)
@@ -187,6 +191,7 @@ class PlannerService:
             self.states[v] = (msg, time.monotonic())
             if self.lockstep:
                 self.state_history[v].append((msg, time.monotonic()))
+                self.states_late.discard(v)
                 self.state_cv.notify_all()
 
     def _await_states(self, t: float) -> None:
@@ -197,12 +202,14 @@ class PlannerService:
         need = t - self.sim_dt - 1e-6
         deadline = time.monotonic() + STATE_WAIT_WALL_S
         with self.lock:
-            for hist in self.state_history.values():
-                if not hist or t - hist[-1][0].stamp > 1.0:
+            for v, hist in self.state_history.items():
+                if not hist or t - hist[-1][0].stamp > 1.0 or v in self.states_late:
                     continue
                 while hist[-1][0].stamp < need:
                     left = deadline - time.monotonic()
                     if left <= 0 or not self.state_cv.wait(left):
+                        if hist[-1][0].stamp < need:
+                            self.states_late.add(v)
                         break
 
     def _on_ack(self, key: str, msg: CommandAckMsg) -> None:
