@@ -72,6 +72,7 @@ class MissionRecord:
     events: list[m.EventMsg] = field(default_factory=list)
     n_detections: int = 0
     search_started: dict[str, float] = field(default_factory=dict)
+    done_at: dict[str, float] = field(default_factory=dict)    # first DONE status, sim s
     coverage_t: list[tuple[float, float]] = field(default_factory=list)
     # per-frame detections (stamp, x, y, score), no crops: which persons the detector saw
     detection_points: list[tuple[float, float, float, float]] = field(default_factory=list)
@@ -114,6 +115,8 @@ class MissionMonitor:
             self.rec.states_seen.setdefault(v, set()).add(s.state)
             if s.state == "SEARCH" and v not in self.rec.search_started:
                 self.rec.search_started[v] = s.stamp
+            if s.state == "DONE" and v not in self.rec.done_at:
+                self.rec.done_at[v] = s.stamp
             self.rec.coverage_t.append((s.stamp, s.coverage))
 
     def _on_person(self, key, p: m.ConfirmedPersonMsg):
@@ -449,7 +452,9 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
         "timed_out": timed_out,
         "states": {v: s.state for v, s in rec.status.items()},
         "coverage_pct": round(100 * statistics.mean([s.coverage for s in final]), 1) if final else 0.0,
-        "mission_time_s": round(max((s.stamp for s in final), default=0.0)
+        # from the first SEARCH to the last vehicle DONE (else the last status heard)
+        "mission_time_s": round(max(rec.done_at.values(), default=max(
+            (s.stamp for s in final), default=0.0))
                                 - min(rec.search_started.values(), default=0.0), 1),
         "wall_s": round(time.monotonic() - wall0, 1),
         "detector": {v: {k: i.get(k) for k in ("frames_processed", "frames_dropped_queue",

@@ -56,25 +56,45 @@ def _home(cfg, status_latest) -> tuple[float, float, float] | None:
 
 class StateHistory:
     """The vehicle's recent states, so a frame is geolocated with the motion at its own capture
-    time (the newest state would depend on when the frame got processed)."""
+    time (the newest state would depend on when the frame got processed). In lockstep, the
+    state of the sim tick before the capture: it was sent before the frame was taken, but the
+    bus may deliver the frame first, so it is waited for (up to STATE_WAIT_WALL_S, then not
+    again until the next state comes: a vehicle whose states stopped)."""
 
-    def __init__(self, maxlen: int = 400):
-        self._lock = threading.Lock()
+    def __init__(self, maxlen: int = 400, tick_s: float | None = None):
+        self._cv = threading.Condition()
         self._states: collections.deque = collections.deque(maxlen=maxlen)
+        self.tick_s = tick_s
+        self._late = False
 
     def put(self, _key, msg) -> None:
-        with self._lock:
+        with self._cv:
             self._states.append(msg)
+            self._late = False
+            self._cv.notify_all()
 
     def at(self, stamp: float):
-        """The newest state stamped at or before `stamp` (else the oldest; None if none)."""
-        with self._lock:
+        """The newest state stamped at or before `stamp` (lockstep: at or before the tick
+        before it); else the oldest; None if none."""
+        with self._cv:
             if not self._states:
                 return None
+            limit = stamp + 1e-6
+            if self.tick_s is not None and math.isfinite(stamp):
+                limit = stamp - self.tick_s + 1e-6
+                newest = self._states[-1].stamp
+                if newest < limit - 2e-6 and stamp - newest < 1.0 and not self._late:
+                    if not self._cv.wait_for(lambda: self._states[-1].stamp >= limit - 2e-6,
+                                             STATE_WAIT_WALL_S):
+                        self._late = True
             for st in reversed(self._states):
-                if st.stamp <= stamp + 1e-6:
+                if st.stamp <= limit:
                     return st
             return self._states[0]
+
+
+# lockstep: how long (wall s) a frame waits for the state of the tick before its capture
+STATE_WAIT_WALL_S = 1.0
 
 
 def _motion(st) -> tuple[np.ndarray, np.ndarray]:
@@ -99,7 +119,8 @@ class _VehicleLane:
         cfg = ctx.cfg.detector
         self.vehicle = vehicle
         self.frames = ctx.bus.queue("camera/frame", cfg.queue_len, vehicle, notify=ready)
-        self.states = StateHistory()
+        self.states = StateHistory(tick_s=1.0 / ctx.cfg.sim.control_hz if ctx.clock.lockstep
+                                   else None)
         ctx.bus.subscribe_topic("state", self.states.put, vehicle)
         self.status = ctx.bus.latest("autopilot/status", vehicle)
         self.pub_det = ctx.bus.publisher("detections", vehicle)

@@ -298,6 +298,7 @@ class MavlinkLink:
             raise RuntimeError(f"{exc}: set mavlink_gateway ports or stop the other run") from None
         self.ep.camera_trigger = trigger
         self.quad = quad
+        self._has_armed = False
 
     @property
     def armed(self) -> bool:
@@ -316,10 +317,16 @@ class MavlinkLink:
         self.ep.resend_state()
 
     def setpoints_wanted(self) -> bool:
-        """PX4 ignores offboard setpoints when armed in an AUTO mode."""
+        """PX4 ignores offboard setpoints when armed in an AUTO mode, and the stack needs none
+        once disarmed after a flight (the mission is over, or a failsafe landed it: the
+        controller may stop; a new arming is a new join). Before the first arming they count:
+        the stream that precedes OFFBOARD is held in the lockstep too."""
         from services.mavlink_gateway import px4
         ap = self.ep.ap
-        return not (ap.armed and ap.main == px4.MAIN_AUTO)
+        if ap.armed:
+            self._has_armed = True
+            return ap.main != px4.MAIN_AUTO
+        return not self._has_armed
 
     def lockstep_marks(self) -> tuple[float, float]:
         ep = self.ep
