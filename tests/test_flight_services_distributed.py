@@ -21,9 +21,10 @@ def _check(res):
 
 def test_distributed_matches_in_process_at_4x():
     # 20 s of the bench trajectory (climb, hover, start of the figure-8) in the outdoor
-    # scenario (wind, gusts, sensor noise, +15 % mass) at 4x real time
+    # scenario (wind, gusts, sensor noise, +15 % mass) at 4x real time. A wall-clock bench:
+    # its services must be up before sim time 0, which took over 10 s on a loaded machine.
     res = run_distributed_bench(SarConfig(), "sfthosmc", "outdoor", seed=1, duration_s=20.0,
-                                speed=4.0, lead_s=10.0)
+                                speed=4.0, lead_s=25.0)
     _check(res)
     json.dumps(res)
 
