@@ -150,6 +150,7 @@ class SimMavlinkEndpoint:
         self.state_sent_ms = -1        # time_boot_ms of the newest LOCAL_POSITION_NED sent
         self.answered_ms = -1          # newest state time_boot_ms a setpoint answered
         self.camera_trigger = CameraTrigger()   # the sim service shares its own
+        self._heartbeat_wall = -math.inf
         self._ned_key = None
         self._ned = None
         self._closed = False
@@ -413,7 +414,21 @@ class SimMavlinkEndpoint:
                 to_gcs = False
             self.counters["telemetry_sent"] += n
             self.next_due[name] = (math.floor((t + 1e-9) / interval) + 1) * interval
+            if name == "HEARTBEAT":
+                self._heartbeat_wall = time.monotonic()
         self._send_pending()
+
+    def keepalive(self, period_wall_s: float = 1.0) -> None:
+        """While lockstep time stands (the sim waiting for a member, seconds of wall time on
+        a loaded machine), a HEARTBEAT every period_wall_s: the link is alive, and a peer
+        that times its link in wall seconds (the gateway, a ground station) must not call it
+        lost. It carries no time, so the run's result does not depend on it."""
+        now = time.monotonic()
+        if now - self._heartbeat_wall >= period_wall_s and \
+                math.isfinite(self.interval.get("HEARTBEAT", math.inf)):
+            self._send_all(self._build("HEARTBEAT"))
+            self._heartbeat_wall = now
+            self.counters["keepalive_heartbeats"] += 1
 
     def _send_pending(self) -> None:
         """One-shot messages (requested ones, STATUSTEXT): at once, also between ticks."""

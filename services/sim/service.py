@@ -241,6 +241,9 @@ class ZenohLink:
     def setpoints_wanted(self) -> bool:
         return True   # the sim's failsafe goes back to NORMAL on the next setpoint
 
+    def keepalive(self) -> None:
+        pass          # liveliness on the bus is the bus's own
+
     def resend_state(self) -> None:
         if self._last_state is not None:
             self.state_pub.put(self._last_state, stamp=self._last_state.stamp)
@@ -315,6 +318,9 @@ class MavlinkLink:
 
     def resend_state(self) -> None:
         self.ep.resend_state()
+
+    def keepalive(self) -> None:
+        self.ep.keepalive()
 
     def setpoints_wanted(self) -> bool:
         """PX4 ignores offboard setpoints when armed in an AUTO mode, and the stack needs none
@@ -554,6 +560,7 @@ def _loop_lockstep(ctx, wc, quad, link, trigger, dt) -> None:
                 # a follower's tick t comes with the owner's clock
                 while not clock.wait_until(t - 1e-9, ctx.stopping, 0.05):
                     link.pump(0.0)   # keep answering MAVLink commands while time stands
+                    link.keepalive()
                     if ctx.stopping.is_set():
                         return
             sp = link.decide(t, dt)                  # telemetry of state(t) goes out here
@@ -633,6 +640,7 @@ def _wait_gates(ctx, gates: LockstepGates, wiring: _LockstepWiring, link, wc, t:
             events.put(EventMsg(level="warning", source=f"sim/{ctx.vehicle}", text=text),
                        stamp=t)
             continue
+        link.keepalive()              # a HEARTBEAT per wall second while time stands
         if now - last_clock > 0.1 and wiring.owner:
             # a late joiner learns the time while it stands (and a lost tick is sent again)
             wiring.publish_clock(t, 0.0, 0.0)
