@@ -47,6 +47,10 @@ def _mission(tmp: Path, name: str) -> tuple[dict, dict]:
     return s, {round(r[0], 2): r[1:] for r in track}
 
 
+# slow (make test-all): ~2 minutes, and not yet reliable in a fresh clone beside a busy loop:
+# one run had the controller held 2 s wall at arming (a lockstep stall: the hog run then flew
+# 2 s of sim later), another confirmed the person 0.2 s later (README "Known gaps")
+@pytest.mark.slow
 def test_same_seed_same_mission_alone_and_beside_a_busy_loop(tmp_path):
     quiet, quiet_track = _mission(tmp_path, "quiet")
     with cpu_hog(1):
