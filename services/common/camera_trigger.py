@@ -37,6 +37,12 @@ class CameraTrigger:
         elif mode == "distance":
             self.set_distance(distance_m, None, 0.0)
 
+    def refusal(self) -> str:
+        """Why a mission's trigger command is refused ('' = taken): a fixed trigger keeps its rate."""
+        if self.fixed:
+            return f"camera trigger fixed at {1.0 / self.interval_s:g} Hz (sim.camera.trigger = interval)"
+        return ""
+
     @classmethod
     def from_config(cls, camera_cfg) -> "CameraTrigger":
         if camera_cfg.trigger == "interval":

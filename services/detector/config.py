@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-# `sar detector calibrate --json` (fine-tuned weights, onnxruntime-int8, 24 validation scenes at
-# 15 m, 2026-12-15): see DetectorConfig.frame_threshold.
-FRAME_THRESHOLD = 0.319   # validation: precision 0.9435, recall 0.9353 (232 persons)
+# Chosen by `sar detector calibrate` on validation scenes (never the held-out ones); the figures
+# behind it are in README "Measured" and services/detector/README.md.
+FRAME_THRESHOLD = 0.319
 
 
 class GeolocationConfig(BaseModel):

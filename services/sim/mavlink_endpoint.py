@@ -327,9 +327,8 @@ class SimMavlinkEndpoint:
             self._requested.append((link, int(p[0])))
             return RESULT_ACCEPTED, ""
         if cmd in (mavlink.MAV_CMD_DO_SET_CAM_TRIGG_DIST, mavlink.MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL) \
-                and self.camera_trigger.fixed:
-            return RESULT_DENIED, (f"camera trigger fixed at {1.0 / self.camera_trigger.interval_s:g}"
-                                   f" Hz (sim.camera.trigger = interval)")
+                and self.camera_trigger.refusal():
+            return RESULT_DENIED, self.camera_trigger.refusal()
         if cmd == mavlink.MAV_CMD_DO_SET_CAM_TRIGG_DIST:
             if not (math.isfinite(p[0]) and p[0] >= 0):
                 return RESULT_DENIED, "trigger distance must be >= 0 m"

@@ -161,9 +161,8 @@ def camera_trigger_command(trigger, params, t: float, pos_xy) -> str:
     interval = float(params[1]) if len(params) > 1 else 0.0
     if not (math.isfinite(dist) and math.isfinite(interval)) or dist < 0 or interval < 0:
         return f"camera_trigger needs [distance_m >= 0, interval_s >= 0], got {list(params)!r}"
-    if trigger.fixed:
-        return (f"camera trigger fixed at {1.0 / trigger.interval_s:g} Hz "
-                f"(sim.camera.trigger = interval)")
+    if trigger.refusal():
+        return trigger.refusal()
     if dist > 0:
         trigger.set_distance(dist, pos_xy, t)
     elif interval > 0:
