@@ -1,5 +1,5 @@
 # sar-stack in containers: one zenohd router and every service of
-# services/common/launcher.py SERVICES in its own container (tests/test_deploy_compose.py keeps
+# sar_app/launcher.py SERVICES in its own container (tests/test_deploy_compose.py keeps
 # this file and that list in step, and validates it with the Docker Compose v2 binary).
 #
 #   docker compose up                       # simulated vehicle v0 (profile "sim", from .env)
@@ -8,7 +8,7 @@
 #   COMPOSE_PROFILES=sim,fleet SAR_VEHICLES=3 docker compose up   # vehicles v0, v1, v2
 #
 # Configuration: environment variables SAR_<SECTION>__<FIELD> map onto the one config
-# (services/common/config.py); the ${VAR:-default} knobs below are read from the shell or .env.
+# (sar_app/config.py); the ${VAR:-default} knobs below are read from the shell or .env.
 # Security: SAR_SECURITY=none|tls|mtls|userpass|acl picks deploy/zenoh/router-<profile>.json5
 # for the router and bus.security.profile for every service (TLS profiles also need
 # SAR_BUS_PROTO=tls); `sar certs` makes deploy/certs and deploy/secrets. See docs/DEPLOYMENT.md.
@@ -93,7 +93,7 @@ services:
   sim:
     <<: *sar-service
     profiles: [sim]
-    command: ["python", "-m", "services.sim.service", "--vehicle", "v0"]
+    command: ["python", "-m", "sar_app.service", "services.sim.service", "--vehicle", "v0"]
     environment:
       <<: *sar-env
       SAR_VEHICLE: v0
@@ -113,7 +113,7 @@ services:
       sim:
         condition: service_started
         restart: true
-    command: ["python", "-m", "services.mavlink_gateway.service", "--vehicle", "v0"]
+    command: ["python", "-m", "sar_app.service", "services.mavlink_gateway.service", "--vehicle", "v0"]
     environment:
       <<: *sar-env
       SAR_VEHICLE: v0
@@ -127,7 +127,7 @@ services:
     # no physics: renders the camera from the state PX4 reports (sim.link = camera_only)
     <<: *sar-service
     profiles: [px4]
-    command: ["python", "-m", "services.sim.service", "--vehicle", "v0"]
+    command: ["python", "-m", "sar_app.service", "services.sim.service", "--vehicle", "v0"]
     environment:
       <<: *sar-env
       SAR_VEHICLE: v0
@@ -140,7 +140,7 @@ services:
   mavlink-gateway-px4:
     <<: *sar-service
     profiles: [px4]
-    command: ["python", "-m", "services.mavlink_gateway.service", "--vehicle", "v0"]
+    command: ["python", "-m", "sar_app.service", "services.mavlink_gateway.service", "--vehicle", "v0"]
     environment:
       <<: *sar-env
       SAR_VEHICLE: v0
@@ -157,7 +157,7 @@ services:
   # ------------------------------------------------------------------ vehicle v0, either way
   controller:
     <<: *sar-service
-    command: ["python", "-m", "services.controller.service", "--vehicle", "v0"]
+    command: ["python", "-m", "sar_app.service", "services.controller.service", "--vehicle", "v0"]
     environment:
       <<: *sar-env
       SAR_VEHICLE: v0
@@ -168,7 +168,7 @@ services:
 
   detector:
     <<: *sar-service
-    command: ["python", "-m", "services.detector.service", "--vehicle", "v0"]
+    command: ["python", "-m", "sar_app.service", "services.detector.service", "--vehicle", "v0"]
     environment:
       <<: *sar-env
       SAR_VEHICLE: v0
@@ -183,7 +183,7 @@ services:
   # ------------------------------------------------------------------ fleet level
   planner:
     <<: *sar-service
-    command: ["python", "-m", "services.planner.service", "--vehicle", "fleet"]
+    command: ["python", "-m", "sar_app.service", "services.planner.service", "--vehicle", "fleet"]
     environment:
       <<: *sar-env
     labels: {sar.service: planner, sar.vehicle: fleet}
@@ -193,7 +193,7 @@ services:
 
   ground-station:
     <<: *sar-service
-    command: ["python", "-m", "ground_station.service", "--vehicle", "fleet"]
+    command: ["python", "-m", "sar_app.service", "ground_station.service", "--vehicle", "fleet"]
     environment:
       <<: *sar-env
       # inside the container it listens on all interfaces; the published port below decides
@@ -221,7 +221,7 @@ services:
   sim-v1:
     <<: *sar-service
     profiles: [fleet]
-    command: ["python", "-m", "services.sim.service", "--vehicle", "v1"]
+    command: ["python", "-m", "sar_app.service", "services.sim.service", "--vehicle", "v1"]
     environment: {<<: *sar-env, SAR_VEHICLE: v1}
     labels: {sar.service: sim, sar.vehicle: v1}
     healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "sim", "--vehicle", "v1"]}
@@ -231,7 +231,7 @@ services:
     profiles: [fleet]
     network_mode: "service:sim-v1"
     depends_on: {<<: *sar-depends, sim-v1: {condition: service_started, restart: true}}
-    command: ["python", "-m", "services.mavlink_gateway.service", "--vehicle", "v1"]
+    command: ["python", "-m", "sar_app.service", "services.mavlink_gateway.service", "--vehicle", "v1"]
     environment: {<<: *sar-env, SAR_VEHICLE: v1}
     labels: {sar.service: mavlink_gateway, sar.vehicle: v1}
     healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "mavlink_gateway", "--vehicle", "v1"]}
@@ -239,7 +239,7 @@ services:
   controller-v1:
     <<: *sar-service
     profiles: [fleet]
-    command: ["python", "-m", "services.controller.service", "--vehicle", "v1"]
+    command: ["python", "-m", "sar_app.service", "services.controller.service", "--vehicle", "v1"]
     environment: {<<: *sar-env, SAR_VEHICLE: v1}
     labels: {sar.service: controller, sar.vehicle: v1}
     healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "controller", "--vehicle", "v1"]}
@@ -247,7 +247,7 @@ services:
   detector-v1:
     <<: *sar-service
     profiles: [fleet]
-    command: ["python", "-m", "services.detector.service", "--vehicle", "v1"]
+    command: ["python", "-m", "sar_app.service", "services.detector.service", "--vehicle", "v1"]
     environment: {<<: *sar-env, SAR_VEHICLE: v1, OMP_NUM_THREADS: "${DETECTOR_THREADS:-2}"}
     labels: {sar.service: detector, sar.vehicle: v1}
     healthcheck: {<<: *hc-timing, start_period: 60s, test: ["CMD", "sar", "health-check", "detector", "--vehicle", "v1"]}
@@ -255,7 +255,7 @@ services:
   sim-v2:
     <<: *sar-service
     profiles: [fleet]
-    command: ["python", "-m", "services.sim.service", "--vehicle", "v2"]
+    command: ["python", "-m", "sar_app.service", "services.sim.service", "--vehicle", "v2"]
     environment: {<<: *sar-env, SAR_VEHICLE: v2}
     labels: {sar.service: sim, sar.vehicle: v2}
     healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "sim", "--vehicle", "v2"]}
@@ -265,7 +265,7 @@ services:
     profiles: [fleet]
     network_mode: "service:sim-v2"
     depends_on: {<<: *sar-depends, sim-v2: {condition: service_started, restart: true}}
-    command: ["python", "-m", "services.mavlink_gateway.service", "--vehicle", "v2"]
+    command: ["python", "-m", "sar_app.service", "services.mavlink_gateway.service", "--vehicle", "v2"]
     environment: {<<: *sar-env, SAR_VEHICLE: v2}
     labels: {sar.service: mavlink_gateway, sar.vehicle: v2}
     healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "mavlink_gateway", "--vehicle", "v2"]}
@@ -273,7 +273,7 @@ services:
   controller-v2:
     <<: *sar-service
     profiles: [fleet]
-    command: ["python", "-m", "services.controller.service", "--vehicle", "v2"]
+    command: ["python", "-m", "sar_app.service", "services.controller.service", "--vehicle", "v2"]
     environment: {<<: *sar-env, SAR_VEHICLE: v2}
     labels: {sar.service: controller, sar.vehicle: v2}
     healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "controller", "--vehicle", "v2"]}
@@ -281,7 +281,7 @@ services:
   detector-v2:
     <<: *sar-service
     profiles: [fleet]
-    command: ["python", "-m", "services.detector.service", "--vehicle", "v2"]
+    command: ["python", "-m", "sar_app.service", "services.detector.service", "--vehicle", "v2"]
     environment: {<<: *sar-env, SAR_VEHICLE: v2, OMP_NUM_THREADS: "${DETECTOR_THREADS:-2}"}
     labels: {sar.service: detector, sar.vehicle: v2}
     healthcheck: {<<: *hc-timing, start_period: 60s, test: ["CMD", "sar", "health-check", "detector", "--vehicle", "v2"]}

@@ -1,4 +1,4 @@
-# The sar-stack image: every service of services/common/launcher.py SERVICES runs from it, one
+# The sar-stack image: every service of sar_app/launcher.py SERVICES runs from it, one
 # container each (docker-compose.yml). Build from the repository root:
 #     docker build -f docker/Dockerfile -t sar-stack .
 #
@@ -30,11 +30,13 @@ RUN pip install "$(grep -E '^pip==' requirements/lock.txt)" "$(grep -E '^setupto
 
 # dependencies first (cached while only the code changes), then the project itself
 COPY pyproject.toml README.md ./
-RUN mkdir -p services ground_station && touch services/__init__.py ground_station/__init__.py \
+RUN mkdir -p services ground_station sar_app \
+ && touch services/__init__.py ground_station/__init__.py sar_app/__init__.py \
  && pip install --extra-index-url "${TORCH_INDEX}" -c requirements/lock.txt . \
- && pip uninstall -y sar-stack && rm -rf services ground_station build
+ && pip uninstall -y sar-stack && rm -rf services ground_station sar_app build
 COPY services ./services
 COPY ground_station ./ground_station
+COPY sar_app ./sar_app
 COPY deploy/zenoh ./deploy/zenoh
 RUN pip install --no-deps -e . && sar --help >/dev/null
 

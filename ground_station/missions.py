@@ -1,6 +1,6 @@
-"""Mission definitions as the ground station accepts them, checked and previewed with the
-planner's pure library (services.planner.areas.SearchArea, services.planner.plan.build_plan),
-and the exports (QGroundControl .plan, GeoJSON, KML).
+"""Missions as the ground station keeps them: the definition is the one MissionSpec
+(services/shared/planning/mission_spec.py), checked and previewed with the planning library
+(SearchArea, build_plan); and the exports (QGroundControl .plan, GeoJSON, KML).
 
 The definition travels to the planner service inside MissionCommandMsg.args for the "load" and
 "start" commands (see ground_station/README.md, "Mission command contract"), so the planner can
@@ -9,77 +9,21 @@ build the same plan itself.
 from __future__ import annotations
 
 import math
-from typing import Literal
 from xml.sax.saxutils import escape
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
-
-from services.common import topics as tp
-from services.planner.areas import GeoPoint, SearchArea
-from services.planner.config import CameraSettings, PlannerConfig
-from services.planner.plan import MissionPlan, build_plan
-
-NAME_PATTERN = r"^[A-Za-z0-9 _.,:()\-]{1,80}$"
-
-
-class HomeSpec(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    lat: float = Field(ge=-90, le=90)
-    lon: float = Field(ge=-180, le=180)
-    alt: float = Field(0.0, ge=-500, le=9000)
-
-
-class MissionSpec(BaseModel):
-    """A search mission: the area and how to fly it. Unset fields take the planner's config."""
-    model_config = ConfigDict(extra="forbid")
-    name: str = Field("mission", pattern=NAME_PATTERN)
-    area: dict = Field(description="GeoJSON Polygon / Feature / FeatureCollection "
-                       "([lon, lat], or \"frame\": \"enu\" for [x, y] metres around home); "
-                       "features with role no_fly are no-fly zones")
-    altitude_m: float | None = Field(None, gt=0, le=500, description="search altitude [m]")
-    side_overlap: float | None = Field(None, ge=0, lt=0.95, description="lane overlap, 0..0.95")
-    front_overlap: float | None = Field(None, ge=0, lt=0.95)
-    speed_mps: float | None = Field(None, gt=0, le=30, description="search speed [m/s]")
-    pattern: Literal["parallel", "spiral", "expanding_square"] | None = None
-    camera: CameraSettings | None = None
-    vehicles: list[str] = Field(default_factory=list, max_length=32,
-                                description="vehicles to fly it ([] = the whole fleet)")
-    home: HomeSpec | None = Field(None, description="ENU origin (default: from the area)")
-
-    @field_validator("vehicles")
-    @classmethod
-    def _vehicles(cls, v):
-        for x in v:
-            tp.check_vehicle_id(x)
-        return v
-
-
-def planner_config(base: PlannerConfig, spec: MissionSpec) -> PlannerConfig:
-    d = base.model_dump()
-    for k in ("altitude_m", "side_overlap", "front_overlap", "pattern"):
-        if getattr(spec, k) is not None:
-            d[k] = getattr(spec, k)
-    if spec.speed_mps is not None:
-        d["limits"]["search_speed_mps"] = spec.speed_mps
-    if spec.camera is not None:
-        d["camera"] = spec.camera.model_dump()
-    return PlannerConfig.model_validate(d)
-
-
-def search_area(spec: MissionSpec) -> SearchArea:
-    home = GeoPoint(spec.home.lat, spec.home.lon, spec.home.alt) if spec.home else None
-    return SearchArea.from_geojson(spec.area, home=home, name=spec.name)
-
+from ground_station.json_safe import plain
+from services.shared.planning.areas import SearchArea
+from services.shared.planning.config import PlannerConfig
+from services.shared.planning.mission_spec import NAME_PATTERN, HomeSpec, MissionSpec  # noqa: F401
+from services.shared.planning.plan import MissionPlan, build_plan
 
 def plan_mission(spec: MissionSpec, base: PlannerConfig) -> tuple[SearchArea, MissionPlan]:
     """Raises ValueError (pydantic's ValidationError is one) naming what is wrong."""
-    cfg = planner_config(base, spec)
-    area = search_area(spec)
-    return area, build_plan(area, cfg)
+    area = spec.search_area()
+    return area, build_plan(area, spec.planner_config(base))
 
 
 def summary(area: SearchArea, plan: MissionPlan) -> dict:
-    from ground_station.station import plain
     s = plain(plan.summary())
     if area.home is not None:
         s["home"] = {"lat": area.home.lat, "lon": area.home.lon, "alt": area.home.alt}
@@ -88,7 +32,6 @@ def summary(area: SearchArea, plan: MissionPlan) -> dict:
 
 def preview(area: SearchArea, plan: MissionPlan) -> dict:
     """What the page draws, ENU metres around the area's home."""
-    from ground_station.station import plain
     return plain({
         "frame": "enu",
         "area": [list(c) for c in area.polygon.exterior.coords],
@@ -103,13 +46,9 @@ def preview(area: SearchArea, plan: MissionPlan) -> dict:
 
 
 def mission_args(mission: dict) -> dict:
-    """MissionCommandMsg.args for load/start: the definition the planner rebuilds from."""
-    d = mission["definition"]
-    return {"mission_id": mission["id"], "name": d["name"], "area": d["area"],
-            "altitude_m": d.get("altitude_m"), "side_overlap": d.get("side_overlap"),
-            "front_overlap": d.get("front_overlap"), "speed_mps": d.get("speed_mps"),
-            "pattern": d.get("pattern"), "camera": d.get("camera"),
-            "vehicles": d.get("vehicles") or [], "home": d.get("home")}
+    """MissionCommandMsg.args for load/start: the stored definition (a MissionSpec) the
+    planner rebuilds the plan from, with the ground station's mission id."""
+    return {**mission["definition"], "mission_id": mission["id"]}
 
 
 # ---------------------------------------------------------------------------- QGC .plan

@@ -1,4 +1,4 @@
-"""The ground station service: `python -m ground_station.service` (fleet-level; the launcher
+"""The ground station service: `python -m sar_app.service ground_station.service` (fleet-level; the launcher
 starts it so). Opens the bus, then serves the API, stream and page with uvicorn in-process on
 ground_station.host:port until SIGTERM/SIGINT."""
 from __future__ import annotations
@@ -11,8 +11,12 @@ import uvicorn
 
 from ground_station.api import create_app
 from ground_station.station import GroundStation
-from services.common.service import ServiceContext, service_main
+from services.common.service import ServiceContext
 
+
+
+NAME = "ground_station"
+FLEET_LEVEL = True   # one process for the whole fleet
 
 def listening_socket(gs_cfg) -> socket.socket:
     """The server socket, with the per-connection bounds of the config (see config.py)."""
@@ -48,7 +52,7 @@ def serve(ctx: ServiceContext) -> None:
                                            lifespan="on", ws="auto",
                                            ws_ping_interval=gs_cfg.ws_ping_interval_s,
                                            ws_ping_timeout=gs_cfg.ws_ping_timeout_s))
-    # uvicorn in a thread: it installs no signal handlers there, service_main's own
+    # uvicorn in a thread: it installs no signal handlers there, serve()'s own
     # SIGTERM/SIGINT handling sets ctx.stopping and we stop the server from here.
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="uvicorn",
                               daemon=True)
@@ -72,7 +76,3 @@ def serve(ctx: ServiceContext) -> None:
 
 def run(ctx: ServiceContext) -> None:
     serve(ctx)
-
-
-if __name__ == "__main__":
-    sys.exit(service_main("ground_station", run, fleet_level=True))

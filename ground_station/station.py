@@ -25,50 +25,25 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from ground_station.json_safe import finite_or_none, plain
 from ground_station.store import Store, StoreUnavailable
 from services.common import messages as m
 from services.common import topics as tp
 from services.common.bus import Bus
 from services.common.clock import Clock
-from services.common.config import SarConfig
-from services.planner.areas import GeoPoint
-from services.planner.camera import Camera
+from services.common.frames import quat_to_yaw
+from services.shared.planning.areas import GeoPoint
+from services.shared.planning.camera import Camera
 
 log = logging.getLogger("sar.ground_station")
 
 MISSION_COMMANDS = ("load", "start", "pause", "resume", "abort")
 AUTOPILOT_COMMANDS = ("rtl", "land", "hold")
 HEALTH_STALE_S = 3.0
-
-
-def yaw_of(q) -> float:
-    w, x, y, z = q
-    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
-def finite_or_none(v):
-    return v if isinstance(v, (int, float)) and math.isfinite(v) else None
-
-
-def plain(obj):
-    """JSON-safe copy: numpy scalars/arrays to Python, NaN/inf to None."""
-    if isinstance(obj, dict):
-        return {str(k): plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return plain(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        f = float(obj)
-        return f if math.isfinite(f) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, bytes):
-        return None
-    return obj
 
 
 @dataclass
@@ -129,7 +104,8 @@ class StreamClient:
 
 
 class GroundStation:
-    def __init__(self, cfg: SarConfig, bus: Bus, clock: Clock | None = None):
+    def __init__(self, cfg: Any, bus: Bus, clock: Clock | None = None):
+        """`cfg`: the run's whole config (sar_app.config.SarConfig)."""
         self.cfg, self.gs, self.bus = cfg, cfg.ground_station, bus
         self.clock = clock or bus.clock
         self.store = Store(self.gs.db_path, self.gs.db_synchronous, self.gs.db_max_bytes,
@@ -420,7 +396,7 @@ class GroundStation:
         if s is None:
             return None
         out = {"type": "state", "vehicle": live.vehicle, "stamp": s.stamp, "pos": s.pos,
-               "vel": s.vel, "yaw": yaw_of(s.q), "armed": s.armed, "landed": s.landed,
+               "vel": s.vel, "yaw": quat_to_yaw(s.q), "armed": s.armed, "landed": s.landed,
                "source": s.source, "age_s": time.monotonic() - live.state_rx}
         if s.pos[2] > 0.5:
             try:

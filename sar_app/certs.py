@@ -125,7 +125,7 @@ def make_dev_certs(out_dir: str | os.PathLike, hosts: list[str] | tuple[str, ...
 
 def cmd_certs(args) -> int:
     import json
-    from services.common.security import make_dev_credentials
+    from sar_app.router_configs import make_dev_credentials
     hosts = list(DEFAULT_HOSTS) + [h for h in (args.host or []) if h not in DEFAULT_HOSTS]
     paths = make_dev_certs(args.out, hosts, args.days, force=args.force)
     report = {"out": args.out, "hosts": hosts, "files": paths}
@@ -137,7 +137,7 @@ def cmd_certs(args) -> int:
 
 
 def cmd_router_config(args) -> int:
-    from services.common.security import PROFILES, router_config_text, write_router_configs
+    from sar_app.router_configs import PROFILES, router_config_text, write_router_configs
     if args.out:
         for p in write_router_configs(args.out):
             print(p)
@@ -169,8 +169,8 @@ def cmd_health_check(args) -> int:
     import json
     import sys
     from services.common import topics as tp
-    from services.common.cli import config_from_args
-    from services.common.launcher import SERVICES
+    from sar_app.cli import config_from_args
+    from sar_app.launcher import SERVICES
     spec = {s.name: s for s in SERVICES}.get(args.service)
     if spec is None:
         raise ValueError(f"unknown service {args.service!r}: one of "
@@ -209,7 +209,7 @@ def add_commands(sub, bench) -> None:
     q.add_argument("--out", help="write router-<profile>.json5 for every profile here")
     q.set_defaults(func=cmd_router_config)
 
-    from services.common.cli import add_common_run_args
+    from sar_app.cli import add_common_run_args
     p = sub.add_parser("health-check", help="exit 0 when SERVICE's liveliness token is "
                        "visible through the router (docker-compose healthcheck)")
     p.add_argument("service")

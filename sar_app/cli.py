@@ -3,29 +3,27 @@
 Each area adds its own subcommands: a module listed in COMMAND_MODULES defines
 `add_commands(sub, bench)`, where `sub` is the top-level subparsers object and `bench` the
 subparsers of `sar bench`. Each subcommand sets `func=callable(args) -> int`.
-Modules that do not exist yet are skipped, so the CLI grows with the tree.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import sys
 
 COMMAND_MODULES = [
-    "services.common.commands",      # up, status, echo, record, replay, router, service, config
-    "services.common.bench_bus",     # bench bus
-    "services.sim.commands",         # bench sim
-    "services.controller.commands",  # bench tracking
-    "services.controller.bench_distributed",  # bench distributed
-    "services.planner.commands",     # plan, bench coverage
-    "services.detector.commands",    # detect, detector finetune, bench detector
-    "services.mavlink_gateway.commands",  # bench mavlink
-    "ground_station.commands",       # ground station helpers
-    "services.common.demo",          # demo, bench mission
-    "services.common.certs",         # certs, security router-config, health-check
-    "services.common.bench_fleet",   # bench fleet
-    "services.detector.bench_pool",  # bench detector-pool
+    "sar_app.commands.stack",           # up, status, echo, record, replay, router, service, config
+    "sar_app.commands.sim",             # bench sim
+    "sar_app.commands.controller",      # bench tracking
+    "sar_app.commands.planner",         # plan, bench coverage
+    "sar_app.commands.detector",        # detect, detector finetune, bench detector
+    "sar_app.commands.mavlink",         # mavlink fuzz, bench mavlink
+    "sar_app.commands.ground_station",  # gs token, gs fake-vehicle, bench gs
+    "sar_app.certs",                    # certs, security router-config, health-check
+    "sar_app.demo",                     # demo, bench mission
+    "sar_app.bench.bus",                # bench bus
+    "sar_app.bench.distributed",        # bench distributed
+    "sar_app.bench.fleet",              # bench fleet
+    "sar_app.bench.detector_pool",      # bench detector-pool
 ]
 
 
@@ -40,7 +38,7 @@ def add_common_run_args(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace):
-    from services.common.config import load_config
+    from sar_app.config import load_config
     overrides = list(getattr(args, "set", []) or [])
     for flag, key in (("vehicles", "run.vehicles"), ("speed", "run.speed"), ("seed", "run.seed")):
         val = getattr(args, flag, None)
@@ -55,8 +53,6 @@ def build_parser() -> argparse.ArgumentParser:
     bench_parser = sub.add_parser("bench", help="benchmarks that print their figures")
     bench = bench_parser.add_subparsers(dest="bench", required=True)
     for name in COMMAND_MODULES:
-        if importlib.util.find_spec(name) is None:
-            continue
         importlib.import_module(name).add_commands(sub, bench)
     return parser
 

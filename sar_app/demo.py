@@ -24,8 +24,8 @@ import numpy as np
 
 from services.common import messages as m
 from services.common import topics as tp
-from services.common.cli import add_common_run_args, config_from_args
-from services.common.config import SarConfig
+from sar_app.cli import add_common_run_args, config_from_args
+from sar_app.config import SarConfig
 
 MATCH_RADIUS_M = 3.0
 DEMO_AREA_M = (200.0, 150.0)
@@ -391,7 +391,7 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
     """Start the stack, fly the default mission through the ground station's API, score it."""
     import httpx
 
-    from services.common.launcher import Launcher
+    from sar_app.launcher import Launcher
 
     wall0 = time.monotonic()
     console = (lambda s: None) if quiet else (lambda s: say(s))

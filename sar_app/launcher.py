@@ -27,7 +27,9 @@ from pathlib import Path
 from typing import Callable
 
 from services.common import topics as tp
-from services.common.config import SarConfig
+from sar_app.config import SarConfig
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 @dataclass(frozen=True)
@@ -52,7 +54,7 @@ SERVICES: list[ServiceSpec] = [
     ServiceSpec("planner", "services.planner.service", False),
     ServiceSpec("ground_station", "ground_station.service", False),
 ]
-ROUTER = ServiceSpec("router", "services.common.router", False)
+ROUTER = ServiceSpec("router", "sar_app.router", False)
 
 
 def stack_services(cfg: SarConfig, only: list[str] | None = None) -> list[ServiceSpec]:
@@ -96,6 +98,59 @@ def wait_port(host: str, port: int, timeout_s: float) -> bool:
         except OSError:
             time.sleep(0.05)
     return False
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A loopback port nothing holds now (TCP by default), for a bench's or a test's own router."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_udp_port() -> int:
+    return free_port(socket.SOCK_DGRAM)
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 5.0) -> None:
+    """SIGTERM, then SIGKILL if it is still running after `timeout` s."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+class RouterProcess:
+    """A real zenoh router (`python -m sar_app.router`) in its own process on its own loopback
+    port: what the benches and the tests start when they need a bus without the launcher."""
+
+    def __init__(self, port: int | None = None, env: dict[str, str] | None = None):
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.env = env
+        self.proc: subprocess.Popen | None = None
+
+    def start(self, timeout_s: float = 15.0) -> "RouterProcess":
+        env = self.env or {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "sar_app.router", "--listen", self.endpoint],
+            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        if not wait_port("127.0.0.1", self.port, timeout_s):
+            self.stop()
+            raise RuntimeError(f"router did not listen on {self.endpoint} within {timeout_s} s")
+        return self
+
+    def stop(self) -> None:
+        if self.proc:
+            stop_process(self.proc)
+
+    def __enter__(self) -> "RouterProcess":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
 
 
 def port_in_use(host: str, port: int) -> bool:
@@ -162,7 +217,10 @@ class Launcher:
         return env
 
     def _spawn(self, child: Child) -> None:
-        cmd = [sys.executable, "-m", child.spec.module, "--vehicle", child.vehicle,
+        # the router is its own program; every service runs through the service entry point
+        entry = ["-m", ROUTER.module] if child.spec is ROUTER else \
+            ["-m", "sar_app.service", child.spec.module]
+        cmd = [sys.executable, *entry, "--vehicle", child.vehicle,
                *child.extra_args, *self.extra_args.get(child.spec.name, [])]
         logf = open(child.log_path, "ab", buffering=0)
         child.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,

@@ -16,7 +16,7 @@ def main(argv: list[str] | None = None) -> int:
     import signal
     import threading
 
-    from services.common.cli import add_common_run_args, config_from_args
+    from sar_app.cli import add_common_run_args, config_from_args
 
     p = argparse.ArgumentParser(prog="sar router")
     p.add_argument("--vehicle", default="fleet", help=argparse.SUPPRESS)
@@ -29,7 +29,11 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, lambda *_: stop.set())
-    session = open_session(cfg.bus, mode="router", listen=listen, connect=[])
+    acl = None
+    if cfg.bus.security.profile == "acl":
+        from sar_app.router_configs import acl_rules
+        acl = acl_rules(cfg.bus.security.acl_default)
+    session = open_session(cfg.bus, mode="router", listen=listen, connect=[], access_control=acl)
     log.info("zenoh router %s listening on %s", session.zid(), ", ".join(listen))
     stop.wait()
     session.close()

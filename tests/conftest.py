@@ -6,7 +6,6 @@ clash with each other or with a `sar up` running on the same machine.
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -17,20 +16,9 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from services.common.config import SarConfig, load_config  # noqa: E402
-from services.common.launcher import wait_port  # noqa: E402
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from sar_app.config import SarConfig, load_config  # noqa: E402
+from sar_app.launcher import (RouterProcess, free_port, free_udp_port, stop_process,  # noqa: E402,F401
+                              wait_port)  # tests import these from here
 
 
 def bus_config(endpoint: str, **overrides) -> SarConfig:
@@ -42,29 +30,6 @@ def bus_config(endpoint: str, **overrides) -> SarConfig:
         sets.append('run.clock="wall"')
     sets += [f"{k}={v}" for k, v in overrides.items()]
     return load_config(overrides=sets, env={})
-
-
-class RouterProcess:
-    """A real `sar router` in its own process, on its own port."""
-
-    def __init__(self, port: int | None = None):
-        self.port = port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.proc: subprocess.Popen | None = None
-
-    def start(self) -> "RouterProcess":
-        env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "services.common.router", "--listen", self.endpoint],
-            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        if not wait_port("127.0.0.1", self.port, 15):
-            self.stop()
-            raise RuntimeError("router did not start")
-        return self
-
-    def stop(self) -> None:
-        if self.proc:
-            stop_process(self.proc)
 
 
 @pytest.fixture
@@ -86,17 +51,6 @@ def wait_until(pred, timeout: float = 5.0, step: float = 0.02) -> bool:
             return True
         time.sleep(step)
     return False
-
-
-def stop_process(proc: subprocess.Popen, timeout: float = 5.0) -> None:
-    """SIGTERM, then SIGKILL if it is still running after `timeout` s."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 # ---------------------------------------------------------------- tests that start processes

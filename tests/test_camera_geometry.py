@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from services.common.frames import euler_to_quat, quat_to_rotmat
-from services.sim.camera import (CameraRenderer, camera_to_world, encode_jpeg, ground_homography,
-                                 intrinsics, level_pose, mount_rotation, pixel_rays, project_points)
-from services.sim.camera_config import CameraConfig, WorldConfig
-from services.sim.world import generate_world
+from services.shared.camera import CameraRenderer, encode_jpeg, level_pose
+from services.shared.camera_geometry import (camera_to_world, ground_homography, intrinsics,
+                                             mount_rotation, pixel_rays, project_points)
+from services.shared.camera_config import CameraConfig, WorldConfig
+from services.shared.world import generate_world
 
 CLEAN = dict(noise_read_dn=0.0, noise_shot_gain=0.0, vibration_rate_rms_rad_s=0.0,
              optics_blur_sigma_px=0.0)
@@ -221,7 +222,7 @@ def test_bad_render_inputs_are_rejected(plain_world):
 
 
 def test_body_camera_keeps_its_rate_and_publishes_metadata(plain_world):
-    from services.sim.camera import BodyCamera
+    from services.shared.camera import BodyCamera
     cam = BodyCamera(CameraConfig(rate_hz=10.0), plain_world)
     pos, q = level_pose(0, 0, 15.0)
     times = [i * 0.01 for i in range(100)]  # a 100 Hz sim loop for 1 s

@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from services.sim.camera_config import WorldConfig
-from services.sim.world import DISTRACTOR_KINDS, POSES, generate_world
+from services.shared.camera_config import WorldConfig
+from services.shared.world import DISTRACTOR_KINDS, POSES, generate_world
 
 
 @pytest.fixture(scope="module")
@@ -94,8 +94,8 @@ def test_bad_world_config_is_rejected():
 
 @pytest.mark.parametrize("terrain", ["meadow", "dry", "heath"])
 def test_terrains_render_and_oblique_boxes_stay_in_image(terrain):
-    from services.sim.camera import CameraRenderer, level_pose
-    from services.sim.camera_config import CameraConfig
+    from services.shared.camera import CameraRenderer, level_pose
+    from services.shared.camera_config import CameraConfig
     cfg = WorldConfig(size_m=(30.0, 30.0), origin_m=(-15.0, -15.0), scatter_area_m=(-10, -10, 10, 10),
                       n_persons=2, n_distractors=2, terrain=terrain, seed=4, min_object_spacing_m=2.0,
                       sun_elevation_deg=25.0)

@@ -20,7 +20,7 @@ pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py che
 
 PUBLISHER = textwrap.dedent("""
     import sys, time
-    from services.common.config import load_config
+    from sar_app.config import load_config
     from services.common.bus import Bus, open_session
     from services.common.messages import VehicleStateMsg
     mode, endpoint, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
@@ -165,10 +165,21 @@ def test_no_priority_mixes_block_and_drop():
     """zenoh #2584: BLOCK and DROP traffic on one priority can stall each other."""
     by_priority: dict = {}
     for q in [t.qos for t in tp.TOPICS.values()] + [tp.HEALTH]:
-        by_priority.setdefault(int(q.priority), set()).add(int(q.congestion))
+        by_priority.setdefault(q.priority, set()).add(q.congestion)
     assert all(len(modes) == 1 for modes in by_priority.values()), by_priority
-    assert int(tp.TOPICS["setpoint/attitude"].qos.priority) == int(tp.CONTROL.priority)
-    assert int(tp.TOPICS["camera/frame"].qos.priority) != int(tp.TOPICS["state"].qos.priority)
+    assert tp.TOPICS["setpoint/attitude"].qos.priority == tp.CONTROL.priority
+    assert tp.TOPICS["camera/frame"].qos.priority != tp.TOPICS["state"].qos.priority
+
+
+def test_catalog_qos_names_are_zenoh_members():
+    import zenoh
+    from services.common.bus import qos_kwargs
+    for t in tp.TOPICS.values():
+        kw = qos_kwargs(t.qos)
+        assert isinstance(kw["priority"], zenoh.Priority)
+        assert isinstance(kw["congestion_control"], zenoh.CongestionControl)
+    with pytest.raises(ValueError, match="priority one of"):
+        tp.QoS("URGENT", "DROP")
 
 
 def test_architecture_topic_table_is_current():

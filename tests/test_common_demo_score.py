@@ -3,7 +3,7 @@
 verified is listed apart, neither found nor a false alarm; a second report of a found person
 is a duplicate."""
 from services.common import messages as m
-from services.common.demo import MissionRecord, score
+from sar_app.demo import MissionRecord, score
 
 
 def _p(pid, x, y, score_, verified, first_seen=10.0):

@@ -15,9 +15,9 @@ import pytest
 from conftest import REPO, bus_config, free_port, wait_until
 from services.common import messages as m
 from services.common.bus import Bus, open_session
-from services.common.commands import collect_status
-from services.common.config import load_config
-from services.common.launcher import Launcher, ServiceSpec
+from sar_app.commands.stack import collect_status
+from sar_app.config import load_config
+from sar_app.launcher import Launcher, ServiceSpec
 from services.common.recording import Recorder, read_recording, replay
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
@@ -37,7 +37,7 @@ def _live(session) -> set[tuple[str, str]]:
 
 
 def test_status_sees_sigkill_within_2s(cfg):
-    proc = subprocess.Popen([sys.executable, "-m", "probe_service", "--vehicle", "v1"],
+    proc = subprocess.Popen([sys.executable, "-m", "sar_app.service", "probe_service", "--vehicle", "v1"],
                             cwd=REPO, env=_env(cfg))
     session = open_session(cfg.bus, mode="client")
     try:
@@ -56,7 +56,7 @@ def test_status_sees_sigkill_within_2s(cfg):
 
 def test_status_sees_sigstop_within_lease(cfg):
     """A stopped (not dead) process keeps its TCP link open: only the lease expires it."""
-    proc = subprocess.Popen([sys.executable, "-m", "probe_service", "--vehicle", "v2"],
+    proc = subprocess.Popen([sys.executable, "-m", "sar_app.service", "probe_service", "--vehicle", "v2"],
                             cwd=REPO, env=_env(cfg))
     session = open_session(cfg.bus, mode="client")
     try:
@@ -70,7 +70,7 @@ def test_status_sees_sigstop_within_lease(cfg):
 
 
 def test_status_reports_drop_counters(cfg):
-    proc = subprocess.Popen([sys.executable, "-m", "probe_service", "--vehicle", "v0"],
+    proc = subprocess.Popen([sys.executable, "-m", "sar_app.service", "probe_service", "--vehicle", "v0"],
                             cwd=REPO, env=_env(cfg))
     session = open_session(cfg.bus, mode="client")
     try:
@@ -148,7 +148,7 @@ def test_sar_up_ctrl_c_leaves_no_child(tmp_path):
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), SUPPORT])
-    cmd = [sys.executable, "-m", "services.common.cli", "up", "--only", "probe", "--vehicles", "2",
+    cmd = [sys.executable, "-m", "sar_app.cli", "up", "--only", "probe", "--vehicles", "2",
            "--set", f'bus.router_listen=["tcp/127.0.0.1:{port}"]',
            "--set", f'bus.connect=["tcp/127.0.0.1:{port}"]',
            "--set", 'launcher.extra_services=["probe=probe_service"]',
@@ -255,7 +255,7 @@ def test_cli_status_and_echo_against_a_live_bus(cfg):
     env.pop("SAR_CONFIG_JSON")
     connect = cfg.bus.connect[0]
     with Bus(cfg, "sim", "v0") as tx:
-        echo = subprocess.Popen([sys.executable, "-m", "services.common.cli", "echo", "sar/v0/state",
+        echo = subprocess.Popen([sys.executable, "-m", "sar_app.cli", "echo", "sar/v0/state",
                                  "--count", "3", "--connect", connect, "--duration", "20"],
                                 cwd=REPO, env=env, stdout=subprocess.PIPE, text=True)
         # publish until the echo has its 3 and exits: a fixed 2 s head start was not enough for
@@ -269,7 +269,7 @@ def test_cli_status_and_echo_against_a_live_bus(cfg):
         out, _ = echo.communicate(timeout=30)
         lines = [json.loads(x) for x in out.splitlines() if x.startswith("{")]
         assert len(lines) >= 3 and lines[0]["_type"] == "VehicleState"
-        status = subprocess.run([sys.executable, "-m", "services.common.cli", "status", "--json",
+        status = subprocess.run([sys.executable, "-m", "sar_app.cli", "status", "--json",
                                  "--connect", connect], cwd=REPO, env=env, capture_output=True,
                                 text=True, timeout=30)
         rows = json.loads(status.stdout)
@@ -277,7 +277,7 @@ def test_cli_status_and_echo_against_a_live_bus(cfg):
 
 
 def test_detector_instances_per_vehicle_or_shared_pool(tmp_path):
-    from services.common.launcher import SERVICES
+    from sar_app.launcher import SERVICES
     cfg = load_config(overrides=["run.vehicles=5"], env={})
     spec = {s.name: s for s in SERVICES}
     lau = Launcher(cfg, log_dir=tmp_path)

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from services.controller.bench import run_tracking_bench
+from sar_app.bench.tracking import run_tracking_bench
 from services.controller.config import ControllerConfig
 from services.controller.metrics import rdp, tracking_metrics
 from services.controller.trajectories import FigureEight, bench_trajectory
@@ -101,6 +101,6 @@ def test_bench_rejects_bad_arguments():
 
 
 def test_cli_tracking_json(capsys):
-    from services.common.cli import main
+    from sar_app.cli import main
     assert main(["bench", "tracking", "--scenario", "nominal", "--seeds", "0"]) == 2
     assert "seeds" in capsys.readouterr().err

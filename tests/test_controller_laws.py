@@ -9,8 +9,9 @@ from hypothesis import strategies as st
 from services.common.flight import GRAVITY, Reference, VehicleLimits, VehicleState
 from services.common.frames import quat_to_euler, quat_to_rotmat
 from services.controller.config import ControllerConfig
-from services.controller.laws import (extract_thrust_attitude, limit_thrust_vector, make_law, sat_sig,
-                                      sig, thrust_vector_to_setpoint)
+from services.controller.laws import make_law
+from services.shared.position_law import (extract_thrust_attitude, limit_thrust_vector, sat_sig, sig,
+                                          thrust_vector_to_setpoint)
 
 LIM = VehicleLimits(mass_kg=1.5, thrust_max_n=34.0, thrust_min_n=0.12 * 34.0, tilt_max_rad=math.radians(45))
 

@@ -7,9 +7,9 @@ from scipy import signal
 
 from services.common.flight import GRAVITY, Reference, VehicleState
 from services.common.frames import quat_to_rotmat
-from services.controller.config import PidGains
+from services.shared.px4_pid import PidGains
 from services.controller.plant import PointMassParams, PointMassQuad
-from services.controller.px4_pid import Px4PositionControl, constrain_xy
+from services.shared.px4_pid import Px4PositionControl, constrain_xy
 
 
 def _step(axis: int, size: float, seconds: float = 15.0):

@@ -115,7 +115,7 @@ def test_finite_time_convergence_on_the_simulator():
     """2 m offset per horizontal axis and 1 m in z on the 6-DOF simulator with its PX4-like
     inner loop (nominal profile). time_scale 2: the paper's gains, homogeneously slowed to fit
     PX4's default attitude loop (with the printed gains hover limit-cycles at about +-0.3 m)."""
-    from services.sim.airframes import f450_jetson
+    from services.shared.airframes import f450_jetson
     from services.sim.lockstep import simulate
     from services.sim.quadrotor import Quadrotor
     quad = Quadrotor(f450_jetson(), seed=0, disturbances="nominal")

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from services.common.cli import main
+from sar_app.cli import main
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
@@ -16,8 +16,8 @@ def test_bench_fleet_rejects_bad_arguments(argv, capsys):
 
 @pytest.mark.slow
 def test_bench_fleet_one_vehicle_flies_in_real_time():
-    from services.common.bench_fleet import run_fleet
-    from services.common.config import load_config
+    from sar_app.bench.fleet import run_fleet
+    from sar_app.config import load_config
     r = run_fleet(1, load_config(env={}), warmup_s=40, window_s=4, camera_hz=2.0)
     assert r["armed"] == 1 and r["restarts"] == 0 and not r["missing_health"], r
     assert 0.85 <= r["rtf"] <= 1.15, r

@@ -1,6 +1,6 @@
 """docker-compose.yml without a Docker engine: validated by the static Docker Compose v2 binary
 that PyPI's compose-go ships (called directly: its Python wrapper always exits 0), and kept in
-step with services/common/launcher.py SERVICES (names, modules, vehicles) and the one config."""
+step with sar_app/launcher.py SERVICES (names, modules, vehicles) and the one config."""
 from __future__ import annotations
 
 import importlib.util
@@ -14,8 +14,8 @@ import pytest
 
 from conftest import REPO
 from services.common import topics as tp
-from services.common.config import load_config
-from services.common.launcher import SERVICES
+from sar_app.config import load_config
+from sar_app.launcher import SERVICES
 from services.common.security import PROFILES
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
@@ -89,8 +89,9 @@ def test_compose_matches_launcher_services(name):
     assert set(found) == expected
     modules = {s.name: s.module for s in SERVICES}
     for (svc, vehicle), (cname, c) in found.items():
-        # the same command the launcher runs (python -m <module> --vehicle <id>)
-        assert c["command"] == ["python", "-m", modules[svc], "--vehicle", vehicle], cname
+        # the same command the launcher runs (python -m sar_app.service <module> --vehicle <id>)
+        assert c["command"] == ["python", "-m", "sar_app.service", modules[svc], "--vehicle",
+                                vehicle], cname
         assert c["environment"].get("SAR_VEHICLE", vehicle) == vehicle, cname
 
 

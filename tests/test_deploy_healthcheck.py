@@ -18,7 +18,7 @@ def health_check(endpoint: str, *args: str) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
     env["SAR_BUS__CONNECT"] = json.dumps([endpoint])
     env["SAR_BUS__CONNECT_TIMEOUT_MS"] = "1000"
-    return subprocess.run([sys.executable, "-m", "services.common.cli", "health-check", *args],
+    return subprocess.run([sys.executable, "-m", "sar_app.cli", "health-check", *args],
                           cwd=REPO, env=env, capture_output=True, text=True, timeout=30)
 
 

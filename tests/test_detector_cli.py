@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from services.common.cli import main
+from sar_app.cli import main
 from services.detector.config import DetectorConfig
 from services.detector.weights import fetch_pretrained
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from services.common.frames import euler_to_quat
-from services.detector.geolocate import (PoseErrors, camera_pose_from_body, geolocate,
-                                         ground_intersect, mount_rotation)
+from services.detector.geolocate import PoseErrors, geolocate, ground_intersect
+from services.shared.camera_geometry import camera_pose_from_body, mount_rotation
 
 W, H = 1280, 720
 FX = 640.0 / math.tan(math.radians(62.2) / 2)
@@ -21,10 +21,7 @@ def project(p_world, r_wc, c):
     return uv[:, :2] / uv[:, 2:3], pc[:, 2]
 
 
-def test_mount_convention_matches_sim_camera():
-    sim = pytest.importorskip("services.sim.camera")
-    for p in (0.0, 45.0, 90.0):
-        np.testing.assert_allclose(mount_rotation(p), sim.mount_rotation(p), atol=1e-12)
+def test_nadir_mount_convention():
     r = mount_rotation(90.0)
     np.testing.assert_allclose(r[:, 2], [0, 0, -1], atol=1e-12)  # optical axis = body down
     np.testing.assert_allclose(-r[:, 1], [1, 0, 0], atol=1e-12)  # image up = body forward

@@ -13,9 +13,9 @@ from services.detector.geolocate import PoseErrors, box_point, geolocate
 from services.detector.pipeline import FramePipeline, FrameRejected, check_frame
 from services.detector.synth import LabelledFrame, camera_message, footprint_area_m2
 from services.detector.weights import load_detector
-from services.sim.camera import CameraRenderer, level_pose
-from services.sim.camera_config import CameraConfig, WorldConfig
-from services.sim.world import generate_world
+from services.shared.camera import CameraRenderer, level_pose
+from services.shared.camera_config import CameraConfig, WorldConfig
+from services.shared.world import generate_world
 
 import cv2
 

@@ -15,9 +15,9 @@ from services.common import topics as tp
 from services.common.bus import Bus
 from services.common.messages import ServiceHealthMsg
 from services.detector.synth import LabelledFrame, camera_message
-from services.sim.camera import CameraRenderer, level_pose
-from services.sim.camera_config import CameraConfig, WorldConfig
-from services.sim.world import generate_world
+from services.shared.camera import CameraRenderer, level_pose
+from services.shared.camera_config import CameraConfig, WorldConfig
+from services.shared.world import generate_world
 
 import cv2
 
@@ -27,7 +27,7 @@ pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py che
 def _start(cfg, *args, vehicle="v0"):
     env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
     env["SAR_CONFIG_JSON"] = cfg.model_dump_json()
-    return subprocess.Popen([sys.executable, "-m", "services.detector.service", "--vehicle",
+    return subprocess.Popen([sys.executable, "-m", "sar_app.service", "services.detector.service", "--vehicle",
                              vehicle, *args],
                             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
@@ -163,7 +163,7 @@ def test_pool_worker_serves_each_vehicle_apart(cfg):
 @pytest.mark.slow
 def test_bench_detector_pool_json(capsys):
     """The pool-vs-per-vehicle bench end to end, tiny: both modes, real processes."""
-    from services.common.cli import main
+    from sar_app.cli import main
     assert main(["bench", "detector-pool", "--json", "--fleet-size", "2", "--modes", "0,1",
                  "--window", "3", "--camera-hz", "2", "--warmup", "60"]) == 0
     import json

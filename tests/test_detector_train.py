@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.common.cli import main
+from sar_app.cli import main
 from services.detector.boxes import decode_boxes, ssd_anchor_spec, grid_anchors
 from services.detector.config import DetectorConfig
 from services.detector.evaluate import choose_threshold, pr_curve, recall_at_precision

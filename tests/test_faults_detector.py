@@ -17,7 +17,7 @@ import time
 import httpx
 
 from conftest import bus_config, free_port, wait_until
-from ground_station.harness import gs_config
+from sar_app.bench.gs_harness import gs_config
 from services.common import messages as m
 from services.common import topics as tp
 from support.fault_stack import SIGKILL, Chain

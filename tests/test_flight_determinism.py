@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from conftest import free_port, free_udp_port
-from services.common.cpu_hog import cpu_hog
-from services.common.demo import demo_config, run_mission
+from sar_app.bench.cpu_hog import cpu_hog
+from sar_app.demo import demo_config, run_mission
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 

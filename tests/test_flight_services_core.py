@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from services.common.config import SarConfig
+from sar_app.config import SarConfig
 from services.common.messages import AttitudeSetpointMsg, ReferenceMsg, VehicleStateMsg
 from services.controller.service import ControlCore, reference_at, vehicle_limits
 from services.sim.failsafe import FailsafeMode

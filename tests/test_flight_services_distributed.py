@@ -5,8 +5,8 @@ import json
 
 import pytest
 
-from services.common.config import SarConfig
-from services.controller.bench_distributed import run_distributed_bench
+from sar_app.config import SarConfig
+from sar_app.bench.distributed import run_distributed_bench
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 

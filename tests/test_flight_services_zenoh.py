@@ -59,7 +59,7 @@ class Services:
         env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
         env.update(SAR_CONFIG_JSON=self.cfg.model_dump_json(), PYTHONUNBUFFERED="1")
         log = open(self.tmp / f"{name}.log", "wb")
-        p = subprocess.Popen([sys.executable, "-m", f"services.{name}.service", "--vehicle",
+        p = subprocess.Popen([sys.executable, "-m", "sar_app.service", f"services.{name}.service", "--vehicle",
                               vehicle, *args], cwd=REPO, env=env, stdout=log,
                              stderr=subprocess.STDOUT)
         self.procs[name] = p

@@ -14,14 +14,15 @@ import pytest
 import websockets
 
 from conftest import REPO, RouterProcess, bus_config, wait_until
-from ground_station.harness import GroundStationProcess, fake_vehicle, gs_config
+from sar_app.bench.gs_harness import GroundStationProcess, fake_vehicle, gs_config
 from services.common.bus import Bus
+from services.shared.planning.config import PlannerConfig
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 OP = {"Authorization": "Bearer dev-operator"}
 VIEW = {"Authorization": "Bearer dev-viewer"}
-MEADOW = json.loads((REPO / "services/planner/areas/meadow.geojson").read_text())
+MEADOW = json.loads((REPO / "sar_app/areas/meadow.geojson").read_text())
 ENU_BOX = {"type": "FeatureCollection", "frame": "enu", "features": [
     {"type": "Feature", "properties": {"role": "search_area"}, "geometry": {
         "type": "Polygon", "coordinates": [[[0, 0], [120, 0], [120, 80], [0, 80], [0, 0]]]}}]}
@@ -227,6 +228,31 @@ def test_cors_and_openapi(stack):
     spec = c.get("/api/v1/openapi.json").json()
     assert "/api/v1/missions/{mission_id}/{action}" in spec["paths"]
     assert "HTTPBearer" in spec["components"]["securitySchemes"]
+    # the one mission model (services/shared/planning/mission_spec.py), planner-only fields too
+    props = spec["components"]["schemas"]["MissionSpec"]["properties"]
+    assert {"grid_angle_deg", "inspect_altitude_m", "continue_after_find", "crs_enu",
+            "camera", "vehicles"} <= set(props)
+
+
+def test_mission_with_planner_settings_reaches_the_planner(stack):
+    c, obs = stack["client"], stack["obs"]
+    spec = {"name": "angled", "area": ENU_BOX, "grid_angle_deg": 30, "inspect_altitude_m": 10,
+            "continue_after_find": False, "camera": {"focal_length_mm": 3.2}}
+    r = c.post("/api/v1/missions", json=spec, headers=OP)
+    assert r.status_code == 201, r.text
+    mis = r.json()
+    r = c.post(f"/api/v1/missions/{mis['id']}/load", json={"vehicle": ""}, headers=OP)
+    assert r.status_code == 200, r.text
+    cid = r.json()["command_id"]
+    assert wait_until(lambda: any(m.command_id == cid for m in obs.mission), timeout=5)
+    msg = next(m for m in obs.mission if m.command_id == cid)
+    assert msg.args["grid_angle_deg"] == 30 and msg.args["continue_after_find"] is False
+    assert msg.args["camera"]["focal_length_mm"] == 3.2 and msg.args["mission_id"] == mis["id"]
+    # what the planner rebuilds from it
+    from services.planner.service_mission import parse_mission
+    parsed = parse_mission(msg.args, PlannerConfig())
+    assert parsed.cfg.grid_angle_deg == 30 and parsed.cfg.inspect_altitude_m == 10
+    assert parsed.cfg.camera.focal_length_mm == 3.2
 
 
 def test_websocket_stream_rate_and_detection(stack):

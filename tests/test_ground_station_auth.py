@@ -16,7 +16,7 @@ pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py che
 
 def test_minted_token_in_file_has_role_and_secret_is_not_stored(tmp_path):
     f = tmp_path / "tokens.txt"
-    out = subprocess.run([sys.executable, "-m", "services.common.cli", "gs", "token", "--role",
+    out = subprocess.run([sys.executable, "-m", "sar_app.cli", "gs", "token", "--role",
                           "operator", "--subject", "alice", "--file", str(f)], cwd=REPO,
                          capture_output=True, text=True, check=True)
     token = out.stdout.strip()

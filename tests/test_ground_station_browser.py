@@ -13,7 +13,7 @@ import httpx
 import pytest
 
 from conftest import REPO, RouterProcess, bus_config, wait_until
-from ground_station.harness import GroundStationProcess, fake_vehicle, gs_config
+from sar_app.bench.gs_harness import GroundStationProcess, fake_vehicle, gs_config
 from services.common.bus import Bus
 
 CHROMIUM, DRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"

@@ -13,7 +13,7 @@ import pytest
 import websockets
 
 from conftest import RouterProcess, bus_config, wait_until
-from ground_station.harness import GroundStationProcess, fake_vehicle, gs_config
+from sar_app.bench.gs_harness import GroundStationProcess, fake_vehicle, gs_config
 from services.common.bus import Bus
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import HealthCheck, settings
 
 from conftest import RouterProcess, bus_config
-from ground_station.harness import GroundStationProcess, fake_vehicle, gs_config
+from sar_app.bench.gs_harness import GroundStationProcess, fake_vehicle, gs_config
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 

@@ -1,10 +1,10 @@
-"""Stream load (ground_station.bench, the code behind `sar bench gs`): 20 WebSocket clients
+"""Stream load (sar_app.bench.ground_station, the code behind `sar bench gs`): 20 WebSocket clients
 plus one that completes the handshake and never reads, on a real ground station with a fake
 vehicle at 50 Hz. The fast clients keep fresh telemetry at the stream rate; the stalled one is
 dropped (keepalive pings shortened here so that happens within the test)."""
 from __future__ import annotations
 
-from ground_station.bench import run_bench
+from sar_app.bench.ground_station import run_bench
 import pytest
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from conftest import wait_until
-from services.mavlink_gateway.bench import fuzz_frames, fuzz_udp
-from services.mavlink_gateway.link import FrameStats, mavlink, new_parser, parse_datagram
+from sar_app.bench.mavlink import fuzz_frames, fuzz_udp
+from services.shared.mavlink.link import FrameStats, mavlink, new_parser, parse_datagram
 from services.sim.px4_runner import EndpointRunner
 
 from test_mavlink_link import link_cfg, make_gateway
@@ -91,7 +91,7 @@ def test_heartbeat_interval_cannot_be_switched_off():
 
 @pytest.mark.slow
 def test_fuzz_100k_frames_cli():
-    out = subprocess.run([sys.executable, "-m", "services.common.cli", "mavlink", "fuzz",
+    out = subprocess.run([sys.executable, "-m", "sar_app.cli", "mavlink", "fuzz",
                           "--frames", "100000"], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout.strip().splitlines()[-1])
@@ -103,7 +103,7 @@ def test_service_chain_over_zenoh():
     """The gateway SERVICE (own process) between the sim endpoint and a controller on Zenoh:
     states go out as VehicleState, setpoints come back as SET_ATTITUDE_TARGET (the bench's
     chain, briefly; figures are checked by `sar bench mavlink`, not here)."""
-    from services.mavlink_gateway.bench import run_bench
+    from sar_app.bench.mavlink import run_bench
     res = run_bench(duration_s=2.0, warmup_s=0.5)
     assert res["setpoint_hz"] > 20
     assert res["loop_latency_ms"]["median"] is not None and res["loop_latency_ms"]["median"] > 0

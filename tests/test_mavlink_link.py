@@ -13,14 +13,14 @@ import pytest
 from conftest import free_udp_port, wait_until
 from services.common import frames
 from services.common.clock import WallClock
-from services.common.config import load_config
+from sar_app.config import load_config
 from services.common.flight import GRAVITY
 from services.common.messages import AttitudeSetpointMsg
-from services.mavlink_gateway import convert, px4
+from services.shared.mavlink import convert, px4
 from services.mavlink_gateway.gateway import Gateway
-from services.mavlink_gateway.link import (FrameStats, mavlink, new_parser, parse_datagram,
+from services.shared.mavlink.link import (FrameStats, mavlink, new_parser, parse_datagram,
                                            setup_signing, signing_key_bytes)
-from services.sim.airframes import get_airframe
+from services.shared.airframes import get_airframe
 from services.sim.px4_runner import EndpointRunner
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)

@@ -2,7 +2,7 @@
 with its bundled mavsdk_server (the 4.x `mavsdk` wheel is a native binding without it).
 
 Real processes, real sockets, every port the test's own: a Zenoh router and the sim service
-(`python -m services.sim.service`, sim.link "mavlink", camera off, run.speed x1: MAVSDK expects
+(`python -m sar_app.service services.sim.service`, sim.link "mavlink", camera off, run.speed x1: MAVSDK expects
 real time) on 127.0.0.1; mavsdk_server listens for the sim on `udpin://127.0.0.1:<gateway_port>`
 (where the sim streams, as PX4 SITL streams to 14540) and serves gRPC on a port it picks itself
 (`-p 0`, read back from its log). The flight: connect, health (local / global position, home,
@@ -101,7 +101,7 @@ class SimProcess:
         env.update(SAR_CONFIG_JSON=cfg.model_dump_json(), PYTHONUNBUFFERED="1")
         self._log = open(log_path, "wb")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "services.sim.service", "--vehicle", "v0"], cwd=REPO, env=env,
+            [sys.executable, "-m", "sar_app.service", "services.sim.service", "--vehicle", "v0"], cwd=REPO, env=env,
             stdout=self._log, stderr=subprocess.STDOUT)
 
     def stop(self) -> None:

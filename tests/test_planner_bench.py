@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from shapely import LineString
 
-from services.common.cli import main
-from services.planner.commands import AREAS_DIR, bench_areas
-from services.planner.config import PlannerConfig
+from sar_app.cli import main
+from sar_app.commands.planner import AREAS_DIR, bench_areas
+from services.shared.planning.config import PlannerConfig
 from services.planner.coverage import trajectory_coverage
 from services.planner.fleet import partition_area, reassign_lanes
-from services.planner.plan import build_plan
+from services.shared.planning.plan import build_plan
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
@@ -41,7 +41,7 @@ def test_coverage_counts_only_fine_enough_gsd():
                                cell_m=2.0)
     assert grid.fraction < 0.01
     # A camera pitched 45 deg forward looks 15 m ahead at 15 m, with a coarser GSD there.
-    from services.planner.camera import Camera
+    from services.shared.planning.camera import Camera
     cam = Camera(mount_pitch_deg=45.0)
     centre = cam.footprint_polygon([0, 0, 15], [1, 0, 0, 0]).mean(axis=0)
     assert centre[0] > 15 and abs(centre[1]) < 1e-6

@@ -10,12 +10,12 @@ import pymap3d
 import pytest
 from shapely import LineString, Point
 
-from services.planner.areas import GeoPoint, SearchArea
-from services.planner.camera import Camera
-from services.planner.config import PlannerConfig
-from services.planner.energy import EnergyBudgetError, EnergyModel
-from services.planner.patterns import make_pattern
-from services.planner.plan import build_plan, plan_sorties
+from services.shared.planning.areas import GeoPoint, SearchArea
+from services.shared.planning.camera import Camera
+from services.shared.planning.config import PlannerConfig
+from services.shared.planning.energy import EnergyBudgetError, EnergyModel
+from services.shared.planning.patterns import make_pattern
+from services.shared.planning.plan import build_plan, plan_sorties
 
 CFG = PlannerConfig()
 HOME = GeoPoint(47.0512, 8.3076, 430.0)

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from services.common.flight import VehicleState
-from services.planner.areas import SearchArea
-from services.planner.config import PlannerConfig
+from services.shared.planning.areas import SearchArea
+from services.shared.planning.config import PlannerConfig
 from services.planner.mission import COMMANDS, MissionInputs, MissionManager, State
-from services.planner.plan import build_plan
-from services.planner.trajectory import attitude_from_reference
+from services.shared.planning.plan import build_plan
+from services.shared.planning.trajectory import attitude_from_reference
 
 DT = 0.1
 READY = MissionInputs(autopilot_ready=True, services_ready=True)

@@ -14,7 +14,7 @@ from test_planner_service_support import SMALL_AREA, Observer, Proc, run_config
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 PLANNER = "services.planner.service"
-VEHICLE = "services.planner.service_pointmass"
+VEHICLE = "tests.support.service_pointmass"
 
 
 def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_path):

@@ -16,7 +16,7 @@ import pytest
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 PLANNER = "services.planner.service"
-VEHICLE = "services.planner.service_pointmass"
+VEHICLE = "tests.support.service_pointmass"
 
 
 class Recorder:
@@ -152,7 +152,7 @@ def test_commands_refused_with_reasons(router, tmp_path):
         refused("load", "self-intersecting", crs_enu=True, area={
             "type": "Polygon", "coordinates": [[[0, 0], [50, 50], [50, 0], [0, 50], [0, 0]]]})
         refused("load", "altitude", "outside", area=SMALL_AREA, crs_enu=True, altitude_m=500.0)
-        refused("load", "unknown mission argument", "colour", area=SMALL_AREA, crs_enu=True,
+        refused("load", "colour: unknown field", "colour", area=SMALL_AREA, crs_enu=True,
                 colour="red")
         refused("load", "latitude", area={"type": "Polygon", "coordinates": [
             [[8.0, 95.0], [8.001, 95.0], [8.001, 95.001], [8.0, 95.0]]]})

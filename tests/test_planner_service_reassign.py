@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from services.common.flight import VehicleState
-from services.planner.config import PlannerConfig
+from services.shared.planning.config import PlannerConfig
 from services.planner.coverage import CoverageGrid
 from services.planner.fleet import reassign_lanes
 from services.planner.mission import MissionInputs, MissionManager, State
-from services.planner.patterns import NoFlyRouter
+from services.shared.planning.patterns import NoFlyRouter
 from services.planner.service_mission import parse_mission, plan_vehicles
-from services.planner.trajectory import attitude_from_reference
+from services.shared.planning.trajectory import attitude_from_reference
 
 DT = 0.1
 READY = MissionInputs(autopilot_ready=True, services_ready=True)
@@ -132,15 +132,19 @@ def test_return_from_a_stale_reference():
 
 
 @pytest.mark.parametrize("args, msg", [
-    ({}, "needs an area"),
-    ({"area": AREA, "crs_enu": True, "speed": 3}, "unknown mission argument"),
-    ({"area": AREA, "crs_enu": "yes"}, "crs_enu must be true or false"),
-    ({"area": AREA, "crs_enu": True, "home": [91, 0]}, "out of range"),
-    ({"area": AREA, "crs_enu": True, "altitude_m": "high"}, "altitude_m must be a number"),
-    ({"area": AREA, "crs_enu": True, "overlap": 0.99}, "mission settings invalid"),
+    ({}, "area: Field required"),
+    ({"area": AREA, "crs_enu": True, "speed": 3}, "speed: unknown field"),
+    ({"area": AREA, "crs_enu": "yes"}, "crs_enu: Input should be a valid boolean"),
+    ({"area": AREA, "crs_enu": True, "home": [91, 0]}, "home.lat: Input should be less than"),
+    ({"area": AREA, "crs_enu": True, "altitude_m": "high"}, "altitude_m: Input should be a valid"),
+    ({"area": AREA, "crs_enu": True, "side_overlap": 0.99}, "side_overlap: Input should be less"),
+    ({"area": AREA, "crs_enu": True, "altitude_m": 200}, "mission settings invalid"),
     ({"area": AREA, "crs_enu": True, "vehicles": ["v0", "v0"]}, "twice"),
     ({"area": AREA, "crs_enu": True, "vehicles": ["Fleet"]}, "bad vehicle id"),
-    ({"area": "square"}, "GeoJSON object"),
+    ({"area": AREA, "crs_enu": True, "vehicles": 0}, "count must be 1..32"),
+    ({"area": "square"}, "area: Input should be a valid dictionary"),
+    ({"area": {"coordinates": []}}, "GeoJSON object"),
+    ("square", "must be a map"),
 ])
 def test_mission_args_rejected(args, msg):
     with pytest.raises(ValueError, match=msg):
@@ -151,7 +155,7 @@ def test_mission_args_applied_and_latlon_home():
     area = {"type": "Polygon", "coordinates": [[[8.5, 47.0], [8.5008, 47.0], [8.5008, 47.0005],
                                                 [8.5, 47.0005], [8.5, 47.0]]]}
     spec = parse_mission({"area": area, "home": [46.9999, 8.4999], "altitude_m": 12,
-                          "overlap": 0.4, "speed_mps": 4, "pattern": "spiral"}, PlannerConfig())
+                          "side_overlap": 0.4, "speed_mps": 4, "pattern": "spiral"}, PlannerConfig())
     assert spec.cfg.altitude_m == 12 and spec.cfg.side_overlap == 0.4
     assert spec.cfg.limits.search_speed_mps == 4 and spec.cfg.pattern == "spiral"
     assert spec.area.home.lat == 46.9999
@@ -173,8 +177,20 @@ def test_ground_station_args_form():
     assert spec.cfg.front_overlap == base.front_overlap and spec.cfg.pattern == base.pattern
     assert spec.cfg.camera.focal_length_mm == 3.5 and spec.vehicles is None
     assert spec.area.home.alt == 400.0 and spec.area.name == "meadow"
-    with pytest.raises(ValueError, match="mission settings invalid"):
+    with pytest.raises(ValueError, match="camera.lens: unknown field"):
         parse_mission({"area": area, "camera": {"lens": 3}}, base)
+
+
+def test_planner_only_settings_reach_the_plan():
+    """grid_angle_deg, inspect_altitude_m, continue_after_find and a vehicle count: fields the
+    ground station's API used to refuse, one model now."""
+    spec = parse_mission({"area": AREA, "crs_enu": True, "grid_angle_deg": 30.0,
+                          "inspect_altitude_m": 10.0, "continue_after_find": False,
+                          "vehicles": 2}, PlannerConfig())
+    assert spec.cfg.grid_angle_deg == 30.0 and spec.cfg.inspect_altitude_m == 10.0
+    assert spec.cfg.continue_after_find is False and spec.vehicles == ["v0", "v1"]
+    plan = plan_vehicles(spec, ["v0"])["v0"]
+    assert plan.search.grid_angle_deg == pytest.approx(30.0)
 
 
 def test_own_bus_outage_is_not_a_vehicle_loss():
@@ -185,7 +201,7 @@ def test_own_bus_outage_is_not_a_vehicle_loss():
     import math
     from types import SimpleNamespace
 
-    from services.planner.config import PlannerServiceSettings
+    from services.shared.planning.config import PlannerServiceSettings
     from services.planner.service import PlannerService
 
     links = {"routers": []}

@@ -10,7 +10,7 @@ import time
 import pytest
 
 from conftest import bus_config, free_port, free_udp_port, wait_until
-from services.common.launcher import SERVICES, Launcher
+from sar_app.launcher import SERVICES, Launcher
 from test_planner_service_support import SMALL_AREA, Observer
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)

@@ -39,7 +39,7 @@ class Proc:
         env["PYTHONUNBUFFERED"] = "1"
         self.log_path = log_dir / f"{module.rsplit('.', 1)[-1]}-{vehicle}.log"
         self.logf = open(self.log_path, "wb")
-        self.p = subprocess.Popen([sys.executable, "-m", module, "--vehicle", vehicle, *args],
+        self.p = subprocess.Popen([sys.executable, "-m", "sar_app.service", module, "--vehicle", vehicle, *args],
                                   cwd=REPO, env=env, stdout=self.logf, stderr=subprocess.STDOUT)
 
     def kill(self) -> None:

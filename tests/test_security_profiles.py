@@ -15,10 +15,11 @@ import pytest
 from cryptography import x509
 
 from conftest import REPO, free_port, wait_until
+from sar_app import router_configs
 from services.common import security
 from services.common.bus import Bus, open_session
-from services.common.certs import make_dev_certs
-from services.common.config import load_config
+from sar_app.certs import make_dev_certs
+from sar_app.config import load_config
 from services.common.messages import DetectionBatchMsg, MissionCommandMsg
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
@@ -36,7 +37,7 @@ def certs(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def creds(tmp_path_factory) -> tuple[Path, dict]:
     path = tmp_path_factory.mktemp("secrets") / "users.txt"
-    users = security.make_dev_credentials(path)
+    users = router_configs.make_dev_credentials(path)
     return path, users
 
 
@@ -53,7 +54,11 @@ def sec_config(endpoint: str, profile: str, certs_dir: Path | None = None,
 
 
 def open_router(cfg):
-    return open_session(cfg.bus, mode="router", listen=cfg.bus.router_listen, connect=[])
+    """A router session as sar_app.router opens one (with the generated ACL under acl)."""
+    sec = cfg.bus.security
+    acl = router_configs.acl_rules(sec.acl_default) if sec.profile == "acl" else None
+    return open_session(cfg.bus, mode="router", listen=cfg.bus.router_listen, connect=[],
+                        access_control=acl)
 
 
 def pubsub_works(a, b, key="sar/v0/probe") -> bool:
@@ -83,7 +88,7 @@ def test_dev_certs_chain_and_names(certs, tmp_path):
 
 
 def test_sar_certs_command(tmp_path):
-    from services.common.cli import main
+    from sar_app.cli import main
     out, cred = tmp_path / "c", tmp_path / "s" / "users.txt"
     assert main(["certs", "--out", str(out), "--credentials", str(cred)]) == 0
     assert sorted(p.name for p in out.iterdir()) == sorted(
@@ -183,8 +188,8 @@ def test_service_exits_with_auth_error_message(creds):
     try:
         child_cfg = load_config(overrides=[f'bus.connect=["{ep}"]',
                                            f"bus.connect_timeout_ms={TIMEOUT_MS}"], env={})
-        code = ("import sys; from services.common.service import service_main; "
-                "sys.exit(service_main('detector', lambda ctx: None, argv=['--vehicle','v0']))")
+        code = ("import sys; from sar_app.service import service_main; "
+                "sys.exit(service_main('tests.support.probe_service', ['--vehicle', 'v0']))")
         env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
         env["SAR_CONFIG_JSON"] = child_cfg.model_dump_json()
         t0 = time.monotonic()
@@ -214,7 +219,7 @@ def shipped_router_config(profile: str, certs: Path | None, credentials: Path | 
     if certs and "tls" in tr["link"]:
         for k, v in tr["link"]["tls"].items():
             if isinstance(v, str):
-                tr["link"]["tls"][k] = v.replace(security.CONTAINER_CERTS, str(certs))
+                tr["link"]["tls"][k] = v.replace(router_configs.CONTAINER_CERTS, str(certs))
     return conf
 
 
@@ -257,7 +262,7 @@ def test_acl_denies_detector_commands_allows_its_detections(creds):
         assert wait_until(lambda: bool(got["commands"]), timeout=3)
         assert [c.issued_by for c in got["commands"]] == ["gs"]
         # presence still works through the ACL: the health-check query sees the detector
-        from services.common.certs import health_check
+        from sar_app.certs import health_check
         hc = health_check(cfg, "detector", "v0")
         assert hc["alive"] is True
         assert health_check(cfg, "controller", "v0")["alive"] is False
@@ -268,7 +273,7 @@ def test_acl_denies_detector_commands_allows_its_detections(creds):
 
 
 def test_acl_rules_follow_the_catalog():
-    acl = security.acl_rules()
+    acl = router_configs.acl_rules()
     rules = {r["id"]: r for r in acl["rules"]}
     assert "sar/fleet/mission/command" in rules["publish-ground_station"]["key_exprs"]
     assert "sar/*/autopilot/command" in rules["publish-planner"]["key_exprs"]
@@ -282,7 +287,7 @@ def test_acl_rules_follow_the_catalog():
 def test_shipped_router_configs_match_generator():
     for profile in security.PROFILES:
         shipped = (REPO / "deploy" / "zenoh" / f"router-{profile}.json5").read_text()
-        assert shipped == security.router_config_text(profile), (
+        assert shipped == router_configs.router_config_text(profile), (
             f"deploy/zenoh/router-{profile}.json5 is stale: run "
             f"`sar security router-config --out deploy/zenoh`")
 

@@ -8,10 +8,11 @@ import time
 import numpy as np
 
 from conftest import free_port, wait_until
-from services.common import security
+from sar_app import router_configs
+from services.common.security import OPERATOR_USER
 from services.common.bus import Bus
-from services.common.config import load_config
-from services.common.launcher import SERVICES, Launcher
+from sar_app.config import load_config
+from sar_app.launcher import SERVICES, Launcher
 from services.common.messages import ReferenceMsg
 import pytest
 
@@ -20,7 +21,7 @@ pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py che
 
 def test_sim_and_controller_fly_under_acl(tmp_path):
     creds = tmp_path / "users.txt"
-    security.make_dev_credentials(creds)
+    router_configs.make_dev_credentials(creds)
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = load_config(overrides=[
         f'bus.connect=["{ep}"]', f'bus.router_listen=["{ep}"]', 'bus.security.profile="acl"',
@@ -37,7 +38,7 @@ def test_sim_and_controller_fly_under_acl(tmp_path):
         for b in (planner, intruder):    # references stamped in the sim's (lockstep) time
             b.clock.attach(b)
         op_cfg = cfg.model_copy(deep=True)
-        op_cfg.bus.security.user = security.OPERATOR_USER
+        op_cfg.bus.security.user = OPERATOR_USER
         operator = Bus(op_cfg, "status", "fleet", liveliness=False, health=False)
         truth = operator.latest("truth", "v0")
         refs: list[ReferenceMsg] = []

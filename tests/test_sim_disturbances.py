@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from services.common.flight import GRAVITY, AttitudeThrust
-from services.sim.airframes import f450_jetson
+from services.shared.airframes import f450_jetson
 from services.sim.config import DisturbanceProfile, GustConfig, SimConfig, WindConfig
 from services.sim.disturbances import Disturbances, DrydenTurbulence, GustTrain, dryden_scales
 from services.sim.quadrotor import Quadrotor

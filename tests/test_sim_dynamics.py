@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from services.common.flight import GRAVITY, AttitudeThrust
-from services.sim.airframes import f450_jetson, get_airframe, px4_sih_quadx
+from services.shared.airframes import f450_jetson, get_airframe, px4_sih_quadx
 from services.sim.config import SimConfig
 from services.sim.quadrotor import Quadrotor
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from services.common.flight import Reference
-from services.sim.commands import bench_sim, figure_eight_reference
+from sar_app.commands.sim import bench_sim, figure_eight_reference
 from services.sim.failsafe import FailsafeMode, HoldLandLaw, SetpointLossFailsafe
 from services.sim.lockstep import FlightLog, simulate
 from services.sim.quadrotor import Quadrotor
@@ -108,7 +108,7 @@ def test_bench_sim_reports_rtf():
 
 
 def test_sim_config_in_the_one_config():
-    from services.common.config import load_config
+    from sar_app.config import load_config
     cfg = load_config(env={}, overrides=["sim.physics_hz=1000", "sim.disturbances=outdoor"])
     assert cfg.sim.physics_hz == 1000 and cfg.sim.profiles["outdoor"].mass_factor == 1.15
     with pytest.raises(ValueError, match="rate_loop_hz"):

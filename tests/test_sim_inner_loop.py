@@ -6,7 +6,7 @@ import pytest
 
 from services.common.flight import GRAVITY, AttitudeThrust
 from services.common.frames import euler_to_quat
-from services.sim.airframes import f450_jetson, px4_sih_quadx
+from services.shared.airframes import f450_jetson, px4_sih_quadx
 from services.sim.config import InnerLoopConfig
 from services.sim.inner_loop import attitude_rate_setpoint, mix, pack_inner_params
 from services.sim.quadrotor import Quadrotor

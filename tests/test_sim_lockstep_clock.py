@@ -9,7 +9,7 @@ import pytest
 
 from services.common.camera_trigger import CameraTrigger
 from services.common.clock import LockstepClock, WallClock, make_clock
-from services.common.config import load_config
+from sar_app.config import load_config
 from services.sim.lockstep_clock import CeilingPacer, LockstepGates
 
 

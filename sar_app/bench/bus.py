@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -25,27 +24,22 @@ import time
 import msgpack
 
 from services.common import topics as tp
-from services.common.bus import Bus, open_session
-from services.common.config import load_config
+from services.common.bus import Bus, open_session, qos_kwargs
+from sar_app.config import load_config
 from services.common.messages import BenchPingMsg, CameraFrameMsg
+from sar_app.launcher import free_port
 
 FRAME_BYTES = 100_000
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _echo_main(endpoint: str) -> int:
     cfg = load_config(env={})
     session = open_session(cfg.bus, mode="peer", listen=[endpoint], connect=[])
     bus = Bus(cfg, "bench_echo", session=session, liveliness=False, health=False)
-    raw_pong = session.declare_publisher("bench/raw/pong", **tp.STATE.kwargs())
+    raw_pong = session.declare_publisher("bench/raw/pong", **qos_kwargs(tp.STATE))
     session.declare_subscriber("bench/raw/ping", lambda s: raw_pong.put(
         msgpack.packb(msgpack.unpackb(s.payload.to_bytes()), use_bin_type=True)))
-    bytes_pong = session.declare_publisher("bench/bytes/pong", **tp.STATE.kwargs())
+    bytes_pong = session.declare_publisher("bench/bytes/pong", **qos_kwargs(tp.STATE))
     session.declare_subscriber("bench/bytes/ping", lambda s: bytes_pong.put(s.payload.to_bytes()))
     sar_pong = bus.publisher(key="bench/sar/pong", msg_type=BenchPingMsg, qos=tp.STATE)
     bus.subscribe("bench/sar/ping", BenchPingMsg, lambda k, m: sar_pong.put(m))
@@ -72,7 +66,7 @@ def _echo_main(endpoint: str) -> int:
 
     session.declare_subscriber("bench/raw/frame", on_raw_frame)
     bus.subscribe("bench/sar/frame", CameraFrameMsg, on_sar_frame)
-    result = session.declare_publisher("bench/result", **tp.COMMAND.kwargs())
+    result = session.declare_publisher("bench/result", **qos_kwargs(tp.COMMAND))
 
     def on_done(sample):
         mode = sample.payload.to_bytes().decode()
@@ -89,8 +83,8 @@ def _echo_main(endpoint: str) -> int:
 
 
 def run_bench(n_rtt: int = 2000, frame_seconds: float = 2.0) -> dict:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    echo = subprocess.Popen([sys.executable, "-m", "services.common.bench_bus", "--echo", endpoint],
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    echo = subprocess.Popen([sys.executable, "-m", "sar_app.bench.bus", "--echo", endpoint],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         if echo.stdout.readline().strip() != "ready":
@@ -106,9 +100,9 @@ def run_bench(n_rtt: int = 2000, frame_seconds: float = 2.0) -> dict:
 
         session.declare_subscriber("bench/raw/pong", on_raw_pong)
         session.declare_subscriber("bench/bytes/pong", lambda s: got.set())
-        bytes_ping = session.declare_publisher("bench/bytes/ping", **tp.STATE.kwargs())
+        bytes_ping = session.declare_publisher("bench/bytes/ping", **qos_kwargs(tp.STATE))
         bus.subscribe("bench/sar/pong", BenchPingMsg, lambda k, m: got.set())
-        raw_ping = session.declare_publisher("bench/raw/ping", **tp.STATE.kwargs())
+        raw_ping = session.declare_publisher("bench/raw/ping", **qos_kwargs(tp.STATE))
         sar_ping = bus.publisher(key="bench/sar/ping", msg_type=BenchPingMsg, qos=tp.STATE)
         ping = BenchPingMsg(pos=[1.5, -2.25, 15.0], vel=[3.0, 0.1, -0.2],
                             q=[0.99, 0.01, -0.02, 0.1], omega=[0.01, 0.02, 0.03], blob=b"x" * 64)
@@ -145,8 +139,8 @@ def run_bench(n_rtt: int = 2000, frame_seconds: float = 2.0) -> dict:
             res_ev.set()
 
         session.declare_subscriber("bench/result", on_result)
-        done = session.declare_publisher("bench/done", **tp.COMMAND.kwargs())
-        raw_frame = session.declare_publisher("bench/raw/frame", **tp.BULK.kwargs())
+        done = session.declare_publisher("bench/done", **qos_kwargs(tp.COMMAND))
+        raw_frame = session.declare_publisher("bench/raw/frame", **qos_kwargs(tp.BULK))
         sar_frame = bus.publisher(key="bench/sar/frame", msg_type=CameraFrameMsg, qos=tp.BULK)
         frame = CameraFrameMsg(frame_id=1, jpeg=os.urandom(FRAME_BYTES - 200), width=1280,
                                height=720, K=[900.0, 0, 640, 0, 900, 360, 0, 0, 1])

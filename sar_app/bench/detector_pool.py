@@ -48,10 +48,11 @@ def _frames(n: int):
 def run_mode(n_vehicles: int, workers: int, base_cfg, frames, camera_hz: float,
              warmup_s: float, window_s: float, log=lambda s: None) -> dict:
     from services.common import topics as tp
-    from services.common.bench_fleet import _cpu_seconds, _free_port
+    from sar_app.bench.fleet import _cpu_seconds
+    from sar_app.launcher import free_port
     from services.common.bus import Bus
-    from services.common.launcher import SERVICES, Launcher
-    port = _free_port()
+    from sar_app.launcher import SERVICES, Launcher
+    port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     cfg = base_cfg.model_copy(deep=True)
     cfg.run.vehicles = n_vehicles
@@ -146,8 +147,8 @@ def run_mode(n_vehicles: int, workers: int, base_cfg, frames, camera_hz: float,
 
 
 def cmd_bench_detector_pool(args) -> int:
-    from services.common.bench_fleet import comma_ints
-    from services.common.cli import config_from_args
+    from sar_app.bench.fleet import comma_ints
+    from sar_app.cli import config_from_args
     modes = comma_ints(args.modes, "--modes", 0, 32, "worker counts (0 = one detector per vehicle)")
     if args.fleet_size < 1 or args.window <= 0 or args.warmup <= 0 or args.camera_hz <= 0:
         raise ValueError("--fleet-size >= 1; --window, --warmup and --camera-hz > 0")
@@ -169,7 +170,7 @@ def cmd_bench_detector_pool(args) -> int:
 
 
 def add_commands(sub, bench) -> None:
-    from services.common.cli import add_common_run_args
+    from sar_app.cli import add_common_run_args
     p = bench.add_parser("detector-pool", help="one detector per vehicle vs a shared pool: "
                          "frames/s per vehicle, latency, CPU, memory")
     p.add_argument("--fleet-size", type=int, default=3, help="vehicles (cameras) to serve")

@@ -4,10 +4,10 @@ processes over Zenoh, in real time (or x --speed), against the same flight in pr
     sar bench distributed [--law sfthosmc] [--scenario outdoor] [--seed 0] [--duration 60]
                           [--speed 1] [--json]
 
-1. In process: services.controller.bench.fly_one (lockstep, the tracking bench's reference,
+1. In process: sar_app.bench.tracking.fly_one (lockstep, the tracking bench's reference,
    seed, scenario and law), RMSE per axis on the true position.
 2. Distributed: a router, `services.sim.service` (sim.link = "zenoh", camera off) and
-   `services.controller.service --law LAW` as their own processes (services.common.launcher);
+   `services.controller.service --law LAW` as their own processes (sar_app.launcher);
    this process plays the planner, publishing the same reference at 50 Hz sim (the planner's
    rate; the controller extrapolates it to each state's stamp), and records the sim's `truth`
    at 100 Hz. The run's epoch is set a few seconds ahead so that the sim's physics starts at
@@ -23,25 +23,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import socket
 import sys
 import tempfile
 import threading
 import time
 
 import numpy as np
+from sar_app.launcher import free_port
 
 LEAD_S = 12.0  # wall seconds between launch and sim time 0 (imports, numba loading: ~7 s loaded)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def in_process_rmse(cfg, law: str, scenario: str, seed: int, duration_s: float) -> np.ndarray:
-    from services.controller.bench import fly_one
+    from sar_app.bench.tracking import fly_one
     from services.controller.trajectories import bench_trajectory
     ref = bench_trajectory()
     log = fly_one(law, scenario, seed, cfg.sim.airframe, cfg.controller, ref, duration_s)
@@ -53,11 +47,11 @@ def distributed_flight(cfg, law: str, scenario: str, seed: int, duration_s: floa
                        log_dir: str | None = None, lead_s: float = LEAD_S) -> dict:
     """Fly the services; returns rmse, samples and both services' last health info."""
     from services.common.bus import Bus
-    from services.common.launcher import Launcher, ServiceSpec
+    from sar_app.launcher import Launcher, ServiceSpec
     from services.common.messages import ReferenceMsg, ServiceHealthMsg
     from services.controller.trajectories import bench_trajectory
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     run_cfg = cfg.model_copy(deep=True)
     run_cfg.bus.connect = [endpoint]
     run_cfg.bus.router_listen = [endpoint]
@@ -131,7 +125,7 @@ def distributed_flight(cfg, law: str, scenario: str, seed: int, duration_s: floa
 def run_distributed_bench(cfg, law: str = "sfthosmc", scenario: str = "outdoor", seed: int = 0,
                           duration_s: float = 60.0, speed: float = 1.0,
                           lead_s: float = LEAD_S) -> dict:
-    from services.controller.bench import SCENARIOS
+    from sar_app.bench.tracking import SCENARIOS
     from services.controller.laws import LAW_NAMES
     from services.controller.trajectories import bench_trajectory
     if law not in LAW_NAMES:
@@ -159,7 +153,7 @@ def run_distributed_bench(cfg, law: str = "sfthosmc", scenario: str = "outdoor",
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    from services.common.cli import config_from_args
+    from sar_app.cli import config_from_args
     cfg = config_from_args(args)
     try:
         res = run_distributed_bench(cfg, args.law, args.scenario, cfg.run.seed, args.duration,
@@ -182,7 +176,7 @@ def _cmd(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub, bench) -> None:
-    from services.common.cli import add_common_run_args
+    from sar_app.cli import add_common_run_args
     from services.controller.laws import LAW_NAMES
     p = bench.add_parser("distributed", help="sim and controller services over Zenoh in real "
                                              "time against the in-process flight (RMSE)")

@@ -7,7 +7,7 @@ real bus, what the sim + gateway + detector + planner of one vehicle would, at t
   ConfirmedPerson after the third,
 - answers autopilot commands (hold/rtl/land) with a CommandAck; hold stops it.
 
-`python -m ground_station.fake_vehicle --vehicle v0` (config from SAR_CONFIG_JSON / --set), or
+`python -m sar_app.bench.fake_vehicle --vehicle v0` (config from SAR_CONFIG_JSON / --set), or
 `sar gs fake-vehicle`. Used by the ground-station tests and `sar bench gs`.
 """
 from __future__ import annotations
@@ -128,7 +128,7 @@ class FakeVehicle:
 
 
 def main(argv=None) -> int:
-    from services.common.cli import add_common_run_args, config_from_args
+    from sar_app.cli import add_common_run_args, config_from_args
     p = argparse.ArgumentParser(prog="fake_vehicle", description=__doc__.splitlines()[0])
     p.add_argument("--vehicle", default="v0")
     p.add_argument("--rate", type=float, default=50.0, help="state rate [Hz]")

@@ -21,22 +21,16 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import tempfile
 import threading
 import time
 
+from sar_app.launcher import free_port
 from services.common import topics as tp
 from services.common.messages import (AutopilotCommandMsg, AutopilotStatusMsg, DecodeError,
                                       ReferenceMsg, ServiceHealthMsg)
 
 BENCH_SERVICES = ("sim", "mavlink_gateway", "controller")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _cpu_seconds(pids: list[int]) -> float:
@@ -102,8 +96,8 @@ class _MiniPlanner(threading.Thread):
 def run_fleet(n: int, base_cfg, warmup_s: float, window_s: float, camera_hz: float,
               log=lambda s: None) -> dict:
     from services.common.bus import Bus
-    from services.common.launcher import SERVICES, Launcher
-    port = _free_port()
+    from sar_app.launcher import SERVICES, Launcher
+    port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     cfg = base_cfg.model_copy(deep=True)
     cfg.run.vehicles = n
@@ -211,7 +205,7 @@ def comma_ints(text, flag: str, lo: int, hi: int, what: str) -> list[int]:
 
 def cmd_bench_fleet(args) -> int:
     import sys
-    from services.common.cli import config_from_args
+    from sar_app.cli import config_from_args
     counts = comma_ints(args.vehicles_list, "--n", 1, 32, "vehicle counts")
     if args.window <= 0 or args.warmup <= 0:
         raise ValueError("--window and --warmup must be > 0 seconds")
@@ -229,7 +223,7 @@ def cmd_bench_fleet(args) -> int:
 
 
 def add_commands(sub, bench) -> None:
-    from services.common.cli import add_common_run_args
+    from sar_app.cli import add_common_run_args
     p = bench.add_parser("fleet", help="N vehicles (sim + gateway + controller each): real-time "
                          "factor, control rate, bus messages/s, CPU per vehicle")
     p.add_argument("--n", dest="vehicles_list", default="1,2,4,8",

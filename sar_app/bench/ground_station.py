@@ -21,9 +21,10 @@ import httpx
 import numpy as np
 import websockets
 
-from ground_station.harness import GroundStationProcess, RouterProc, fake_vehicle, gs_config
+from sar_app.bench.gs_harness import GroundStationProcess, fake_vehicle, gs_config
+from sar_app.launcher import RouterProcess
 from services.common.clock import Clock, WallClock
-from services.common.config import load_config
+from sar_app.config import load_config
 
 
 def _stalled_client(host: str, port: int, token: str) -> socket.socket:
@@ -83,7 +84,7 @@ def run_bench(clients: int = 20, stalled: int = 1, vehicles: int = 2, duration_s
     base = load_config(env={}, overrides=['run.clock="wall"'])
     base.run.epoch = time.time()
     tmp = Path(workdir or tempfile.mkdtemp(prefix="sar_bench_gs_"))
-    router = RouterProc(base).start()
+    router = RouterProcess().start()
     procs = []
     try:
         cfg = base.model_copy(deep=True)

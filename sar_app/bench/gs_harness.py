@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -12,15 +11,10 @@ from pathlib import Path
 
 import httpx
 
-from services.common.config import SarConfig
+from sar_app.config import SarConfig
+from sar_app.launcher import free_port
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _env(cfg: SarConfig) -> dict:
@@ -62,7 +56,7 @@ class Proc:
 
 class GroundStationProcess(Proc):
     def __init__(self, cfg: SarConfig, log_path: Path | None = None):
-        super().__init__(["-m", "ground_station.service"], cfg, log_path)
+        super().__init__(["-m", "sar_app.service", "ground_station.service"], cfg, log_path)
         gs = cfg.ground_station
         self.url = f"http://{gs.host}:{gs.port}"
 
@@ -85,7 +79,7 @@ class GroundStationProcess(Proc):
 
 def fake_vehicle(cfg: SarConfig, vehicle: str = "v0", rate: float = 50.0,
                  det_period: float = 2.0, log_path: Path | None = None) -> Proc:
-    return Proc(["-m", "ground_station.fake_vehicle", "--vehicle", vehicle, "--rate", str(rate),
+    return Proc(["-m", "sar_app.bench.fake_vehicle", "--vehicle", vehicle, "--rate", str(rate),
                  "--det-period", str(det_period)], cfg, log_path).start()
 
 
@@ -97,20 +91,3 @@ def gs_config(base: SarConfig, db_path: str | Path, port: int | None = None,
                                                "db_path": str(db_path), **gs_overrides})
     cfg.ground_station = gs
     return cfg
-
-
-class RouterProc(Proc):
-    """A zenoh router (services.common.router) listening on its own loopback port."""
-
-    def __init__(self, cfg: SarConfig, port: int | None = None):
-        self.port = port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        super().__init__(["-m", "services.common.router", "--listen", self.endpoint], cfg)
-
-    def start(self, timeout: float = 15.0):
-        super().start()
-        from services.common.launcher import wait_port
-        if not wait_port("127.0.0.1", self.port, timeout):
-            self.stop()
-            raise RuntimeError("router did not start")
-        return self

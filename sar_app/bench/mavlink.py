@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.mavlink_gateway.link import mavlink, new_parser
+from services.shared.mavlink.link import mavlink, new_parser
+from sar_app.launcher import RouterProcess, free_port, stop_process
 
 REPO = Path(__file__).resolve().parents[2]
 FLOOD_RATES = {"ATTITUDE_QUATERNION": 100, "LOCAL_POSITION_NED": 100, "ATTITUDE": 100,
@@ -110,24 +111,17 @@ def fuzz_udp(addr: tuple[str, int], n: int, seed: int = 0, sysid: int = 1,
 
 # --------------------------------------------------------------------------- bench
 
-def _free_port(kind=socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run_bench(duration_s: float = 10.0, warmup_s: float = 3.0, fuzz: int = 0) -> dict:
     from services.common.bus import Bus
-    from services.common.config import load_config
+    from sar_app.config import load_config
     from services.common.flight import GRAVITY
-    from services.common.launcher import wait_port
     from services.common.messages import AttitudeSetpointMsg
-    from services.sim.airframes import get_airframe
+    from services.shared.airframes import get_airframe
     from services.sim.px4_runner import EndpointRunner
 
-    zport = _free_port(socket.SOCK_STREAM)
-    endpoint = f"tcp/127.0.0.1:{zport}"
-    ports = [_free_port() for _ in range(4)]
+    router = RouterProcess()
+    endpoint = router.endpoint
+    ports = [free_port(socket.SOCK_DGRAM) for _ in range(4)]
     sets = [f'bus.connect=["{endpoint}"]', f'bus.router_listen=["{endpoint}"]',
             f"mavlink_gateway.gateway_port={ports[0]}", f"mavlink_gateway.autopilot_port={ports[1]}",
             f"mavlink_gateway.gcs_port={ports[2]}", f"mavlink_gateway.gcs_bind_port={ports[3]}"]
@@ -139,13 +133,10 @@ def run_bench(duration_s: float = 10.0, warmup_s: float = 3.0, fuzz: int = 0) ->
     procs = []
     runner = bus = None
     try:
-        procs.append(subprocess.Popen([sys.executable, "-m", "services.common.router", "--listen",
-                                       endpoint], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                                      stderr=subprocess.DEVNULL))
-        if not wait_port("127.0.0.1", zport, 15):
-            raise RuntimeError("zenoh router did not start")
+        router.env = env
+        router.start()
         runner = EndpointRunner(cfg, record_setpoints=True).start()
-        procs.append(subprocess.Popen([sys.executable, "-m", "services.mavlink_gateway.service",
+        procs.append(subprocess.Popen([sys.executable, "-m", "sar_app.service", "services.mavlink_gateway.service",
                                        "--vehicle", "v0"], cwd=REPO, env=env,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         bus = Bus(cfg, "bench_controller", "v0", liveliness=False, health=False)
@@ -209,11 +200,8 @@ def run_bench(duration_s: float = 10.0, warmup_s: float = 3.0, fuzz: int = 0) ->
             time.sleep(0.05)
             bus.close()
         for p in reversed(procs):
-            p.terminate()
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+            stop_process(p)
+        router.stop()
         if runner is not None:
             runner.stop()
 

@@ -27,7 +27,7 @@ AIRFRAMES = ("f450_jetson", "px4_sih_quadx")
 def sim_available() -> bool:
     try:
         return all(importlib.util.find_spec(m) is not None for m in
-                   ("services.sim.quadrotor", "services.sim.lockstep", "services.sim.airframes"))
+                   ("services.sim.quadrotor", "services.sim.lockstep", "services.shared.airframes"))
     except ModuleNotFoundError:
         return False
 
@@ -54,7 +54,7 @@ def _log_to_dict(log) -> dict[str, np.ndarray]:
 def fly_one(law_name: str, scenario: str, seed: int, airframe: str, cfg: ControllerConfig,
             reference, duration_s: float) -> dict[str, np.ndarray]:
     if sim_available():
-        from services.sim import airframes as af_mod
+        from services.shared import airframes as af_mod
         from services.sim.lockstep import simulate
         from services.sim.quadrotor import Quadrotor
         af = getattr(af_mod, airframe)()

@@ -6,8 +6,8 @@ import json
 
 
 def _tracking(args: argparse.Namespace) -> int:
-    from services.common.cli import config_from_args
-    from services.controller.bench import format_table, run_tracking_bench
+    from sar_app.cli import config_from_args
+    from sar_app.bench.tracking import format_table, run_tracking_bench
     cfg = config_from_args(args).controller
     res = run_tracking_bench(scenario=args.scenario, seeds=args.seeds, airframe=args.airframe,
                              cfg=cfg, plots_dir=args.plots)
@@ -22,13 +22,13 @@ def _control_rate(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from services.common.cli import config_from_args
+    from sar_app.cli import config_from_args
     from services.common.flight import VehicleState
     from services.controller.laws import LAW_NAMES, make_law
     from services.controller.trajectories import bench_trajectory
     cfg = config_from_args(args).controller
     try:
-        from services.sim.airframes import f450_jetson
+        from services.shared.airframes import f450_jetson
         limits = f450_jetson().limits()
     except ImportError:
         from services.controller.plant import PointMassQuad
@@ -52,7 +52,7 @@ def _control_rate(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub, bench) -> None:
-    from services.common.cli import add_common_run_args
+    from sar_app.cli import add_common_run_args
     p = bench.add_parser("tracking", help="fly sfthosmc / PX4-PID replica / sign SMC on the bench "
                                           "trajectory under identical seeds (Table 1)")
     p.add_argument("--scenario", choices=["nominal", "outdoor"], default="outdoor")

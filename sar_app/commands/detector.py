@@ -11,7 +11,7 @@ import time
 
 
 def _cfg(args, bench: bool = False):
-    from services.common.cli import config_from_args
+    from sar_app.cli import config_from_args
     cfg = config_from_args(args).detector
     if bench:
         cfg.threads = cfg.bench_threads
@@ -280,9 +280,9 @@ def cmd_bench_detector(args) -> int:
 
 
 def cmd_bench_camera(args) -> int:
-    """The sim camera's cost: world generation, render and JPEG (services.sim.camera)."""
-    from services.common.cli import config_from_args
-    from services.sim.camera import bench_camera
+    """The sim camera's cost: world generation, render and JPEG (services.shared.camera)."""
+    from sar_app.cli import config_from_args
+    from services.shared.camera import bench_camera
     sim = config_from_args(args).sim
     out = bench_camera(n_frames=args.frames, altitude=args.altitude, world_cfg=sim.world,
                        camera_cfg=sim.camera)
@@ -291,7 +291,7 @@ def cmd_bench_camera(args) -> int:
 
 
 def add_commands(sub, bench) -> None:
-    from services.common.cli import add_common_run_args
+    from sar_app.cli import add_common_run_args
 
     p = sub.add_parser("detect", help="detect persons in images")
     p.add_argument("images", nargs="+", metavar="IMAGE")

@@ -3,7 +3,7 @@
   sar gs token --role operator --subject alice [--file tokens.txt]
       mint a token; with --file, append `role subject sha256:<digest>` to that tokens file
       (point ground_station.tokens_file at it); the secret itself is printed once, never stored
-  sar gs serve            the service in the foreground (same as python -m ground_station.service)
+  sar gs serve            the service in the foreground (same as python -m sar_app.service ground_station.service)
   sar gs fake-vehicle     a stand-in vehicle publishing state/detections/persons on the bus
   sar bench gs [--json]   stream load: 20 clients + 1 that never reads; staleness figures
 """
@@ -32,18 +32,17 @@ def cmd_token(args) -> int:
 
 
 def cmd_serve(args) -> int:
-    from ground_station.service import run
-    from services.common.service import service_main
-    return service_main("ground_station", run, argv=args.rest, fleet_level=True)
+    from sar_app.service import service_main
+    return service_main("ground_station.service", args.rest)
 
 
 def cmd_fake_vehicle(args) -> int:
-    from ground_station.fake_vehicle import main
+    from sar_app.bench.fake_vehicle import main
     return main(args.rest)
 
 
 def cmd_bench(args) -> int:
-    from ground_station.bench import run_bench
+    from sar_app.bench.ground_station import run_bench
     res = run_bench(args.clients, args.stalled, args.vehicles, args.duration, args.rate)
     if args.json:
         print(json.dumps(res))

@@ -6,8 +6,8 @@ import json
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from services.common.cpu_hog import cpu_hog
-    from services.mavlink_gateway.bench import run_bench
+    from sar_app.bench.cpu_hog import cpu_hog
+    from sar_app.bench.mavlink import run_bench
     runs = {"quiet": run_bench(duration_s=args.duration, fuzz=args.fuzz)}
     if args.hog:
         # side by side in one run: the same chain beside `--hog` busy-loop processes
@@ -31,8 +31,8 @@ def _fuzz(args: argparse.Namespace) -> int:
     """Fuzz the sim endpoint and a gateway (in this process) and report what they counted."""
     import time
 
-    from services.common.config import load_config
-    from services.mavlink_gateway.bench import _free_port, fuzz_udp
+    from sar_app.config import load_config
+    from sar_app.bench.mavlink import _free_port, fuzz_udp
     from services.mavlink_gateway.gateway import Gateway
     from services.sim.px4_runner import EndpointRunner
     ports = [_free_port() for _ in range(4)]

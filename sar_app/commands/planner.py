@@ -6,13 +6,14 @@ import sys
 import time
 from pathlib import Path
 
-AREAS_DIR = Path(__file__).parent / "areas"
+AREAS_DIR = Path(__file__).resolve().parents[1] / "areas"  # sample search areas (GeoJSON)
 
 
 def add_commands(sub, bench) -> None:
-    from services.common.cli import add_common_run_args
+    from sar_app.cli import add_common_run_args
     p = sub.add_parser("plan", help="plan a search over an area (GeoJSON or QGC .plan)")
-    p.add_argument("area", help="GeoJSON or QGroundControl .plan file")
+    p.add_argument("area", help="GeoJSON or QGroundControl .plan file, or a mission spec (JSON "
+                   "with an \"area\": the ground station's and the planner's MissionSpec)")
     p.add_argument("--altitude", type=float, help="search altitude [m] (planner.altitude_m)")
     p.add_argument("--pattern", choices=("parallel", "spiral", "expanding_square"))
     p.add_argument("--vehicles-split", type=int, default=1, dest="fleet",
@@ -30,17 +31,33 @@ def add_commands(sub, bench) -> None:
 
 
 def _cfg(args):
-    from services.common.cli import config_from_args
+    from sar_app.cli import config_from_args
     return config_from_args(args).planner
 
 
+def _mission_spec(path: str):
+    """The MissionSpec in `path` when it holds one (a JSON object with an "area"), else None."""
+    from services.shared.planning.mission_spec import parse_mission_spec
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or "area" not in data:
+        return None
+    return parse_mission_spec(data)
+
+
 def cmd_plan(args) -> int:
-    from services.planner.areas import SearchArea
+    from services.shared.planning.areas import SearchArea
     from services.planner.coverage import trajectory_coverage
     from services.planner.fleet import partition_area
-    from services.planner.plan import build_plan
+    from services.shared.planning.plan import build_plan
     cfg = _cfg(args)
-    area = SearchArea.load(args.area)
+    spec = _mission_spec(args.area)
+    if spec is not None:
+        area, cfg = spec.search_area(), spec.planner_config(cfg)
+    else:
+        area = SearchArea.load(args.area)
     alt = args.altitude if args.altitude is not None else (area.altitude_hint_m or cfg.altitude_m)
     pattern = args.pattern or cfg.pattern
     if args.fleet > 1:
@@ -93,7 +110,7 @@ def write_png(area, plans, path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from services.planner.areas import as_polygons
+    from services.shared.planning.areas import as_polygons
     fig, ax = plt.subplots(figsize=(8, 7))
     for poly in as_polygons(area.polygon):
         x, y = poly.exterior.xy
@@ -121,7 +138,7 @@ def write_png(area, plans, path) -> None:
 
 def bench_areas():
     """The fixed bench set: name -> (SearchArea, home_xy)."""
-    from services.planner.areas import SearchArea
+    from services.shared.planning.areas import SearchArea
     return {
         "rectangle_200x150": (SearchArea.from_enu(
             [(0, 0), (200, 0), (200, 150), (0, 150)], name="rectangle_200x150"), (-10.0, -10.0)),
@@ -139,7 +156,7 @@ def bench_areas():
 def bench_coverage(cfg) -> dict:
     from services.planner.coverage import trajectory_coverage
     from services.planner.fleet import partition_area
-    from services.planner.plan import build_plan
+    from services.shared.planning.plan import build_plan
     out = {"areas": {}, "fleet": {}}
     for name, (area, home) in bench_areas().items():
         res = {}

@@ -84,7 +84,7 @@ def bench_sim(duration_s: float = 60.0, law_name: str = "sfthosmc", profile: str
 
 
 def add_commands(sub, bench) -> None:
-    from services.common.cli import add_common_run_args, config_from_args
+    from sar_app.cli import add_common_run_args, config_from_args
     p = bench.add_parser("sim", help="simulator real-time factor, one vehicle, in process")
     add_common_run_args(p)
     p.add_argument("--json", action="store_true", help="print JSON only")

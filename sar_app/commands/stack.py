@@ -7,7 +7,7 @@ import sys
 import threading
 import time
 
-from services.common.cli import add_common_run_args, config_from_args
+from sar_app.cli import add_common_run_args, config_from_args
 
 
 def _bus_args(p, run_flags: bool = True) -> None:
@@ -35,7 +35,7 @@ def _wait_for_signal() -> threading.Event:
 
 # ------------------------------------------------------------------------------------ up
 def cmd_up(args) -> int:
-    from services.common.launcher import Launcher, stack_services
+    from sar_app.launcher import Launcher, stack_services
     if args.autopilot:
         # fly a real PX4 (SITL or hardware): the gateway talks to it, the sim only renders the
         # camera from the gateway's state
@@ -226,15 +226,14 @@ def cmd_config(args) -> int:
 
 
 def cmd_service(args) -> int:
-    import runpy
-    from services.common.launcher import SERVICES
+    from sar_app.launcher import SERVICES
+    from sar_app.service import service_main
     spec = {s.name: s for s in SERVICES}.get(args.name)
-    if spec is None or not spec.available():
-        print(f"unknown or not yet built service {args.name!r}", file=sys.stderr)
+    if spec is None:
+        print(f"unknown service {args.name!r}; known: {sorted(s.name for s in SERVICES)}",
+              file=sys.stderr)
         return 2
-    sys.argv = [spec.module, *args.rest]
-    runpy.run_module(spec.module, run_name="__main__")
-    return 0
+    return service_main(spec.module, args.rest)
 
 
 def add_commands(sub, bench) -> None:
@@ -247,7 +246,7 @@ def add_commands(sub, bench) -> None:
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("router", help="run a zenoh router (what `sar up` starts first)")
-    p.set_defaults(func=lambda a: __import__("services.common.router", fromlist=["main"]).main(
+    p.set_defaults(func=lambda a: __import__("sar_app.router", fromlist=["main"]).main(
         a.rest))
     p.add_argument("rest", nargs="*")
 

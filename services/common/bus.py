@@ -24,17 +24,26 @@ import zenoh
 
 from services.common import topics as tp
 from services.common.clock import Clock, make_clock
-from services.common.config import BusConfig, SarConfig
+from services.common.config import BusConfig, ProcessConfig
 from services.common.messages import DecodeError, Message, ServiceHealthMsg
 
 log = logging.getLogger("sar.bus")
 M = TypeVar("M", bound=Message)
 
 
+def qos_kwargs(qos: tp.QoS) -> dict:
+    """declare_publisher's keyword arguments for a catalog QoS."""
+    return {"priority": getattr(zenoh.Priority, qos.priority),
+            "congestion_control": getattr(zenoh.CongestionControl, qos.congestion),
+            "express": qos.express}
+
+
 def zenoh_config(bus: BusConfig, mode: str | None = None, listen: list[str] | None = None,
-                 connect: list[str] | None = None, user: str | None = None) -> zenoh.Config:
+                 connect: list[str] | None = None, user: str | None = None,
+                 access_control: dict | None = None) -> zenoh.Config:
     """`user`: the login name under a userpass/acl security profile when bus.security.user
-    is empty (Bus passes its service name)."""
+    is empty (Bus passes its service name); `access_control`: a router's ACL under the acl
+    profile (services.common.security.security_settings)."""
     mode = mode or bus.mode
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"bus.mode must be client, peer or router, not {mode!r}")
@@ -63,7 +72,7 @@ def zenoh_config(bus: BusConfig, mode: str | None = None, listen: list[str] | No
         from services.common.security import apply_security, check_endpoints
         check_endpoints(sec, list(connect), "connect")
         check_endpoints(sec, list(listen), "listen")
-        apply_security(conf, sec, mode, user)
+        apply_security(conf, sec, mode, user, access_control)
     return conf
 
 
@@ -119,7 +128,7 @@ class _Counters:
 class TypedPublisher(Generic[M]):
     def __init__(self, bus: "Bus", key: str, msg_type: type[M], qos: tp.QoS):
         self.key, self.msg_type, self._bus = key, msg_type, bus
-        self._pub = bus.session.declare_publisher(key, **qos.kwargs())
+        self._pub = bus.session.declare_publisher(key, **qos_kwargs(qos))
         self._seq = itertools.count(1)  # next() is atomic in CPython: no lock needed
         self._tx = bus.counters.tx
 
@@ -174,7 +183,7 @@ class Latest(Generic[M]):
 class Bus:
     """One service's view of the bus. Use as a context manager or call close()."""
 
-    def __init__(self, cfg: SarConfig, service: str, vehicle: str = tp.FLEET,
+    def __init__(self, cfg: ProcessConfig, service: str, vehicle: str = tp.FLEET,
                  clock: Clock | None = None, session: zenoh.Session | None = None,
                  liveliness: bool = True, health: bool = True, **session_kw):
         self.cfg, self.service, self.vehicle = cfg, service, vehicle
@@ -194,7 +203,7 @@ class Bus:
         self._health_thread = None
         if health:
             self._health_pub = self.session.declare_publisher(
-                tp.health_key(vehicle, service), **tp.HEALTH.kwargs())
+                tp.health_key(vehicle, service), **qos_kwargs(tp.HEALTH))
             self._health_thread = threading.Thread(target=self._health_loop, daemon=True,
                                                    name=f"health-{service}")
             self._health_thread.start()

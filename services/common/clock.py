@@ -1,6 +1,6 @@
 """Sim time: one clock abstraction for every process of a run (ROS's /clock + use_sim_time).
 
-    clock = make_clock(cfg)            # what service_main hands every service as ctx.clock
+    clock = make_clock(cfg)            # what serve() hands every service as ctx.clock
     t = clock.now()                    # sim seconds
     clock.wait_until(t + 0.02, stop)   # until sim time reaches t + 0.02 (or stop, or a wall cap)
 

@@ -102,13 +102,18 @@ def euler_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
     ])
 
 
+def quat_to_yaw(q) -> float:
+    """Quaternion [w, x, y, z] -> the ZYX Euler yaw (heading, rad), quat_to_euler's third."""
+    w, x, y, z = q
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
 def quat_to_euler(q) -> tuple[float, float, float]:
     """Quaternion [w, x, y, z] -> ZYX Euler (roll, pitch, yaw) in rad."""
     w, x, y, z = q
     roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return roll, pitch, yaw
+    return roll, pitch, quat_to_yaw(q)
 
 
 # Rotation taking FRD-body/NED-world attitude to FLU-body/ENU-world attitude:

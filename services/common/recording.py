@@ -18,6 +18,7 @@ from typing import BinaryIO, Iterator
 import msgpack
 import zenoh
 
+from services.common.bus import qos_kwargs
 from services.common.topics import qos_for_key
 
 FORMAT = "sar-rec"
@@ -103,7 +104,7 @@ def replay(session: zenoh.Session, path: str | Path, speed: float = 1.0,
             time.sleep(delay)
         pub = pubs.get(key)
         if pub is None:
-            pub = pubs[key] = session.declare_publisher(key, **qos_for_key(key).kwargs())
+            pub = pubs[key] = session.declare_publisher(key, **qos_kwargs(qos_for_key(key)))
         pub.put(payload)
         n += 1
     for pub in pubs.values():

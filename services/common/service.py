@@ -1,37 +1,30 @@
-"""What every service process shares: argument parsing, config, logging, bus, clean stop.
+"""What every service process shares: its context, logging, bus, clean stop.
 
-A service module defines `run(ctx: ServiceContext) -> None`, which loops until
-`ctx.stopping` is set, and ends with
-
-    if __name__ == "__main__":
-        sys.exit(service_main("controller", run))
-
-The launcher starts it as `python -m services.<name>.service --vehicle v0` with the run's
-merged config in SAR_CONFIG_JSON. SIGTERM / SIGINT set `ctx.stopping`; the bus (liveliness
-token, health) is closed on the way out.
+A service module defines `NAME`, `run(ctx: ServiceContext) -> None`, which loops until
+`ctx.stopping` is set, and optionally `add_args(parser)` and `FLEET_LEVEL = True`. The process
+entry point is the application's: `python -m sar_app.service services.<name>.service --vehicle
+v0` parses the arguments, composes the run's config (SAR_CONFIG_JSON, --set) and calls `serve`.
+SIGTERM / SIGINT set `ctx.stopping`; the bus (liveliness token, health) is closed on the way out.
 """
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import signal
 import sys
 import threading
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
-from services.common import topics as tp
 from services.common.bus import Bus
 from services.common.clock import Clock, make_clock
-from services.common.config import SarConfig
 
 
 @dataclass
 class ServiceContext:
     name: str
     vehicle: str
-    cfg: SarConfig
+    cfg: Any           # the run's whole config (sar_app.config.SarConfig)
     bus: Bus
     clock: Clock
     stopping: threading.Event
@@ -48,24 +41,9 @@ def setup_logging(name: str, vehicle: str, level: str | None = None) -> logging.
     return logging.getLogger(f"sar.{name}")
 
 
-def service_main(name: str, run: Callable[[ServiceContext], None],
-                 argv: list[str] | None = None, fleet_level: bool = False,
-                 add_args: Callable[[argparse.ArgumentParser], None] | None = None) -> int:
-    from services.common.cli import add_common_run_args, config_from_args
-
-    parser = argparse.ArgumentParser(prog=f"sar service {name}")
-    parser.add_argument("--vehicle", default=os.environ.get("SAR_VEHICLE", "v0"))
-    add_common_run_args(parser)
-    if add_args:
-        add_args(parser)
-    args, rest = parser.parse_known_args(argv)
-    vehicle = tp.FLEET if fleet_level else tp.check_vehicle_id(args.vehicle)
-    log = setup_logging(name, vehicle)
-    try:
-        cfg = config_from_args(args)
-    except ValueError as exc:
-        log.error("%s", exc)
-        return 2
+def serve(name: str, vehicle: str, cfg: Any, run: Callable[[ServiceContext], None],
+          log: logging.Logger, argv: list[str], args: Any = None) -> int:
+    """Run one service until SIGTERM / SIGINT: clock, bus (liveliness, health), then `run`."""
     stopping = threading.Event()
 
     def on_signal(signum, _frame):
@@ -82,7 +60,7 @@ def service_main(name: str, run: Callable[[ServiceContext], None],
         return 3
     if clock.lockstep:
         clock.attach(bus)   # sim time from the clock owner's `clock` topic
-    ctx = ServiceContext(name, vehicle, cfg, bus, clock, stopping, log, rest)
+    ctx = ServiceContext(name, vehicle, cfg, bus, clock, stopping, log, argv)
     ctx.args = args  # type: ignore[attr-defined]
     log.info("up (pid %d, %s clock, speed %s)", os.getpid(), cfg.run.clock,
              f"x{cfg.run.speed:g}" if cfg.run.speed > 0 else "unlimited")

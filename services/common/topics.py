@@ -22,7 +22,6 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-import zenoh
 
 from services.common import messages as m
 
@@ -40,33 +39,40 @@ def vehicle_ids(n: int) -> list[str]:
     return [f"v{i}" for i in range(n)]
 
 
+# zenoh's priorities, highest first, and congestion controls, by their zenoh.Priority /
+# zenoh.CongestionControl member names: the catalog is data, services.common.bus maps it to
+# zenoh, so a library that reads the catalog needs no zenoh.
+PRIORITIES = ("REAL_TIME", "INTERACTIVE_HIGH", "INTERACTIVE_LOW", "DATA_HIGH", "DATA",
+              "DATA_LOW", "BACKGROUND")
+CONGESTION = ("DROP", "BLOCK")
+
+
 @dataclass(frozen=True)
 class QoS:
-    priority: zenoh.Priority
-    congestion: zenoh.CongestionControl
+    priority: str
+    congestion: str
     express: bool = False
 
-    def kwargs(self) -> dict:
-        return {"priority": self.priority, "congestion_control": self.congestion,
-                "express": self.express}
+    def __post_init__(self):
+        if self.priority not in PRIORITIES or self.congestion not in CONGESTION:
+            raise ValueError(f"QoS({self.priority!r}, {self.congestion!r}): priority one of "
+                             f"{PRIORITIES}, congestion one of {CONGESTION}")
 
     def describe(self) -> str:
-        p = str(self.priority).split(".")[-1]
-        c = str(self.congestion).split(".")[-1]
-        return f"{p}/{c}" + ("/express" if self.express else "")
+        return f"{self.priority}/{self.congestion}" + ("/express" if self.express else "")
 
 
-CONTROL = QoS(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.DROP, True)
-STATE = QoS(zenoh.Priority.INTERACTIVE_HIGH, zenoh.CongestionControl.DROP, True)
-COMMAND = QoS(zenoh.Priority.INTERACTIVE_LOW, zenoh.CongestionControl.BLOCK)
-RESULT = QoS(zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.BLOCK)
+CONTROL = QoS("REAL_TIME", "DROP", True)
+STATE = QoS("INTERACTIVE_HIGH", "DROP", True)
+COMMAND = QoS("INTERACTIVE_LOW", "BLOCK")
+RESULT = QoS("DATA_HIGH", "BLOCK")
 # Lockstep progress: on the results' priority and FIFO behind them, so that a detector's
 # persons reach the bus before the ack that lets time move past their frame; express (no
 # batching delay: every lockstep tick waits for some ack)
-LOCKSTEP = QoS(zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.BLOCK, True)
-STATUS = QoS(zenoh.Priority.DATA, zenoh.CongestionControl.DROP)
-BULK = QoS(zenoh.Priority.DATA_LOW, zenoh.CongestionControl.DROP)
-HEALTH = QoS(zenoh.Priority.BACKGROUND, zenoh.CongestionControl.DROP)
+LOCKSTEP = QoS("DATA_HIGH", "BLOCK", True)
+STATUS = QoS("DATA", "DROP")
+BULK = QoS("DATA_LOW", "DROP")
+HEALTH = QoS("BACKGROUND", "DROP")
 
 
 @dataclass(frozen=True)

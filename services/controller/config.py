@@ -1,5 +1,5 @@
 """Tunables of services/controller: one section (`[controller]`) of the project's one config
-(services.common.config). Every tunable has a documented default here, none lives in code.
+(sar_app.config). Every tunable has a documented default here, none lives in code.
 
 Gains are per axis [x, y, z] in the ENU world frame (z up). Laws output a desired acceleration
 (m/s^2) that the shared extraction in `services.controller.laws` turns into thrust + attitude.
@@ -9,6 +9,8 @@ from __future__ import annotations
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from services.shared.px4_pid import PidGains
 
 Vec3 = list[float]
 
@@ -54,31 +56,6 @@ class SfthosmcGains(BaseModel):
     @classmethod
     def _check3(cls, v, info):
         return _positive3(info.field_name, v)
-
-
-class PidGains(BaseModel):
-    """PX4 mc_pos_control defaults as read off PX4 SITL (PX4-FACTS.md). *_ACC gains map velocity
-    error [m/s] to acceleration [m/s^2]; thrust is acceleration * MPC_THR_HOVER / g."""
-    model_config = ConfigDict(extra="forbid")
-    mpc_xy_p: float = Field(0.95, ge=0.0)
-    mpc_z_p: float = Field(1.0, ge=0.0)
-    mpc_xy_vel_p_acc: float = Field(1.8, gt=0.0)
-    mpc_xy_vel_i_acc: float = Field(0.4, ge=0.0)
-    mpc_xy_vel_d_acc: float = Field(0.2, ge=0.0)
-    mpc_z_vel_p_acc: float = Field(4.0, gt=0.0)
-    mpc_z_vel_i_acc: float = Field(2.0, ge=0.0)
-    mpc_z_vel_d_acc: float = Field(0.0, ge=0.0)
-    mpc_thr_min: float = Field(0.12, ge=0.0, le=1.0, description="normalised thrust floor")
-    mpc_thr_max: float = Field(1.0, gt=0.0, le=1.0, description="normalised thrust ceiling")
-    mpc_thr_xy_marg: float = Field(0.3, ge=0.0, le=1.0, description="horizontal thrust margin")
-    mpc_tiltmax_air_deg: float = Field(45.0, gt=0.0, lt=90.0)
-    mpc_xy_vel_max: float = Field(12.0, gt=0.0, description="m/s")
-    mpc_z_vel_max_up: float = Field(3.0, gt=0.0, description="m/s")
-    mpc_z_vel_max_dn: float = Field(1.5, gt=0.0, description="m/s")
-    mpc_veld_lp_hz: float = Field(5.0, gt=0.0, description="low-pass on the velocity derivative (D term)")
-    # None: take the hover thrust from the airframe (m g / thrust_max), what PX4's hover-thrust
-    # estimator converges to on the nominal vehicle. A number: fixed MPC_THR_HOVER (0..1).
-    mpc_thr_hover: float | None = Field(None, gt=0.0, lt=1.0)
 
 
 class SmcGains(BaseModel):

@@ -1,6 +1,6 @@
 """The position-controller service: state + reference in, attitude + thrust setpoints out.
 
-    python -m services.controller.service --vehicle v0 [--law sfthosmc|pid|smc]
+    python -m sar_app.service services.controller.service --vehicle v0 [--law sfthosmc|pid|smc]
 
 Subscribes its vehicle's `state` (VehicleState) and `reference` (Reference), runs the law
 (services.controller.laws.make_law; default controller.law) at controller.control_hz in SIM time
@@ -36,8 +36,11 @@ import numpy as np
 from services.common.flight import AttitudeThrust, Reference, VehicleState
 from services.common.frames import euler_to_quat, quat_to_euler
 from services.common.messages import AttitudeSetpointMsg, ReferenceMsg, VehicleStateMsg
-from services.common.service import ServiceContext, service_main
+from services.common.service import ServiceContext
 from services.controller.laws import LAW_NAMES, make_law
+
+
+NAME = "controller"
 
 MODES = ("idle", "hold", "track")
 
@@ -163,11 +166,11 @@ class ControlCore:
 
 def vehicle_limits(cfg):
     """The NOMINAL airframe's limits (the controller does not know the true mass)."""
-    from services.sim.airframes import get_airframe
+    from services.shared.airframes import get_airframe
     return get_airframe(cfg.sim.airframe).limits(cfg.sim.thr_min, cfg.sim.tilt_max_deg)
 
 
-def _add_args(parser) -> None:
+def add_args(parser) -> None:
     parser.add_argument("--law", choices=LAW_NAMES, default=None,
                         help="position law (default: controller.law from the config)")
 
@@ -364,7 +367,3 @@ def run(ctx: ServiceContext) -> None:
         if w - w_last >= 1.0:
             loop.report(max(sim_now() - t_last, 1e-9))
             w_last, t_last = w, sim_now()
-
-
-if __name__ == "__main__":
-    raise SystemExit(service_main("controller", run, add_args=_add_args))

@@ -28,7 +28,7 @@ import numpy as np
 
 from services.common.flight import Reference, VehicleLimits, VehicleState
 from services.controller.config import SfthosmcGains
-from services.controller.laws import PositionLaw, sat_sig
+from services.shared.position_law import PositionLaw, sat_sig
 
 
 def effective_gains(g: SfthosmcGains) -> tuple[np.ndarray, ...]:

@@ -13,7 +13,7 @@ import numpy as np
 
 from services.common.flight import Reference, VehicleLimits, VehicleState
 from services.controller.config import SmcGains
-from services.controller.laws import PositionLaw
+from services.shared.position_law import PositionLaw
 
 
 class SignSmc(PositionLaw):

@@ -1,5 +1,5 @@
 """Tunables of services/detector: one section (`[detector]`) of the project's one config
-(services.common.config). Every tunable has a documented default here, none lives in code."""
+(sar_app.config). Every tunable has a documented default here, none lives in code."""
 from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator

@@ -2,13 +2,12 @@
 and the uncertainty of that point from pose, attitude, time-skew and pixel errors.
 
 Frames (services/common/frames.py: world ENU, body FLU, q = [w, x, y, z] body -> world):
-- Camera optical frame (OpenCV, the same as services/sim/camera.py and CameraFrameMsg.cam_q):
+- Camera optical frame (OpenCV, the same as services/shared/camera_geometry.py and CameraFrameMsg.cam_q):
   x right in the image, y down in the image, z forward along the optical axis. Pixel (u, v)
   with centres at integer coordinates; the ray of a pixel is K^-1 [u, v, 1] in that frame.
-- Body -> optical: mount pitch p (deg, positive DOWN from the body's forward axis):
-      R_body_cam = R_y(p) @ [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
-  (p = 90: optical axis = body down, image right = body right, image up = body forward).
-- Camera -> world: R_world_cam = R(q_body) @ R_body_cam, c = p_body + R(q_body) @ mount_offset.
+- Body -> optical and camera -> world: services/shared/camera_geometry.py (mount pitch p deg
+  down from the body's forward axis; R_world_cam = R(q_body) @ R_body_cam,
+  c = p_body + R(q_body) @ mount_offset).
 
 Ground point of pixel (u, v): c + t d, d = R_world_cam K^-1 [u, v, 1], t = (z_g - c_z) / d_z,
 valid when d_z < 0 (the ray goes down) and the range is below max_range_m.
@@ -31,28 +30,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
-from services.common.frames import quat_normalize, quat_to_rotmat
-
-R_BODY_CAM0 = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-
-
-def mount_rotation(mount_pitch_deg: float) -> np.ndarray:
-    """R_body_cam (columns: optical x, y, z in body FLU) for a mount pitched down by p deg."""
-    p = math.radians(mount_pitch_deg)
-    c, s = math.cos(p), math.sin(p)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]) @ R_BODY_CAM0
-
-
-def camera_pose_from_body(q_body, p_body, mount_pitch_deg: float,
-                          mount_offset_m=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
-    """(R_world_cam, camera centre) of a body-fixed camera."""
-    q = np.asarray(q_body, dtype=float)
-    p = np.asarray(p_body, dtype=float)
-    if q.shape != (4,) or p.shape != (3,) or not (np.all(np.isfinite(q)) and np.all(np.isfinite(p))):
-        raise ValueError(f"body pose must be q [w,x,y,z] and position [x,y,z], finite; got {q}, {p}")
-    r_wb = quat_to_rotmat(quat_normalize(q))
-    return r_wb @ mount_rotation(mount_pitch_deg), p + r_wb @ np.asarray(mount_offset_m, float)
 
 
 def box_point(box_xyxy, which: str = "centre") -> tuple[float, float]:

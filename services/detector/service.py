@@ -1,6 +1,6 @@
 """The detector service: camera frames in, geolocated detections and confirmed persons out.
 
-    python -m services.detector.service --vehicle v0      (started by the launcher)
+    python -m sar_app.service services.detector.service --vehicle v0      (started by the launcher)
 
 - subscribes `camera/frame` of its vehicle through a drop-oldest queue of `detector.queue_len`
   frames: on a wall clock, when detection is slower than the camera, the oldest frames are
@@ -39,7 +39,10 @@ import numpy as np
 
 from services.common.frames import quat_to_rotmat
 from services.common.messages import LockstepAckMsg
-from services.common.service import ServiceContext, service_main
+from services.common.service import ServiceContext
+
+
+NAME = "detector"
 
 EXIT_NO_WEIGHTS = 4
 
@@ -236,10 +239,6 @@ def run(ctx: ServiceContext) -> None:
                                 weights=cfg.weights)
 
 
-def _add_args(parser) -> None:
+def add_args(parser) -> None:
     parser.add_argument("--serve", help="pool worker: comma-separated vehicle ids to detect for "
                                         "(default: --vehicle's own)")
-
-
-if __name__ == "__main__":
-    sys.exit(service_main("detector", run, add_args=_add_args))

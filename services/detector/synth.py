@@ -1,4 +1,4 @@
-"""Labelled synthetic frames from the sim's renderer (services.sim.camera / world), for
+"""Labelled synthetic frames from the sim's renderer (services.shared.camera / world), for
 fine-tuning and for the held-out evaluation.
 
 A *scene* is a small seeded world (scatter area 40 x 40 m, dense persons and distractors so few
@@ -25,9 +25,9 @@ import cv2
 import numpy as np
 
 from services.detector.tiling import Tile, cut_tiles, person_width_px
-from services.sim.camera import CameraRenderer, RenderedFrame, level_pose
-from services.sim.camera_config import CameraConfig, WorldConfig
-from services.sim.world import World, generate_world
+from services.shared.camera import CameraRenderer, RenderedFrame, level_pose
+from services.shared.camera_config import CameraConfig, WorldConfig
+from services.shared.world import World, generate_world
 
 TRAIN_SEED_BASE = 100_000
 EVAL_SEED_BASE = 900_000

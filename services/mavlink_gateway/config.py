@@ -1,5 +1,5 @@
 """Tunables of services/mavlink_gateway: one section (`[mavlink_gateway]`) of the project's one config
-(services.common.config). Every tunable has a documented default here, none lives in code.
+(sar_app.config). Every tunable has a documented default here, none lives in code.
 
 The link layout follows PX4 SITL and MAVROS multi_uas: vehicle i's autopilot binds UDP
 `autopilot_port + i` (PX4: 14580 + i) and sends to the onboard computer at `gateway_port + i`
@@ -64,7 +64,7 @@ class GatewayConfig(BaseModel):
     controller_timeout_s: float = Field(0.3, gt=0.0, le=5.0)
     offboard_prestream_s: float = Field(1.2, gt=1.0, le=10.0,
                                         description="stream this long (sim s) before asking for OFFBOARD")
-    # Hover-thrust model (see services.mavlink_gateway.convert.HoverThrustModel): normalised
+    # Hover-thrust model (see services.shared.mavlink.convert.HoverThrustModel): normalised
     # thrust = F / (mass g) * MPC_THR_HOVER. mass_kg None = the sim airframe's nominal mass;
     # thr_hover None = read MPC_THR_HOVER from the autopilot (PARAM_REQUEST_READ).
     mass_kg: float | None = Field(None, gt=0.0, description="vehicle mass for the thrust model [kg]")

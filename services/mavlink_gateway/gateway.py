@@ -42,9 +42,9 @@ import numpy as np
 from services.common.clock import WallClock
 from services.common.messages import (AttitudeSetpointMsg, AutopilotStatusMsg, CommandAckMsg,
                                       VehicleStateMsg)
-from services.mavlink_gateway import convert, px4
+from services.shared.mavlink import convert, px4
 from services.mavlink_gateway.config import GatewayConfig
-from services.mavlink_gateway.link import (FrameStats, grow_rx_buffer, mavlink, parse_datagram,
+from services.shared.mavlink.link import (FrameStats, grow_rx_buffer, mavlink, parse_datagram,
                                            setup_signing, signing_key_bytes)
 
 log = logging.getLogger("sar.mavlink_gateway")

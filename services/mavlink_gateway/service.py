@@ -13,8 +13,11 @@ import queue
 import threading
 
 from services.common.messages import EventMsg
-from services.common.service import ServiceContext, service_main
+from services.common.service import ServiceContext
 from services.mavlink_gateway.gateway import Gateway
+
+
+NAME = "mavlink_gateway"
 
 _MISSION_TO_AUTOPILOT = {"rtl": "rtl", "land": "land", "hold": "hold"}
 
@@ -27,7 +30,7 @@ def vehicle_index(vehicle: str) -> int:
 
 def run(ctx: ServiceContext) -> None:
     cfg = ctx.cfg
-    from services.sim.airframes import get_airframe
+    from services.shared.airframes import get_airframe
     index = vehicle_index(ctx.vehicle)
     home = cfg.sim.px4
     bus = ctx.bus
@@ -97,7 +100,3 @@ def run(ctx: ServiceContext) -> None:
     finally:
         gw.close()
         th.join(timeout=2)
-
-
-if __name__ == "__main__":
-    raise SystemExit(service_main("mavlink_gateway", run))

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import shapely
 
-from services.planner.camera import Camera
+from services.shared.planning.camera import Camera
 
 
 class CoverageGrid:
@@ -83,7 +83,7 @@ def trajectory_coverage(traj, region, camera: Camera, max_gsd_cm: float, *,
                         t_from: float | None = None, t_to: float | None = None) -> CoverageGrid:
     """Coverage of the frames the camera takes while flying `traj` (attitude from the
     reference's acceleration: what a perfectly tracking multirotor would do)."""
-    from services.planner.trajectory import attitudes_from_samples
+    from services.shared.planning.trajectory import attitudes_from_samples
     grid = CoverageGrid(region, camera, max_gsd_cm, cell_m)
     a = traj.t_start if t_from is None else t_from
     b = traj.duration if t_to is None else t_to

@@ -15,10 +15,10 @@ import numpy as np
 from shapely import Polygon, box
 from shapely.affinity import rotate
 
-from services.planner.areas import SearchArea, as_polygons
-from services.planner.config import PlannerConfig
-from services.planner.patterns import NoFlyRouter, SearchPath
-from services.planner.plan import MissionPlan, build_plan, check_altitude, lane_spacing
+from services.shared.planning.areas import SearchArea, as_polygons
+from services.shared.planning.config import PlannerConfig
+from services.shared.planning.patterns import NoFlyRouter, SearchPath
+from services.shared.planning.plan import MissionPlan, build_plan, check_altitude, lane_spacing
 
 
 @dataclass
@@ -68,7 +68,7 @@ def partition_area(area: SearchArea, n: int, cfg: PlannerConfig | None = None, *
                         check_energy=False)
     if n == 1:
         return FleetPlan([single], [area], 0.0)
-    from services.planner.camera import Camera
+    from services.shared.planning.camera import Camera
     cam = Camera.from_settings(cfg.camera)
     lim = cfg.limits
     spacings = [lane_spacing(cfg, cam, a) for a in alts]
@@ -138,7 +138,7 @@ def reassign_lanes(searches: dict[int, SearchPath], done: dict[int, set[int]], l
     contiguous chunk of the lost vehicle's unflown lanes (chunks of equal lane length, the
     chunk nearest the end of a vehicle's remaining work goes to it). Lane ids of taken-over
     lanes are offset by 1000 * (lost + 1) so they stay unique."""
-    from services.planner.plan import slice_lanes
+    from services.shared.planning.plan import slice_lanes
     if lost not in searches:
         raise ValueError(f"unknown vehicle {lost}")
     alive = [v for v in searches if v != lost]

@@ -24,10 +24,10 @@ import numpy as np
 from services.common.camera_trigger import CameraTrigger
 from services.common.flight import Reference, VehicleState
 from services.planner.coverage import CoverageGrid
-from services.planner.energy import BudgetMonitor
-from services.planner.patterns import SearchPath
-from services.planner.plan import MissionPlan, route_legs, search_yaw
-from services.planner.trajectory import Leg, Trajectory
+from services.shared.planning.energy import BudgetMonitor
+from services.shared.planning.patterns import SearchPath
+from services.shared.planning.plan import MissionPlan, route_legs, search_yaw
+from services.shared.planning.trajectory import Leg, Trajectory
 
 
 # the energy reserve against the cost of the way home, every this many sim seconds

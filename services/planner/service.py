@@ -33,22 +33,27 @@ import zenoh
 
 from services.common import topics as tp
 from services.common.flight import VehicleState
+from services.common.frames import quat_to_yaw
 from services.common.messages import (AutopilotCommandMsg, AutopilotStatusMsg, CommandAckMsg,
                                       ConfirmedPersonMsg, EventMsg, LockstepAckMsg,
                                       MissionCommandMsg,
                                       MissionPlanMsg, MissionStatusMsg, ReferenceMsg,
                                       VehicleStateMsg)
-from services.common.service import ServiceContext, service_main
-from services.planner.areas import GeoPoint
-from services.planner.camera import Camera
+from services.common.service import ServiceContext
+from services.shared.planning.areas import GeoPoint
+from services.shared.planning.camera import Camera
 from services.planner.coverage import CoverageGrid
 from services.planner.fleet import reassign_lanes
 from services.planner.mission import COMMANDS, GROUND, MissionInputs, MissionManager, State
-from services.planner.patterns import NoFlyRouter, SearchPath
-from services.planner.plan import MissionPlan
+from services.shared.planning.patterns import NoFlyRouter, SearchPath
+from services.shared.planning.plan import MissionPlan
 from services.planner.service_autopilot import ArmSequence, LandSequence, Request
-from services.planner.service_mission import (MissionSpec, parse_vehicles, geodetic_offset,
-                                              parse_mission, plan_vehicles)
+from services.planner.service_mission import (ParsedMission, geodetic_offset, parse_mission,
+                                              plan_vehicles)
+
+
+NAME = "planner"
+FLEET_LEVEL = True   # one process for the whole fleet
 
 SERVICE_COMMANDS = ("load", *COMMANDS)
 # lockstep: how long (wall s) time stands for one unanswered autopilot command at most
@@ -61,11 +66,6 @@ STATE_WAIT_WALL_S = 2.0
 ALIASES = {"hold": "pause"}
 # States in which a vehicle can take over another's lanes.
 TAKERS = {State.TAKEOFF, State.TRANSIT, State.SEARCH, State.RESUME, State.INSPECT, State.HOLD}
-
-
-def _yaw_of(q) -> float:
-    w, x, y, z = q
-    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 @dataclass
@@ -108,7 +108,7 @@ class ReportedPerson:
 @dataclass
 class Mission:
     mission_id: str
-    spec: MissionSpec
+    spec: ParsedMission
     slots: dict[str, Slot]
     coverage: CoverageGrid
     router: NoFlyRouter
@@ -384,10 +384,9 @@ class PlannerService:
         if not cmd.args:
             raise ValueError("load needs the mission definition in args (area, ...)")
         targets = self._targets(cmd)
-        asked = parse_vehicles(cmd.args["vehicles"]) if cmd.args.get("vehicles") else None
-        vehicles = asked or targets or self._auto_vehicles()
         # A lat/lon area without a home of its own is planned around the world origin.
         spec = parse_mission(cmd.args, self.cfg, fallback_home=self.world_origin)
+        vehicles = spec.vehicles or targets or self._auto_vehicles()
         mission_id = cmd.mission_id or str(cmd.args.get("mission_id") or "") or \
             f"mission-{int(time.time())}"
         self.mission = self._make_mission(mission_id, spec, vehicles)
@@ -404,7 +403,7 @@ class PlannerService:
         alive = [v for v in self.run_vehicles if self._vehicle_alive(v)]
         return alive or list(self.run_vehicles)
 
-    def _make_mission(self, mission_id: str, spec: MissionSpec, vehicles: list[str]) -> Mission:
+    def _make_mission(self, mission_id: str, spec: ParsedMission, vehicles: list[str]) -> Mission:
         offsets, starts = {}, {}
         for v in vehicles:
             # mission frame = world frame + offset (an ENU area without home: world metres)
@@ -839,7 +838,7 @@ class PlannerService:
         elif (mm.state == State.PREFLIGHT and slot.arm is not None and slot.arm.streaming) or \
                 (mm.state == State.DONE and not (slot.land and slot.land.disarmed)):
             p = vs_msg.pos if vs_msg is not None else [*(slot.plan.home_xy - off), 0.0]
-            yaw = _yaw_of(vs_msg.q) if vs_msg is not None else 0.0
+            yaw = quat_to_yaw(vs_msg.q) if vs_msg is not None else 0.0
             self._publish_ref(v, [p[0], p[1], min(p[2], 0.0) if mm.state == State.DONE else p[2]],
                               [0.0] * 3, [0.0] * 3, yaw, 0.0, "idle", t)
         # The camera trigger the mission state wants, and fleet coverage from its shots.
@@ -1054,7 +1053,3 @@ def _vehicle_of(key: str) -> str:
 
 def run(ctx: ServiceContext) -> None:
     PlannerService(ctx).run()
-
-
-if __name__ == "__main__":
-    raise SystemExit(service_main("planner", run, fleet_level=True))

@@ -16,7 +16,7 @@ import itertools
 import math
 from dataclasses import dataclass
 
-from services.planner.config import PlannerServiceSettings
+from services.shared.planning.config import PlannerServiceSettings
 
 _ids = itertools.count(1)
 

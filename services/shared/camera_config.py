@@ -1,7 +1,7 @@
 """Camera and world tunables: the `[sim.camera]` and `[sim.world]` tables of the one config.
 
 The sim's SimConfig holds them as `camera: CameraConfig` and `world: WorldConfig`.
-Geometry (optical frame, mount rotation, K) is defined in services/sim/camera.py's docstring.
+Geometry (optical frame, mount rotation, K) is defined in services/shared/camera.py's docstring.
 
 Field-of-view mapping onto the 1280 x 720 output: the Raspberry Pi Camera v2 (Sony IMX219,
 3280 x 2464 px, 4:3) sees 62.2 x 48.8 deg. A 16:9 output keeps the sensor's full WIDTH and crops

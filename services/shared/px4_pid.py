@@ -25,10 +25,36 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from services.common.flight import GRAVITY, AttitudeThrust, Reference, VehicleLimits, VehicleState
-from services.controller.config import PidGains
-from services.controller.laws import PositionLaw, check_update_args, thrust_vector_to_setpoint
+from services.shared.position_law import PositionLaw, check_update_args, thrust_vector_to_setpoint
+
+
+
+class PidGains(BaseModel):
+    """PX4 mc_pos_control defaults as read off PX4 SITL (PX4-FACTS.md). *_ACC gains map velocity
+    error [m/s] to acceleration [m/s^2]; thrust is acceleration * MPC_THR_HOVER / g."""
+    model_config = ConfigDict(extra="forbid")
+    mpc_xy_p: float = Field(0.95, ge=0.0)
+    mpc_z_p: float = Field(1.0, ge=0.0)
+    mpc_xy_vel_p_acc: float = Field(1.8, gt=0.0)
+    mpc_xy_vel_i_acc: float = Field(0.4, ge=0.0)
+    mpc_xy_vel_d_acc: float = Field(0.2, ge=0.0)
+    mpc_z_vel_p_acc: float = Field(4.0, gt=0.0)
+    mpc_z_vel_i_acc: float = Field(2.0, ge=0.0)
+    mpc_z_vel_d_acc: float = Field(0.0, ge=0.0)
+    mpc_thr_min: float = Field(0.12, ge=0.0, le=1.0, description="normalised thrust floor")
+    mpc_thr_max: float = Field(1.0, gt=0.0, le=1.0, description="normalised thrust ceiling")
+    mpc_thr_xy_marg: float = Field(0.3, ge=0.0, le=1.0, description="horizontal thrust margin")
+    mpc_tiltmax_air_deg: float = Field(45.0, gt=0.0, lt=90.0)
+    mpc_xy_vel_max: float = Field(12.0, gt=0.0, description="m/s")
+    mpc_z_vel_max_up: float = Field(3.0, gt=0.0, description="m/s")
+    mpc_z_vel_max_dn: float = Field(1.5, gt=0.0, description="m/s")
+    mpc_veld_lp_hz: float = Field(5.0, gt=0.0, description="low-pass on the velocity derivative (D term)")
+    # None: take the hover thrust from the airframe (m g / thrust_max), what PX4's hover-thrust
+    # estimator converges to on the nominal vehicle. A number: fixed MPC_THR_HOVER (0..1).
+    mpc_thr_hover: float | None = Field(None, gt=0.0, lt=1.0)
 
 
 def constrain_xy(v0: np.ndarray, v1: np.ndarray, max_norm: float) -> np.ndarray:

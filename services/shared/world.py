@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from services.sim.camera_config import WorldConfig
+from services.shared.camera_config import WorldConfig
 
 POSES = ("standing", "sitting", "lying")
 DISTRACTOR_KINDS = ("rock", "log", "bag")

@@ -1,5 +1,5 @@
 """Tunables of services/sim: one section (`[sim]`) of the project's one config
-(services.common.config). Every tunable has a documented default here, none lives in code.
+(sar_app.config). Every tunable has a documented default here, none lives in code.
 
 Disturbance profiles are named presets in `[sim.profiles.<name>]`; `nominal` (no disturbance,
 perfect sensors) and `outdoor` (the issue's outdoor scenario) are built in, and a TOML file may
@@ -13,7 +13,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from services.sim.camera_config import CameraConfig, WorldConfig
+from services.shared.camera_config import CameraConfig, WorldConfig
 from services.sim.px4_config import Px4SitlConfig
 
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from services.common.flight import GRAVITY
 from services.sim._jit import njit
-from services.sim.airframes import Airframe
+from services.shared.airframes import Airframe
 from services.sim.inner_loop import MIX_YAW, N_S_INNER, S_U, inner_loop_update
 
 # ---- physical parameter vector ----

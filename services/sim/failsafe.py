@@ -103,7 +103,7 @@ class SetpointLossFailsafe:
 class HoldLandLaw:
     """PX4-style P position / PI velocity cascade (MPC_XY_P 0.95, MPC_Z_P 1.0, velocity P/I
     1.8/0.4 xy, 4.0/2.0 z), tilt and thrust limits from VehicleLimits. Small and self-contained:
-    the simulator's own fallback, not the project's PID baseline (services.controller.px4_pid)."""
+    the simulator's own fallback, not the project's PID baseline (services.shared.px4_pid)."""
 
     def __init__(self, limits: VehicleLimits, xy_p: float = 0.95, z_p: float = 1.0,
                  vxy_p: float = 1.8, vxy_i: float = 0.4, vz_p: float = 4.0, vz_i: float = 2.0,

@@ -42,8 +42,8 @@ import numpy as np
 
 from services.common.flight import AttitudeThrust
 from services.common.frames import quat_to_euler
-from services.mavlink_gateway import convert, px4
-from services.mavlink_gateway.link import (FrameStats, grow_rx_buffer, mavlink, new_parser,
+from services.shared.mavlink import convert, px4
+from services.shared.mavlink.link import (FrameStats, grow_rx_buffer, mavlink, new_parser,
                                            parse_datagram, setup_signing, signing_key_bytes)
 from services.common.camera_trigger import CameraTrigger
 from services.sim.px4_autopilot import (FORCE_MAGIC, LANDED_ON_GROUND, RESULT_ACCEPTED,

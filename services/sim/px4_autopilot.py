@@ -21,7 +21,7 @@ Behaviour modelled on PX4 (commander / navigator / mc_pos_control):
   OFFBOARD; disarm refused in the air unless forced (21196). Auto-disarm COM_DISARM_LAND after
   landing and COM_DISARM_PRFLT when armed but never taking off.
 - position-type flight (HOLD, TAKEOFF, LAND, RTL, failsafe, SET_POSITION_TARGET_LOCAL_NED) is flown
-  by the PX4 position-controller replica services.controller.px4_pid with PX4's default gains;
+  by the PX4 position-controller replica services.shared.px4_pid with PX4's default gains;
   auto modes move a carrot at MPC_XY_CRUISE-like speed.
 - a simple battery: energy drawn at idle + hover power x (thrust / hover)^1.5.
 """
@@ -34,9 +34,9 @@ import numpy as np
 
 from services.common.flight import GRAVITY, AttitudeThrust, Reference, VehicleState
 from services.common.frames import euler_to_quat, quat_to_euler
-from services.controller.config import PidGains
-from services.controller.px4_pid import Px4PositionControl
-from services.mavlink_gateway import px4
+from services.shared.px4_pid import PidGains
+from services.shared.px4_pid import Px4PositionControl
+from services.shared.mavlink import px4
 from services.sim.config import SimConfig
 
 RESULT_ACCEPTED, RESULT_TEMP_REJECTED, RESULT_DENIED, RESULT_UNSUPPORTED, RESULT_FAILED = 0, 1, 2, 3, 4

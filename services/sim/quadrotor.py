@@ -18,7 +18,7 @@ import numpy as np
 
 from services.common.flight import AttitudeThrust, VehicleLimits, VehicleState
 from services.common.frames import quat_to_euler
-from services.sim.airframes import Airframe, get_airframe
+from services.shared.airframes import Airframe, get_airframe
 from services.sim.config import DisturbanceProfile, SimConfig
 from services.sim.disturbances import Disturbances
 from services.sim.dynamics import (N_S, S_FINST, S_FSUM, S_GYRO, S_NF, S_ONGROUND, S_PHASE,

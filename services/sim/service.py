@@ -1,6 +1,6 @@
 """The simulator service: one Quadrotor (services/sim/quadrotor.py) in real time x run.speed.
 
-    python -m services.sim.service --vehicle v0      (the launcher starts it; config in
+    python -m sar_app.service services.sim.service --vehicle v0      (the launcher starts it; config in
                                                       SAR_CONFIG_JSON)
 
 Sim time comes from ctx.clock (shared by every process of the run). Physics advances in control
@@ -23,7 +23,7 @@ cannot keep up), and the world's persons on `world/truth` once the world is buil
 request (zenoh get on its key).
 
 Vehicle i starts on the ground at sim.home_offset_m + i * sim.vehicle_spacing_m in +x; positions
-on the bus are in the run's world ENU frame (the frame of services/sim/world.py). Its
+on the bus are in the run's world ENU frame (the frame of services/shared/world.py). Its
 disturbances and sensors are seeded with run.seed + 1000 i (v0 = the in-process bench's vehicle).
 Physics starts at run sim time 0 if the run's epoch is still ahead (benches use this to align
 the physics' time with the run's), else at once.
@@ -41,7 +41,7 @@ from services.common.frames import rotmat_to_quat
 from services.common.messages import (AttitudeSetpointMsg, AutopilotStatusMsg, CameraFrameMsg,
                                       ClockMsg, CommandAckMsg, EventMsg, LockstepAckMsg,
                                       VehicleStateMsg, WorldTruthMsg)
-from services.common.service import ServiceContext, service_main
+from services.common.service import ServiceContext
 from services.common.camera_trigger import CameraTrigger
 from services.sim.lockstep_clock import CeilingPacer, LockstepGates
 from services.sim.sim_runtime import (CameraWorker, PoseSnapshot, RateDivider, RealTimePacer,
@@ -50,6 +50,9 @@ from services.sim.sim_runtime import (CameraWorker, PoseSnapshot, RateDivider, R
 
 
 # ------------------------------------------------------------------------------ world, camera
+
+
+NAME = "sim"
 
 def world_truth_msg(world, stamp: float) -> WorldTruthMsg:
     persons = world.persons
@@ -60,7 +63,7 @@ def world_truth_msg(world, stamp: float) -> WorldTruthMsg:
 
 
 def camera_frame_msg(frame) -> CameraFrameMsg:
-    """services.sim.camera.CapturedFrame -> CameraFrameMsg (stamp = capture sim time)."""
+    """services.shared.camera.CapturedFrame -> CameraFrameMsg (stamp = capture sim time)."""
     pose = frame.pose
     return CameraFrameMsg(stamp=frame.sim_time, frame_id=int(frame.index), jpeg=frame.jpeg,
                           width=int(pose.width_px), height=int(pose.height_px),
@@ -89,8 +92,8 @@ class WorldAndCamera:
             threading.Thread(target=self._build, daemon=True, name="world").start()
 
     def _build(self) -> None:
-        from services.sim.camera import BodyCamera
-        from services.sim.world import generate_world
+        from services.shared.camera import BodyCamera
+        from services.shared.world import generate_world
         ctx = self.ctx
         t0 = time.perf_counter()
         # one world per run: every vehicle's sim builds the same one from run.seed
@@ -326,7 +329,7 @@ class MavlinkLink:
         once disarmed after a flight (the mission is over, or a failsafe landed it: the
         controller may stop; a new arming is a new join). Before the first arming they count:
         the stream that precedes OFFBOARD is held in the lockstep too."""
-        from services.mavlink_gateway import px4
+        from services.shared.mavlink import px4
         ap = self.ep.ap
         if ap.armed:
             self._has_armed = True
@@ -697,7 +700,3 @@ def run(ctx: ServiceContext) -> None:
         raise SystemExit(2) from None
     finally:
         wc.close()
-
-
-if __name__ == "__main__":
-    raise SystemExit(service_main("sim", run))

@@ -189,7 +189,7 @@ class PoseSnapshot:
 
 class CameraWorker:
     """Renders on its own thread; `publish(captured_frame)` is called on that thread. `camera`
-    is a services.sim.camera.BodyCamera, or None until the world is ready.
+    is a services.shared.camera.BodyCamera, or None until the world is ready.
 
     offer(snapshot) at each trigger. Wall clock: taken if the worker is idle, else the shot is
     skipped (counted): a slow machine loses frames, never lags. Lockstep (`lossless`): every

@@ -15,7 +15,7 @@ import socket
 import threading
 import time
 
-from services.mavlink_gateway.link import grow_rx_buffer  # the gateway's own: 4 MiB
+from services.shared.mavlink.link import grow_rx_buffer  # the gateway's own: 4 MiB
 
 
 class UdpRelay:

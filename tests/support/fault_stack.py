@@ -14,7 +14,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from conftest import bus_config, free_port, free_udp_port, wait_until  # noqa: E402
-from services.common.launcher import SERVICES, Launcher  # noqa: E402
+from sar_app.launcher import SERVICES, Launcher  # noqa: E402
 from test_planner_service_support import SMALL_AREA, Observer  # noqa: E402
 
 CHAIN = ("sim", "mavlink_gateway", "controller", "planner")

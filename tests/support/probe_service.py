@@ -1,12 +1,14 @@
 """A minimal real service for foundation tests: subscribes `state`, counts, publishes nothing.
 
-It runs through the same service_main as every stack service (bus, liveliness, health, signals).
+It runs through the same entry point as every stack service (`python -m sar_app.service
+probe_service`: bus, liveliness, health, signals).
 `--crash-after S` makes it exit with code 7 after S seconds (to test the launcher's restarts).
 """
 import sys
 import time
 
-from services.common.service import service_main
+
+NAME = "probe"
 
 
 def run(ctx):
@@ -20,6 +22,3 @@ def run(ctx):
             ctx.log.error("crashing on purpose")
             sys.exit(7)
 
-
-if __name__ == "__main__":
-    sys.exit(service_main("probe", run))

@@ -1,7 +1,7 @@
 """A point-mass stand-in for one vehicle's sim + gateway + controller, to exercise the planner
 service over the real bus without the flight stack (tests, planner development):
 
-    python -m services.planner.service_pointmass --vehicle v0 [--refuse-arm 1] [--start X,Y]
+    python -m sar_app.service tests.support.service_pointmass --vehicle v0 [--refuse-arm 1] [--start X,Y]
 
 - follows `reference` kinematically in OFFBOARD (v = v_ref + (p_ref - p) / tau), descends in
   AUTO.LAND / AUTO.RTL, holds otherwise; ground at z = 0;
@@ -25,8 +25,11 @@ import numpy as np
 from services.common import topics as tp
 from services.common.messages import (AutopilotStatusMsg, CommandAckMsg, ReferenceMsg,
                                       VehicleStateMsg)
-from services.common.service import ServiceContext, service_main
-from services.planner.trajectory import attitude_from_reference
+from services.common.service import ServiceContext
+from services.shared.planning.trajectory import attitude_from_reference
+
+
+NAME = "pointmass"
 
 TAU_S = 0.3          # position tracking time constant [s sim]
 MAX_SPEED = 15.0     # [m/s]
@@ -150,7 +153,3 @@ def run(ctx: ServiceContext) -> None:
                 tok.undeclare()
             except Exception:
                 pass
-
-
-if __name__ == "__main__":
-    raise SystemExit(service_main("pointmass", run, add_args=add_args))

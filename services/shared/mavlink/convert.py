@@ -22,7 +22,7 @@ import numpy as np
 
 from services.common.flight import GRAVITY
 from services.common import frames
-from services.mavlink_gateway import px4
+from services.shared.mavlink import px4
 
 
 class HoverThrustModel:

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.common.frames import quat_to_rotmat
-from services.planner.config import CameraSettings
+from services.shared.planning.config import CameraSettings
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,5 @@
 """Tunables of services/planner: one section (`[planner]`) of the project's one config
-(services.common.config). Every tunable has a documented default here, none lives in code.
+(sar_app.config). Every tunable has a documented default here, none lives in code.
 
 Sub-tables: `[planner.camera]` (the body-fixed camera), `[planner.airframe]` (energy model),
 `[planner.limits]` (trajectory speed/acceleration/jerk limits), `[planner.service]` (the
@@ -34,7 +34,7 @@ class CameraSettings(BaseModel):
 
 
 class AirframeSettings(BaseModel):
-    """Energy model inputs (services.planner.energy): momentum theory with a figure of merit.
+    """Energy model inputs (services.shared.planning.energy): momentum theory with a figure of merit.
     Defaults: a 1.5 kg 450-mm quadrotor with 10-inch propellers and a 4S 5000 mAh LiPo."""
     model_config = ConfigDict(extra="forbid")
     mass_kg: float = Field(1.5, gt=0)
@@ -53,7 +53,7 @@ class AirframeSettings(BaseModel):
 
 
 class TrajectoryLimits(BaseModel):
-    """Limits the reference trajectory honours (services.planner.trajectory)."""
+    """Limits the reference trajectory honours (services.shared.planning.trajectory)."""
     model_config = ConfigDict(extra="forbid")
     search_speed_mps: float = Field(5.0, gt=0, description="along the search lanes")
     transit_speed_mps: float = Field(6.0, gt=0, description="take-off site <-> area legs")

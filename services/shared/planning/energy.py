@@ -16,7 +16,7 @@ import math
 import numpy as np
 
 from services.common.flight import GRAVITY
-from services.planner.config import AirframeSettings
+from services.shared.planning.config import AirframeSettings
 
 
 class EnergyBudgetError(ValueError):

@@ -23,7 +23,7 @@ from shapely import LineString, Point, Polygon
 from shapely.affinity import rotate
 from shapely.prepared import prep
 
-from services.planner.areas import SearchArea, as_polygons
+from services.shared.planning.areas import SearchArea, as_polygons
 
 TURN_THRESHOLD_DEG = 20.0  # a heading change above this counts as a turn
 PATTERNS = ("parallel", "spiral", "expanding_square")

@@ -9,12 +9,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from shapely import LineString, Point
 
-from services.planner.areas import SearchArea
-from services.planner.camera import Camera
-from services.planner.config import PlannerConfig
-from services.planner.energy import EnergyBudgetError, EnergyModel
-from services.planner.patterns import NoFlyRouter, SearchPath, make_pattern
-from services.planner.trajectory import Leg, Trajectory
+from services.shared.planning.areas import SearchArea
+from services.shared.planning.camera import Camera
+from services.shared.planning.config import PlannerConfig
+from services.shared.planning.energy import EnergyBudgetError, EnergyModel
+from services.shared.planning.patterns import NoFlyRouter, SearchPath, make_pattern
+from services.shared.planning.trajectory import Leg, Trajectory
 
 
 def check_altitude(alt: float, cfg: PlannerConfig, what: str = "altitude") -> float:

@@ -25,7 +25,7 @@ import numpy as np
 
 from services.common.flight import GRAVITY, Reference
 from services.common.frames import euler_to_quat, quat_multiply, rotmat_to_quat, wrap_pi
-from services.planner.config import TrajectoryLimits
+from services.shared.planning.config import TrajectoryLimits
 
 
 @dataclass
