@@ -21,15 +21,16 @@ LINT_IMPORTS = Path(sys.executable).with_name("lint-imports")
 
 # The modules that hold a zenoh session or speak zenoh's types: the bus and what runs a service
 # on it, each deployable's bus adapter (`service.py`, `service_*.py`), the ground station's
-# bus-facing core and its HTTP app. Everything else in services/ and ground_station/ is a pure
-# library: importable and testable without zenoh.
+# bus-facing core and its HTTP app (ground_station/api/). Everything else in services/ and
+# ground_station/ is a pure library: importable and testable without zenoh.
 BUS_ADAPTERS = {"services.common.bus", "services.common.recording", "services.common.service",
-                "ground_station.station", "ground_station.api"}
+                "ground_station.station"}
 
 
 def is_bus_adapter(module: str) -> bool:
     leaf = module.rsplit(".", 1)[-1]
-    return module in BUS_ADAPTERS or leaf == "service" or leaf.startswith("service_")
+    return (module in BUS_ADAPTERS or leaf == "service" or leaf.startswith("service_")
+            or module == "ground_station.api" or module.startswith("ground_station.api."))
 
 
 def lint_imports(root: Path) -> subprocess.CompletedProcess:
