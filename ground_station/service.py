@@ -4,7 +4,6 @@ ground_station.host:port until SIGTERM/SIGINT."""
 from __future__ import annotations
 
 import socket
-import sys
 import threading
 
 import uvicorn

@@ -27,7 +27,6 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 
 from ground_station.json_safe import finite_or_none, plain
 from ground_station.store import Store, StoreUnavailable

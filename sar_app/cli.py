@@ -11,19 +11,27 @@ import importlib
 import sys
 
 COMMAND_MODULES = [
+    # commands, one module an area
     "sar_app.commands.stack",           # up, status, echo, record, replay, router, service, config
-    "sar_app.commands.sim",             # bench sim
-    "sar_app.commands.controller",      # bench tracking
-    "sar_app.commands.planner",         # plan, bench coverage
-    "sar_app.commands.detector",        # detect, detector finetune, bench detector
-    "sar_app.commands.mavlink",         # mavlink fuzz, bench mavlink
-    "sar_app.commands.ground_station",  # gs token, gs fake-vehicle, bench gs
+    "sar_app.commands.planner",         # plan
+    "sar_app.commands.detector",        # detect, detector fetch-weights|quantize|finetune|calibrate
+    "sar_app.commands.mavlink",         # mavlink fuzz
+    "sar_app.commands.ground_station",  # gs token|serve|fake-vehicle
     "sar_app.certs",                    # certs, security router-config, health-check
-    "sar_app.demo",                     # demo, bench mission
-    "sar_app.bench.bus",                # bench bus
-    "sar_app.bench.distributed",        # bench distributed
-    "sar_app.bench.fleet",              # bench fleet
-    "sar_app.bench.detector_pool",      # bench detector-pool
+    "sar_app.demo",                     # demo
+    # benches: `sar bench NAME` is sar_app/bench/NAME.py (dashes as underscores)
+    "sar_app.bench.bus",
+    "sar_app.bench.sim",
+    "sar_app.bench.tracking",           # tracking, control-rate
+    "sar_app.bench.distributed",
+    "sar_app.bench.coverage",
+    "sar_app.bench.mavlink",
+    "sar_app.bench.detector",           # detector, detector-latency
+    "sar_app.bench.camera",
+    "sar_app.bench.detector_pool",
+    "sar_app.bench.ground_station",     # gs
+    "sar_app.bench.fleet",
+    "sar_app.bench.mission",
 ]
 
 

@@ -5,7 +5,6 @@ clash with each other or with a `sar up` running on the same machine.
 """
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import time

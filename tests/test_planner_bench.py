@@ -10,7 +10,8 @@ import pytest
 from shapely import LineString
 
 from sar_app.cli import main
-from sar_app.commands.planner import AREAS_DIR, bench_areas
+from sar_app.bench.coverage import bench_areas
+from sar_app.commands.planner import AREAS_DIR
 from services.shared.planning.config import PlannerConfig
 from services.planner.coverage import trajectory_coverage
 from services.planner.fleet import partition_area, reassign_lanes

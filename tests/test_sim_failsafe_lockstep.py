@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from services.common.flight import Reference
-from sar_app.commands.sim import bench_sim, figure_eight_reference
+from sar_app.bench.sim import bench_sim, figure_eight_reference
 from services.sim.failsafe import FailsafeMode, HoldLandLaw, SetpointLossFailsafe
 from services.sim.lockstep import FlightLog, simulate
 from services.sim.quadrotor import Quadrotor

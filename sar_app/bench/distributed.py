@@ -25,7 +25,6 @@ import json
 import math
 import sys
 import tempfile
-import threading
 import time
 
 import numpy as np

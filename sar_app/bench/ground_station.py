@@ -149,3 +149,29 @@ def run_bench(clients: int = 20, stalled: int = 1, vehicles: int = 2, duration_s
         "stalled_dropped_after_s": watch["dropped_at_s"],
         "workdir": str(tmp),
     }
+
+
+def cmd_bench(args) -> int:
+    from sar_app.bench.ground_station import run_bench
+    res = run_bench(args.clients, args.stalled, args.vehicles, args.duration, args.rate)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        s = res["staleness_ms"]
+        print(f"{res['clients']} clients (+{res['stalled_clients']} never reading), "
+              f"{res['vehicles']} vehicles at {res['state_rate_in_hz']:g} Hz: telemetry "
+              f"{res['telemetry_rate_per_vehicle_hz']['mean']} Hz/vehicle, staleness p50 "
+              f"{s['p50']} ms p95 {s['p95']} ms max {s['max']} ms; dropped clients "
+              f"{res['ground_station']['clients_dropped']}")
+    return 0
+
+
+def add_commands(sub, bench) -> None:
+    b = bench.add_parser("gs", help="ground-station stream load: staleness seen by clients")
+    b.add_argument("--clients", type=int, default=20)
+    b.add_argument("--stalled", type=int, default=1, help="clients that never read")
+    b.add_argument("--vehicles", type=int, default=2)
+    b.add_argument("--duration", type=float, default=10.0)
+    b.add_argument("--rate", type=float, default=50.0, help="state rate per vehicle [Hz]")
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench)

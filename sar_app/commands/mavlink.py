@@ -5,28 +5,6 @@ import argparse
 import json
 
 
-def _bench(args: argparse.Namespace) -> int:
-    from sar_app.bench.cpu_hog import cpu_hog
-    from sar_app.bench.mavlink import run_bench
-    runs = {"quiet": run_bench(duration_s=args.duration, fuzz=args.fuzz)}
-    if args.hog:
-        # side by side in one run: the same chain beside `--hog` busy-loop processes
-        with cpu_hog(args.hog):
-            runs[f"hog{args.hog}"] = run_bench(duration_s=args.duration, fuzz=args.fuzz)
-    res = runs["quiet"] if not args.hog else dict(runs, hog_processes=args.hog)
-    if args.json:
-        print(json.dumps(res))
-        return 0
-    for name, r in runs.items():
-        g, lat = r["gap_ms"], r["loop_latency_ms"]
-        print(f"{name}: setpoints {r['setpoint_hz']} Hz at the autopilot under "
-              f"{r['telemetry_msg_s']} telemetry msg/s; gaps median {g['median']} / p99 {g['p99']}"
-              f" / max {g['max']} ms (silent after {r['controller_timeout_ms']} ms: "
-              f"{r['gaps_over_timeout']} times); state->setpoint loop median {lat['median']} / "
-              f"p99 {lat['p99']} ms")
-    return 0
-
-
 def _fuzz(args: argparse.Namespace) -> int:
     """Fuzz the sim endpoint and a gateway (in this process) and report what they counted."""
     import time
@@ -62,15 +40,6 @@ def _fuzz(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub, bench) -> None:
-    p = bench.add_parser("mavlink", help="setpoint rate / gaps at the autopilot and the "
-                                         "state->setpoint loop latency under a 400 msg/s telemetry flood")
-    p.add_argument("--duration", type=float, default=10.0, help="measured wall seconds")
-    p.add_argument("--fuzz", type=int, default=0, metavar="N",
-                   help="also fire N fuzz frames at the gateway during the measurement")
-    p.add_argument("--hog", type=int, default=0, metavar="N",
-                   help="measure again beside N busy-loop processes (side by side in one run)")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=_bench)
 
     m = sub.add_parser("mavlink", help="MAVLink tools")
     msub = m.add_subparsers(dest="mavlink_cmd", required=True)

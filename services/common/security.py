@@ -30,7 +30,6 @@ turns that into "authentication failed or router unreachable" naming the endpoin
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 from typing import Literal
 

@@ -31,7 +31,6 @@ from __future__ import annotations
 import collections
 import math
 import os
-import sys
 import threading
 import time
 

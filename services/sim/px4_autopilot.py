@@ -32,7 +32,7 @@ from collections import deque
 
 import numpy as np
 
-from services.common.flight import GRAVITY, AttitudeThrust, Reference, VehicleState
+from services.common.flight import AttitudeThrust, Reference, VehicleState
 from services.common.frames import euler_to_quat, quat_to_euler
 from services.shared.px4_pid import PidGains
 from services.shared.px4_pid import Px4PositionControl
