@@ -23,7 +23,7 @@ UV_SOURCES := $(if $(PIP_FIND_LINKS),$(foreach d,$(PIP_FIND_LINKS),--find-links 
 $(STAMP): pyproject.toml $(LOCK)
 	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install -q "$$(grep -E '^pip==' $(LOCK))" "$$(grep -E '^uv==' $(LOCK))"
-	$(VENV)/bin/uv pip sync -q --python $(VENV)/bin/python $(UV_SOURCES) $(LOCK) \
+	$(VENV)/bin/uv pip sync -q --compile-bytecode --python $(VENV)/bin/python $(UV_SOURCES) $(LOCK) \
 	  || { echo "uv pip sync failed: installing the lock with pip"; \
 	       $(VENV)/bin/python -m pip install -q -r $(LOCK); }
 	$(VENV)/bin/python -m pip install -q --no-deps --no-build-isolation -e .

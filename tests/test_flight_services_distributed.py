@@ -19,6 +19,9 @@ def _check(res):
     assert res["distributed"]["controller"]["law"] == "sfthosmc"
 
 
+@pytest.mark.slow   # a wall-clock comparison at 4x (`sar bench distributed` reports it): 33 s of
+# make test's ten minutes; make test keeps the services over zenoh (test_flight_services_zenoh,
+# the fault tests)
 def test_distributed_matches_in_process_at_4x():
     # 20 s of the bench trajectory (climb, hover, start of the figure-8) in the outdoor
     # scenario (wind, gusts, sensor noise, +15 % mass) at 4x real time. A wall-clock bench:
