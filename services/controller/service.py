@@ -30,6 +30,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -198,6 +199,7 @@ class ControllerLoop:
         self.dt = core.dt
         self.sync = sync
         self.lock = threading.Lock()
+        self.window_t0: float | None = None   # sim time the rate window began (report)
         self.state_msg: VehicleStateMsg | None = None
         # the last few references: in lockstep a state at T is answered with the newest one
         # stamped before T (the planner's tick at T may or may not have arrived: a race)
@@ -321,8 +323,19 @@ class ControllerLoop:
                               f" ({self.core.last_reason})" if d.mode == "invalid" else "")
             self.last_mode = d.mode
 
-    def report(self, span_sim: float) -> None:
+    def report(self, sim_now: Callable[[], float]) -> None:
+        """Publish the window's rates. The window's end and the counters are read and reset
+        under the lock in one step: a state answered between the two would count a tick in
+        one window and its sim time in the next."""
         with self.lock:
+            t = sim_now()
+            if self.window_t0 is None or not math.isfinite(self.window_t0):
+                self.window_t0 = t     # the first window starts now, its counts from zero
+                self.ticks = self.published = self.comp_n = 0
+                self.comp_sum = self.comp_max = 0.0
+                return
+            span_sim = max(t - self.window_t0, 1e-9)
+            self.window_t0 = t
             cfg, core = self.ctx.cfg, self.core
             self.ctx.bus.info.update(
                 law=core.law_name, mode=self.last_mode,
@@ -354,7 +367,6 @@ def run(ctx: ServiceContext) -> None:
         # answering states: the last state's stamp is exact; the lockstep clock's last tick
         # may trail it by a whole publish period
         return loop.last_tick if sync and math.isfinite(loop.last_tick) else clock.now()
-    t_last = sim_now()
     while not ctx.stopping.is_set():
         if sync:
             ctx.stopping.wait(0.5 * loop.dt / max(clock.speed, 1.0) if not clock.lockstep
@@ -365,5 +377,5 @@ def run(ctx: ServiceContext) -> None:
             loop.timer_tick()
         w = time.monotonic()
         if w - w_last >= 1.0:
-            loop.report(max(sim_now() - t_last, 1e-9))
-            w_last, t_last = w, sim_now()
+            loop.report(sim_now)
+            w_last = w
