@@ -98,7 +98,7 @@ class MissionMonitor:
         b.subscribe_topic("world/truth", self._on_world)
         b.subscribe_topic("events", lambda k, e: self._with(lambda r: r.events.append(e)))
         b.subscribe_topic("detections", self._on_detections)
-        self._health_sub = b.session.declare_subscriber(tp.HEALTH_WILDCARD, self._on_health)
+        b.subscribe(tp.HEALTH_WILDCARD, m.ServiceHealthMsg, self._on_health)
 
     def _with(self, fn):
         with self.lock:
@@ -150,11 +150,7 @@ class MissionMonitor:
             self.rec.detection_points.extend((d.stamp, det.world_pos[0], det.world_pos[1],
                                               det.score) for det in d.detections)
 
-    def _on_health(self, sample):
-        try:
-            h = m.ServiceHealthMsg.decode(sample.payload.to_bytes())
-        except m.DecodeError:
-            return
+    def _on_health(self, key: str, h: m.ServiceHealthMsg):
         if h.service == "sim":
             with self.lock:
                 self.rec.sim_info[h.vehicle] = dict(h.info)

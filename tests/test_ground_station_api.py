@@ -176,64 +176,6 @@ def test_mission_create_validate_start_carries_definition(stack):
     assert r.status_code == 422 and "fleet" in r.json()["message"]
 
 
-@pytest.mark.parametrize("change, words", [
-    ({"altitude_m": -5}, ["altitude_m", "greater than 0"]),
-    ({"altitude_m": 90}, ["GSD"]),
-    ({"side_overlap": 1.5}, ["side_overlap"]),
-    ({"area": {"type": "Polygon", "coordinates": [[[8.30, 47.05], [8.31, 47.06],
-                                                   [8.31, 47.05], [8.30, 47.06], [8.30, 47.05]]]}},
-     ["self-intersecting"]),
-    ({"area": {"type": "Point"}}, ["not a GeoJSON Polygon"]),
-    ({"vehicles": ["Bad Id"]}, ["vehicle id"]),
-    ({"colour": "red"}, ["colour", "Extra inputs"]),
-])
-def test_mission_validation_errors_say_what_is_wrong(stack, change, words):
-    spec = {"name": "x", "area": ENU_BOX, **change}
-    r = stack["client"].post("/api/v1/missions", json=spec, headers=OP)
-    assert r.status_code == 422, r.text
-    text = r.text
-    for w in words:
-        assert w in text, f"{w!r} not in {text}"
-
-
-def test_plan_export_reimports_and_upload_limits(stack):
-    c = stack["client"]
-    mis = c.post("/api/v1/missions", json={"name": "box", "area": MEADOW}, headers=OP).json()
-    plan = c.get(f"/api/v1/missions/{mis['id']}/export.plan", headers=VIEW)
-    assert plan.status_code == 200 and plan.json()["fileType"] == "Plan"
-    up = c.post("/api/v1/missions/upload", params={"name": "reimported"}, content=plan.content,
-                headers={**OP, "Content-Type": "application/json"})
-    assert up.status_code == 201, up.text
-    a, b = mis["summary"], up.json()["summary"]
-    assert abs(a["area_m2"] - b["area_m2"]) / a["area_m2"] < 0.01 and b["altitude_m"] == 15
-    big = b"{" + b" " * 300_000 + b"}"
-    r = c.post("/api/v1/missions/upload", content=big, headers={**OP, "Content-Type":
-                                                                 "application/json"})
-    assert r.status_code == 413 and "max_upload_bytes" in r.json()["detail"]
-    r = c.post("/api/v1/missions/upload", content=b"not json", headers=OP)
-    assert r.status_code == 422 and "not a JSON file" in r.text
-    r = c.post("/api/v1/missions/upload", content=json.dumps({"fileType": "Plan"}), headers=OP)
-    assert r.status_code == 422 and "survey" in r.text
-
-
-def test_cors_and_openapi(stack):
-    c = stack["client"]
-    pre = c.options("/api/v1/commands", headers={
-        "Origin": "http://127.0.0.1:8000", "Access-Control-Request-Method": "POST",
-        "Access-Control-Request-Headers": "authorization,content-type"})
-    assert pre.headers.get("access-control-allow-origin") == "http://127.0.0.1:8000"
-    evil = c.options("/api/v1/commands", headers={"Origin": "http://evil.example",
-                                                  "Access-Control-Request-Method": "POST"})
-    assert "access-control-allow-origin" not in evil.headers
-    spec = c.get("/api/v1/openapi.json").json()
-    assert "/api/v1/missions/{mission_id}/{action}" in spec["paths"]
-    assert "HTTPBearer" in spec["components"]["securitySchemes"]
-    # the one mission model (services/shared/planning/mission_spec.py), planner-only fields too
-    props = spec["components"]["schemas"]["MissionSpec"]["properties"]
-    assert {"grid_angle_deg", "inspect_altitude_m", "continue_after_find", "crs_enu",
-            "camera", "vehicles"} <= set(props)
-
-
 def test_mission_with_planner_settings_reaches_the_planner(stack):
     c, obs = stack["client"], stack["obs"]
     spec = {"name": "angled", "area": ENU_BOX, "grid_angle_deg": 30, "inspect_altitude_m": 10,
@@ -249,7 +191,7 @@ def test_mission_with_planner_settings_reaches_the_planner(stack):
     assert msg.args["grid_angle_deg"] == 30 and msg.args["continue_after_find"] is False
     assert msg.args["camera"]["focal_length_mm"] == 3.2 and msg.args["mission_id"] == mis["id"]
     # what the planner rebuilds from it
-    from services.planner.service_mission import parse_mission
+    from services.planner.mission_plans import parse_mission
     parsed = parse_mission(msg.args, PlannerConfig())
     assert parsed.cfg.grid_angle_deg == 30 and parsed.cfg.inspect_altitude_m == 10
     assert parsed.cfg.camera.focal_length_mm == 3.2

@@ -5,6 +5,8 @@ The process-level tests (a real uvicorn, real vehicles on a router) are
 tests/test_ground_station_api.py and its neighbours."""
 from __future__ import annotations
 
+import json
+
 import pytest
 from fastapi.testclient import TestClient
 
@@ -13,6 +15,7 @@ from ground_station.api.deps import get_station, principal
 from ground_station.auth import Principal
 from ground_station.station import GroundStation
 from sar_app.config import load_config
+from sar_app.launcher import REPO
 from services.common.bus import Bus, open_session
 
 VIEW = {"Authorization": "Bearer dev-viewer"}
@@ -20,11 +23,14 @@ OP = {"Authorization": "Bearer dev-operator"}
 BOX = {"type": "FeatureCollection", "frame": "enu", "features": [
     {"type": "Feature", "properties": {"role": "search_area"}, "geometry": {
         "type": "Polygon", "coordinates": [[[0, 0], [90, 0], [90, 60], [0, 60], [0, 0]]]}}]}
+MEADOW = json.loads((REPO / "sar_app/areas/meadow.geojson").read_text())
+MAX_UPLOAD = 200_000
 
 
 def make_station(db_path) -> GroundStation:
     cfg = load_config(env={}, overrides=['run.clock="wall"', f'ground_station.db_path="{db_path}"',
-                                         "ground_station.db_retry_s=0.2"])
+                                         "ground_station.db_retry_s=0.2",
+                                         f"ground_station.max_upload_bytes={MAX_UPLOAD}"])
     session = open_session(cfg.bus, mode="peer", listen=[], connect=[])
     bus = Bus(cfg, "ground_station", "fleet", session=session)
     return GroundStation(cfg, bus)
@@ -85,6 +91,13 @@ def test_mission_lifecycle_and_audit(client):
     ({"vehicles": ["v0", "v0"]}, ["twice"]),
     ({"crs_enu": "yes"}, ["crs_enu", "valid boolean"]),
     ({"camera": {"lens": 3}}, ["camera", "lens"]),
+    ({"altitude_m": 90}, ["GSD"]),
+    ({"side_overlap": 1.5}, ["side_overlap"]),
+    ({"area": {"type": "Polygon", "coordinates": [[[8.30, 47.05], [8.31, 47.06],
+                                                   [8.31, 47.05], [8.30, 47.06], [8.30, 47.05]]]}},
+     ["self-intersecting"]),
+    ({"area": {"type": "Point"}}, ["not a GeoJSON Polygon"]),
+    ({"vehicles": ["Bad Id"]}, ["vehicle id"]),
 ])
 def test_mission_errors_name_the_field(client, change, words):
     r = client.post("/api/v1/missions", json={"name": "x", "area": BOX, **change}, headers=OP)
@@ -141,5 +154,66 @@ def test_openapi_has_routers_schemas_and_responses(client):
     assert {"system", "vehicles", "missions", "commands", "detections", "events",
             "exports"} <= tags
     assert "MissionSpec" in spec["components"]["schemas"]
+    assert "/api/v1/missions/{mission_id}/{action}" in spec["paths"]
+    assert "HTTPBearer" in spec["components"]["securitySchemes"]
+    # the one mission model (services/shared/planning/mission_spec.py), planner-only fields too
+    props = spec["components"]["schemas"]["MissionSpec"]["properties"]
+    assert {"grid_angle_deg", "inspect_altitude_m", "continue_after_find", "crs_enu",
+            "camera", "vehicles"} <= set(props)
+
+    def answers(path, method, code="200"):
+        return spec["paths"][path][method]["responses"][code]["content"]["application/json"][
+            "schema"]
+    assert answers("/api/v1/missions", "post", "201")["$ref"].endswith("/MissionRecord")
+    assert answers("/api/v1/missions", "get")["items"]["$ref"].endswith("/MissionRecord")
+    assert answers("/api/v1/events", "get")["items"]["$ref"].endswith("/Event")
+    assert answers("/api/v1/detections", "get")["items"]["$ref"].endswith("/Detection")
+    assert answers("/api/v1/commands", "post")["$ref"].endswith("/AutopilotCommandAnswer")
     health = spec["paths"]["/api/v1/health"]["get"]["responses"]["200"]
     assert health["content"]["application/json"]["schema"]["$ref"].endswith("/Health")
+
+
+def test_plan_export_reimports_and_upload_limits(client):
+    mis = client.post("/api/v1/missions", json={"name": "box", "area": MEADOW}, headers=OP).json()
+    plan = client.get(f"/api/v1/missions/{mis['id']}/export.plan", headers=VIEW)
+    assert plan.status_code == 200 and plan.json()["fileType"] == "Plan"
+    up = client.post("/api/v1/missions/upload", params={"name": "reimported"},
+                     content=plan.content, headers={**OP, "Content-Type": "application/json"})
+    assert up.status_code == 201, up.text
+    a, b = mis["summary"], up.json()["summary"]
+    assert abs(a["area_m2"] - b["area_m2"]) / a["area_m2"] < 0.01 and b["altitude_m"] == 15
+    big = b"{" + b" " * (MAX_UPLOAD + 100_000) + b"}"
+    r = client.post("/api/v1/missions/upload", content=big,
+                    headers={**OP, "Content-Type": "application/json"})
+    assert r.status_code == 413 and "max_upload_bytes" in r.json()["detail"]
+    r = client.post("/api/v1/missions/upload", content=b"not json", headers=OP)
+    assert r.status_code == 422 and "not a JSON file" in r.text
+    r = client.post("/api/v1/missions/upload", content=json.dumps({"fileType": "Plan"}),
+                    headers=OP)
+    assert r.status_code == 422 and "survey" in r.text
+
+
+def test_cors_allows_the_configured_origins_only(client):
+    pre = client.options("/api/v1/commands", headers={
+        "Origin": "http://127.0.0.1:8000", "Access-Control-Request-Method": "POST",
+        "Access-Control-Request-Headers": "authorization,content-type"})
+    assert pre.headers.get("access-control-allow-origin") == "http://127.0.0.1:8000"
+    evil = client.options("/api/v1/commands", headers={"Origin": "http://evil.example",
+                                                       "Access-Control-Request-Method": "POST"})
+    assert "access-control-allow-origin" not in evil.headers
+
+
+def test_answers_carry_every_stored_field(client, station):
+    """The response models drop nothing the store keeps (a field missing from a model would
+    vanish from the answer)."""
+    from ground_station.store import DETECTION_COLS, EVENT_COLS
+    mid = client.post("/api/v1/missions", json={"name": "box", "area": BOX}, headers=OP).json()
+    assert set(mid) == {"id", "created", "created_by", "name", "definition", "summary", "state"}
+    station.store.add_detections([("v0", 7, 1.5, 2.5, "person", 0.8, "[1, 2, 3, 4]", 1.0, 2.0,
+                                   0.0, "[0.1, 0, 0, 0.1]", None)])
+    det, = client.get("/api/v1/detections", headers=VIEW).json()
+    renamed = {"box": "box_xyxy_px", "cov": "cov_xy", "x": "world_pos", "y": "world_pos",
+               "z": "world_pos"}
+    assert set(det) == {renamed.get(c, c) for c in DETECTION_COLS} | {"has_crop"}
+    ev = client.get("/api/v1/events", headers=VIEW).json()[0]
+    assert set(ev) == set(EVENT_COLS)

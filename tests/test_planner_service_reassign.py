@@ -15,7 +15,7 @@ from services.planner.coverage import CoverageGrid
 from services.planner.fleet import reassign_lanes
 from services.planner.mission import MissionInputs, MissionManager, State
 from services.shared.planning.patterns import NoFlyRouter
-from services.planner.service_mission import parse_mission, plan_vehicles
+from services.planner.mission_plans import parse_mission, plan_vehicles
 from services.shared.planning.trajectory import attitude_from_reference
 
 DT = 0.1
@@ -193,33 +193,3 @@ def test_planner_only_settings_reach_the_plan():
     assert plan.search.grid_angle_deg == pytest.approx(30.0)
 
 
-def test_own_bus_outage_is_not_a_vehicle_loss():
-    """PlannerService._watch_bus/_bus_outage without processes: while the planner's session has
-    no router (and no peer) nobody may count as lost, and for bus_back_grace_wall_s after it is
-    back; before the bus was ever up, and once the grace is over, losses count again."""
-    import logging
-    import math
-    from types import SimpleNamespace
-
-    from services.shared.planning.config import PlannerServiceSettings
-    from services.planner.service import PlannerService
-
-    links = {"routers": []}
-    info = SimpleNamespace(routers_zid=lambda: links["routers"], peers_zid=lambda: [])
-    s = PlannerServiceSettings(bus_back_grace_wall_s=10.0)
-    p = SimpleNamespace(bus=SimpleNamespace(session=SimpleNamespace(info=info)), s=s,
-                        log=logging.getLogger("test"), _bus_seen_up=False,
-                        _bus_checked=-math.inf, bus_down_since=None, bus_back_at=-math.inf)
-
-    def at(wall):
-        PlannerService._watch_bus(p, wall)
-        return PlannerService._bus_outage(p, wall)
-
-    assert not at(0.0)                      # never connected yet: no outage to speak of
-    links["routers"] = ["r1"]
-    assert not at(1.0)
-    links["routers"] = []                   # the router is killed
-    assert at(2.0) and at(30.0)             # down, however long
-    links["routers"] = ["r2"]               # restarted: the grace runs from its return
-    assert at(31.0) and at(40.9)
-    assert not at(41.1)

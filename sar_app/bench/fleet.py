@@ -27,7 +27,7 @@ import time
 
 from sar_app.launcher import free_port
 from services.common import topics as tp
-from services.common.messages import (AutopilotCommandMsg, AutopilotStatusMsg, DecodeError,
+from services.common.messages import (AutopilotCommandMsg, AutopilotStatusMsg,
                                       ReferenceMsg, ServiceHealthMsg)
 
 BENCH_SERVICES = ("sim", "mavlink_gateway", "controller")
@@ -121,11 +121,7 @@ def run_fleet(n: int, base_cfg, warmup_s: float, window_s: float, camera_hz: flo
     launcher.start()
     bus = Bus(cfg, "bench_fleet", tp.FLEET, liveliness=False, health=False)
 
-    def on_health(sample) -> None:
-        try:
-            h = ServiceHealthMsg.decode(sample.payload.to_bytes())
-        except DecodeError:
-            return
+    def on_health(key: str, h: ServiceHealthMsg) -> None:
         with lock:
             health[(h.vehicle, h.service)] = h
             rtf_since_start = h.info.get("rtf") if h.service == "sim" else None
@@ -135,7 +131,7 @@ def run_fleet(n: int, base_cfg, warmup_s: float, window_s: float, camera_hz: flo
                 sim_t.setdefault(h.vehicle, []).append(
                     (h.info["sim_t"] / rtf_since_start, h.info["sim_t"]))
 
-    sub = bus.session.declare_subscriber(tp.HEALTH_WILDCARD, on_health)
+    bus.subscribe(tp.HEALTH_WILDCARD, ServiceHealthMsg, on_health)   # undeclared by bus.close()
     planner = _MiniPlanner(bus, cfg, vehicles)
     planner.start()
     try:
@@ -161,7 +157,6 @@ def run_fleet(n: int, base_cfg, warmup_s: float, window_s: float, camera_hz: flo
     finally:
         planner.stop_ev.set()
         planner.join(timeout=2)
-        sub.undeclare()
         bus.close()
         launcher.stop()
     # sim seconds advanced per wall second inside the window (first to last sim health)

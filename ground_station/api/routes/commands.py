@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends
 
+from ground_station.api import models
 from ground_station.api.deps import AutopilotCommand, get_station, operator
 from ground_station.auth import Principal
 from ground_station.station import GroundStation
@@ -10,7 +11,7 @@ from ground_station.station import GroundStation
 router = APIRouter(tags=["commands"])
 
 
-@router.post("/commands")
+@router.post("/commands", response_model=models.AutopilotCommandAnswer)
 def command(cmd: AutopilotCommand, station: GroundStation = Depends(get_station),
             p: Principal = Depends(operator)):
     """rtl / land / hold for one vehicle or the fleet: AutopilotCommand to each vehicle's

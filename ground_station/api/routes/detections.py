@@ -5,6 +5,7 @@ from typing import Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Path as PathParam, Query, Response
 
+from ground_station.api import models
 from ground_station.api.deps import Review, VEHICLE_PATTERN, get_station, operator, principal
 from ground_station.auth import Principal
 from ground_station.station import GroundStation
@@ -12,7 +13,7 @@ from ground_station.station import GroundStation
 router = APIRouter(tags=["detections"])
 
 
-@router.get("/detections")
+@router.get("/detections", response_model=list[models.Detection])
 def detections(vehicle: str | None = Query(None, pattern=VEHICLE_PATTERN),
                min_score: float | None = Query(None, ge=0, le=1),
                review: Literal["unreviewed", "confirmed", "rejected"] | None = None,
@@ -28,7 +29,7 @@ def detections(vehicle: str | None = Query(None, pattern=VEHICLE_PATTERN),
                                          after_id, limit, offset)
 
 
-@router.get("/detections/{det_id}")
+@router.get("/detections/{det_id}", response_model=models.Detection)
 def detection(det_id: int = PathParam(ge=0, le=2**62),
               station: GroundStation = Depends(get_station), p: Principal = Depends(principal)):
     d = station.store.get_detection(det_id)
@@ -47,7 +48,7 @@ def detection_crop(det_id: int = PathParam(ge=0, le=2**62),
     return Response(crop, media_type="image/jpeg")
 
 
-@router.post("/detections/{det_id}/review")
+@router.post("/detections/{det_id}/review", response_model=models.Detection)
 def review_detection(review: Review, det_id: int = PathParam(ge=0, le=2**62),
                      station: GroundStation = Depends(get_station),
                      p: Principal = Depends(operator)):
@@ -74,7 +75,7 @@ def persons_latlon(station: GroundStation) -> list[dict]:
     return out
 
 
-@router.get("/persons")
+@router.get("/persons", response_model=list[models.Person])
 def persons(station: GroundStation = Depends(get_station), p: Principal = Depends(principal)):
     """Confirmed persons (from the detectors' cross-frame confirmation)."""
     return persons_latlon(station)

@@ -11,6 +11,7 @@ from typing import Literal
 from fastapi import APIRouter, Body, Depends, HTTPException, Query, Request, Response
 
 from ground_station import missions as ms
+from ground_station.api import models
 from ground_station.api.deps import Target, get_station, operator, principal, unprocessable
 from ground_station.auth import Principal
 from ground_station.station import GroundStation
@@ -49,7 +50,7 @@ def stored_plan(station: GroundStation, mis: dict):
     return plan(station, ms.MissionSpec.model_validate(mis["definition"]))
 
 
-@router.post("/missions/validate")
+@router.post("/missions/validate", response_model=models.MissionValidation)
 def validate_mission(spec: ms.MissionSpec, station: GroundStation = Depends(get_station),
                      p: Principal = Depends(principal)):
     """Check a definition and preview its plan without storing it."""
@@ -57,14 +58,15 @@ def validate_mission(spec: ms.MissionSpec, station: GroundStation = Depends(get_
     return {"valid": True, "preview": ms.preview(area, mission_plan)}
 
 
-@router.post("/missions", status_code=201)
+@router.post("/missions", status_code=201, response_model=models.MissionRecord)
 def create_mission(spec: ms.MissionSpec, station: GroundStation = Depends(get_station),
                    p: Principal = Depends(operator)):
     """Create a mission from a GeoJSON area. Stored (committed) before the answer."""
     return create(station, spec, p)
 
 
-@router.post("/missions/upload", status_code=201, openapi_extra={
+@router.post("/missions/upload", status_code=201, response_model=models.MissionRecord,
+             openapi_extra={
     "requestBody": {"required": True, "content": {"application/json": {"schema": {
         "type": "object", "description": "a QGroundControl .plan or a GeoJSON file"}}}}})
 async def upload_mission(request: Request, name: str | None = Query(
@@ -100,13 +102,13 @@ async def upload_mission(request: Request, name: str | None = Query(
     return await asyncio.to_thread(create, station, spec, p)
 
 
-@router.get("/missions")
+@router.get("/missions", response_model=list[models.MissionRecord])
 def list_missions(station: GroundStation = Depends(get_station),
                   p: Principal = Depends(principal)):
     return station.store.list_missions()
 
 
-@router.get("/missions/{mission_id}")
+@router.get("/missions/{mission_id}", response_model=models.MissionRecord)
 def get_mission(mission_id: str, station: GroundStation = Depends(get_station),
                 p: Principal = Depends(principal)):
     return stored(station, mission_id)
@@ -132,7 +134,7 @@ def export_plan(mission_id: str, station: GroundStation = Depends(get_station),
         "Content-Disposition": f'attachment; filename="{mission_id}.plan"'})
 
 
-@router.post("/missions/{mission_id}/{action}")
+@router.post("/missions/{mission_id}/{action}", response_model=models.MissionCommandAnswer)
 def mission_action(mission_id: str, action: Literal["load", "start", "pause", "resume",
                                                     "abort"],
                    target: Target | None = Body(None),

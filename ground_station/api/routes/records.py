@@ -7,6 +7,7 @@ from typing import Literal
 from fastapi import APIRouter, Depends, HTTPException, Query, Response
 
 from ground_station import missions as ms
+from ground_station.api import models
 from ground_station.api.deps import VEHICLE_PATTERN, get_station, principal
 from ground_station.api.routes.detections import persons_latlon
 from ground_station.auth import Principal
@@ -15,7 +16,7 @@ from ground_station.station import GroundStation
 router = APIRouter()
 
 
-@router.get("/events", tags=["events"])
+@router.get("/events", tags=["events"], response_model=list[models.Event])
 def events(after_id: int | None = Query(None, ge=0, le=2**62),
            level: Literal["debug", "info", "warning", "error", "alert"] | None = None,
            actor: str | None = Query(None, max_length=64),

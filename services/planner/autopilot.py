@@ -1,5 +1,5 @@
 """Autopilot sequencing for one vehicle, as pure classes driven by explicit inputs (no bus, no
-clock), so the planner service only moves messages.
+clock), stepped by the fleet supervisor (supervisor.py).
 
 PX4's offboard entry order: setpoints must already be streaming when OFFBOARD is asked for
 (PX4 refuses the mode switch otherwise, and drops out of it if the stream stops), then arm.
