@@ -17,11 +17,12 @@ PLANNER = "services.planner.service"
 VEHICLE = "tests.support.service_pointmass"
 
 
-def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_path):
+def two_vehicles(router, tmp_path, *v1_args: str):
+    """The planner and two point-mass vehicles, up and streaming; the observer on the bus."""
     cfg = run_config(router, vehicles=2)
     planner = Proc(cfg, PLANNER, "v0", tmp_path)
     v0 = Proc(cfg, VEHICLE, "v0", tmp_path, "--start=0,-5")
-    v1 = Proc(cfg, VEHICLE, "v1", tmp_path, "--start=4,-5")
+    v1 = Proc(cfg, VEHICLE, "v1", tmp_path, "--start=4,-5", *v1_args)
     obs = Observer(cfg)
     seen, lock = set(), threading.Lock()
 
@@ -29,9 +30,14 @@ def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_pat
         with lock:
             seen.add(key.split("/")[1])
     obs.bus.subscribe_topic("state", on_state)
+    assert wait_until(lambda: obs.last_status("v0") is not None and len(seen) == 2, 20), \
+        planner.log()
+    return planner, v0, v1, obs
+
+
+def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_path):
+    planner, v0, v1, obs = two_vehicles(router, tmp_path)
     try:
-        assert wait_until(lambda: obs.last_status("v0") is not None and len(seen) == 2, 20), \
-            planner.log()
         ans = obs.answer(obs.send("start", area=SMALL_AREA, crs_enu=True))
         assert ans is not None and ans.accepted and "2 vehicle(s) (v0, v1)" in ans.text, \
             obs.texts()
@@ -72,20 +78,8 @@ def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_pat
 def test_energy_reserve_rtl_hands_lanes_over(router, tmp_path):
     """v1's battery drains fast: it returns at the reserve (RTL), lands, and v0 flies the lanes it
     left."""
-    cfg = run_config(router, vehicles=2)
-    planner = Proc(cfg, PLANNER, "v0", tmp_path)
-    v0 = Proc(cfg, VEHICLE, "v0", tmp_path, "--start=0,-5")
-    v1 = Proc(cfg, VEHICLE, "v1", tmp_path, "--start=4,-5", "--battery-drain=0.025")
-    obs = Observer(cfg)
-    seen, lock = set(), threading.Lock()
-
-    def on_state(key, msg: VehicleStateMsg):
-        with lock:
-            seen.add(key.split("/")[1])
-    obs.bus.subscribe_topic("state", on_state)
+    planner, v0, v1, obs = two_vehicles(router, tmp_path, "--battery-drain=0.025")
     try:
-        assert wait_until(lambda: obs.last_status("v0") is not None and len(seen) == 2, 20), \
-            planner.log()
         ans = obs.answer(obs.send("start", area=SMALL_AREA, crs_enu=True))
         assert ans is not None and ans.accepted, obs.texts()
         total = sum(obs.plans[v][0].lanes for v in ("v0", "v1"))

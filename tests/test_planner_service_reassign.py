@@ -37,6 +37,16 @@ class Flyer:
                 grid.add_pose(self.v.pos, self.v.q)
         return out
 
+    def to_search(self) -> float:
+        """Start, ready at once, fly until SEARCH; the sim time reached."""
+        self.mm.command("start")
+        self.step(0.0, READY)
+        t = 0.0
+        while self.mm.state != State.SEARCH:
+            t += DT
+            self.step(t)
+        return t
+
 
 def _fleet():
     spec = parse_mission({"area": AREA, "crs_enu": True}, PlannerConfig())
@@ -89,12 +99,7 @@ def test_lanes_of_a_vehicle_that_leaves_are_flown_by_the_other():
 def test_rtl_mid_lane_does_not_count_the_lane():
     _, plans = _fleet()
     fl = Flyer(MissionManager(plans["v0"]))
-    fl.mm.command("start")
-    fl.step(0.0, READY)
-    t = 0.0
-    while fl.mm.state != State.SEARCH:
-        t += DT
-        fl.step(t)
+    t = fl.to_search()
     for _ in range(20):  # 2 s into the first lane
         t += DT
         fl.step(t)
@@ -119,12 +124,7 @@ def test_stalled_vehicle_clock_waits():
 def test_return_from_a_stale_reference():
     _, plans = _fleet()
     fl = Flyer(MissionManager(plans["v0"]))
-    fl.mm.command("start")
-    fl.step(0.0, READY)
-    t = 0.0
-    while fl.mm.state != State.SEARCH:
-        t += DT
-        fl.step(t)
+    t = fl.to_search()
     assert fl.mm.return_from([20.0, 30.0, 12.0], "back after being lost")
     out = fl.step(t + DT)
     assert fl.mm.state == State.RTL and np.linalg.norm(out.reference.pos - [20, 30, 12]) < 1.0
