@@ -115,6 +115,9 @@ class GroundStation:
                                                  for v in tp.vehicle_ids(cfg.run.vehicles)}
         self.clients: set[StreamClient] = set()
         self.clients_dropped = 0
+        # the planner's state of each vehicle per mission id (ingest thread only)
+        self._mission_vehicles: dict[str, dict[str, str]] = {}
+        self._missions_complete: set[str] = set()
         self.loop: asyncio.AbstractEventLoop | None = None
         self._ingest: queue.Queue = queue.Queue(maxsize=20000)
         self.ingest_dropped = 0
@@ -175,6 +178,8 @@ class GroundStation:
             live.mission, live.mission_rx = msg, time.monotonic()
             self.broadcast({"type": "mission_status", "vehicle": live.vehicle,
                             **self.mission_status_dict(msg)})
+            if msg.mission_id:
+                self._enqueue(("mission_status", key, msg))
 
     def _on_plan(self, key, msg: m.MissionPlanMsg) -> None:
         live = self._vehicle(key)
@@ -259,7 +264,9 @@ class GroundStation:
                                 "label": d.label, "score": d.score, "world_pos": d.world_pos,
                                 "has_crop": bool(d.crop_jpeg), "persisted": did is not None})
         for kind, key, msg in batch:
-            if kind == "person":
+            if kind == "mission_status":
+                self._track_mission(key.split("/")[1], msg)
+            elif kind == "person":
                 self._ingest_person(key.split("/")[1], msg)
             elif kind == "event":
                 self._record_event(level=msg.level, source=msg.source or "bus",
@@ -277,6 +284,27 @@ class GroundStation:
                                    action="autopilot.ack", vehicle=v, command_id=msg.command_id,
                                    accepted=msg.accepted, stamp=msg.stamp,
                                    text=f"{msg.command}: {msg.result or ('accepted' if msg.accepted else 'refused')}")
+
+    def _track_mission(self, vehicle: str, msg: m.MissionStatusMsg) -> None:
+        """A stored mission is `complete` once every vehicle flying it is down and disarmed
+        (planner state DONE) or lost, at least one DONE: the coordinator's list then says so
+        without reading the event log."""
+        states = self._mission_vehicles.setdefault(msg.mission_id, {})
+        states[vehicle] = msg.state
+        ended = set(states.values()) <= {"DONE", "LOST"} and "DONE" in states.values()
+        if not ended:
+            self._missions_complete.discard(msg.mission_id)   # (re)started: flying again
+            return
+        if msg.mission_id in self._missions_complete:
+            return
+        try:
+            mis = self.store.get_mission(msg.mission_id)
+            if mis is not None and mis["state"] in ("loaded", "started", "paused"):
+                self.store.set_mission_state(msg.mission_id, "complete")
+                self.broadcast({"type": "mission", "id": msg.mission_id, "state": "complete"})
+            self._missions_complete.add(msg.mission_id)
+        except StoreUnavailable as exc:
+            self._persist_failed(exc)
 
     def _ingest_person(self, vehicle: str, p: m.ConfirmedPersonMsg) -> None:
         persisted = True

@@ -217,3 +217,40 @@ def test_answers_carry_every_stored_field(client, station):
     assert set(det) == {renamed.get(c, c) for c in DETECTION_COLS} | {"has_crop"}
     ev = client.get("/api/v1/events", headers=VIEW).json()[0]
     assert set(ev) == set(EVENT_COLS)
+
+
+def test_mission_is_complete_once_its_vehicles_are_down(client, station):
+    """The planner's mission/status says every vehicle of the mission is DONE (or LOST): the
+    stored mission reads `complete`; flying again (a restart) makes it complete once more only
+    after that run ends."""
+    from conftest import wait_until
+    from services.common.messages import MissionStatusMsg
+    mid = client.post("/api/v1/missions", json={"name": "box", "area": BOX},
+                      headers=OP).json()["id"]
+    assert client.post(f"/api/v1/missions/{mid}/start", json={"vehicle": ""},
+                       headers=OP).status_code == 200
+
+    def status(v, state):
+        station.bus.publish("mission/status", MissionStatusMsg(mission_id=mid, state=state),
+                            vehicle=v)
+
+    def state():
+        return client.get(f"/api/v1/missions/{mid}", headers=VIEW).json()["state"]
+    status("v0", "SEARCH")
+    status("v1", "SEARCH")
+    status("v0", "DONE")
+    status("v1", "LAND")
+    assert wait_until(lambda: station._mission_vehicles.get(mid, {}).get("v1") == "LAND", 5)
+    assert state() == "started"
+    status("v1", "LOST")
+    assert wait_until(lambda: state() == "complete", 5), state()
+    # flown again: complete only once this run has ended (not on the last run's DONE)
+    assert client.post(f"/api/v1/missions/{mid}/start", json={"vehicle": ""},
+                       headers=OP).status_code == 200
+    status("v0", "DONE")
+    status("v0", "PREFLIGHT")
+    assert wait_until(lambda: station._mission_vehicles[mid]["v0"] == "PREFLIGHT", 5)
+    assert state() == "started"
+    status("v0", "DONE")
+    status("v1", "DONE")
+    assert wait_until(lambda: state() == "complete", 5), state()

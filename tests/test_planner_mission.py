@@ -130,8 +130,12 @@ def test_every_command_in_every_state(state, command):
     else:
         assert res.accepted, res
         assert s.m.state == want
+        z = float(s.v.pos[2])
         out = s.step()
-        if state not in (State.IDLE, State.DONE) and want not in (State.IDLE, State.PREFLIGHT):
+        if want == State.LAND and z <= s.m.cfg.land_handover_altitude_m:
+            # already under the hand-over height: the autopilot's landing takes it at once
+            assert out.state == State.DONE and out.reference is None, out
+        elif state not in (State.IDLE, State.DONE) and want not in (State.IDLE, State.PREFLIGHT):
             assert out.reference is not None and np.all(np.isfinite(out.reference.pos))
 
 
@@ -164,7 +168,10 @@ def test_nominal_mission_with_inspection_and_resume():
     p = s.m.progress()
     assert p.lanes_done == p.lanes_total and p.area_covered >= 0.99
     assert 0 < p.energy_used_wh < s.m.plan.energy.budget_wh
-    assert abs(s.v.pos[0] + 5) < 0.1 and abs(s.v.pos[1] + 5) < 0.1 and s.v.pos[2] < 0.3
+    # DONE over home at the hand-over height: the autopilot's landing does the touchdown
+    assert abs(s.v.pos[0] + 5) < 0.1 and abs(s.v.pos[1] + 5) < 0.1
+    assert s.v.pos[2] <= s.m.cfg.land_handover_altitude_m + 0.05
+    assert s.log[-1][2] == "touchdown handed to the autopilot", s.log[-1]
 
 
 def test_inspection_looks_obliquely_from_around_the_candidate():

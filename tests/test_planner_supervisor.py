@@ -320,3 +320,59 @@ def test_lockstep_start_streams_on_the_start_grid(lockstep, grid):
     f.run_until(lambda: f.vehicles["v0"].ref is not None, 10)
     first = f.vehicles["v0"].ref.stamp
     assert first == pytest.approx(grid if lockstep else 0.8, abs=1e-6)
+
+
+def _fly_home(f: Fleet) -> None:
+    assert f.command("start", area=AREA, crs_enu=True).accepted
+    assert f.run_until(lambda: f.state() == "SEARCH", 120), f.texts()
+    assert f.command("rtl").accepted
+
+
+def test_offboard_descent_that_stalls_above_ground_is_handed_to_the_autopilot():
+    """A real PX4 SITL hovered ~1 m up at the end of an offboard descent (its land detector
+    does not work there): the landing must still end, through the autopilot's AUTO.LAND."""
+    f = Fleet()
+    pm = f.vehicles["v0"]
+    step = pm.step
+
+    def floor_in_offboard(dt):   # offboard cannot bring it below 1.3 m
+        step(dt)
+        if pm.mode == "OFFBOARD":
+            pm.pos[2] = max(pm.pos[2], 1.3)
+    pm.step = floor_in_offboard
+    _fly_home(f)
+    assert f.run_until(lambda: f.state() == "LAND", 200), f.texts()
+    t_home = f.t
+    assert f.run_until(lambda: f.sup.mission.complete, 120), f.texts()
+    assert f.has("descent stopped at 1.30 m for 3 s: touchdown handed to the autopilot")
+    assert "land" in pm.commands and not pm.armed and pm.landed
+    assert f.has("landed and disarmed")
+    assert f.t - t_home <= 60.0, f.t - t_home     # disarmed within 60 s of reaching home
+
+
+@pytest.mark.parametrize("refuse", ["land", "never_disarms"])
+def test_a_landing_that_cannot_complete_is_reported_once(refuse):
+    f = Fleet()
+    pm = f.vehicles["v0"]
+    base = pm.command
+
+    def autopilot(cmd):
+        if refuse == "land" and cmd.request.command == "land":
+            pm.commands.append("land")
+            pm.acks.append(CommandAckMsg(command_id=cmd.request.command_id, command="land",
+                                         accepted=False, result="DENIED"))
+            return
+        base(cmd)
+        if refuse == "never_disarms" and cmd.request.command == "land":
+            pm.mode = "AUTO.LOITER"          # accepted, but it stays up, armed
+    pm.command = autopilot
+    _fly_home(f)
+    assert f.run_until(lambda: f.has("landing not complete"), 400), f.texts()
+    why = {"land": "land refused 5 times (last: DENIED)",
+           "never_disarms": "disarm refused 5 times (last: DENIED)"}[refuse]
+    ev = next(e for e in f.events if "landing not complete" in e.text)
+    assert ev.level == "error" and why in ev.text, ev
+    (_, st), = f.sup.status(f.t)
+    assert st.state == "LAND" and st.detail.startswith("landing not complete"), st
+    f.run_until(lambda: False, 30)
+    assert sum("landing not complete" in t for t in f.texts()) == 1

@@ -18,7 +18,8 @@ class MissionRecord(BaseModel):
     definition: dict[str, Any] = Field(description="the MissionSpec as stored")
     summary: dict[str, Any] = Field(description="the plan's figures: lanes, area_m2, "
                                     "altitude_m, length_m, duration_s, energy_wh, ...")
-    state: str = Field(description="created | loaded | started | paused | aborted | ...")
+    state: str = Field(description="created | loaded | started | paused | aborted | complete "
+                       "(every vehicle flying it down and disarmed, or lost)")
 
 
 class MissionValidation(BaseModel):

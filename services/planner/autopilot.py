@@ -8,7 +8,9 @@ PX4's offboard entry order: setpoints must already be streaming when OFFBOARD is
     -> offboard (sent, wait for the ack) -> arm (sent, wait for the ack) -> ready
 resending a refused or unanswered command after command_retry_s, up to max_command_attempts,
 then `failed` with the reason. `LandSequence` finishes a landing: land (PX4's own touchdown and
-auto-disarm), then disarm if the vehicle stays armed past disarm_timeout_s.
+auto-disarm), then disarm if the vehicle stays armed past disarm_timeout_s; still armed after
+land_timeout_s, or the land command refused to the last attempt, it is `stuck` with the reason
+(reported by the supervisor: a landing that cannot complete is never silent).
 """
 from __future__ import annotations
 
@@ -187,8 +189,10 @@ class LandSequence:
         self.land = _CommandStep(vehicle, "land", settings)
         self.disarm = _CommandStep(vehicle, "disarm", settings)
         self.disarmed = False
+        self._t = t
 
     def step(self, t: float, wall: float, *, armed: bool | None) -> Request | None:
+        self._t = t
         if self.disarmed:
             return None
         if armed is False:
@@ -208,3 +212,16 @@ class LandSequence:
     @property
     def failed(self) -> bool:
         return self.disarm.exhausted
+
+    @property
+    def stuck(self) -> str:
+        """Why the landing cannot complete ("" while it still may)."""
+        if self.disarmed:
+            return ""
+        if self.land.exhausted:
+            return f"land refused {self.land.attempts} times (last: {self.land.last_refusal})"
+        if self.disarm.exhausted:
+            return f"disarm refused {self.disarm.attempts} times (last: {self.disarm.last_refusal})"
+        if self._t - self.t0 >= self.s.land_timeout_s:
+            return f"still armed {self._t - self.t0:.0f} s after the hand-over"
+        return ""

@@ -133,6 +133,7 @@ class MissionManager:
         # shots the commanded trigger takes
         self.shutter = CameraTrigger()
         self._next_energy_check = -math.inf
+        self._land_stuck_since: float | None = None   # LAND: reference ended, vehicle above
         self.camera_mode: tuple[str, float] = ("off", 0.0)
         self._transitions: list[tuple[State, State, str]] = []
         self._reports: list[dict] = []
@@ -263,6 +264,35 @@ class MissionManager:
         self._transitions, self._reports = [], []
         return out
 
+    def _landing_handed_over(self, tau: float, vehicle: VehicleState) -> bool:
+        """LAND -> DONE: down to the hand-over height in the final descent (the autopilot's
+        AUTO.LAND then lands and disarms: supervisor's LandSequence), or the descent's reference
+        ended with the vehicle held above it for land_settle_s. False: keep descending."""
+        traj, cfg = self.traj, self.cfg
+        z = float(vehicle.pos[2])
+        handover = max(cfg.land_handover_altitude_m, cfg.landed_altitude_m)
+        in_descent = traj.legs[traj.leg_at(tau)].kind == "land"
+        ended = tau >= traj.duration
+        if not ended:
+            self._land_stuck_since = None
+            if not (in_descent and z <= handover):
+                return False
+            reason = "touchdown handed to the autopilot" if cfg.land_handover_altitude_m > 0 \
+                else "landed"
+        elif z <= handover:
+            reason = "landed" if z <= cfg.landed_altitude_m else \
+                "touchdown handed to the autopilot"
+        else:
+            if self._land_stuck_since is None:
+                self._land_stuck_since = self.t
+            if self.t - self._land_stuck_since < cfg.land_settle_s:
+                return True
+            reason = (f"descent stopped at {z:.2f} m for {cfg.land_settle_s:g} s: touchdown "
+                      "handed to the autopilot")
+        self.traj = None
+        self._go(State.DONE, reason)
+        return True
+
     def camera_wanted(self) -> tuple[str, float]:
         if self.state == State.SEARCH:
             return ("distance", round(self.plan.trigger_distance_m, 4))
@@ -310,10 +340,7 @@ class MissionManager:
             return
         if s in (State.HOLD, State.INSPECT):
             return
-        if s == State.LAND and tau >= traj.duration:
-            if vehicle.pos[2] <= self.cfg.landed_altitude_m:
-                self.traj = None
-                self._go(State.DONE, "landed")
+        if s == State.LAND and self._landing_handed_over(tau, vehicle):
             return
         kind = traj.legs[traj.leg_at(tau)].kind
         new = _KIND_STATE.get(kind, s)

@@ -159,6 +159,7 @@ class Slot:
     rearm: ArmSequence | None = None        # re-arming after a failsafe landing
     offboard_retry_wall: float = -math.inf  # next OFFBOARD request after a failsafe
     camera_sent: tuple | None = None        # the camera trigger last commanded
+    land_reported: bool = False             # a landing that cannot complete was reported
     detail: str = ""
 
 
@@ -790,8 +791,13 @@ class FleetSupervisor:
                 slot.finished = True
                 slot.detail = "landed and disarmed"
                 self.event(f"{v}: landed and disarmed; mission done for this vehicle")
-            elif slot.land.failed:
-                slot.detail = "landed, disarm refused"
+            elif slot.land.stuck and not slot.land_reported:
+                slot.land_reported = True
+                where = f" at {vs_msg.pos[2]:.2f} m" if vs_msg is not None else ""
+                slot.detail = f"landing not complete: {slot.land.stuck}"
+                self.event(f"{v}: landing not complete{where} (mode "
+                           f"{st.mode if st else 'unknown'}): {slot.land.stuck}; the pilot "
+                           "must land and disarm it", "error")
         elif mm.state == State.IDLE:
             slot.finished = True  # preflight failed / aborted / timed out
         # Returned early (energy, operator rtl/land/abort of this vehicle, preflight failure)

@@ -118,6 +118,9 @@ class PlannerServiceSettings(BaseModel):
     command_retry_min_wall_s: float = Field(2.0, ge=0, description="also wait at least this "
                                             "long [wall s] before resending")
     max_command_attempts: int = Field(5, ge=1)
+    land_timeout_s: float = Field(60.0, gt=0, description="not disarmed this long after the "
+                                  "hand-over to the autopilot's landing: reported as a landing "
+                                  "that did not complete")
     disarm_timeout_s: float = Field(10.0, gt=0, description="still armed this long after "
                                     "landing (land sent): send disarm")
     use_battery_reading: bool = Field(True, description="the autopilot's battery fraction "
@@ -172,6 +175,15 @@ class PlannerConfig(BaseModel):
     same_person_radius_m: float = Field(10.0, ge=0, description="a confirmed person this close "
                                         "to one already inspected is the same person")
     landed_altitude_m: float = Field(0.3, gt=0, description="below this at the end of LAND: DONE")
+    # The touchdown is the autopilot's: PX4's land detector (and auto-disarm) only works in its
+    # own AUTO.LAND; flown in offboard, a real PX4 SITL hovered ~1 m above the ground instead
+    land_handover_altitude_m: float = Field(1.0, ge=0, description="in the final descent, at or "
+                                            "below this height: DONE, and the autopilot's own "
+                                            "landing (AUTO.LAND) takes the vehicle down; 0 = fly "
+                                            "the touchdown in offboard")
+    land_settle_s: float = Field(3.0, gt=0, description="the descent's reference has ended and "
+                                 "the vehicle is still above the hand-over height this long: "
+                                 "hand over anyway, saying at what height it stopped")
     arrive_tolerance_m: float = Field(1.0, gt=0, description="reached-a-point tolerance")
     fleet_altitude_step_m: float = Field(2.0, ge=0, description="altitude separation per vehicle")
     coverage_cell_m: float = Field(0.5, gt=0, description="coverage raster cell size")
