@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "sar_app.commands.detector",        # detect, detector fetch-weights|quantize|finetune|calibrate
     "sar_app.commands.mavlink",         # mavlink fuzz
     "sar_app.commands.ground_station",  # gs token|serve|fake-vehicle
+    "sar_app.commands.px4",             # px4 build|sitl|mission (a real PX4 SIH SITL)
     "sar_app.certs",                    # certs, security router-config, health-check
     "sar_app.demo",                     # demo
     # benches: `sar bench NAME` is sar_app/bench/NAME.py (dashes as underscores)

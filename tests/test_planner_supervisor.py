@@ -376,3 +376,26 @@ def test_a_landing_that_cannot_complete_is_reported_once(refuse):
     assert st.state == "LAND" and st.detail.startswith("landing not complete"), st
     f.run_until(lambda: False, 30)
     assert sum("landing not complete" in t for t in f.texts()) == 1
+
+
+def test_a_camera_trigger_refusal_is_reported_once_and_the_command_still_goes_out():
+    """Beside a real PX4 (no camera: it never answers) the stack's own camera, the sim's
+    renderer, follows the command on the bus: it must keep coming, the refusal reported once."""
+    f = Fleet()
+    pm = f.vehicles["v0"]
+    base = pm.command
+
+    def no_camera(cmd):
+        if cmd.request.command == "camera_trigger":
+            pm.commands.append("camera_trigger")
+            pm.acks.append(CommandAckMsg(command_id=cmd.request.command_id,
+                                         command="camera_trigger", accepted=False,
+                                         result="TIMEOUT"))
+            return
+        base(cmd)
+    pm.command = no_camera
+    assert f.command("start", area=AREA, crs_enu=True).accepted
+    assert f.run_until(lambda: f.sup.mission.complete, 600), f.texts()
+    assert pm.commands.count("camera_trigger") >= 3     # off, distance, interval, ...
+    assert sum("camera trigger refused by the autopilot (TIMEOUT)" in t
+               for t in f.texts()) == 1

@@ -159,6 +159,7 @@ class Slot:
     rearm: ArmSequence | None = None        # re-arming after a failsafe landing
     offboard_retry_wall: float = -math.inf  # next OFFBOARD request after a failsafe
     camera_sent: tuple | None = None        # the camera trigger last commanded
+    camera_refused: bool = False            # a camera trigger refusal was reported
     land_reported: bool = False             # a landing that cannot complete was reported
     detail: str = ""
 
@@ -521,9 +522,14 @@ class FleetSupervisor:
                     seq.on_ack(ack.command_id, ack.accepted, ack.result, t)
             if not ack.accepted and ack.command_id.startswith("planner-"):
                 self.log.info("%s: %s refused: %s", v, ack.command, ack.result)
-                if ack.command == "camera_trigger":
-                    self.event(f"{v}: camera trigger refused ({ack.result}): frames as the "
-                               "autopilot's own trigger takes them", "warning")
+                if ack.command == "camera_trigger" and not slot.camera_refused:
+                    # one report, not one per mission state: PX4 SITL has no camera and never
+                    # answers, while the stack's own camera (the sim's renderer beside a real
+                    # autopilot) still follows the command on the bus
+                    slot.camera_refused = True
+                    self.event(f"{v}: camera trigger refused by the autopilot ({ack.result}): "
+                               "its own trigger takes its frames (further refusals in this "
+                               "mission not reported)", "warning")
 
     def _take_persons(self, m: Mission | None,
                       persons: list[tuple[str, ConfirmedPersonMsg]]) -> None:
