@@ -9,7 +9,7 @@ import torch
 from sar_app.cli import main
 from services.detector.boxes import decode_boxes, ssd_anchor_spec, grid_anchors
 from services.detector.config import DetectorConfig
-from services.detector.evaluate import choose_threshold, pr_curve, recall_at_precision
+from services.detector.evaluate import choose_threshold, precision_gate, pr_curve, recall_at_precision
 from services.detector.synth import render_frames
 from services.detector.train import (build_tiles, encode_boxes, finetune, match_anchors,
                                      split_point, ssd_loss)
@@ -142,6 +142,13 @@ def test_pr_curve_threshold_choice_and_recall_at_precision():
     assert list(th) == [.9, .8] and prec[1] == 2 / 3
     with pytest.raises(ValueError, match="no scored detections"):
         choose_threshold(np.zeros(0), np.zeros(0, np.int8), 3)
+    # the peak gate: lowest score down to which precision never falls under p_min
+    g = precision_gate(scores, tp, 10, 0.9)
+    assert g["score"] == .7 and g["precision"] == 1.0     # the false alarm at .65 gives 6/7
+    g = precision_gate(scores, tp, 10, 0.85)
+    assert g["score"] == .55 and g["precision"] == round(8 / 9, 4)
+    with pytest.raises(ValueError, match="no score keeps"):
+        precision_gate(np.array([.9]), np.array([0]), 1, 0.5)
 
 
 def test_detector_calibrate_json(capsys):
@@ -151,3 +158,6 @@ def test_detector_calibrate_json(capsys):
     assert out["seeds"].startswith("800000") and out["frames"] == 1 and out["persons"] > 0
     assert 0.0 < out["threshold"] < 1.0 and 0.0 <= out["precision"] <= 1.0
     assert out["configured"] == DetectorConfig().frame_threshold
+    assert out["peak_gate_configured"] == DetectorConfig().confirmation.min_peak_score
+    assert out["peak_gate"]["p_min"] == 0.98 and (out["peak_gate"]["score"] is None
+                                                  or 0.0 < out["peak_gate"]["score"] <= 1.0)

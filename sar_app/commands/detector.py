@@ -109,12 +109,18 @@ def cmd_finetune(args) -> int:
     return 0
 
 
+# a confirmed track sends the vehicle for a close look (verified there, or not counted): its
+# peak detection must be a person this often on validation scenes
+# (detector.confirmation.min_peak_score is this rule's value on the default weights)
+PEAK_GATE_PRECISION = 0.98
+
+
 def cmd_calibrate(args) -> int:
     """The per-frame decision threshold, chosen on validation scenes (never the held-out ones):
     the point of the precision/recall curve with the largest min(precision, recall)."""
     from services.detector.detect import PersonDetector
     from services.detector.evaluate import (AP_MIN_SCORE, choose_threshold, eval_frames,
-                                            scored_detections)
+                                            precision_gate, scored_detections)
     from services.detector.synth import EVAL_TERRAIN, VAL_SEED_BASE
     from services.detector.weights import load_detector
     cfg = _cfg(args, bench=True)
@@ -127,7 +133,13 @@ def cmd_calibrate(args) -> int:
     out = {"weights": weights, "backend": det.backend, "altitude_m": args.altitude,
            "scenes": args.scenes, "frames": len(frames), "persons": n_gt,
            "seeds": f"{VAL_SEED_BASE}..{VAL_SEED_BASE + args.scenes - 1} ({EVAL_TERRAIN})",
-           **choose_threshold(s, tp, n_gt), "configured": cfg.frame_threshold}
+           **choose_threshold(s, tp, n_gt), "configured": cfg.frame_threshold,
+           # the track confirmation's peak gate (detector.confirmation.min_peak_score)
+           "peak_gate_configured": cfg.confirmation.min_peak_score}
+    try:
+        out["peak_gate"] = precision_gate(s, tp, n_gt, PEAK_GATE_PRECISION)
+    except ValueError as exc:   # too few scenes for the rule (the top detection a false alarm)
+        out["peak_gate"] = {"score": None, "p_min": PEAK_GATE_PRECISION, "error": str(exc)}
     print(json.dumps({"calibration": out}) if args.json else json.dumps(out, indent=1))
     return 0
 

@@ -43,11 +43,14 @@ class ConfirmationConfig(BaseModel):
     min_detections: int = Field(3, ge=1)
     min_frames: int = Field(2, ge=1)
     # Hysteresis: a track gathers detections from score_threshold (0.3) up, but confirms only
-    # once one of them reaches min_peak_score. In `sar demo` runs (seed 0) the persons peaked at
-    # 0.81-1.0 over a pass (a camouflaged one at 0.6 on a pass where frames were dropped); the
-    # confirmed false alarms (terrain patches seen on one or two passes) peaked at 0.50-0.65.
-    min_peak_score: float = Field(0.7, ge=0.0, le=1.0, description="best detection score a "
-                                                                    "track needs to confirm")
+    # once one of them reaches min_peak_score. A confirmed track is a *candidate* the planner
+    # flies a close look at (verify_score below decides), so the gate asks "worth a look", not
+    # "surely a person": `sar detector calibrate` chooses it on the validation scenes (seeds
+    # 800000+, never the held-out ones nor mission worlds) as the lowest score above which a
+    # detection is a person >= 98 % of the time (its PEAK_GATE_PRECISION): 0.607 on the default
+    # weights (0.70, p >= 0.99, left make run's seed-0 person with a 0.66 peak unfound).
+    min_peak_score: float = Field(0.607, ge=0.0, le=1.0, description="best detection score a "
+                                                                     "track needs to confirm")
     # Verification by the close look: a confirmed person is a *candidate* until one of its
     # detections reaches verify_score; the planner's inspection (views from 12 m, 14 deg off
     # the vertical, around every candidate: services/planner/README.md) gives that close look.

@@ -113,6 +113,19 @@ def choose_threshold(scores: np.ndarray, tp: np.ndarray, n_gt: int) -> dict:
             "recall": round(float(rec[i]), 4)}
 
 
+def precision_gate(scores: np.ndarray, tp: np.ndarray, n_gt: int, p_min: float) -> dict:
+    """The lowest score s such that, from the top of the curve down to s, precision never falls
+    under p_min: a detection scored >= s is a person at least p_min of the time (the track
+    confirmation's peak gate: such a track is worth the planner's close look)."""
+    th, prec, rec = pr_curve(scores, tp, n_gt)
+    ok = np.cumprod(prec >= p_min).astype(bool)
+    if not ok.any():
+        raise ValueError(f"no score keeps precision >= {p_min}")
+    i = int(np.flatnonzero(ok)[-1])
+    return {"score": round(float(th[i]), 3), "precision": round(float(prec[i]), 4),
+            "recall": round(float(rec[i]), 4), "p_min": p_min}
+
+
 def scored_detections(detector: PersonDetector, frames: list[LabelledFrame]):
     """(scores, tp, n_gt, area_m2) of all detections scored >= AP_MIN_SCORE on frames (the
     ignored ones left out)."""
