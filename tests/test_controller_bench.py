@@ -8,7 +8,8 @@ import pytest
 from sar_app.bench.tracking import run_tracking_bench
 from services.controller.config import ControllerConfig
 from services.controller.metrics import rdp, tracking_metrics
-from services.controller.trajectories import FigureEight, bench_trajectory
+from services.controller.trajectories import (FigureEight, autopilot_trajectories,
+                                               bench_trajectory)
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
@@ -104,3 +105,23 @@ def test_cli_tracking_json(capsys):
     from sar_app.cli import main
     assert main(["bench", "tracking", "--scenario", "nominal", "--seeds", "0"]) == 2
     assert "seeds" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name, speed", [("circle", 3.0), ("lawnmower", 5.0), ("figure8", None),
+                                         ("paper", None)])
+def test_autopilot_trajectories_are_smooth_with_a_scored_part(name, speed):
+    """What `sar bench tracking --autopilot` flies: velocity and acceleration are the derivatives
+    of position, the motion starts and ends at rest, and the scored part is flown at the named
+    constant speed (the figure-8 at a constant phase rate, 2.9-6.2 m/s)."""
+    traj, scored = autopilot_trajectories()[name]
+    s = traj.sample(0.005)
+    dt = 0.005
+    assert np.allclose(np.gradient(s["pos"], dt, axis=0)[2:-2], s["vel"][2:-2], atol=2e-3)
+    assert np.allclose(np.gradient(s["vel"], dt, axis=0)[2:-2], s["acc"][2:-2], atol=5e-2)
+    assert np.linalg.norm(s["vel"][0]) < 1e-9 and np.linalg.norm(s["vel"][-1]) < 1e-6
+    keep = np.array([traj.segment_at(t) in scored for t in s["t"]])
+    assert keep.sum() > 0.3 * len(keep)
+    v = np.linalg.norm(s["vel"][keep], axis=1)
+    if speed is not None:
+        assert np.allclose(v, speed, atol=1e-6)
+    assert np.all(np.isclose(s["pos"][:, 2], 15.0, atol=3.01))

@@ -38,3 +38,19 @@ def test_mission_on_px4_sitl_lands_disarms_and_completes(tmp_path):
     assert r["controller_silent"] == 0, [t for t in texts if "controller silent" in t]
     assert r["persons_found"] >= 1, texts
     assert not any("landing not complete" in t for t in texts), texts
+
+
+# slow (make test-all): about 130 s of real time
+@pytest.mark.slow
+def test_tracking_through_px4_sfthosmc_beats_px4s_own_position_controller(tmp_path):
+    from sar_app.bench import tracking_autopilot as ta
+    from sar_app.px4_sitl import OFFBOARD_CONNECTION, Px4Sitl
+    with Px4Sitl(_px4(), log_path=tmp_path / "px4.log"):
+        res = ta.run(OFFBOARD_CONNECTION, controllers=("sfthosmc", "px4"),
+                     trajectories=["circle"], say=lambda *_: None)
+    circle = res["trajectories"]["circle"]
+    assert res["landed_disarmed"], res
+    for c in ("sfthosmc", "px4"):
+        assert circle[c]["samples"] > 500 and circle[c]["rate_hz"] > 40, circle[c]
+    assert circle["sfthosmc"]["rmse_3d"] <= 0.3, circle
+    assert circle["sfthosmc"]["rmse_3d"] < circle["px4"]["rmse_3d"], circle

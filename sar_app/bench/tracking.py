@@ -196,6 +196,15 @@ def write_plots(logs: dict[str, dict], out_dir: Path, scenario: str) -> list[Pat
 
 def cmd_tracking(args: argparse.Namespace) -> int:
     from sar_app.cli import config_from_args
+    if args.autopilot:
+        from sar_app.bench import tracking_autopilot as ta
+        quiet = (lambda *_: None) if args.json else print
+        res = ta.run(args.autopilot, controllers=tuple(args.controllers.split(",")),
+                     trajectories=[t for t in args.trajectories.split(",") if t] or None,
+                     airframe=args.airframe if args.airframe != "f450_jetson" else "px4_sih_quadx",
+                     say=quiet)
+        print(json.dumps(res) if args.json else ta.format_table(res))
+        return 0
     cfg = config_from_args(args).controller
     res = run_tracking_bench(scenario=args.scenario, seeds=args.seeds, airframe=args.airframe,
                              cfg=cfg, plots_dir=args.plots)
@@ -248,6 +257,13 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--airframe", choices=["f450_jetson", "px4_sih_quadx"], default="f450_jetson")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p.add_argument("--plots", metavar="DIR", help="write PNGs like the paper's Figs. 5-7 here")
+    p.add_argument("--autopilot", metavar="CONNECTION", help="fly through a real PX4 instead "
+                   "(e.g. udpin:0.0.0.0:14540 for `sar px4 sitl`): sar_app/bench/"
+                   "tracking_autopilot.py; the airframe defaults to px4_sih_quadx")
+    p.add_argument("--controllers", default="sfthosmc,pid,px4",
+                   help="with --autopilot: laws and/or px4 (its own position controller)")
+    p.add_argument("--trajectories", default="", help="with --autopilot: paper,circle,figure8,"
+                   "lawnmower (default: all)")
     add_common_run_args(p)
     p.set_defaults(func=cmd_tracking)
 

@@ -47,6 +47,22 @@ def _hold(p: np.ndarray):
     return lambda tl: (p.copy(), z.copy(), z.copy())
 
 
+def ramped_phase(tl: float, rate: float, ramp_s: float, cruise_s: float):
+    """Phase s, s_dot, s_ddot of a motion whose rate ramps 0 -> rate over ramp_s (C1 smoothstep),
+    holds for cruise_s and ramps back to 0: s ends at rate * (ramp_s + cruise_s)."""
+    om, tr, tc = rate, ramp_s, cruise_s
+    tl = min(max(tl, 0.0), tc + 2 * tr)
+    if tl < tr:
+        u = tl / tr
+        return om * tr * (u**3 - u**4 / 2), om * (3 * u**2 - 2 * u**3), om / tr * (6 * u - 6 * u**2)
+    if tl < tr + tc:
+        return om * tr / 2 + om * (tl - tr), om, 0.0
+    td = tl - tr - tc
+    u = td / tr
+    th = om * tr / 2 + om * tc + om * td - om * tr * (u**3 - u**4 / 2)
+    return th, om * (1 - (3 * u**2 - 2 * u**3)), -om / tr * (6 * u - 6 * u**2)
+
+
 @dataclass(frozen=True)
 class FigureEight:
     center: tuple[float, float, float] = (0.0, 0.0, 15.0)
@@ -66,17 +82,7 @@ class FigureEight:
 
     def phase(self, tl: float) -> tuple[float, float, float]:
         """th, th_dot, th_ddot with th_dot a C1 ramp (smoothstep 3 tau^2 - 2 tau^3)."""
-        om, tr, tc = self.rate_rad_s, self.ramp_s, self.cruise_s
-        tl = min(max(tl, 0.0), self.duration)
-        if tl < tr:
-            u = tl / tr
-            return om * tr * (u**3 - u**4 / 2), om * (3 * u**2 - 2 * u**3), om / tr * (6 * u - 6 * u**2)
-        if tl < tr + tc:
-            return om * tr / 2 + om * (tl - tr), om, 0.0
-        td = tl - tr - tc
-        u = td / tr
-        th = om * tr / 2 + om * tc + om * td - om * tr * (u**3 - u**4 / 2)
-        return th, om * (1 - (3 * u**2 - 2 * u**3)), -om / tr * (6 * u - 6 * u**2)
+        return ramped_phase(tl, self.rate_rad_s, self.ramp_s, self.cruise_s)
 
     def __call__(self, tl: float):
         th, thd, thdd = self.phase(tl)
@@ -152,3 +158,82 @@ def bench_trajectory(altitude_m: float = 15.0, climb_s: float = 10.0, leg_m: flo
             p = q
     segs.append(("hover", 5.0, _hold(p)))
     return PiecewiseTrajectory(segs)
+
+
+# ------------------------------------------------------------- trajectories flown through PX4
+def _ramped_segments(name: str, motion, rate: float, ramp_s: float, cruise_s: float):
+    """One ramped motion as three segments (ramp, `name`, ramp): the constant-rate part is the
+    one named `name`, so a bench can score it alone (segment_at)."""
+    def part(t0: float):
+        return lambda tl: motion(*ramped_phase(t0 + tl, rate, ramp_s, cruise_s))
+    return [("ramp", ramp_s, part(0.0)), (name, cruise_s, part(ramp_s)),
+            ("ramp", ramp_s, part(ramp_s + cruise_s))]
+
+
+def circle(center=(0.0, 0.0, 15.0), radius_m: float = 10.0, speed_mps: float = 3.0,
+           laps: float = 1.0, ramp_s: float = 4.0) -> PiecewiseTrajectory:
+    """Counter-clockwise from (cx + r, cy): speed_mps along the circle between the ramps."""
+    c, om = np.array(center, float), speed_mps / radius_m
+    cruise = 2 * math.pi * laps / om - ramp_s
+
+    def motion(th, thd, thdd):
+        e, t_ = np.array([math.cos(th), math.sin(th), 0.0]), np.array([-math.sin(th), math.cos(th), 0.0])
+        return c + radius_m * e, radius_m * thd * t_, radius_m * (thdd * t_ - thd**2 * e)
+    return PiecewiseTrajectory(_ramped_segments("circle", motion, om, ramp_s, cruise))
+
+
+def figure_eight(center=(0.0, 0.0, 15.0), half_length_m: float = 20.0, half_width_m: float = 10.0,
+                 rate_rad_s: float = 0.22, ramp_s: float = 4.0) -> PiecewiseTrajectory:
+    """One lap of the lemniscate of Gerono at constant height (x = A sin th, y = B sin 2 th);
+    0.22 rad/s: 2.9-6.2 m/s, about 4 m/s on average between the ramps."""
+    fig = FigureEight(center=tuple(center), half_length_m=half_length_m,
+                      half_width_m=half_width_m, z_amplitude_m=0.0, rate_rad_s=rate_rad_s,
+                      ramp_s=ramp_s)
+
+    def motion(th, thd, thdd):
+        a, b = half_length_m, half_width_m
+        p = np.array(center, float) + np.array([a * math.sin(th), b * math.sin(2 * th), 0.0])
+        dp = np.array([a * math.cos(th), 2 * b * math.cos(2 * th), 0.0])
+        ddp = np.array([-a * math.sin(th), -4 * b * math.sin(2 * th), 0.0])
+        return p, dp * thd, ddp * thd**2 + dp * thdd
+    return PiecewiseTrajectory(_ramped_segments("figure8", motion, rate_rad_s, ramp_s,
+                                                fig.cruise_s))
+
+
+def lawnmower(start=(0.0, 0.0, 15.0), leg_m: float = 40.0, legs: int = 3, spacing_m: float = 8.0,
+              speed_mps: float = 5.0, ramp_s: float = 2.0) -> PiecewiseTrajectory:
+    """Legs along x at speed_mps between ramps (the scored part), joined by side-steps along y
+    at half the speed."""
+    segs: list = []
+    p = np.array(start, float)
+
+    def leg(p0: np.ndarray, direction: np.ndarray, length: float, v: float, name: str):
+        cruise = length / v - ramp_s
+        if cruise <= 0:
+            raise ValueError(f"a {length:g} m leg is too short for {v:g} m/s with {ramp_s:g} s ramps")
+
+        def motion(s, sd, sdd):
+            return p0 + s * direction, sd * direction, sdd * direction
+        return _ramped_segments(name, motion, v, ramp_s, cruise), p0 + length * direction
+    for k in range(legs):
+        d = np.array([1.0 if k % 2 == 0 else -1.0, 0.0, 0.0])
+        s_, p = leg(p, d, leg_m, speed_mps, "leg")
+        segs += s_
+        if k < legs - 1:
+            s_, p = leg(p, np.array([0.0, 1.0, 0.0]), spacing_m, speed_mps / 2, "side-step")
+            segs += s_
+    return PiecewiseTrajectory(segs)
+
+
+def autopilot_trajectories(altitude_m: float = 15.0) -> dict[str, tuple[PiecewiseTrajectory,
+                                                                      tuple[str, ...]]]:
+    """The trajectories `sar bench tracking --autopilot` flies (each from its first point, in
+    the frame of the hover it starts from) with the segment names it scores: the paper's bench
+    reference after its climb (figure-8 and lawnmower), and three constant-speed ones."""
+    top = (0.0, 0.0, altitude_m)
+    paper = bench_trajectory(altitude_m)
+    tail = PiecewiseTrajectory(paper.segments[1:])   # from the hover at the top of its climb
+    return {"paper": (tail, ("figure8", "lawnmower")),
+            "circle": (circle(top), ("circle",)),
+            "figure8": (figure_eight(top), ("figure8",)),
+            "lawnmower": (lawnmower(top), ("leg",))}
