@@ -67,7 +67,8 @@ def test_bench_json_shape_and_eq17_on_every_run():
     cfg.sfthosmc.time_scale = 1.0
     res = run_tracking_bench("outdoor", seeds=1, duration_s=40.0, cfg=cfg)
     for name in ("sfthosmc", "pid", "smc"):
-        assert set(res["laws"][name]) == {"rmse", "ise", "max_err", "iadu", "sat_frac", "u_max", "u_bound"}
+        assert set(res["laws"][name]) == {"rmse", "ise", "max_err", "iadu", "sat_frac", "u_max",
+                                          "u_bound", "sat_binding"}
     d = res["_detail"]["sfthosmc"]
     assert np.all(np.array(d["u_max_axis"]) <= np.array(d["u_bound_axis"]))
 
@@ -81,12 +82,18 @@ def test_bench_sfthosmc_smooth_against_sign_smc():
     assert set(res) >= {"scenario", "seeds", "laws", "rdp_rmse", "rdp_ise"}
     for name in ("sfthosmc", "pid", "smc"):
         m = res["laws"][name]
-        assert set(m) == {"rmse", "ise", "max_err", "iadu", "sat_frac", "u_max", "u_bound"}
+        assert set(m) == {"rmse", "ise", "max_err", "iadu", "sat_frac", "u_max", "u_bound",
+                          "sat_binding"}
         assert len(m["rmse"]) == 3 and all(np.isfinite(m["rmse"]))
     d = res["_detail"]["sfthosmc"]
     # eq. 17 per axis, worst over the seeds
     assert np.all(np.array(d["u_max_axis"]) <= np.array(d["u_bound_axis"]))
     assert res["laws"]["pid"]["u_bound"] is None
+    # how often each saturation level binds: reported for SFTHOSMC (fractions per axis)
+    b = res["laws"]["sfthosmc"]["sat_binding"]
+    assert set(b) == {"e1", "e2", "s", "limiter"} and res["laws"]["pid"]["sat_binding"] is None
+    assert all(len(v) == 3 and all(0.0 <= f <= 1.0 for f in v) for v in b.values())
+    assert max(max(v) for v in b.values()) > 0.0     # the climb saturates something
     # the sign law chatters: its command's total variation dwarfs SFTHOSMC's
     assert np.all(np.array(res["laws"]["smc"]["iadu"]) > 2 * np.array(res["laws"]["sfthosmc"]["iadu"]))
     json.dumps({k: v for k, v in res.items() if k != "_detail"})

@@ -34,6 +34,22 @@ def test_w_stays_within_k2_over_k3():
     assert worst > 0.99  # it did get pushed to the bound, so the check meant something
 
 
+def test_saturation_binding_is_counted_per_level_and_axis():
+    law = Sfthosmc(LIM, SfthosmcGains())
+    g = law.gains
+    # far off in x only, at rest: eq. 8's e1 term binds on x, nothing binds on y (exact)
+    for _ in range(10):
+        law.update(VehicleState(pos=np.array([50.0, 0.0, 0.0])), Reference(), 0.01)
+    b = law.binding()
+    assert set(b) == {"e1", "e2", "s", "limiter"}
+    assert b["e1"][0] == 1.0 and b["e1"][1] == 0.0 and b["e2"][1] == 0.0
+    # near the reference nothing binds
+    fresh = Sfthosmc(LIM, g)
+    for _ in range(10):
+        fresh.update(VehicleState(pos=np.array([1e-4, 0.0, 0.0])), Reference(), 0.01)
+    assert all(v == [0.0, 0.0, 0.0] for k, v in fresh.binding().items() if k != "limiter")
+
+
 def test_eq17_bound_formula():
     g = SfthosmcGains(time_scale=1.0)  # the paper's printed gains
     b = eq17_bound(g, [1.0, 2.0, 0.5])

@@ -64,7 +64,10 @@ def fly_one(law_name: str, scenario: str, seed: int, airframe: str, cfg: Control
         r0 = reference(0.0)
         quad.reset(r0.pos, r0.yaw)   # the bench reference starts on the ground at the origin
         law = make_law(law_name, quad.limits, cfg)  # the NOMINAL airframe's limits
-        return _log_to_dict(simulate(quad, law, reference, duration_s, control_hz=cfg.control_hz))
+        log = _log_to_dict(simulate(quad, law, reference, duration_s, control_hz=cfg.control_hz))
+        if hasattr(law, "binding"):
+            log["binding"] = law.binding()
+        return log
     from services.controller.plant import PointMassParams, PointMassQuad, fly
     rng = np.random.default_rng(seed)
     if scenario == "outdoor":
@@ -100,13 +103,19 @@ def run_tracking_bench(scenario: str = "outdoor", seeds: int = 5, airframe: str 
     per_law: dict[str, dict] = {}
     first_logs: dict[str, dict] = {}
     for name in laws:
-        runs = []
+        runs, binds = [], []
         for seed in range(seeds):
             log = fly_one(name, scenario, seed, airframe, cfg, ref, duration)
             if seed == 0:
                 first_logs[name] = log
+            if "binding" in log:
+                binds.append(log.pop("binding"))
             runs.append(log_metrics(log))
         m = mean_metrics(runs)
+        # how often each saturation level bound (mean over seeds, per axis): what the
+        # saturations do; eq. 17 below holds by construction (a sum of the law's own limits)
+        m["sat_binding"] = ({k: np.mean([b[k] for b in binds], axis=0).round(4).tolist()
+                             for k in binds[0]} if binds else None)
         # u_max: worst over seeds (a bound must hold on every run, not on the mean).
         m["u_max"] = float(max(r["u_max"] for r in runs))
         m["u_max_axis"] = np.max([r["u_max_axis"] for r in runs], axis=0).tolist()
@@ -116,7 +125,8 @@ def run_tracking_bench(scenario: str = "outdoor", seeds: int = 5, airframe: str 
             m["u_bound_axis"] = bound.tolist()
         per_law[name] = m
     out = {"scenario": scenario, "seeds": seeds,
-           "laws": {k: {f: v[f] for f in ("rmse", "ise", "max_err", "iadu", "sat_frac", "u_max", "u_bound")}
+           "laws": {k: {f: v[f] for f in ("rmse", "ise", "max_err", "iadu", "sat_frac", "u_max",
+                                          "u_bound", "sat_binding")}
                     for k, v in per_law.items()}}
     if "pid" in per_law and "sfthosmc" in per_law:
         out["rdp_rmse"] = rdp(per_law["pid"]["rmse"], per_law["sfthosmc"]["rmse"])

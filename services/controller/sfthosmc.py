@@ -49,6 +49,10 @@ def eq17_bound(gains: SfthosmcGains, acc_ref_max) -> np.ndarray:
         np.abs(np.asarray(acc_ref_max, dtype=float)), (3,))
 
 
+# e1, e2: eq. 8's sat_eps1 terms; s: eq. 10's sat_eps2; limiter: the tilt / thrust limiter
+BIND_LEVELS = ("e1", "e2", "s", "limiter")
+
+
 class Sfthosmc(PositionLaw):
     name = "sfthosmc"
 
@@ -61,6 +65,10 @@ class Sfthosmc(PositionLaw):
         self.alpha2 = g.alpha
         self.l1, self.l2, self.k1, self.k2, self.k3 = effective_gains(g)
         self.w_bound = self.k2 / self.k3  # |w| <= k2/k3 (Theorem 1)
+        # how often each saturation level binds, per axis: eq. 8's two sat_eps1 terms, eq. 10's
+        # sat_eps2, and the physical limiter after eq. 15 (over the law's life, not per reset)
+        self.bind_counts = {k: np.zeros(3, int) for k in BIND_LEVELS}
+        self.bind_steps = 0
         self.reset()
 
     def reset(self) -> None:
@@ -79,10 +87,15 @@ class Sfthosmc(PositionLaw):
                 + self.l2 * sat_sig(e2, self.alpha2, g.eps1))            # integrand of eq. 8
         self.s = e2 + self.sigma                                         # eq. 8
         u_r = -self.k1 * sat_sig(self.s, 0.5, g.eps2) + self.w           # eq. 10
+        self.bind_steps += 1
+        self.bind_counts["e1"] += np.abs(e1) ** self.alpha1 >= g.eps1
+        self.bind_counts["e2"] += np.abs(e2) ** self.alpha2 >= g.eps1
+        self.bind_counts["s"] += np.sqrt(np.abs(self.s)) >= g.eps2
         self._sigma_rate = surf
         return np.asarray(ref.acc, float) - surf + u_r                   # eq. 15
 
     def after_limits(self, sat_axes: np.ndarray, dt: float) -> None:
+        self.bind_counts["limiter"] += np.asarray(sat_axes, bool)
         active = np.ones(3, bool) if self.gains.anti_windup == "none" else ~sat_axes
         if not self.integration_enabled:
             active[:] = False
@@ -96,3 +109,8 @@ class Sfthosmc(PositionLaw):
 
     def bound(self, acc_ref_max) -> np.ndarray:
         return eq17_bound(self.gains, acc_ref_max)
+
+    def binding(self) -> dict[str, list[float]]:
+        """Fraction of control steps in which each saturation level bound, per axis [x, y, z]."""
+        n = max(self.bind_steps, 1)
+        return {k: [round(float(c) / n, 4) for c in v] for k, v in self.bind_counts.items()}
