@@ -100,11 +100,24 @@ def wait_port(host: str, port: int, timeout_s: float) -> bool:
     return False
 
 
+_HANDED_OUT: set[int] = set()
+_HANDED_OUT_LOCK = threading.Lock()
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    """A loopback port nothing holds now (TCP by default), for a bench's or a test's own router."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A loopback port nothing holds now (TCP by default), for a bench's or a test's own router.
+    Never the same port twice in one process: the OS may give a just-closed port out again, so
+    four calls for one test's MAVLink ports could return a port twice (both ends then bind it),
+    or a port an earlier test's socket is still closing."""
+    for _ in range(1000):
+        with socket.socket(socket.AF_INET, kind) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        with _HANDED_OUT_LOCK:
+            if port not in _HANDED_OUT:
+                _HANDED_OUT.add(port)
+                return port
+    raise RuntimeError("no loopback port left that this process has not handed out")
 
 
 def free_udp_port() -> int:

@@ -108,3 +108,12 @@ def test_service_chain_over_zenoh():
     assert res["setpoint_hz"] > 20
     assert res["loop_latency_ms"]["median"] is not None and res["loop_latency_ms"]["median"] > 0
     assert res["telemetry_msg_s"] > 300
+
+
+def test_sar_mavlink_fuzz_command_reports_and_stays_linked(capsys):
+    """`sar mavlink fuzz` end to end in this process (its imports broke unseen once)."""
+    from sar_app.cli import main
+    assert main(["mavlink", "fuzz", "--frames", "300", "--seed", "3"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["still_linked"] and out["frames_each"] == 300
+    assert out["endpoint"]["bad_frames"] > 0 and out["gateway"]["bad_frames"] > 0

@@ -10,10 +10,11 @@ def _fuzz(args: argparse.Namespace) -> int:
     import time
 
     from sar_app.config import load_config
-    from sar_app.bench.mavlink import _free_port, fuzz_udp
+    from sar_app.bench.mavlink import fuzz_udp
+    from sar_app.launcher import free_udp_port
     from services.mavlink_gateway.gateway import Gateway
     from services.sim.px4_runner import EndpointRunner
-    ports = [_free_port() for _ in range(4)]
+    ports = [free_udp_port() for _ in range(4)]
     cfg = load_config(overrides=[
         f"mavlink_gateway.gateway_port={ports[0]}", f"mavlink_gateway.autopilot_port={ports[1]}",
         f"mavlink_gateway.gcs_port={ports[2]}", f"mavlink_gateway.gcs_bind_port={ports[3]}"], env={})
