@@ -320,6 +320,7 @@ class FakeAutopilot:
         self.stats = FrameStats()
         setup_signing(self.mav, key, 0, self.stats)
         self.drop, self.commands = drop, []
+        self.camera = []   # camera trigger commands: never answered (no camera, as PX4 SITL)
         self.stop_ev = threading.Event()
         self.th = threading.Thread(target=self._run, daemon=True)
         self.th.start()
@@ -344,6 +345,10 @@ class FakeAutopilot:
                         self.sock.sendto(mavlink.MAVLink_param_value_message(
                             name.encode(), self.params[name], mavlink.MAV_PARAM_TYPE_REAL32,
                             len(self.params), 0).pack(self.mav), self.remote)
+                if m.get_type() == "COMMAND_LONG" and m.command in (
+                        mavlink.MAV_CMD_DO_SET_CAM_TRIGG_DIST,
+                        mavlink.MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL):
+                    self.camera.append(m.command)
                 if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_NAV_LAND:
                     self.commands.append(m.confirmation)
                     if 0 <= self.drop < len(self.commands):
@@ -423,6 +428,28 @@ def test_command_retries_and_timeout():
         assert not ack.accepted and ack.result.startswith("TIMEOUT") and "4 tries" in ack.result
         assert len(ap.commands) == 4
         assert not gw.command("fly-to-the-moon").accepted
+    finally:
+        gw.close()
+        ap.close()
+
+
+def test_an_unanswered_camera_trigger_is_not_sent_again():
+    """PX4 SITL has no camera trigger module and never answers: the first camera trigger times
+    out, later ones are answered at once (not 4 retries each, blocking the command path), and
+    other commands still go to the autopilot."""
+    cfg = link_cfg("mavlink_gateway.command_timeout_s=0.2", "mavlink_gateway.command_retries=3",
+                   "mavlink_gateway.param_timeout_s=0.05")
+    ap = FakeAutopilot(cfg)
+    gw = make_gateway(cfg)
+    try:
+        assert gw.wait_connected(3)
+        ack = gw.command("camera_trigger", [5.0, 0.0])
+        assert not ack.accepted and ack.result.startswith("TIMEOUT") and len(ap.camera) == 4
+        t0 = time.monotonic()
+        ack = gw.command("camera_trigger", [0.0, 0.5])
+        assert not ack.accepted and ack.result.startswith("UNSUPPORTED"), ack
+        assert time.monotonic() - t0 < 0.1 and len(ap.camera) == 4
+        assert gw.command("land").accepted and len(ap.commands) == 1
     finally:
         gw.close()
         ap.close()

@@ -105,6 +105,9 @@ class Gateway:
         self.lockstep = bool(getattr(self.clock, "lockstep", False))
         self._ap_time_s = -math.inf     # lockstep: the newest state's time_boot_ms [s]
         self._handed_over = False       # a land / rtl / hold accepted since the last offboard
+        # the autopilot left a camera trigger command unanswered (PX4 SITL has no camera): later
+        # ones are answered here at once instead of blocking the command path for every retry
+        self._camera_unanswered = False
         self.mass_kg = float(cfg.mass_kg or mass_kg)
         self.target_system = cfg.system_id + vehicle_index
         self.conn_str = connection or connection_string(cfg, vehicle_index)
@@ -632,6 +635,7 @@ class Gateway:
         it is known, so an OFFBOARD request waits for it (_wait_prestream). When the read runs
         out of its deadline it goes on in the background until it succeeds: a busy machine
         must delay a mission, not keep it from ever starting."""
+        self._camera_unanswered = False   # (another autopilot, or the same one restarted)
         if self.thrust_model is None:
             self._read_hover()
             if self.thrust_model is None:
@@ -770,6 +774,10 @@ class Gateway:
         elif name == "camera_trigger":
             # params [distance_m, interval_s]: distance > 0 -> PX4's distance mode (shoot once
             # at once), else interval > 0 -> time mode, else off (distance 0)
+            if self._camera_unanswered:
+                ack.result = ("UNSUPPORTED: the autopilot left an earlier camera trigger "
+                              "unanswered (no camera trigger module): not sent again")
+                return ack
             dist = float(params[0]) if params else 0.0
             interval = float(params[1]) if len(params) > 1 else 0.0
             if not (math.isfinite(dist) and math.isfinite(interval)) or dist < 0 or interval < 0:
@@ -785,6 +793,8 @@ class Gateway:
         ack.stamp = self.sim_now()
         if result is None:
             ack.result = f"TIMEOUT: no COMMAND_ACK after {tries} tries"
+            if name == "camera_trigger":
+                self._camera_unanswered = True
         elif result == mavlink.MAV_RESULT_ACCEPTED:
             ack.accepted, ack.result = True, "ACCEPTED"
             if name in HANDOVER_COMMANDS:
