@@ -62,7 +62,9 @@ def run(ctx: ServiceContext) -> None:
                 continue
             ack = gw.command(name, params, cid)
             ack_pub.put(ack, stamp=ctx.clock.now())
-            on_event("info" if ack.accepted else "warning",
+            # a camera trigger the autopilot cannot take was reported at its first refusal
+            quiet = ack.accepted or ack.result.startswith("UNSUPPORTED")
+            on_event("info" if quiet else "warning",
                      f"{name} ({who or 'unknown'}): {ack.result}", cid, ack.accepted)
 
     def enqueue(name: str, params, cid: str, who: str) -> None:
