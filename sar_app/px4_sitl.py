@@ -254,7 +254,7 @@ def fly_mission(px4_binary: Path, work: Path, area_m: tuple[float, float] = (40.
                 up.wait(30)
             except subprocess.TimeoutExpired:
                 os.killpg(up.pid, signal.SIGKILL)
-        out["px4_disarmed"] = px4.has("Disarmed by landing") or px4.has("Disarmed by")
+        out["px4_disarmed"] = px4.has("Disarmed by")   # by landing, or by command
     texts = [e[2] for e in out["events"]]
     home = next((e[0] for e in out["events"] if "-> LAND (home reached)" in e[2]), None)
     down = next((e[0] for e in out["events"] if "landed and disarmed" in e[2]), None)

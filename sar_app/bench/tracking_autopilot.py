@@ -74,7 +74,7 @@ def _goto(link: _Link, target: np.ndarray, timeout_s: float) -> bool:
     return False
 
 
-def _fly(link: _Link, controller: str, traj, offset: np.ndarray, limits, cfg) -> dict:
+def _fly(link: _Link, controller: str, traj, offset: np.ndarray, limits, cfg) -> np.ndarray:
     """One flight of `traj` (shifted by offset) under `controller`; rows of t, ref, estimate."""
     law = None if controller == "px4" else make_law(controller, limits, cfg)
     if law is not None:
@@ -104,7 +104,7 @@ def _fly(link: _Link, controller: str, traj, offset: np.ndarray, limits, cfg) ->
                 yaw_rate_ff=float(sp.yaw_rate_ff), acc_cmd=[float(x) for x in sp.acc_cmd],
                 law=controller, saturated=bool(sp.saturated), ref_stamp=float(st.stamp)))
         rows.append((t, *ref.pos, *st.pos))
-    return {"rows": np.array(rows)}
+    return np.array(rows)
 
 
 def _rmse(rows: np.ndarray, traj, names: tuple[str, ...]) -> dict:
@@ -164,8 +164,7 @@ def run(connection: str, controllers=CONTROLLERS, trajectories=None, altitude_m:
                 if not _goto(link, traj(0.0).pos + offset, 90):
                     res[c] = {"error": "did not reach the start point"}
                     continue
-                flight = _fly(link, c, traj, offset, limits, cfg)
-                res[c] = _rmse(flight["rows"], traj, scored)
+                res[c] = _rmse(_fly(link, c, traj, offset, limits, cfg), traj, scored)
                 say(f"{name:9s} {c:8s} RMSE 3D {res[c]['rmse_3d']:.3f} m, x/y/z "
                     f"{res[c]['rmse_xyz']} m ({res[c]['rate_hz']} Hz)")
             out["trajectories"][name] = res

@@ -247,7 +247,6 @@ class FleetSupervisor:
         self._out = Actions()
         self._views: dict[str, VehicleView] = {}
         self._t = 0.0
-        self._wall = 0.0
         self._bus_outage = False
 
     # ------------------------------------------------------------------ plumbing
@@ -486,7 +485,7 @@ class FleetSupervisor:
     # ------------------------------------------------------------------ tick
     def tick(self, t: float, inputs: TickInputs) -> Actions:
         out = self._begin(inputs.vehicles)
-        self._t, self._wall, self._bus_outage = t, inputs.wall, inputs.bus_outage
+        self._t, self._bus_outage = t, inputs.bus_outage
         m = self.mission
         self._take_acks(m, inputs.acks, t)
         self._take_persons(m, inputs.persons)
