@@ -35,11 +35,9 @@ x-sar-service: &sar-service
     dockerfile: docker/Dockerfile
   restart: unless-stopped
   stop_grace_period: 10s
-  volumes:
-    - sar-logs:/data/logs
-    - sar-run:/data/run
-    - ./deploy/certs:/app/deploy/certs:ro
-    - ./deploy/secrets:/app/deploy/secrets:ro
+  # each service mounts only its own identity bundle from `sar certs` (below, per service):
+  # never the CA key, never another service's certificate or password
+  volumes: [sar-logs:/data/logs, sar-run:/data/run]
   depends_on: &sar-depends
     zenoh:
       condition: service_healthy
@@ -66,8 +64,8 @@ services:
       RUST_LOG: ${ZENOH_LOG:-info}
     volumes:
       - ./deploy/zenoh:/etc/zenoh:ro
-      - ./deploy/certs:/certs:ro
-      - ./deploy/secrets:/secrets:ro
+      # the router's bundle: its certificate, the CA certificate, the login dictionary
+      - ./deploy/identities/router:/certs:ro
     ports:
       # services on other machines (companion computers) connect here
       - "${ZENOH_BIND:-127.0.0.1}:7447:7447/tcp"
@@ -98,6 +96,7 @@ services:
       <<: *sar-env
       SAR_VEHICLE: v0
     labels: {sar.service: sim, sar.vehicle: v0}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/sim.v0:/app/deploy/identities/sim.v0:ro]
     healthcheck:
       <<: *hc-timing
       test: ["CMD", "sar", "health-check", "sim", "--vehicle", "v0"]
@@ -118,6 +117,7 @@ services:
       <<: *sar-env
       SAR_VEHICLE: v0
     labels: {sar.service: mavlink_gateway, sar.vehicle: v0}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/mavlink_gateway.v0:/app/deploy/identities/mavlink_gateway.v0:ro]
     healthcheck:
       <<: *hc-timing
       test: ["CMD", "sar", "health-check", "mavlink_gateway", "--vehicle", "v0"]
@@ -133,6 +133,7 @@ services:
       SAR_VEHICLE: v0
       SAR_SIM__LINK: camera_only
     labels: {sar.service: sim, sar.vehicle: v0}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/sim.v0:/app/deploy/identities/sim.v0:ro]
     healthcheck:
       <<: *hc-timing
       test: ["CMD", "sar", "health-check", "sim", "--vehicle", "v0"]
@@ -150,6 +151,7 @@ services:
     ports:
       - "${PX4_BIND:-0.0.0.0}:${PX4_UDP_PORT:-14540}:14540/udp"
     labels: {sar.service: mavlink_gateway, sar.vehicle: v0}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/mavlink_gateway.v0:/app/deploy/identities/mavlink_gateway.v0:ro]
     healthcheck:
       <<: *hc-timing
       test: ["CMD", "sar", "health-check", "mavlink_gateway", "--vehicle", "v0"]
@@ -162,6 +164,7 @@ services:
       <<: *sar-env
       SAR_VEHICLE: v0
     labels: {sar.service: controller, sar.vehicle: v0}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/controller.v0:/app/deploy/identities/controller.v0:ro]
     healthcheck:
       <<: *hc-timing
       test: ["CMD", "sar", "health-check", "controller", "--vehicle", "v0"]
@@ -175,6 +178,7 @@ services:
       # torch threads: the detector must not starve the control loop's cores
       OMP_NUM_THREADS: ${DETECTOR_THREADS:-2}
     labels: {sar.service: detector, sar.vehicle: v0}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/detector.v0:/app/deploy/identities/detector.v0:ro]
     healthcheck:
       <<: *hc-timing
       start_period: 60s  # model load
@@ -187,6 +191,7 @@ services:
     environment:
       <<: *sar-env
     labels: {sar.service: planner, sar.vehicle: fleet}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/planner:/app/deploy/identities/planner:ro]
     healthcheck:
       <<: *hc-timing
       test: ["CMD", "sar", "health-check", "planner"]
@@ -206,8 +211,7 @@ services:
       - sar-logs:/data/logs
       - sar-run:/data/run
       - sar-gs:/data/gs
-      - ./deploy/certs:/app/deploy/certs:ro
-      - ./deploy/secrets:/app/deploy/secrets:ro
+      - ./deploy/identities/ground_station:/app/deploy/identities/ground_station:ro
     ports:
       - "${GS_BIND:-127.0.0.1}:${GS_PORT:-8000}:8000/tcp"
     labels: {sar.service: ground_station, sar.vehicle: fleet}
@@ -224,6 +228,7 @@ services:
     command: ["python", "-m", "sar_app.service", "services.sim.service", "--vehicle", "v1"]
     environment: {<<: *sar-env, SAR_VEHICLE: v1}
     labels: {sar.service: sim, sar.vehicle: v1}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/sim.v1:/app/deploy/identities/sim.v1:ro]
     healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "sim", "--vehicle", "v1"]}
 
   mavlink-gateway-v1:
@@ -234,6 +239,7 @@ services:
     command: ["python", "-m", "sar_app.service", "services.mavlink_gateway.service", "--vehicle", "v1"]
     environment: {<<: *sar-env, SAR_VEHICLE: v1}
     labels: {sar.service: mavlink_gateway, sar.vehicle: v1}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/mavlink_gateway.v1:/app/deploy/identities/mavlink_gateway.v1:ro]
     healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "mavlink_gateway", "--vehicle", "v1"]}
 
   controller-v1:
@@ -242,6 +248,7 @@ services:
     command: ["python", "-m", "sar_app.service", "services.controller.service", "--vehicle", "v1"]
     environment: {<<: *sar-env, SAR_VEHICLE: v1}
     labels: {sar.service: controller, sar.vehicle: v1}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/controller.v1:/app/deploy/identities/controller.v1:ro]
     healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "controller", "--vehicle", "v1"]}
 
   detector-v1:
@@ -250,6 +257,7 @@ services:
     command: ["python", "-m", "sar_app.service", "services.detector.service", "--vehicle", "v1"]
     environment: {<<: *sar-env, SAR_VEHICLE: v1, OMP_NUM_THREADS: "${DETECTOR_THREADS:-2}"}
     labels: {sar.service: detector, sar.vehicle: v1}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/detector.v1:/app/deploy/identities/detector.v1:ro]
     healthcheck: {<<: *hc-timing, start_period: 60s, test: ["CMD", "sar", "health-check", "detector", "--vehicle", "v1"]}
 
   sim-v2:
@@ -258,6 +266,7 @@ services:
     command: ["python", "-m", "sar_app.service", "services.sim.service", "--vehicle", "v2"]
     environment: {<<: *sar-env, SAR_VEHICLE: v2}
     labels: {sar.service: sim, sar.vehicle: v2}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/sim.v2:/app/deploy/identities/sim.v2:ro]
     healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "sim", "--vehicle", "v2"]}
 
   mavlink-gateway-v2:
@@ -268,6 +277,7 @@ services:
     command: ["python", "-m", "sar_app.service", "services.mavlink_gateway.service", "--vehicle", "v2"]
     environment: {<<: *sar-env, SAR_VEHICLE: v2}
     labels: {sar.service: mavlink_gateway, sar.vehicle: v2}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/mavlink_gateway.v2:/app/deploy/identities/mavlink_gateway.v2:ro]
     healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "mavlink_gateway", "--vehicle", "v2"]}
 
   controller-v2:
@@ -276,6 +286,7 @@ services:
     command: ["python", "-m", "sar_app.service", "services.controller.service", "--vehicle", "v2"]
     environment: {<<: *sar-env, SAR_VEHICLE: v2}
     labels: {sar.service: controller, sar.vehicle: v2}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/controller.v2:/app/deploy/identities/controller.v2:ro]
     healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "controller", "--vehicle", "v2"]}
 
   detector-v2:
@@ -284,6 +295,7 @@ services:
     command: ["python", "-m", "sar_app.service", "services.detector.service", "--vehicle", "v2"]
     environment: {<<: *sar-env, SAR_VEHICLE: v2, OMP_NUM_THREADS: "${DETECTOR_THREADS:-2}"}
     labels: {sar.service: detector, sar.vehicle: v2}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/detector.v2:/app/deploy/identities/detector.v2:ro]
     healthcheck: {<<: *hc-timing, start_period: 60s, test: ["CMD", "sar", "health-check", "detector", "--vehicle", "v2"]}
 
 volumes:

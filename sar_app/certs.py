@@ -5,14 +5,19 @@ visible through the router?).
 
 `sar certs`: development certificates for Zenoh TLS / mutual TLS.
 
-Makes one self-signed CA and, signed by it, a router (server) certificate and a client
-certificate, each with subject-alternative names for 127.0.0.1, ::1, localhost and the compose
+Makes one self-signed CA and, signed by it, a router (server) certificate and client
+certificates, each with subject-alternative names for 127.0.0.1, ::1, localhost and the compose
 router's host name `zenoh` (zenoh's TLS clients verify the router's name against these SANs).
 Keys are EC P-256 (what rustls, zenoh's TLS library, handles everywhere).
 
 Files written to --out (default deploy/certs): ca.pem, ca-key.pem, router.pem, router-key.pem,
-client.pem, client-key.pem. Private keys are written 0600. These are for development and
-testing only: for a field deployment use your own PKI (see docs/DEPLOYMENT.md).
+client.pem, client-key.pem (the shared client, CN `operator`). With --identities (default
+deploy/identities) also one bundle per identity of a fleet of --vehicles (services.common.security
+`identity`): <identity>/ca.pem, client.pem + client-key.pem (CN = the identity: what the
+mtls-acl router's rules name), credentials.txt (its own login line); and router/ with the
+router's certificate and the whole dictionary. The CA key goes into no bundle. Private keys and
+credentials are written 0600. These are for development and testing only: for a field
+deployment use your own PKI (see docs/DEPLOYMENT.md).
 """
 from __future__ import annotations
 
@@ -58,46 +63,48 @@ def _write_cert(path: Path, cert) -> None:
     path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
 
 
-def make_dev_certs(out_dir: str | os.PathLike, hosts: list[str] | tuple[str, ...] = DEFAULT_HOSTS,
-                   days: int = 365, client_cn: str = "sar-client", force: bool = False) -> dict:
-    """Write CA, router and client certificates into out_dir; returns {name: path}.
-    Refuses to overwrite existing files unless force (a CA swapped under a running
-    deployment locks every service out)."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID
+def _write_private(path: Path, text: str) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.chmod(path, 0o600)
 
-    if days < 1:
-        raise ValueError(f"certificate validity must be at least 1 day, not {days}")
-    if not hosts:
-        raise ValueError("at least one host name or IP address is needed for the SANs")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    existing = [f for f in FILES if (out / f).exists()]
-    if existing and not force:
-        raise ValueError(f"{out} already holds {', '.join(existing)}: use --force to replace")
-    now = dt.datetime.now(dt.timezone.utc) - dt.timedelta(minutes=5)  # tolerate clock skew
-    until = now + dt.timedelta(days=days)
 
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca_name = _name("sar-stack dev CA")
-    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name)
-          .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
-          .not_valid_before(now).not_valid_after(until)
-          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                       content_commitment=False, key_encipherment=False,
-                                       data_encipherment=False, key_agreement=False,
-                                       encipher_only=False, decipher_only=False), critical=True)
-          .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), False)
-          .sign(ca_key, hashes.SHA256()))
+class _Authority:
+    """A development CA that signs leaf certificates."""
 
-    def leaf(cn: str, usage):
+    def __init__(self, days: int):
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes
+        from cryptography.hazmat.primitives.asymmetric import ec
+        self.now = dt.datetime.now(dt.timezone.utc) - dt.timedelta(minutes=5)  # clock skew
+        self.until = self.now + dt.timedelta(days=days)
+        self.key = ec.generate_private_key(ec.SECP256R1())
+        self.name = _name("sar-stack dev CA")
+        self.cert = (
+            x509.CertificateBuilder().subject_name(self.name).issuer_name(self.name)
+            .public_key(self.key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(self.now).not_valid_after(self.until)
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True,
+                                         crl_sign=True, content_commitment=False,
+                                         key_encipherment=False, data_encipherment=False,
+                                         key_agreement=False, encipher_only=False,
+                                         decipher_only=False), critical=True)
+            .add_extension(x509.SubjectKeyIdentifier.from_public_key(self.key.public_key()),
+                           False)
+            .sign(self.key, hashes.SHA256()))
+
+    def leaf(self, cn: str, server: bool, hosts):
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes
+        from cryptography.hazmat.primitives.asymmetric import ec
+        from cryptography.x509.oid import ExtendedKeyUsageOID
+        usage = [ExtendedKeyUsageOID.SERVER_AUTH if server else ExtendedKeyUsageOID.CLIENT_AUTH]
         key = ec.generate_private_key(ec.SECP256R1())
-        cert = (x509.CertificateBuilder().subject_name(_name(cn)).issuer_name(ca_name)
+        cert = (x509.CertificateBuilder().subject_name(_name(cn)).issuer_name(self.name)
                 .public_key(key.public_key()).serial_number(x509.random_serial_number())
-                .not_valid_before(now).not_valid_after(until)
+                .not_valid_before(self.now).not_valid_after(self.until)
                 .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
                 .add_extension(x509.KeyUsage(digital_signature=True, key_encipherment=False,
                                              content_commitment=False, data_encipherment=False,
@@ -107,30 +114,90 @@ def make_dev_certs(out_dir: str | os.PathLike, hosts: list[str] | tuple[str, ...
                 .add_extension(x509.ExtendedKeyUsage(usage), critical=False)
                 .add_extension(_san(hosts), critical=False)
                 .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(
-                    ca_key.public_key()), critical=False)
-                .sign(ca_key, hashes.SHA256()))
+                    self.key.public_key()), critical=False)
+                .sign(self.key, hashes.SHA256()))
         return key, cert
 
-    router_key, router_cert = leaf("zenoh", [ExtendedKeyUsageOID.SERVER_AUTH])
-    client_key, client_cert = leaf(client_cn, [ExtendedKeyUsageOID.CLIENT_AUTH])
+
+def make_dev_certs(out_dir: str | os.PathLike, hosts: list[str] | tuple[str, ...] = DEFAULT_HOSTS,
+                   days: int = 365, client_cn: str = "operator", force: bool = False,
+                   identities_dir: str | os.PathLike | None = None,
+                   identities: list[str] | None = None,
+                   credentials: dict[str, str] | None = None) -> dict:
+    """Write CA, router and client certificates into out_dir, and with identities_dir one
+    bundle per identity (see the module docstring); returns {name: path}. Refuses to overwrite
+    existing files unless force (a CA swapped under a running deployment locks every service
+    out)."""
+    from services.common.security import ROUTER_IDENTITY
+    if days < 1:
+        raise ValueError(f"certificate validity must be at least 1 day, not {days}")
+    if not hosts:
+        raise ValueError("at least one host name or IP address is needed for the SANs")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    existing = [f for f in FILES if (out / f).exists()]
+    if identities_dir is not None and Path(identities_dir).exists() and any(
+            Path(identities_dir).iterdir()):
+        existing.append(str(identities_dir))
+    if existing and not force:
+        raise ValueError(f"{out} already holds {', '.join(existing)}: use --force to replace")
+    ca = _Authority(days)
+    router_key, router_cert = ca.leaf("zenoh", True, hosts)
+    client_key, client_cert = ca.leaf(client_cn, False, hosts)
     paths = {name: out / name for name in FILES}
-    _write_cert(paths["ca.pem"], ca)
-    _write_key(paths["ca-key.pem"], ca_key)
+    _write_cert(paths["ca.pem"], ca.cert)
+    _write_key(paths["ca-key.pem"], ca.key)
     _write_cert(paths["router.pem"], router_cert)
     _write_key(paths["router-key.pem"], router_key)
     _write_cert(paths["client.pem"], client_cert)
     _write_key(paths["client-key.pem"], client_key)
-    return {k: str(v) for k, v in paths.items()}
+    result = {k: str(v) for k, v in paths.items()}
+    if identities_dir is None:
+        return result
+    root = Path(identities_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    credentials = credentials or {}
+
+    def bundle(name: str) -> Path:
+        d = root / name
+        d.mkdir(mode=0o700, exist_ok=True)
+        _write_cert(d / "ca.pem", ca.cert)
+        return d
+
+    d = bundle(ROUTER_IDENTITY)
+    _write_cert(d / "router.pem", router_cert)
+    _write_key(d / "router-key.pem", router_key)
+    _write_private(d / "users.txt", "".join(f"{u}:{pw}\n" for u, pw in credentials.items()))
+    for ident in identities or []:
+        d = bundle(ident)
+        key, cert = ca.leaf(ident, False, hosts)
+        _write_cert(d / "client.pem", cert)
+        _write_key(d / "client-key.pem", key)
+        if ident in credentials:
+            _write_private(d / "credentials.txt", f"{ident}:{credentials[ident]}\n")
+        result[f"identity:{ident}"] = str(d)
+    return result
 
 
 def cmd_certs(args) -> int:
     import json
-    from sar_app.router_configs import make_dev_credentials
+    from services.common import topics as tp
+    from services.common.security import OPERATOR_USER
+    from sar_app.router_configs import identities, make_dev_credentials
     hosts = list(DEFAULT_HOSTS) + [h for h in (args.host or []) if h not in DEFAULT_HOSTS]
-    paths = make_dev_certs(args.out, hosts, args.days, force=args.force)
-    report = {"out": args.out, "hosts": hosts, "files": paths}
+    if args.vehicles < 1:
+        raise ValueError(f"--vehicles must be at least 1, not {args.vehicles}")
+    names = [i for i, _, _ in identities(tp.vehicle_ids(args.vehicles))] + [OPERATOR_USER]
+    users = (make_dev_credentials(args.credentials, names, force=args.force)
+             if args.credentials else {})
+    paths = make_dev_certs(args.out, hosts, args.days, force=args.force,
+                           identities_dir=args.identities or None, identities=names,
+                           credentials=users)
+    report = {"out": args.out, "hosts": hosts,
+              "files": {k: v for k, v in paths.items() if not k.startswith("identity:")}}
+    if args.identities:
+        report["identities"] = {"dir": args.identities, "names": names}
     if args.credentials:
-        users = make_dev_credentials(args.credentials, force=args.force)
         report["credentials"] = {"file": args.credentials, "users": sorted(users)}
     print(json.dumps(report, indent=1))
     return 0
@@ -155,7 +222,8 @@ def health_check(cfg, service: str, vehicle: str, timeout_s: float = 2.0) -> dic
     from services.common.bus import open_session
     key = tp.alive_key(vehicle, service)
     t0 = time.monotonic()
-    session = open_session(cfg.bus, mode="client", user=service)
+    from services.common.security import identity
+    session = open_session(cfg.bus, mode="client", user=identity(service, vehicle))
     try:
         replies = list(session.liveliness().get(key, timeout=timeout_s))
     finally:
@@ -197,15 +265,22 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--days", type=int, default=365, help="validity in days")
     p.add_argument("--force", action="store_true", help="replace existing files")
     p.add_argument("--credentials", default="deploy/secrets/users.txt",
-                   help="also write random dev passwords for every service and `operator` "
+                   help="also write random dev passwords for every identity and `operator` "
                         "here (user:password lines; '' to skip; default %(default)s)")
+    p.add_argument("--identities", default="deploy/identities",
+                   help="write one bundle per identity here (certificate with the identity "
+                        "as CN, CA, own credentials; '' to skip; default %(default)s)")
+    p.add_argument("--vehicles", type=int, default=3,
+                   help="identities for vehicles v0..v<N-1> (default %(default)s, the "
+                        "compose fleet)")
     p.set_defaults(func=cmd_certs)
 
     p = sub.add_parser("security", help="zenoh security profiles")
     ssub = p.add_subparsers(dest="security_cmd", required=True)
     q = ssub.add_parser("router-config", help="print the zenohd config of a profile, or write "
                         "all of them with --out")
-    q.add_argument("--profile", default="acl", help="none | tls | mtls | userpass | acl")
+    q.add_argument("--profile", default="acl", help=" | ".join(
+        ("none", "tls", "mtls", "userpass", "acl", "mtls-acl")))
     q.add_argument("--out", help="write router-<profile>.json5 for every profile here")
     q.set_defaults(func=cmd_router_config)
 

@@ -29,10 +29,9 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, lambda *_: stop.set())
-    acl = None
-    if cfg.bus.security.profile == "acl":
-        from sar_app.router_configs import acl_rules
-        acl = acl_rules(cfg.bus.security.acl_default)
+    from services.common.topics import vehicle_ids
+    from sar_app.router_configs import COMPOSE_VEHICLES, acl_for
+    acl = acl_for(cfg.bus.security, vehicle_ids(max(cfg.run.vehicles, COMPOSE_VEHICLES)))
     session = open_session(cfg.bus, mode="router", listen=listen, connect=[], access_control=acl)
     log.info("zenoh router %s listening on %s", session.zid(), ", ".join(listen))
     stop.wait()

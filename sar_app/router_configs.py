@@ -8,13 +8,34 @@ import json
 import re
 from pathlib import Path
 
-from services.common.security import OPERATOR_USER, PROFILES, SecurityConfig
+from services.common.security import (OPERATOR_USER, PROFILES, ROUTER_IDENTITY,
+                                      SecurityConfig, identity)
 
 
 # ------------------------------------------------------------------------------ ACL
-def _service_names() -> list[str]:
+# The compose file's fleet (v0, v1, v2): what the shipped router files allow.
+COMPOSE_VEHICLES = 3
+OBSERVE = ["declare_subscriber", "query", "liveliness_query", "declare_liveliness_subscriber"]
+
+
+def _services():
     from sar_app.launcher import SERVICES
-    return [s.name for s in SERVICES]
+    return list(SERVICES)
+
+
+def _service_names() -> list[str]:
+    return [s.name for s in _services()]
+
+
+def identities(vehicles: list[str]) -> list[tuple[str, str, str]]:
+    """(identity, service, vehicle) of every service process of a fleet: per-vehicle services
+    once per vehicle, fleet-level ones once."""
+    from services.common import topics as tp
+    out = []
+    for spec in _services():
+        for v in (vehicles if spec.per_vehicle else [tp.FLEET]):
+            out.append((identity(spec.name, v), spec.name, v))
+    return out
 
 
 def publishers_by_key() -> dict[str, list[str]]:
@@ -34,46 +55,81 @@ def publishers_by_key() -> dict[str, list[str]]:
     return out
 
 
-def acl_rules(default_permission: str = "deny") -> dict:
-    """The router's access_control section (zenoh 1.x: rules, subjects, policies)."""
+def own_keys(service: str, vehicle: str) -> list[str]:
+    """The keys one service process may put on: the catalog's topics it publishes, for its own
+    vehicle (a fleet-level service: for every vehicle), and its own health key."""
     from services.common import topics as tp
-    services = _service_names()
-    pubs = publishers_by_key()
+    keys, pubs = [], publishers_by_key()
+    for t in tp.TOPICS.values():
+        if service not in pubs[t.wildcard()]:
+            continue
+        keys.append(t.key() if t.scope == tp.FLEET else
+                    t.wildcard() if vehicle == tp.FLEET else t.key(vehicle))
+    keys.append(tp.health_key(vehicle, service))
+    return sorted(set(keys))
+
+
+def acl_rules(default_permission: str = "deny", vehicles: list[str] | None = None,
+              by: str = "usernames") -> dict:
+    """The router's access_control section (zenoh 1.x: rules, subjects, policies), one
+    subject per identity of a fleet of `vehicles` (default v0..v2), matched by login name
+    (`usernames`) or by certificate common name (`cert_common_names`, under mtls-acl).
+
+    Every identity may observe (subscribe, query, look up liveliness) under sar/** and is
+    delivered what it observes. What it may *say* is its own: puts and deletes on own_keys(),
+    its own liveliness token, queryables and replies on own_keys() only."""
+    from services.common import topics as tp
+    if by not in ("usernames", "cert_common_names"):
+        raise ValueError(f"acl subjects by usernames or cert_common_names, not {by!r}")
+    vehicles = vehicles if vehicles is not None else tp.vehicle_ids(COMPOSE_VEHICLES)
     rules = [
-        # Everyone authenticated may see the bus: subscribe, receive puts, query, reply and
-        # hold / look up liveliness tokens. Only ingress puts are restricted per service.
-        {"id": "observe", "permission": "allow", "flows": ["ingress", "egress"],
-         "messages": ["declare_subscriber", "declare_queryable", "query", "reply",
-                      "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"],
+        {"id": "observe", "permission": "allow", "flows": ["ingress"], "messages": OBSERVE,
          "key_exprs": ["sar/**"]},
-        {"id": "deliver", "permission": "allow", "flows": ["egress"], "messages": ["put"],
+        # what the router hands on to a session: deliveries, queries to its queryables,
+        # replies to its queries, liveliness declarations it watches
+        {"id": "deliver", "permission": "allow", "flows": ["egress"],
+         "messages": ["put", "delete", "query", "reply", "declare_subscriber",
+                      "declare_queryable", "liveliness_token", "liveliness_query",
+                      "declare_liveliness_subscriber"],
          "key_exprs": ["sar/**"]},
     ]
-    subjects = [{"id": OPERATOR_USER, "usernames": [OPERATOR_USER]}]
+    subjects = [{"id": OPERATOR_USER, by: [OPERATOR_USER]}]
     policies = [{"id": "operator-observes", "rules": ["observe", "deliver"],
                  "subjects": [OPERATOR_USER]}]
-    for svc in services:
-        keys = sorted(k for k, who in pubs.items() if svc in who)
-        keys.append(f"sar/*/health/{svc}")
-        rules.append({"id": f"publish-{svc}", "permission": "allow", "flows": ["ingress"],
-                      "messages": ["put", "delete"], "key_exprs": sorted(set(keys))})
-        subjects.append({"id": svc, "usernames": [svc]})
-        policies.append({"id": f"{svc}-policy", "rules": ["observe", "deliver", f"publish-{svc}"],
-                         "subjects": [svc]})
-    assert tp.TOPICS  # the catalog is the source of truth for the rules above
+    for ident, svc, vehicle in identities(vehicles):
+        keys = own_keys(svc, vehicle)
+        rules.append({"id": f"say-{ident}", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["put", "delete", "declare_queryable", "reply"],
+                      "key_exprs": keys})
+        rules.append({"id": f"alive-{ident}", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["liveliness_token"],
+                      "key_exprs": [tp.alive_key(vehicle, svc)]})
+        subjects.append({"id": ident, by: [ident]})
+        policies.append({"id": f"{ident}-policy",
+                         "rules": ["observe", "deliver", f"say-{ident}", f"alive-{ident}"],
+                         "subjects": [ident]})
     return {"enabled": True, "default_permission": default_permission, "rules": rules,
             "subjects": subjects, "policies": policies}
 
 
+def acl_for(sec, vehicles: list[str] | None = None) -> dict | None:
+    """The ACL a router under this security config enforces (None without one)."""
+    if not sec.uses_acl:
+        return None
+    by = "cert_common_names" if sec.profile == "mtls-acl" else "usernames"
+    return acl_rules(sec.acl_default, vehicles, by)
+
+
 # ------------------------------------------------------------------------------ zenohd files
 CONTAINER_CERTS = "/certs"
-CONTAINER_SECRETS = "/secrets/users.txt"
+# the router's container mounts only its bundle, <identities_dir>/router, here
+CONTAINER_SECRETS = f"{CONTAINER_CERTS}/users.txt"
 ROUTER_HEALTH_HTTP = "127.0.0.1:8000"  # REST plugin inside the router container only
 
 
 def router_config(profile: str, listen_port: int = 7447) -> dict:
     """A zenohd config (JSON5-compatible JSON) for the compose router with this profile, with
-    the container paths docker-compose.yml mounts (/certs, /secrets/users.txt)."""
+    the container paths docker-compose.yml mounts (the router's bundle at /certs)."""
     if profile not in PROFILES:
         raise ValueError(f"unknown security profile {profile!r}: one of {', '.join(PROFILES)}")
     sec = SecurityConfig(profile=profile)
@@ -95,12 +151,13 @@ def router_config(profile: str, listen_port: int = 7447) -> dict:
         link["tls"] = {"root_ca_certificate": f"{CONTAINER_CERTS}/ca.pem",
                        "listen_certificate": f"{CONTAINER_CERTS}/router.pem",
                        "listen_private_key": f"{CONTAINER_CERTS}/router-key.pem"}
-        if profile == "mtls":
+        if sec.uses_mtls:
             link["tls"]["enable_mtls"] = True
     if sec.uses_login:
         conf["transport"]["auth"] = {"usrpwd": {"dictionary_file": CONTAINER_SECRETS}}
-    if profile == "acl":
-        conf["access_control"] = acl_rules()
+    acl = acl_for(sec)
+    if acl is not None:
+        conf["access_control"] = acl
     return conf
 
 
@@ -125,13 +182,15 @@ def write_router_configs(out_dir: str | Path = "deploy/zenoh") -> list[str]:
 
 def make_dev_credentials(path: str | Path, users: list[str] | None = None,
                          force: bool = False) -> dict[str, str]:
-    """A `user:password` dictionary with a random password for every service and the
-    operator (development only)."""
+    """A `user:password` dictionary with a random password for every identity of the compose
+    fleet and the operator (development only)."""
     import secrets
     p = Path(path)
     if p.exists() and not force:
         raise ValueError(f"{p} exists: use --force to replace it")
-    users = users or [*_service_names(), OPERATOR_USER]
+    from services.common import topics as tp
+    users = users or [*(i for i, _, _ in identities(tp.vehicle_ids(COMPOSE_VEHICLES))),
+                      OPERATOR_USER]
     creds = {u: secrets.token_urlsafe(18) for u in users}
     p.parent.mkdir(parents=True, exist_ok=True)
     import os

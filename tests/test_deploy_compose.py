@@ -120,6 +120,25 @@ def test_compose_services_are_deployable(name):
     assert "/@/" in " ".join(router["healthcheck"]["test"])  # an admin-space query
 
 
+@pytest.mark.parametrize("name", ["default", "px4", "fleet"])
+def test_each_container_mounts_only_its_own_identity(name):
+    """No container holds another's certificate or password, nor the CA key: each mounts its
+    own `sar certs` bundle, read-only, where bus.security.identities_dir looks for it."""
+    from services.common.security import identity
+    m = model(PROFILE_SETS[name], **PROFILE_ENV.get(name, {}))
+    for (svc, vehicle), (cname, c) in sar_services(m).items():
+        ident = identity(svc, vehicle)
+        binds = [v for v in c["volumes"] if v["type"] == "bind"]
+        assert [(Path(v["source"]).relative_to(REPO).as_posix(), v["target"],
+                 v.get("read_only")) for v in binds] == [
+            (f"deploy/identities/{ident}", f"/app/deploy/identities/{ident}", True)], cname
+        env = {k: v for k, v in c["environment"].items() if k.startswith("SAR_")}
+        assert load_config(env=env).bus.security.identities_dir == "deploy/identities"
+    router = m["services"]["zenoh"]
+    assert sorted(Path(v["source"]).relative_to(REPO).as_posix() for v in router["volumes"]) \
+        == ["deploy/identities/router", "deploy/zenoh"]
+
+
 def test_px4_profile_refuses_the_lockstep_clock():
     """Without SAR_CLOCK=wall the camera-only sim's config is invalid, with a message that
     says what to set (rather than services waiting for a clock nobody publishes)."""

@@ -55,10 +55,8 @@ def sec_config(endpoint: str, profile: str, certs_dir: Path | None = None,
 
 def open_router(cfg):
     """A router session as sar_app.router opens one (with the generated ACL under acl)."""
-    sec = cfg.bus.security
-    acl = router_configs.acl_rules(sec.acl_default) if sec.profile == "acl" else None
     return open_session(cfg.bus, mode="router", listen=cfg.bus.router_listen, connect=[],
-                        access_control=acl)
+                        access_control=router_configs.acl_for(cfg.bus.security))
 
 
 def pubsub_works(a, b, key="sar/v0/probe") -> bool:
@@ -89,13 +87,36 @@ def test_dev_certs_chain_and_names(certs, tmp_path):
 
 def test_sar_certs_command(tmp_path):
     from sar_app.cli import main
-    out, cred = tmp_path / "c", tmp_path / "s" / "users.txt"
-    assert main(["certs", "--out", str(out), "--credentials", str(cred)]) == 0
+    out, cred, ids = tmp_path / "c", tmp_path / "s" / "users.txt", tmp_path / "ids"
+    assert main(["certs", "--out", str(out), "--credentials", str(cred),
+                 "--identities", str(ids), "--vehicles", "2"]) == 0
     assert sorted(p.name for p in out.iterdir()) == sorted(
         ["ca.pem", "ca-key.pem", "router.pem", "router-key.pem", "client.pem", "client-key.pem"])
     users = security.read_credentials(cred)
-    assert {"detector", "planner", "ground_station", "operator"} <= set(users)
-    assert len(set(users.values())) == len(users)  # every service has its own password
+    assert {"detector.v0", "detector.v1", "sim.v1", "planner", "ground_station",
+            "operator"} <= set(users)
+    assert "detector.v2" not in users and "detector" not in users
+    assert len(set(users.values())) == len(users)  # every identity has its own password
+    # one bundle per identity: its own certificate (CN = identity), the CA, its own login
+    ca = x509.load_pem_x509_certificate((out / "ca.pem").read_bytes())
+    for ident in ("detector.v0", "sim.v1", "planner", "operator"):
+        d = ids / ident
+        assert sorted(p.name for p in d.iterdir()) == [
+            "ca.pem", "client-key.pem", "client.pem", "credentials.txt"]
+        leaf = x509.load_pem_x509_certificate((d / "client.pem").read_bytes())
+        leaf.verify_directly_issued_by(ca)
+        cn = leaf.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)[0].value
+        assert cn == ident
+        assert security.read_credentials(d / "credentials.txt") == {ident: users[ident]}
+        for secret in ("client-key.pem", "credentials.txt"):
+            assert (d / secret).stat().st_mode & 0o077 == 0
+    router = ids / "router"
+    assert sorted(p.name for p in router.iterdir()) == [
+        "ca.pem", "router-key.pem", "router.pem", "users.txt"]
+    assert security.read_credentials(router / "users.txt") == users
+    assert not list(ids.rglob("ca-key.pem"))  # the CA key is mounted nowhere
+    with pytest.raises(ValueError, match="already holds"):
+        make_dev_certs(out, identities_dir=ids, identities=["x.v0"])
 
 
 # ------------------------------------------------------------------------------ TLS / mTLS
@@ -232,11 +253,11 @@ def open_router_from(conf: dict):
     return zenoh.open(c)
 
 
-def test_acl_denies_detector_commands_allows_its_detections(creds):
-    path, _ = creds
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_router_from(shipped_router_config("acl", None, path, ep))
-    cfg = sec_config(ep, "acl", credentials=path)
+def refused_attacks(cfg) -> None:
+    """The attacks a compromised vehicle service could try through the router, each beside
+    the allowed action that proves the path works. `cfg`: the security profile under test,
+    with every identity able to log in."""
+    from sar_app.certs import health_check
     buses = []
     try:
         detector = Bus(cfg, "detector", "v0")
@@ -244,44 +265,118 @@ def test_acl_denies_detector_commands_allows_its_detections(creds):
         gs = Bus(cfg, "ground_station", "fleet")
         buses += [detector, planner, gs]
         got: dict[str, list] = {"detections": [], "commands": []}
-        gs.subscribe_topic("detections", lambda k, m: got["detections"].append(m))
+        gs.subscribe_topic("detections", lambda k, m: got["detections"].append(k))
         planner.subscribe_topic("mission/command", lambda k, m: got["commands"].append(m))
         time.sleep(0.3)
 
-        # allowed: the detector publishes detections (catalog publisher)
+        # allowed: v0's detector publishes v0's detections (catalog publisher, own vehicle)
         assert wait_until(lambda: (detector.publish("detections", DetectionBatchMsg(frame_id=7)),
                                    bool(got["detections"]))[1], timeout=3, step=0.1)
-        # denied: the detector publishing a mission command never reaches the planner
+        # denied: v0's detector publishing as v1, and a mission command
+        got["detections"].clear()
         for _ in range(10):
+            detector.publish("detections", DetectionBatchMsg(frame_id=8), vehicle="v1")
             detector.publish("mission/command", MissionCommandMsg(command="abort",
                                                                   issued_by="detector"))
-        time.sleep(0.5)
+        detector.publish("detections", DetectionBatchMsg(frame_id=9))  # a marker after them
+        assert wait_until(lambda: "sar/v0/detections" in got["detections"], timeout=3)
+        assert "sar/v1/detections" not in got["detections"]
         assert got["commands"] == []
-        # allowed: the ground station's command does
+        # allowed: the ground station's command
         gs.publish("mission/command", MissionCommandMsg(command="start", issued_by="gs"))
         assert wait_until(lambda: bool(got["commands"]), timeout=3)
         assert [c.issued_by for c in got["commands"]] == ["gs"]
-        # presence still works through the ACL: the health-check query sees the detector
-        from sar_app.certs import health_check
-        hc = health_check(cfg, "detector", "v0")
-        assert hc["alive"] is True
+
+        # presence: the detector's own token is seen, a token it fakes for v1 is not
+        fake = detector.session.liveliness().declare_token("sar/v1/alive/detector")
+        time.sleep(0.3)
+        assert health_check(cfg, "detector", "v0")["alive"] is True
+        assert health_check(cfg, "detector", "v1")["alive"] is False
         assert health_check(cfg, "controller", "v0")["alive"] is False
+        fake.undeclare()
+
+        # answering for another service: a queryable on the sim's world truth stays silent
+        forged = detector.session.declare_queryable(
+            "sar/fleet/world/truth", lambda q: q.reply("sar/fleet/world/truth", b"forged"))
+        time.sleep(0.3)
+        replies = [r for r in planner.session.get("sar/fleet/world/truth", timeout=1.0)
+                   if r.ok is not None]
+        assert replies == []
+        forged.undeclare()
     finally:
         for b in buses:
             b.close()
+
+
+def test_acl_refuses_cross_vehicle_and_command_attacks(creds):
+    path, _ = creds
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router_from(shipped_router_config("acl", None, path, ep))
+    try:
+        refused_attacks(sec_config(ep, "acl", credentials=path))
+    finally:
+        router.close()
+
+
+@pytest.fixture(scope="module")
+def identities(tmp_path_factory, creds) -> tuple[Path, Path]:
+    """`sar certs` output with one bundle per identity of vehicles v0, v1."""
+    from services.common.topics import vehicle_ids
+    certs_dir = tmp_path_factory.mktemp("id-certs")
+    ids = certs_dir / "identities"
+    names = [i for i, _, _ in router_configs.identities(vehicle_ids(2))] + ["operator"]
+    make_dev_certs(certs_dir, identities_dir=ids, identities=names, credentials=creds[1])
+    return certs_dir, ids
+
+
+def test_mtls_acl_names_sessions_by_certificate(identities):
+    """mtls-acl (the shipped zenohd file): the router knows each session by its certificate's
+    common name; the same attacks are refused; the shared operator certificate may not speak
+    as a detector; a client without a certificate does not get in."""
+    certs_dir, ids = identities
+    ep = f"tls/127.0.0.1:{free_port()}"
+    router = open_router_from(shipped_router_config("mtls-acl", ids / "router", None, ep))
+    try:
+        cfg = sec_config(ep, "mtls-acl", certs_dir, identities_dir=str(ids))
+        refused_attacks(cfg)
+        # a session with another identity's certificate is that identity, whatever it says:
+        # operator's certificate publishing "its" detections is refused
+        op = sec_config(ep, "mtls-acl", certs_dir, identities_dir=str(ids), user="operator")
+        watcher = Bus(cfg, "ground_station", "fleet", health=False)
+        seen = []
+        watcher.session.declare_subscriber("sar/v0/detections", lambda smp: seen.append(1))
+        impostor = open_session(op.bus, mode="client")
+        for _ in range(10):
+            impostor.put("sar/v0/detections", b"x")
+        time.sleep(0.8)
+        assert seen == []
+        impostor.close()
+        watcher.close()
+        # a missing identity bundle is a clear error, not a silent fall-back to client.pem
+        with pytest.raises(ValueError, match="client certificate of 'detector.v7'"):
+            Bus(cfg, "detector", "v7")
+        with pytest.raises(ConnectionError, match="authentication failed"):
+            open_session(sec_config(ep, "tls", certs_dir).bus, mode="client")
+    finally:
         router.close()
 
 
 def test_acl_rules_follow_the_catalog():
     acl = router_configs.acl_rules()
     rules = {r["id"]: r for r in acl["rules"]}
-    assert "sar/fleet/mission/command" in rules["publish-ground_station"]["key_exprs"]
-    assert "sar/*/autopilot/command" in rules["publish-planner"]["key_exprs"]
-    assert "sar/*/detections" in rules["publish-detector"]["key_exprs"]
-    command_keys = {"sar/fleet/mission/command", "sar/*/autopilot/command"}
+    assert "sar/fleet/mission/command" in rules["say-ground_station"]["key_exprs"]
+    assert "sar/*/autopilot/command" in rules["say-planner"]["key_exprs"]
+    assert "sar/v1/detections" in rules["say-detector.v1"]["key_exprs"]
     for svc in ("sim", "mavlink_gateway", "controller", "detector"):
-        assert not command_keys & set(rules[f"publish-{svc}"]["key_exprs"]), svc
+        for v in ("v0", "v1", "v2"):
+            keys = rules[f"say-{svc}.{v}"]["key_exprs"]
+            assert not any("mission/command" in k or "autopilot/command" in k for k in keys)
+            # its own vehicle only: no wildcard, no other vehicle
+            assert all(k.startswith((f"sar/{v}/", "sar/fleet/")) for k in keys), keys
+            assert rules[f"alive-{svc}.{v}"]["key_exprs"] == [f"sar/{v}/alive/{svc}"]
     assert acl["default_permission"] == "deny"
+    by_cn = router_configs.acl_for(security.SecurityConfig(profile="mtls-acl"))
+    assert {"id": "detector.v0", "cert_common_names": ["detector.v0"]} in by_cn["subjects"]
 
 
 def test_shipped_router_configs_match_generator():

@@ -26,6 +26,7 @@ from services.common import topics as tp
 from services.common.clock import Clock, make_clock
 from services.common.config import BusConfig, ProcessConfig
 from services.common.messages import DecodeError, Message, ServiceHealthMsg
+from services.common.security import identity as security_identity
 
 log = logging.getLogger("sar.bus")
 M = TypeVar("M", bound=Message)
@@ -41,9 +42,9 @@ def qos_kwargs(qos: tp.QoS) -> dict:
 def zenoh_config(bus: BusConfig, mode: str | None = None, listen: list[str] | None = None,
                  connect: list[str] | None = None, user: str | None = None,
                  access_control: dict | None = None) -> zenoh.Config:
-    """`user`: the login name under a userpass/acl security profile when bus.security.user
-    is empty (Bus passes its service name); `access_control`: a router's ACL under the acl
-    profile (services.common.security.security_settings)."""
+    """`user`: the identity (login name, certificate) under a userpass/acl/mtls-acl profile
+    when bus.security.user is empty (Bus passes its service's identity); `access_control`: a
+    router's ACL under an acl profile (services.common.security.security_settings)."""
     mode = mode or bus.mode
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"bus.mode must be client, peer or router, not {mode!r}")
@@ -191,7 +192,8 @@ class Bus:
             tp.check_vehicle_id(vehicle)
         self.clock = clock or make_clock(cfg)
         self._owns_session = session is None
-        self.session = session or open_session(cfg.bus, **{"user": service, **session_kw})
+        self.session = session or open_session(
+            cfg.bus, **{"user": security_identity(service, vehicle), **session_kw})
         self.counters = _Counters(cfg.bus.drop_log_interval_s)
         self.info: dict = {}  # service-specific figures, published in health
         self._subs: list = []
