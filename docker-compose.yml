@@ -201,12 +201,16 @@ services:
     command: ["python", "-m", "sar_app.service", "ground_station.service", "--vehicle", "fleet"]
     environment:
       <<: *sar-env
-      # inside the container it listens on all interfaces; the published port below decides
-      # who can reach it (loopback of the host by default, where the dev tokens are acceptable)
+      # Inside the container it listens on all interfaces, so every container on the compose
+      # network reaches it: no development tokens (refused off loopback anyway), HTTPS with
+      # the certificate of its bundle, tokens from `sar gs token --file
+      # deploy/identities/ground_station/tokens.txt` (re-read when it changes).
       SAR_GROUND_STATION__HOST: 0.0.0.0
       SAR_GROUND_STATION__PORT: "8000"
       SAR_GROUND_STATION__DB_PATH: /data/gs/ground_station.sqlite3
-      SAR_GROUND_STATION__DEV_TOKENS: ${GS_DEV_TOKENS:-true}
+      SAR_GROUND_STATION__DEV_TOKENS: "false"
+      SAR_GROUND_STATION__HTTPS: ${GS_HTTPS:-auto}
+      SAR_GROUND_STATION__TOKENS_FILE: /app/deploy/identities/ground_station/tokens.txt
     volumes:
       - sar-logs:/data/logs
       - sar-run:/data/run

@@ -1,16 +1,20 @@
 """Tunables of the ground station: the `[ground_station]` section of the one config.
 
 Auth: bearer tokens with a role (viewer < operator). Tokens come from `tokens` (here, in TOML,
-or SAR_GROUND_STATION__TOKENS) and from `tokens_file` (lines `role subject sha256:<hex>` or
-`role subject <token>`, written by `sar gs token`). With `dev_tokens = true` (the default, for a
-ground station bound to 127.0.0.1) two well-known tokens also work: `dev-viewer` and
-`dev-operator`. Turn them off (`--set ground_station.dev_tokens=false`) on any shared network.
+or SAR_GROUND_STATION__TOKENS) and from `tokens_file` (lines `role subject sha256:<hex>
+[expires=...]`, written by `sar gs token`, re-read when it changes). With `dev_tokens = true`
+(the default) two well-known tokens also work, `dev-viewer` and `dev-operator`, but only while
+`host` is a loopback address: bound anywhere else they are refused (401, audited).
+
+HTTPS: `https = "auto"` (the default) serves TLS whenever `host` is not loopback, with
+`tls_cert_file` / `tls_key_file` (default: the ground station's bundle from `sar certs`,
+deploy/identities/ground_station/https.pem); "on" always, "off" never (behind a TLS proxy).
 """
 from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 DEV_TOKENS = {"dev-viewer": ("viewer", "dev-viewer"), "dev-operator": ("operator", "dev-operator")}
 
@@ -20,6 +24,16 @@ class TokenEntry(BaseModel):
     token: str = Field(min_length=8, description="the bearer secret, or sha256:<hex> of it")
     role: Literal["viewer", "operator"] = "viewer"
     subject: str = Field(min_length=1, max_length=64, description="who: shown in the audit log")
+    expires: str = Field("", description="ISO 8601 UTC time after which it is refused; "
+                         "'' = never")
+
+    @field_validator("expires")
+    @classmethod
+    def _iso(cls, v: str) -> str:
+        if v:
+            from ground_station.auth import parse_expiry
+            parse_expiry(v)
+        return v
 
 
 class GroundStationConfig(BaseModel):
@@ -61,6 +75,11 @@ class GroundStationConfig(BaseModel):
     tokens: list[TokenEntry] = Field(default_factory=list)
     tokens_file: str = ""
     dev_tokens: bool = True
+    # refused requests (401/403) are audited, at most once per client and reason per this
+    refusal_audit_interval_s: float = Field(10.0, gt=0)
+    https: Literal["auto", "on", "off"] = "auto"
+    tls_cert_file: str = "deploy/identities/ground_station/https.pem"
+    tls_key_file: str = "deploy/identities/ground_station/https-key.pem"
     cors_origins: list[str] = Field(default_factory=lambda: ["http://127.0.0.1:8000",
                                                              "http://localhost:8000"])
     max_upload_bytes: int = Field(2_000_000, gt=0, description="largest accepted request body")
@@ -69,3 +88,13 @@ class GroundStationConfig(BaseModel):
     home_lat: float | None = None
     home_lon: float | None = None
     home_alt: float = 0.0
+
+    @property
+    def serves_https(self) -> bool:
+        from ground_station.auth import is_loopback_host
+        return self.https == "on" or (self.https == "auto" and not is_loopback_host(self.host))
+
+    @property
+    def url(self) -> str:
+        return f"{'https' if self.serves_https else 'http'}://{self.host}:{self.port}/"
+

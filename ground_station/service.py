@@ -32,8 +32,30 @@ def listening_socket(gs_cfg) -> socket.socket:
     return sock
 
 
+def tls_files(gs_cfg) -> tuple[str, str] | None:
+    """(certificate, key) when the API is served over HTTPS (config.py: `https`), else None.
+    Missing files are a clear error, never a silent fall-back to plain HTTP."""
+    from pathlib import Path
+    if not gs_cfg.serves_https:
+        return None
+    missing = [f for f in (gs_cfg.tls_cert_file, gs_cfg.tls_key_file) if not Path(f).is_file()]
+    if missing:
+        why = ("it is bound to " + gs_cfg.host + ", not loopback" if gs_cfg.https == "auto"
+               else "ground_station.https is on")
+        raise ValueError(f"the ground station serves HTTPS because {why}, but "
+                         f"{' and '.join(missing)} not found: make them with `sar certs` "
+                         f"(or set ground_station.tls_cert_file / tls_key_file; "
+                         f"ground_station.https=off only behind a TLS proxy)")
+    return gs_cfg.tls_cert_file, gs_cfg.tls_key_file
+
+
 def serve(ctx: ServiceContext) -> None:
     gs_cfg = ctx.cfg.ground_station
+    try:
+        tls = tls_files(gs_cfg)
+    except ValueError as exc:
+        ctx.log.error("%s", exc)
+        raise SystemExit(2) from None
     try:
         sock = listening_socket(gs_cfg)
     except OSError as exc:
@@ -50,7 +72,9 @@ def serve(ctx: ServiceContext) -> None:
                                            log_level="warning", access_log=False,
                                            lifespan="on", ws="auto",
                                            ws_ping_interval=gs_cfg.ws_ping_interval_s,
-                                           ws_ping_timeout=gs_cfg.ws_ping_timeout_s))
+                                           ws_ping_timeout=gs_cfg.ws_ping_timeout_s,
+                                           ssl_certfile=tls[0] if tls else None,
+                                           ssl_keyfile=tls[1] if tls else None))
     # uvicorn in a thread: it installs no signal handlers there, serve()'s own
     # SIGTERM/SIGINT handling sets ctx.stopping and we stop the server from here.
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="uvicorn",
@@ -63,9 +87,10 @@ def serve(ctx: ServiceContext) -> None:
         station.close()
         raise SystemExit(4)
     port = server.servers[0].sockets[0].getsockname()[1] if server.servers else gs_cfg.port
-    ctx.bus.info["url"] = f"http://{gs_cfg.host}:{port}/"
-    ctx.log.info("ground station on http://%s:%d/ (db %s)", gs_cfg.host, port, gs_cfg.db_path)
-    print(f"GROUND_STATION_URL http://{gs_cfg.host}:{port}/", flush=True)
+    url = f"{'https' if tls else 'http'}://{gs_cfg.host}:{port}/"
+    ctx.bus.info["url"] = url
+    ctx.log.info("ground station on %s (db %s)", url, gs_cfg.db_path)
+    print(f"GROUND_STATION_URL {url}", flush=True)
     while not ctx.stopping.wait(0.2) and thread.is_alive():
         ctx.bus.info.update(station.stats())
     server.should_exit = True

@@ -345,6 +345,14 @@ class GroundStation:
         self.broadcast({"type": "event", **plain(ev)})
         return ev
 
+    def audit_refusal(self, *, actor: str, reason: str, text: str, detail: dict) -> None:
+        """A refused request: stored when the log can take it, never turned into a 503."""
+        try:
+            self.audit(level="warning", actor=actor, action="auth.refused", accepted=False,
+                       text=text, detail={"reason": reason, **detail})
+        except StoreUnavailable as exc:
+            log.warning("refused request not audited (%s): %s", exc, text)
+
     def targets(self, vehicle: str) -> list[str]:
         if vehicle:
             return [vehicle]

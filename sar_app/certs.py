@@ -14,7 +14,9 @@ Files written to --out (default deploy/certs): ca.pem, ca-key.pem, router.pem, r
 client.pem, client-key.pem (the shared client, CN `operator`). With --identities (default
 deploy/identities) also one bundle per identity of a fleet of --vehicles (services.common.security
 `identity`): <identity>/ca.pem, client.pem + client-key.pem (CN = the identity: what the
-mtls-acl router's rules name), credentials.txt (its own login line); and router/ with the
+mtls-acl router's rules name), credentials.txt (its own login line), for the ground station
+also https.pem + https-key.pem (its HTTPS server certificate) and an empty tokens.txt (the
+API's tokens: `sar gs token --file`); and router/ with the
 router's certificate and the whole dictionary. The CA key goes into no bundle. Private keys and
 credentials are written 0600. These are for development and testing only: for a field
 deployment use your own PKI (see docs/DEPLOYMENT.md).
@@ -175,6 +177,12 @@ def make_dev_certs(out_dir: str | os.PathLike, hosts: list[str] | tuple[str, ...
         _write_key(d / "client-key.pem", key)
         if ident in credentials:
             _write_private(d / "credentials.txt", f"{ident}:{credentials[ident]}\n")
+        if ident == "ground_station":  # its HTTPS server certificate (ground_station.https)
+            key, cert = ca.leaf(ident, True, hosts)
+            _write_cert(d / "https.pem", cert)
+            _write_key(d / "https-key.pem", key)
+            # the API's tokens: empty until `sar gs token --file <this>` (re-read on change)
+            _write_private(d / "tokens.txt", "# role subject sha256:<digest> [expires=...]\n")
         result[f"identity:{ident}"] = str(d)
     return result
 

@@ -155,6 +155,12 @@ def test_compose_profiles_specifics():
     assert sim["mavlink-gateway"]["network_mode"] == "service:sim"
     gs = sim["ground-station"]
     assert {p["target"] for p in gs["ports"]} == {8000}
+    # reachable from every container: no development tokens, HTTPS, tokens from its bundle
+    gs_cfg = load_config(env={k: v for k, v in gs["environment"].items()
+                              if k.startswith("SAR_")}).ground_station
+    assert gs_cfg.dev_tokens is False and gs_cfg.serves_https
+    assert gs_cfg.tokens_file.startswith("/app/deploy/identities/ground_station/")
+    assert gs_cfg.tls_cert_file == "deploy/identities/ground_station/https.pem"
     assert any(v["target"] == "/data/gs" for v in gs["volumes"])
     assert gs["environment"]["SAR_GROUND_STATION__DB_PATH"].startswith("/data/gs/")
     px4 = model("px4")["services"]

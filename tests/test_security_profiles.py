@@ -110,6 +110,11 @@ def test_sar_certs_command(tmp_path):
         assert security.read_credentials(d / "credentials.txt") == {ident: users[ident]}
         for secret in ("client-key.pem", "credentials.txt"):
             assert (d / secret).stat().st_mode & 0o077 == 0
+    gs = ids / "ground_station"   # also the API's HTTPS certificate and its tokens file
+    assert {"https.pem", "https-key.pem", "tokens.txt"} <= {p.name for p in gs.iterdir()}
+    https = x509.load_pem_x509_certificate((gs / "https.pem").read_bytes())
+    assert x509.oid.ExtendedKeyUsageOID.SERVER_AUTH in https.extensions.get_extension_for_class(
+        x509.ExtendedKeyUsage).value
     router = ids / "router"
     assert sorted(p.name for p in router.iterdir()) == [
         "ca.pem", "router-key.pem", "router.pem", "users.txt"]

@@ -25,7 +25,7 @@ from fastapi.staticfiles import StaticFiles
 from ground_station.api.deps import API
 from ground_station.api.routes import (commands, detections, missions, records, stream, system,
                                        vehicles)
-from ground_station.auth import TokenAuth
+from ground_station.auth import RefusalLimiter, TokenAuth
 from ground_station.station import GroundStation
 from ground_station.store import StoreUnavailable
 
@@ -106,6 +106,7 @@ def create_app(station: GroundStation) -> FastAPI:
                   docs_url=f"{API}/docs", redoc_url=None)
     app.state.station = station
     app.state.auth = auth
+    app.state.refusals = RefusalLimiter(gs_cfg.refusal_audit_interval_s)
     app.state.started = time.time()
     app.add_middleware(CORSMiddleware, allow_origins=list(gs_cfg.cors_origins),
                        allow_methods=["GET", "POST"], allow_headers=["Authorization",

@@ -55,7 +55,7 @@ def cmd_up(args) -> int:
         return 1
     if any(s.name == "ground_station" for s in launcher.services):
         gs = cfg.ground_station
-        print(f"ground station: http://{gs.host}:{gs.port}/", flush=True)
+        print(f"ground station: {gs.url}", flush=True)
     try:
         launcher.run(stop if args.duration is None else _timer(stop, args.duration))
     finally:

@@ -8,8 +8,8 @@ from fastapi import APIRouter, Depends, Request, WebSocket
 from fastapi.responses import StreamingResponse
 from starlette.websockets import WebSocketDisconnect
 
-from ground_station.api.deps import get_station, principal
-from ground_station.auth import Principal
+from ground_station.api.deps import audit_refusal, get_station, principal
+from ground_station.auth import REFUSAL_TEXT, Principal
 from ground_station.station import GroundStation
 
 router = APIRouter()
@@ -22,9 +22,11 @@ async def stream(ws: WebSocket):
     station: GroundStation = ws.app.state.station
     send_timeout_s = station.gs.client_send_timeout_s
     await ws.accept()
-    who = ws.app.state.auth.lookup(ws.query_params.get("token"))
+    verdict = ws.app.state.auth.check(ws.query_params.get("token"))
+    who = verdict.principal
     if who is None:
-        await ws.close(code=4401, reason="missing or unknown token (?token=...)")
+        audit_refusal(ws, verdict.reason)
+        await ws.close(code=4401, reason=f"{REFUSAL_TEXT[verdict.reason]} (?token=...)"[:120])
         return
     client = station.add_client(f"ws:{who.subject}@{ws.client.host if ws.client else '?'}")
 
