@@ -147,7 +147,10 @@ services:
       SAR_VEHICLE: v0
       # PX4's onboard (offboard API) link sends to the companion at UDP 14540: listen there
       SAR_MAVLINK_GATEWAY__CONNECTION: ${PX4_CONNECTION:-udpin:0.0.0.0:14540}
-      SAR_MAVLINK_GATEWAY__SIGNING_KEY: ${MAVLINK_SIGNING_KEY:-}
+      # MAVLink 2 signing on: the key PX4 was given by `sar mavlink setup-signing --new-key
+      # --key-file deploy/identities/mavlink_gateway.v0/mavlink-signing.key` (docs/DEPLOYMENT.md);
+      # MAVLINK_SIGNING_KEY_FILE= (empty) turns it off, for a PX4 without signing support
+      SAR_MAVLINK_GATEWAY__SIGNING_KEY_FILE: ${MAVLINK_SIGNING_KEY_FILE-deploy/identities/mavlink_gateway.v0/mavlink-signing.key}
     ports:
       - "${PX4_BIND:-0.0.0.0}:${PX4_UDP_PORT:-14540}:14540/udp"
     labels: {sar.service: mavlink_gateway, sar.vehicle: v0}

@@ -168,6 +168,13 @@ def test_compose_profiles_specifics():
     gw = px4["mavlink-gateway-px4"]
     assert gw["environment"]["SAR_MAVLINK_GATEWAY__CONNECTION"].startswith("udpin:")
     assert {(p["target"], p["protocol"]) for p in gw["ports"]} == {(14540, "udp")}
+    # signing on by default, from the key file in the gateway's own bundle; off on request
+    gw_cfg = load_config(env={k: v for k, v in gw["environment"].items()
+                              if k.startswith("SAR_")}).mavlink_gateway
+    assert gw_cfg.signing_key_file == \
+        "deploy/identities/mavlink_gateway.v0/mavlink-signing.key" and not gw_cfg.signing_key
+    off = model("px4", MAVLINK_SIGNING_KEY_FILE="")["services"]["mavlink-gateway-px4"]
+    assert off["environment"]["SAR_MAVLINK_GATEWAY__SIGNING_KEY_FILE"] == ""
     fleet = model("sim,fleet", SAR_VEHICLES="3")["services"]
     assert fleet["planner"]["environment"]["SAR_RUN__VEHICLES"] == "3"
 

@@ -1,4 +1,5 @@
-"""`sar bench mavlink` (setpoint stream under a telemetry flood) and `sar mavlink fuzz`."""
+"""`sar bench mavlink` (setpoint stream under a telemetry flood), `sar mavlink fuzz` and
+`sar mavlink setup-signing`."""
 from __future__ import annotations
 
 import argparse
@@ -40,6 +41,33 @@ def _fuzz(args: argparse.Namespace) -> int:
     return 0 if res["still_linked"] else 1
 
 
+def _setup_signing(args: argparse.Namespace) -> int:
+    """Provision (or turn off) the autopilot's signing key; exit 0 only when its HEARTBEAT
+    proves it took (services.shared.mavlink.provision)."""
+    import os
+
+    from services.shared.mavlink.link import load_signing_key_file, write_signing_key_file
+    from services.shared.mavlink.provision import provision_signing
+    if not args.disable and not args.key_file:
+        raise ValueError("--key-file is needed (with --new-key to make one)")
+    if args.disable:
+        key = None
+    elif args.new_key:
+        key = os.urandom(32)
+        write_signing_key_file(args.key_file, key, force=args.force)
+    else:
+        key = load_signing_key_file(args.key_file)
+    current = load_signing_key_file(args.current_key_file) if args.current_key_file else None
+    if args.disable and current is None:
+        raise ValueError("--disable needs --current-key-file: turning signing off must be "
+                         "signed with the key in force")
+    res = provision_signing(args.connection, key, current, args.target_system, args.timeout)
+    out = res.as_dict()
+    out["key_file"] = None if args.disable else args.key_file
+    print(json.dumps(out))
+    return 0 if res.ok else 1
+
+
 def add_commands(sub, bench) -> None:
 
     m = sub.add_parser("mavlink", help="MAVLink tools")
@@ -49,3 +77,17 @@ def add_commands(sub, bench) -> None:
     f.add_argument("--frames", type=int, default=100_000)
     f.add_argument("--seed", type=int, default=0)
     f.set_defaults(func=_fuzz)
+    s = msub.add_parser("setup-signing", help="provision the autopilot's MAVLink 2 signing key "
+                        "(SETUP_SIGNING) and check that it took")
+    s.add_argument("--connection", default="udpin:127.0.0.1:14550",
+                   help="pymavlink connection to the autopilot, over a private link (default "
+                        "%(default)s: PX4 SITL's / the sim's ground link)")
+    s.add_argument("--key-file", help="the key (64 hex digits or 32 bytes, mode 0600)")
+    s.add_argument("--new-key", action="store_true", help="make a random key into --key-file")
+    s.add_argument("--force", action="store_true", help="with --new-key: replace the file")
+    s.add_argument("--current-key-file", help="the key in force on the autopilot, if any")
+    s.add_argument("--disable", action="store_true", help="turn signing off (all-zero key)")
+    s.add_argument("--target-system", type=int, default=0, help="autopilot system id (0: the "
+                   "first heard)")
+    s.add_argument("--timeout", type=float, default=15.0, help="seconds, all tries together")
+    s.set_defaults(func=_setup_signing)

@@ -9,7 +9,7 @@ reads the same fields, so one config describes both ends of the link.
 """
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 
 class TelemetryRates(BaseModel):
@@ -51,6 +51,9 @@ class GatewayConfig(BaseModel):
     # with SHA-256 into the key (a passphrase). "" = signing off. With a key, unsigned and
     # wrongly signed messages are rejected (and counted).
     signing_key: str = Field("", description="MAVLink 2 signing key (hex or passphrase); '' = off")
+    # the same key from a file (32 raw bytes or 64 hex digits, mode 0600): what a deployment
+    # should use, since an environment variable shows in `docker inspect` and /proc
+    signing_key_file: str = Field("", description="MAVLink 2 signing key file (0600); '' = none")
     signing_link_id: int = Field(1, ge=0, le=255)
     # ---- setpoint stream
     setpoint_hz: float = Field(50.0, ge=20.0, le=500.0,
@@ -86,7 +89,13 @@ class GatewayConfig(BaseModel):
     timesync_hz: float = Field(1.0, gt=0.0, le=20.0)
     health_window_s: float = Field(5.0, gt=0.0, description="window of the setpoint rate/gap figures")
 
-    @field_validator("signing_key")
+    @field_validator("signing_key", "signing_key_file")
     @classmethod
     def _key(cls, v: str) -> str:
         return v.strip()
+
+    @model_validator(mode="after")
+    def _one_key(self):
+        if self.signing_key and self.signing_key_file:
+            raise ValueError("set mavlink_gateway.signing_key or signing_key_file, not both")
+        return self

@@ -45,7 +45,7 @@ from services.common.messages import (AttitudeSetpointMsg, AutopilotStatusMsg, C
 from services.shared.mavlink import convert, px4
 from services.mavlink_gateway.config import GatewayConfig
 from services.shared.mavlink.link import (FrameStats, grow_rx_buffer, mavlink, parse_datagram,
-                                           setup_signing, signing_key_bytes)
+                                           resolve_signing_key, setup_signing)
 
 log = logging.getLogger("sar.mavlink_gateway")
 
@@ -160,6 +160,7 @@ class Gateway:
     # ------------------------------------------------------------------ life cycle
     def start(self) -> "Gateway":
         from pymavlink import mavutil
+        key = resolve_signing_key(self.cfg.signing_key, self.cfg.signing_key_file)
         try:
             self.conn = mavutil.mavlink_connection(
                 self.conn_str, source_system=self.target_system,
@@ -171,8 +172,7 @@ class Gateway:
         if self._datagram:
             grow_rx_buffer(getattr(self.conn, "port", None))
         self.conn.mav.robust_parsing = True
-        setup_signing(self.conn.mav, signing_key_bytes(self.cfg.signing_key),
-                      self.cfg.signing_link_id, self.stats)
+        setup_signing(self.conn.mav, key, self.cfg.signing_link_id, self.stats)
         for target, name in ((self._rx_loop, "mav-rx"), (self._stream_loop, "mav-setpoints"),
                              (self._house_loop, "mav-house")):
             th = threading.Thread(target=target, name=name, daemon=True)
@@ -614,7 +614,7 @@ class Gateway:
              "com_of_loss_t_ms": loss * 1e3 if math.isfinite(loss) else None,
              "latency_ms": round(self.rtt_s * 500, 2) if math.isfinite(self.rtt_s) else None,
              "streaming": self._streaming, "setpoints_sent": self.setpoints_sent,
-             "signing": bool(self.cfg.signing_key)}
+             "signing": bool(self.cfg.signing_key or self.cfg.signing_key_file)}
         d.update(self.stats.snapshot())
         d.update(self.rx_figures())
         return d

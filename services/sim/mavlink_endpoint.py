@@ -28,12 +28,21 @@ time_boot_ms, which the gateway fills with the state's). The camera trigger
 (services.common.camera_trigger, `ep.camera_trigger`) takes MAV_CMD_DO_SET_CAM_TRIGG_DIST and
 MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL, as PX4's camera_trigger does. HEARTBEAT stays at 1 Hz: a
 SET_MESSAGE_INTERVAL for it is denied (the link's presence depends on it).
+
+Signing, as PX4's (docs.px4.io, MAVLink message signing): the key is the stored one
+([sim.px4] signing_key_store, PX4's SD card) or else the one [mavlink_gateway] configures for
+both ends; none: everything is accepted. SETUP_SIGNING sets the key on every link: on any link
+while no key is active, and only signed with the active key once one is (an unsigned
+SETUP_SIGNING is refused, as every unsigned message then is). An all-zero key with timestamp 0,
+signed, turns signing off. Replays are refused by the signature timestamps (pymavlink keeps
+the newest per stream). Unlike PX4 no unsigned message is exempt.
 """
 from __future__ import annotations
 
 import collections
 import logging
 import math
+import os
 import select
 import socket
 import time
@@ -43,8 +52,10 @@ import numpy as np
 from services.common.flight import AttitudeThrust
 from services.common.frames import quat_to_euler
 from services.shared.mavlink import convert, px4
-from services.shared.mavlink.link import (FrameStats, grow_rx_buffer, mavlink, new_parser,
-                                           parse_datagram, setup_signing, signing_key_bytes)
+from services.shared.mavlink.link import (FrameStats, grow_rx_buffer, load_signing_key_file,
+                                           mavlink, new_parser, parse_datagram,
+                                           resolve_signing_key, setup_signing,
+                                           signing_timestamp_now, write_signing_key_file)
 from services.common.camera_trigger import CameraTrigger
 from services.sim.px4_autopilot import (FORCE_MAGIC, LANDED_ON_GROUND, RESULT_ACCEPTED,
                                         RESULT_DENIED, RESULT_UNSUPPORTED, Px4LikeAutopilot)
@@ -85,7 +96,7 @@ class _Link:
         self.sock.setblocking(False)
         grow_rx_buffer(self.sock)   # a burst (or a stalled sim) must not lose commands
         self.mav = new_parser(sysid, mavlink.MAV_COMP_ID_AUTOPILOT1)
-        self.stats = stats
+        self.stats, self.link_id = stats, link_id
         setup_signing(self.mav, key, link_id, stats)
         self.send_errors = 0
 
@@ -118,7 +129,12 @@ class SimMavlinkEndpoint:
         self.px4cfg = cfg.sim.px4
         self.ap = Px4LikeAutopilot(quad, cfg.sim)
         self.stats = FrameStats()
-        key = signing_key_bytes(g.signing_key)
+        self._key_store = cfg.sim.px4.signing_key_store
+        if self._key_store and vehicle_index:
+            self._key_store = f"{self._key_store}.{vehicle_index}"   # one store per vehicle
+        key = (load_signing_key_file(self._key_store)
+               if self._key_store and os.path.exists(self._key_store)
+               else resolve_signing_key(g.signing_key, g.signing_key_file))
         i = vehicle_index
         self.links = [_Link("onboard", (g.host, g.autopilot_port + i), (g.host, g.gateway_port + i),
                             self.sysid, key, 0, self.stats)]
@@ -290,6 +306,35 @@ class SimMavlinkEndpoint:
                 link.send(mavlink.MAVLink_timesync_message(int(self.now_sim() * 1e9), m.ts1))
         elif kind == "HEARTBEAT":
             self.counters[f"heartbeats_{link.name}"] += 1
+        elif kind == "SETUP_SIGNING":
+            if self._for_us(m.target_system):
+                self._setup_signing(m)
+
+    def _setup_signing(self, m) -> None:
+        key = bytes(m.secret_key)
+        active = self.links[0].mav.signing.secret_key is not None
+        if active and not m.get_signed():   # unreachable while unsigned is refused: kept explicit
+            self.counters["signing_setup_refused"] += 1
+            return
+        if not any(key) and m.initial_timestamp == 0:
+            if not active:
+                return
+            for link in self.links:
+                setup_signing(link.mav, None, link.link_id, self.stats)
+            if self._key_store and os.path.exists(self._key_store):
+                os.remove(self._key_store)
+            self.counters["signing_disabled"] += 1
+            log.warning("MAVLink signing turned off by SETUP_SIGNING from %d/%d",
+                        m.get_srcSystem(), m.get_srcComponent())
+            return
+        for link in self.links:
+            setup_signing(link.mav, key, link.link_id, self.stats)
+            link.mav.signing.timestamp = max(int(m.initial_timestamp), signing_timestamp_now())
+        if self._key_store:
+            write_signing_key_file(self._key_store, key, force=True)
+        self.counters["signing_setups"] += 1
+        log.info("MAVLink signing key set by SETUP_SIGNING from %d/%d%s", m.get_srcSystem(),
+                 m.get_srcComponent(), f" (stored in {self._key_store})" if self._key_store else "")
 
     # ------------------------------------------------------------------ commands
     def _command(self, link: _Link, cmd: int, p: list[float]) -> tuple[int, str]:

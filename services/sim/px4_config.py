@@ -46,3 +46,7 @@ class Px4SitlConfig(BaseModel):
     # needs no 100 Hz state, and a sim with nobody on 14550 should not pay for it.
     gcs_max_hz: float = Field(10.0, gt=0.0, le=500.0)
     max_messages_per_step: int = Field(64, ge=1, description="telemetry burst cap per control tick")
+    # The autopilot's own store of the MAVLink signing key (PX4 keeps it on the SD card):
+    # SETUP_SIGNING writes it, a restart reads it. "" = the key lives as long as the process
+    # (until then the link's key is the one [mavlink_gateway] configures for both ends).
+    signing_key_store: str = Field("", description="file SETUP_SIGNING writes the key to (0600)")

@@ -1,5 +1,6 @@
 """MAVLink 2 plumbing shared by the gateway and the sim's endpoint: per-datagram parsing with
-bad-frame counting, signing set-up that never admits a wrongly signed message, key parsing.
+bad-frame counting, signing set-up that never admits a wrongly signed message, key parsing and
+key files.
 
 pymavlink's `allow_unsigned_callback` is consulted for unsigned messages AND for messages whose
 signature failed (wrong key, replayed timestamp): a callback that admits "unsigned" messages
@@ -31,6 +32,54 @@ def signing_key_bytes(text: str) -> bytes | None:
     if len(text) == 64 and set(text) <= _HEX:
         return bytes.fromhex(text)
     return hashlib.sha256(text.encode()).digest()
+
+
+def load_signing_key_file(path: str | os.PathLike) -> bytes:
+    """The 32-byte key from a file (raw, or 64 hex digits): refused unless only its owner can
+    read it, since whoever reads it can fly the vehicle."""
+    from pathlib import Path
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"MAVLink signing key file {p} not found (make one with `sar mavlink "
+                         f"setup-signing --new-key --key-file {p} ...`)")
+    mode = p.stat().st_mode & 0o777
+    if mode & 0o077:
+        raise ValueError(f"MAVLink signing key file {p} is readable by others (mode "
+                         f"{mode:o}): chmod 600 {p}")
+    data = p.read_bytes()
+    if len(data) == 32:
+        return data
+    text = data.decode("ascii", "replace").strip()
+    if len(text) == 64 and set(text) <= _HEX:
+        return bytes.fromhex(text)
+    raise ValueError(f"MAVLink signing key file {p} must hold the 32-byte key, raw or as 64 hex "
+                     f"digits")
+
+
+def write_signing_key_file(path: str | os.PathLike, key: bytes, force: bool = False) -> None:
+    """Write a key as 64 hex digits, mode 0600 (atomically: a half-written key locks the
+    vehicle's link)."""
+    from pathlib import Path
+    p = Path(path)
+    if len(key) != 32:
+        raise ValueError(f"MAVLink signing key must be 32 bytes, got {len(key)}")
+    if p.exists() and not force:
+        raise ValueError(f"{p} exists: use --force to replace the key")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(key.hex() + "\n")
+    os.chmod(tmp, 0o600)
+    os.replace(tmp, p)
+
+
+def resolve_signing_key(text: str, file: str) -> bytes | None:
+    """The link's key from config: `signing_key` text (hex or passphrase) or
+    `signing_key_file`; neither: signing off."""
+    if text and file:
+        raise ValueError("MAVLink signing: set signing_key or signing_key_file, not both")
+    return load_signing_key_file(file) if file else signing_key_bytes(text)
 
 
 def signing_timestamp_now() -> int:
