@@ -117,17 +117,34 @@ def qgc_plan(area: SearchArea, plan: MissionPlan) -> dict:
 
 
 # ---------------------------------------------------------------------------- exports
-def persons_geojson(persons: list[dict]) -> dict:
+def person_status(p: dict) -> str:
+    """PERSON (verified by inspection or confirmed by the operator, not rejected), CANDIDATE
+    (neither yet) or REJECTED (by the operator): what a coordinator may act on."""
+    if p.get("review") == "rejected":
+        return "REJECTED"
+    if p.get("review") == "confirmed" or p.get("verified"):
+        return "PERSON"
+    return "CANDIDATE"
+
+
+def persons_geojson(persons: list[dict], api_prefix: str = "/api/v1") -> dict:
     feats = []
     for p in persons:
         if p.get("lat") is None or p.get("lon") is None:
             continue
         feats.append({"type": "Feature",
                       "geometry": {"type": "Point", "coordinates": [p["lon"], p["lat"]]},
-                      "properties": {"role": "person", "person_id": p["person_id"],
-                                     "vehicle": p["vehicle"], "score": p["score"],
-                                     "enu": p["world_pos"][:2],
-                                     "n_detections": p["n_detections"]}})
+                      "properties": {
+                          "role": "person", "status": person_status(p),
+                          "person_id": p["person_id"], "vehicle": p["vehicle"],
+                          "score": p["score"], "enu": p["world_pos"][:2],
+                          "n_detections": p["n_detections"], "n_frames": p.get("n_frames"),
+                          "verified": bool(p.get("verified")),
+                          "operator_verdict": p.get("review", "unreviewed"),
+                          "reviewed_by": p.get("reviewed_by"), "note": p.get("note"),
+                          "first_seen": p.get("first_seen"),
+                          "crop": (f"{api_prefix}/persons/{p['vehicle']}/{p['person_id']}/crop.jpg"
+                                   if p.get("has_crop") else None)}})
     return {"type": "FeatureCollection", "name": "persons", "features": feats}
 
 
@@ -159,9 +176,19 @@ def kml(persons_gj: dict, tracks_gj: dict | None = None, name: str = "sar") -> s
     for f in persons_gj["features"]:
         lon, lat = f["geometry"]["coordinates"][:2]
         p = f["properties"]
-        parts.append(f"<Placemark><name>PERSON {escape(str(p['person_id']))}</name>"
+        verdict = p.get("operator_verdict", "unreviewed")
+        seen = (f", first seen at sim t {p['first_seen']:.1f} s"
+                if isinstance(p.get("first_seen"), (int, float)) else "")
+        parts.append(f"<Placemark><name>{p.get('status', 'PERSON')} "
+                     f"{escape(str(p['person_id']))}</name>"
                      f"<description>vehicle {escape(p['vehicle'])}, score {p['score']:.2f}, "
-                     f"ENU ({p['enu'][0]:.1f}, {p['enu'][1]:.1f}) m</description>"
+                     f"ENU ({p['enu'][0]:.1f}, {p['enu'][1]:.1f}) m, "
+                     f"{'verified' if p.get('verified') else 'not verified'} by inspection, "
+                     f"operator: {escape(verdict)}"
+                     + (f" by {escape(str(p['reviewed_by']))}" if p.get("reviewed_by") else "")
+                     + f"{seen}"
+                     + (f", crop {escape(p['crop'])}" if p.get("crop") else "")
+                     + "</description>"
                      f"<Point><coordinates>{_fmt(lon)},{_fmt(lat)},0</coordinates></Point>"
                      "</Placemark>")
     for f in (tracks_gj or {}).get("features", []):

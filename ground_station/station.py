@@ -374,6 +374,29 @@ class GroundStation:
         return {"command_id": cid, "command": command, "vehicle": vehicle,
                 "mission_id": mission_id, "event_id": ev["id"]}
 
+    def review_person(self, who: str, vehicle: str, person_id: str, verdict: str,
+                      note: str = "") -> dict | None:
+        """The operator's verdict on a person: stored and audited first, then shown and sent to
+        the planner (mission command `review`); None when no such person is stored."""
+        key = self.store.person_key(vehicle, person_id)
+        if key is None:
+            return None
+        self.store.review_person(key, verdict, who, note)
+        person = self.store.get_person(key)
+        cid = uuid.uuid4().hex[:16]
+        self.audit(level="warning" if verdict == "rejected" else "info", actor=who,
+                   action=f"person.{verdict}", vehicle=person["vehicle"], command_id=cid,
+                   text=f"{who}: person {key} {verdict}" + (f" ({note})" if note else ""),
+                   detail={"person": key}, stamp=self.clock.now())
+        self.bus.publish("mission/command", m.MissionCommandMsg(
+            command="review", issued_by=who, command_id=cid, args={
+                "vehicle": person["vehicle"], "person_id": person["person_id"],
+                "world_pos": person["world_pos"], "verdict": verdict}))
+        self.broadcast({"type": "person_review", "vehicle": person["vehicle"],
+                        "person_id": person["person_id"], "review": verdict,
+                        "reviewed_by": who, "note": note})
+        return person
+
     def autopilot_command(self, who: str, command: str, vehicle: str = "") -> dict:
         """rtl / land / hold: to each target's autopilot (the gateway executes it even when the
         planner or controller is down) and, on the fleet key, to the planner so its mission

@@ -35,7 +35,8 @@ CREATE INDEX IF NOT EXISTS detections_vehicle ON detections(vehicle, stamp);
 CREATE TABLE IF NOT EXISTS persons (
     key TEXT PRIMARY KEY, person_id TEXT NOT NULL, vehicle TEXT NOT NULL, x REAL, y REAL,
     z REAL, cov TEXT, lat REAL, lon REAL, n_detections INTEGER, n_frames INTEGER, score REAL,
-    first_seen REAL, received REAL NOT NULL, crop BLOB, verified INTEGER NOT NULL DEFAULT 0);
+    first_seen REAL, received REAL NOT NULL, crop BLOB, verified INTEGER NOT NULL DEFAULT 0,
+    review TEXT NOT NULL DEFAULT 'unreviewed', reviewed_by TEXT, reviewed_at REAL, note TEXT);
 CREATE TABLE IF NOT EXISTS person_aliases (
     alias TEXT PRIMARY KEY, key TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS events (
@@ -54,7 +55,12 @@ DETECTION_COLS = ("id", "vehicle", "frame_id", "stamp", "received", "label", "sc
 EVENT_COLS = ("id", "wall", "stamp", "level", "source", "actor", "action", "vehicle",
               "command_id", "accepted", "text", "detail")
 PERSON_COLS = ("person_id", "vehicle", "x", "y", "z", "cov", "lat", "lon", "n_detections",
-               "n_frames", "score", "first_seen", "received", "verified")
+               "n_frames", "score", "first_seen", "received", "verified", "review",
+               "reviewed_by", "reviewed_at", "note")
+# columns added after the first release: (name, declaration) for ALTER TABLE on old databases
+PERSON_MIGRATIONS = (("verified", "INTEGER NOT NULL DEFAULT 0"),
+                     ("review", "TEXT NOT NULL DEFAULT 'unreviewed'"), ("reviewed_by", "TEXT"),
+                     ("reviewed_at", "REAL"), ("note", "TEXT"))
 
 
 class StoreUnavailable(RuntimeError):
@@ -95,8 +101,9 @@ class Store:
                 db.execute(f"PRAGMA max_page_count={max(self.max_bytes // page, 16)}")
             db.executescript(SCHEMA)
             cols = {r[1] for r in db.execute("PRAGMA table_info(persons)")}
-            if "verified" not in cols:   # a database from before verification existed
-                db.execute("ALTER TABLE persons ADD COLUMN verified INTEGER NOT NULL DEFAULT 0")
+            for name, decl in PERSON_MIGRATIONS:   # a database from an earlier version
+                if name not in cols:
+                    db.execute(f"ALTER TABLE persons ADD COLUMN {name} {decl}")
         except (sqlite3.Error, OSError) as exc:
             self.error = (_explain(exc, self.path) if isinstance(exc, sqlite3.Error)
                           else f"database {self.path} cannot be created: {exc}")
@@ -307,6 +314,22 @@ class Store:
             d["merged"] = aliases.get(f"{d['vehicle']}/{d['person_id']}", [])
             out.append(d)
         return out
+
+    def person_key(self, vehicle: str, person_id: str) -> str | None:
+        """The stored row a person id (or an id merged into another) lives in."""
+        key = f"{vehicle}/{person_id}"
+        rows = self._read("SELECT key FROM persons WHERE key=COALESCE("
+                          "(SELECT key FROM person_aliases WHERE alias=?), ?)", (key, key))
+        return rows[0][0] if rows else None
+
+    def review_person(self, key: str, verdict: str, who: str, note: str) -> bool:
+        return self._write(lambda db: db.execute(
+            "UPDATE persons SET review=?, reviewed_by=?, reviewed_at=?, note=? WHERE key=?",
+            (verdict, who, time.time(), note, key)).rowcount > 0)
+
+    def get_person(self, key: str) -> dict | None:
+        return next((q for q in self.list_persons() if f"{q['vehicle']}/{q['person_id']}" == key),
+                    None)
 
     def person_crop(self, vehicle: str, person_id: str) -> bytes | None:
         key = f"{vehicle}/{person_id}"

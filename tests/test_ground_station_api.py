@@ -110,7 +110,42 @@ def test_person_found_with_latlon_and_exports(stack):
     assert len(line) >= 2 and all(abs(lat - 47.05) < 0.01 for _, lat, _ in line)
     kml = ET.fromstring(c.get("/api/v1/export/sar.kml", headers=VIEW).content)
     names = [e.text for e in kml.iter("{http://www.opengis.net/kml/2.2}name")]
-    assert "PERSON p1" in names and "track v0" in names
+    status = "PERSON" if p["verified"] else "CANDIDATE"
+    assert f"{status} p1" in names and "track v0" in names
+    assert gj["features"][0]["properties"]["status"] == status
+
+
+def test_person_review_is_stored_audited_exported_and_sent_to_the_planner(stack):
+    c, obs = stack["client"], stack["obs"]
+    assert wait_until(lambda: c.get("/api/v1/persons", headers=VIEW).json(), timeout=10)
+    p = c.get("/api/v1/persons", headers=VIEW).json()[0]
+    url = f"/api/v1/persons/{p['vehicle']}/{p['person_id']}/review"
+    assert c.post(url, json={"verdict": "rejected"}, headers=VIEW).status_code == 403
+    assert c.post("/api/v1/persons/v0/nobody/review", json={"verdict": "rejected"},
+                  headers=OP).status_code == 404
+    n = len(obs.mission)
+    r = c.post(url, json={"verdict": "rejected", "note": "a rock"}, headers=OP)
+    assert r.status_code == 200, r.text
+    assert r.json()["review"] == "rejected" and r.json()["reviewed_by"] == "dev-operator"
+    assert wait_until(lambda: any(m.command == "review" for m in obs.mission[n:]), 5)
+    cmd = next(m for m in obs.mission[n:] if m.command == "review")
+    assert cmd.args["verdict"] == "rejected" and cmd.args["person_id"] == p["person_id"]
+    assert cmd.args["world_pos"] == p["world_pos"] and cmd.issued_by == "dev-operator"
+    ev = c.get("/api/v1/events", params={"actor": "dev-operator"}, headers=VIEW).json()
+    assert any(e["action"] == "person.rejected" and e["command_id"] == cmd.command_id
+               for e in ev)
+    props = c.get("/api/v1/export/persons.geojson", headers=VIEW).json()["features"][0][
+        "properties"]
+    assert props["status"] == "REJECTED" and props["operator_verdict"] == "rejected"
+    assert props["note"] == "a rock" and props["first_seen"] is not None
+    assert c.get(props["crop"], headers=VIEW).status_code == 200
+    c.post(url, json={"verdict": "confirmed"}, headers=OP)
+    kml = ET.fromstring(c.get("/api/v1/export/sar.kml", headers=VIEW).content)
+    ns = "{http://www.opengis.net/kml/2.2}"
+    mark = next(pm for pm in kml.iter(f"{ns}Placemark")
+                if pm.find(f"{ns}name").text == f"PERSON {p['person_id']}")
+    assert "operator: confirmed by dev-operator" in mark.find(f"{ns}description").text
+    assert c.get("/api/v1/persons", headers=VIEW).json()[0]["review"] == "confirmed"
 
 
 def test_no_token_no_command_on_the_bus(stack):

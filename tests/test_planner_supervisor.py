@@ -399,3 +399,50 @@ def test_a_camera_trigger_refusal_is_reported_once_and_the_command_still_goes_ou
     assert pm.commands.count("camera_trigger") >= 3     # off, distance, interval, ...
     assert sum("camera trigger refused by the autopilot (TIMEOUT)" in t
                for t in f.texts()) == 1
+
+
+def test_operator_verdicts_on_persons_steer_the_inspections():
+    """A rejected candidate is dropped from the inspection queue and never inspected; one the
+    operator confirms counts as found and is inspected; a detector's later verification does
+    not overturn the operator's rejection."""
+    f = Fleet()
+    assert f.command("start", area=WIDE, crs_enu=True, altitude_m=15.0).accepted
+    assert f.run_until(lambda: f.state() == "SEARCH", 120), f.texts()
+    f.persons += [("v0", ConfirmedPersonMsg(person_id="p1", world_pos=[30.0, 20.0, 0.0],
+                                            n_detections=4, n_frames=3, score=0.7)),
+                  ("v0", ConfirmedPersonMsg(person_id="p2", world_pos=[90.0, 40.0, 0.0],
+                                            n_detections=4, n_frames=3, score=0.65))]
+    assert f.run_until(lambda: f.state() == "INSPECT", 20), f.texts()
+    slot = f.sup.mission.slots["v0"]
+    assert len(slot.pending_persons) == 1          # p2 waits for p1's inspection
+    ans = f.command("review", vehicle="", verdict="rejected", person_id="p2",
+                    world_pos=[90.0, 40.0, 0.0])
+    ans_v = f.sup.command(MissionCommandMsg(
+        command="review", command_id="x1", issued_by="alice",
+        args={"vehicle": "v0", "person_id": "p2", "world_pos": [90.0, 40.0, 0.0],
+              "verdict": "rejected"}), f.t, f.views())
+    assert not ans.accepted and "no reported person" in ans.text   # no vehicle named
+    (answer,) = ans_v.events
+    assert answer.accepted and "not inspected again" in answer.text
+    assert slot.pending_persons == []
+    # the detector verifying it later does not make it a find
+    f.persons.append(("v0", ConfirmedPersonMsg(person_id="p2", world_pos=[90.1, 40.0, 0.0],
+                                               n_detections=9, n_frames=6, score=0.9,
+                                               verified=True)))
+    # a person the operator saw on a crop nobody inspected yet: confirmed, so inspected
+    out = f.sup.command(MissionCommandMsg(
+        command="review", command_id="x2", issued_by="alice",
+        args={"vehicle": "v0", "person_id": "p9", "world_pos": [100.0, 10.0, 0.0],
+              "verdict": "confirmed"}), f.t, f.views())
+    f._take(out)
+    assert any("confirmed by alice" in e.text and e.level == "alert" for e in out.events)
+    bad = f.sup.command(MissionCommandMsg(command="review", command_id="x3",
+                                          args={"verdict": "maybe"}), f.t, f.views())
+    assert not bad.events[0].accepted and "confirmed, rejected or unreviewed" in bad.events[0].text
+    assert f.run_until(lambda: f.state() == "DONE", 900), f.texts()
+    inspected = [tuple(np.round(p, 1)) for p in slot.mm.persons]
+    assert (30.0, 20.0) in inspected and (100.0, 10.0) in inspected
+    assert (90.0, 40.0) not in inspected
+    done = next(t for t in f.texts() if "mission 'm-1' complete" in t)
+    assert "1 person(s) found" in done and "1 candidate(s) rejected" in done, done
+    assert not f.has("person p2 found")

@@ -74,7 +74,11 @@ class Person(BaseModel):
     score: float | None
     first_seen: float | None
     received: float
-    verified: bool
+    verified: bool = Field(description="verified by the detector's closer look (inspection)")
+    review: str = Field(description="the operator's verdict: unreviewed | confirmed | rejected")
+    reviewed_by: str | None
+    reviewed_at: float | None
+    note: str | None
     has_crop: bool
     merged: list[str] = Field(description="other reports (vehicle/person_id) of this person")
 

@@ -48,7 +48,9 @@ from services.shared.planning.config import PlannerConfig
 from services.shared.planning.patterns import NoFlyRouter, SearchPath
 from services.shared.planning.plan import MissionPlan
 
-SERVICE_COMMANDS = ("load", *COMMANDS)
+# review: the operator's verdict on a reported person (args: vehicle, person_id, world_pos as
+# the vehicle reported it, verdict confirmed | rejected | unreviewed)
+SERVICE_COMMANDS = ("load", "review", *COMMANDS)
 ALIASES = {"hold": "pause"}
 # States in which a vehicle can take over another's lanes.
 TAKERS = {State.TAKEOFF, State.TRANSIT, State.SEARCH, State.RESUME, State.INSPECT, State.HOLD}
@@ -171,6 +173,13 @@ class ReportedPerson:
     person_id: str
     verified: bool
     best_score: float
+    verdict: str = "unreviewed"   # the operator's: confirmed | rejected | unreviewed
+
+    @property
+    def found(self) -> bool:
+        """Counted as found: verified by inspection or confirmed by the operator, and not
+        rejected by the operator."""
+        return self.verdict == "confirmed" or (self.verified and self.verdict != "rejected")
 
 
 @dataclass
@@ -311,6 +320,8 @@ class FleetSupervisor:
                 tp.check_vehicle_id(cmd.vehicle)
             if name == "load":
                 text = self.cmd_load(cmd)
+            elif name == "review":
+                text = self.cmd_review(cmd)
             elif name == "start":
                 text = self.cmd_start(cmd)
             else:
@@ -325,6 +336,56 @@ class FleetSupervisor:
             return out
         self.event(text, "info", cid, True)
         return out
+
+    def cmd_review(self, cmd: MissionCommandMsg) -> str:
+        """The operator's verdict on a reported person: a rejected candidate is dropped from
+        every vehicle's queue of inspections and not inspected again; a confirmed one counts
+        as found and is inspected if no vehicle has looked at it yet."""
+        m = self.mission
+        if m is None:
+            raise ValueError("no mission loaded")
+        a = cmd.args or {}
+        verdict = str(a.get("verdict", ""))
+        if verdict not in ("confirmed", "rejected", "unreviewed"):
+            raise ValueError(f"review verdict must be confirmed, rejected or unreviewed, not "
+                             f"{verdict!r}")
+        v, pid = str(a.get("vehicle", "")), str(a.get("person_id", ""))
+        slot = m.slots.get(v)
+        pos = a.get("world_pos")
+        xy = None
+        if slot is not None and isinstance(pos, (list, tuple)) and len(pos) >= 2 and all(
+                isinstance(c, (int, float)) and math.isfinite(c) for c in pos[:2]):
+            xy = np.asarray(pos[:2], float) + slot.offset
+        r = m.spec.cfg.same_person_radius_m
+        person = next((q for q in m.persons if q.vehicle == v and q.person_id == pid), None)
+        if person is None and xy is not None:
+            person = next((q for q in m.persons if np.linalg.norm(xy - q.xy) <= r), None)
+        if person is None:
+            if xy is None:
+                raise ValueError(f"no reported person {v}/{pid} and no usable world_pos")
+            person = ReportedPerson(xy, v, pid, False, 0.0)   # reported while we were away
+            m.persons.append(person)
+        was_found = person.found
+        person.verdict = verdict
+        near = lambda q: np.linalg.norm(np.asarray(q, float) - person.xy) <= r  # noqa: E731
+        if verdict == "rejected":
+            for s in m.slots.values():
+                s.pending_persons = [q for q in s.pending_persons if not near(q)]
+        elif verdict == "confirmed":
+            looked = any(near(q) for s in m.slots.values() for q in s.mm.persons)
+            queued = any(near(q) for s in m.slots.values() for q in s.pending_persons)
+            taker = m.slots.get(person.vehicle) or slot
+            if not looked and not queued and taker is not None and not taker.lost \
+                    and taker.mm.state not in GROUND:
+                taker.pending_persons.append(person.xy.copy())
+        if person.found and not was_found:
+            if person.vehicle in m.slots:
+                m.slots[person.vehicle].persons_found += 1
+            self.event(f"person {person.person_id or '?'} at ENU ({person.xy[0]:.1f}, "
+                       f"{person.xy[1]:.1f}) m confirmed by {cmd.issued_by or 'the operator'}",
+                       "alert")
+        return (f"person {v}/{pid} {verdict} by {cmd.issued_by or 'the operator'}"
+                + (": not inspected again" if verdict == "rejected" else ""))
 
     def _targets(self, cmd: MissionCommandMsg) -> list[str]:
         if cmd.vehicle and cmd.vehicle != tp.FLEET:
@@ -499,10 +560,13 @@ class FleetSupervisor:
         if m.active is False and not m.complete and any(s.started for s in m.slots.values()):
             m.complete = True
             lanes = {v: f"{len(s.mm.lanes_done)}/{s.mm.lanes_total}" for v, s in m.slots.items()}
-            found = sum(1 for q in m.persons if q.verified)
-            unverified = [q for q in m.persons if not q.verified]
+            found = sum(1 for q in m.persons if q.found)
+            rejected = sum(1 for q in m.persons if q.verdict == "rejected")
+            unverified = [q for q in m.persons if not q.found and q.verdict != "rejected"]
             self.event(f"mission {m.mission_id!r} complete: coverage {m.coverage.fraction:.1%}, "
                        f"{found} person(s) found, lanes {lanes}"
+                       + (f", {rejected} candidate(s) rejected by the operator"
+                          if rejected else "")
                        + "".join(f", {v} lost" for v, s in m.slots.items() if s.lost)
                        + (f"; {len(unverified)} candidate(s) not verified by inspection: "
                           + ", ".join(f"ENU ({q.xy[0]:.1f}, {q.xy[1]:.1f}) best score "
@@ -545,8 +609,9 @@ class FleetSupervisor:
                 known.best_score = max(known.best_score, float(p.score))
                 if p.verified and not known.verified:
                     known.verified = True
-                    self._found(m.slots.get(known.vehicle, slot), known.person_id or p.person_id,
-                                known.xy, p, v)
+                    if known.verdict == "unreviewed":   # the operator's verdict stands
+                        self._found(m.slots.get(known.vehicle, slot),
+                                    known.person_id or p.person_id, known.xy, p, v)
                 continue
             m.persons.append(ReportedPerson(xy, v, p.person_id, bool(p.verified), float(p.score)))
             if p.verified:

@@ -81,6 +81,19 @@ def persons(station: GroundStation = Depends(get_station), p: Principal = Depend
     return persons_latlon(station)
 
 
+@router.post("/persons/{vehicle}/{person_id}/review", response_model=models.Person)
+def review_person(review: Review, person_id: str = PathParam(max_length=64),
+                  vehicle: str = PathParam(pattern=VEHICLE_PATTERN),
+                  station: GroundStation = Depends(get_station),
+                  p: Principal = Depends(operator)):
+    """Operator confirms or rejects a person (audited, stored, sent to the planner: a rejected
+    candidate is not inspected again, a confirmed one counts as found and is inspected)."""
+    person = station.review_person(p.subject, vehicle, person_id, review.verdict, review.note)
+    if person is None:
+        raise HTTPException(404, f"no person {vehicle}/{person_id}")
+    return person
+
+
 @router.get("/persons/{vehicle}/{person_id}/crop.jpg", response_class=Response)
 def person_crop(person_id: str, vehicle: str = PathParam(pattern=VEHICLE_PATTERN),
                 station: GroundStation = Depends(get_station),
