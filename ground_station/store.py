@@ -48,6 +48,10 @@ CREATE TABLE IF NOT EXISTS tracks (
     id INTEGER PRIMARY KEY AUTOINCREMENT, vehicle TEXT NOT NULL, stamp REAL NOT NULL,
     x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL);
 CREATE INDEX IF NOT EXISTS tracks_vehicle ON tracks(vehicle, id);
+CREATE TABLE IF NOT EXISTS mosaic_tiles (
+    mission_id TEXT NOT NULL, z INTEGER NOT NULL, x INTEGER NOT NULL, y INTEGER NOT NULL,
+    media TEXT NOT NULL, data BLOB NOT NULL, mask BLOB NOT NULL, updated REAL NOT NULL,
+    PRIMARY KEY (mission_id, z, x, y));
 """
 
 DETECTION_COLS = ("id", "vehicle", "frame_id", "stamp", "received", "label", "score", "box",
@@ -239,7 +243,7 @@ class Store:
         return bool(self._write(go))
 
     def count(self, table: str) -> int:
-        if table not in ("missions", "detections", "persons", "events", "tracks"):
+        if table not in ("missions", "detections", "persons", "events", "tracks", "mosaic_tiles"):
             raise ValueError(f"no table {table!r}")
         return self._read(f"SELECT COUNT(*) FROM {table}")[0][0]
 
@@ -336,6 +340,26 @@ class Store:
         rows = self._read("SELECT crop FROM persons WHERE key=COALESCE("
                           "(SELECT key FROM person_aliases WHERE alias=?), ?)", (key, key))
         return rows[0][0] if rows and rows[0][0] else None
+
+    # ------------------------------------------------------------------ mosaic tiles
+    def get_tile(self, mission_id: str, z: int, x: int, y: int):
+        rows = self._read("SELECT media, data, mask FROM mosaic_tiles WHERE mission_id=? AND "
+                          "z=? AND x=? AND y=?", (mission_id, z, x, y))
+        return tuple(rows[0]) if rows else None
+
+    def put_tiles(self, mission_id: str, rows: list[tuple]) -> None:
+        now = time.time()
+        self._write(lambda db: db.executemany(
+            "INSERT OR REPLACE INTO mosaic_tiles (mission_id, z, x, y, media, data, mask, "
+            "updated) VALUES (?,?,?,?,?,?,?,?)",
+            [(mission_id, z, x, y, media, data, mask, now) for z, x, y, media, data, mask in rows]))
+
+    def mosaic_missions(self) -> list[dict]:
+        """Missions with mosaic tiles, newest first: id, zoom range, tiles, last update."""
+        rows = self._read("SELECT mission_id, MIN(z), MAX(z), COUNT(*), MAX(updated) FROM "
+                          "mosaic_tiles GROUP BY mission_id ORDER BY MAX(updated) DESC")
+        return [{"mission_id": r[0], "min_zoom": r[1], "max_zoom": r[2], "tiles": r[3],
+                 "updated": r[4]} for r in rows]
 
     # ------------------------------------------------------------------ events
     def add_event(self, *, level: str, source: str, actor: str, action: str, text: str,
