@@ -8,9 +8,19 @@ SAR := $(VENV)/bin/sar
 LOCK := requirements/lock.txt
 PIP_TOOLS := pip-tools==7.7.0
 
-.PHONY: test-fast run test test-all venv lock clean
+.PHONY: test-fast run test test-all venv web lock clean
 
 venv: $(STAMP)
+
+# The ground station page's browser libraries (Leaflet), from npm by ground_station/web's
+# package-lock.json, served from ground_station/web/node_modules: nothing comes from a CDN.
+WEB := ground_station/web
+WEB_STAMP := $(WEB)/node_modules/.installed
+web: $(WEB_STAMP)
+$(WEB_STAMP): $(WEB)/package.json $(WEB)/package-lock.json
+	@command -v npm >/dev/null || { echo "npm not found: the ground station's map library (Leaflet) is installed with npm (Debian: apt-get install npm)"; exit 1; }
+	npm ci --prefix $(WEB) --ignore-scripts --no-audit --no-fund --loglevel=error
+	touch $@
 
 # Exactly what the lock names: the pinned pip and uv first, then every dependency and transitive
 # dependency from the lock (uv pip sync; pip install -r when uv cannot reach its sources), then
@@ -43,18 +53,18 @@ lock:
 	    --no-emit-find-links --upgrade --output-file $(LOCK) pyproject.toml requirements/build.in
 	rm -rf .lock-venv
 
-run: $(STAMP)
+run: $(STAMP) $(WEB_STAMP)
 	$(SAR) demo
 
 # --durations: the slowest tests (mostly those marked `processes`) with their times
-test: $(STAMP)
+test: $(STAMP) $(WEB_STAMP)
 	$(VENV)/bin/python -m pytest -q -m "not slow" --durations=15
 
-test-all: $(STAMP)
+test-all: $(STAMP) $(WEB_STAMP)
 	SAR_FUZZ_EXAMPLES=2000 $(VENV)/bin/python -m pytest -q --durations=25
 
 # the in-process tests only (no router, service or browser processes): a quick loop while editing
-test-fast: $(STAMP)
+test-fast: $(STAMP) $(WEB_STAMP)
 	$(VENV)/bin/python -m pytest -q -m "not slow and not processes"
 
 clean:

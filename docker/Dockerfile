@@ -7,6 +7,12 @@
 # torch: the lock's 2.13.0+cpu wheel from PyTorch's own CPU index (the default PyPI torch pulls
 # multi-GB CUDA libraries that a CPU-only field laptop or companion computer never uses). Fetched
 # at build time on the machine that runs `docker build`; override TORCH_INDEX for a mirror.
+# The ground station page's browser libraries (Leaflet) from npm, by the page's lock file: the
+# image serves them itself (no CDN, works offline).
+FROM node:20-slim AS web
+COPY ground_station/web/package.json ground_station/web/package-lock.json /web/
+RUN npm ci --prefix /web --ignore-scripts --no-audit --no-fund --loglevel=error
+
 FROM python:3.11-slim
 
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
@@ -36,6 +42,7 @@ RUN mkdir -p services ground_station sar_app \
  && pip uninstall -y sar-stack && rm -rf services ground_station sar_app build
 COPY services ./services
 COPY ground_station ./ground_station
+COPY --from=web /web/node_modules ./ground_station/web/node_modules
 COPY sar_app ./sar_app
 COPY deploy/zenoh ./deploy/zenoh
 RUN pip install --no-deps -e . && sar --help >/dev/null

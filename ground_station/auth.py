@@ -163,6 +163,7 @@ class TokenAuth:
                                                      parse_expiry(e.expires) if e.expires
                                                      else None)
         self.loopback = is_loopback_host(cfg.host)
+        self.dev_active = bool(cfg.dev_tokens and self.loopback)
         self._dev: dict[str, Grant] = {}
         if cfg.dev_tokens:
             self._dev = {digest(t): Grant(Principal(subject, role), dev=True)

@@ -36,6 +36,22 @@ class TokenEntry(BaseModel):
         return v
 
 
+class MosaicConfig(BaseModel):
+    """The live orthomosaic of the camera frames (ground_station/mosaic.py)."""
+    model_config = ConfigDict(extra="forbid")
+    enabled: bool = True
+    max_zoom: int | None = Field(None, ge=10, le=26, description="tile zoom of the full "
+                                 "resolution; None: the zoom closest to the camera's ground "
+                                 "sample distance at the first frame's altitude")
+    levels: int = Field(6, ge=0, le=12, description="coarser zooms built below max_zoom")
+    # frames closer than this to the vehicle's last used one are skipped: at 15 m a frame
+    # covers 18 x 10 m, so 4 m still overlaps each ground point several times
+    min_frame_spacing_m: float = Field(4.0, ge=0.0)
+    min_altitude_m: float = Field(5.0, ge=0.0, description="frames below (take-off) skipped")
+    flush_interval_s: float = Field(2.0, gt=0.0, description="dirty tiles written this often")
+    cache_tiles: int = Field(160, ge=8, description="decoded tiles kept in memory")
+
+
 class GroundStationConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     host: str = "127.0.0.1"
@@ -84,6 +100,10 @@ class GroundStationConfig(BaseModel):
                                                              "http://localhost:8000"])
     max_upload_bytes: int = Field(2_000_000, gt=0, description="largest accepted request body")
     max_detections_per_batch: int = Field(50, gt=0, description="more in one frame are dropped")
+    # --- maps: the live mosaic, and a field laptop's cached tiles (an .mbtiles file or an
+    # XYZ {z}/{x}/{y}.png folder) drawn under it
+    mosaic: MosaicConfig = Field(default_factory=MosaicConfig)
+    basemap: str = Field("", description="MBTiles file or XYZ tile folder ('' = none)")
     # --- geodesy fallback (when no autopilot reports a home and no mission has one)
     home_lat: float | None = None
     home_lon: float | None = None

@@ -282,7 +282,7 @@ class MosaicWorker:
     def __init__(self, make_mosaic, min_spacing_m: float, min_altitude_m: float,
                  flush_interval_s: float, queue_len: int = 4):
         import queue
-        self._make = make_mosaic            # (mission_id) -> Mosaic | None
+        self._make = make_mosaic            # (mission_id, first frame) -> Mosaic | None
         self.min_spacing_m, self.min_altitude_m = min_spacing_m, min_altitude_m
         self.flush_interval_s = flush_interval_s
         self._q: queue.Queue = queue.Queue(maxsize=queue_len)
@@ -330,7 +330,7 @@ class MosaicWorker:
                 try:
                     mos = self.mosaics.get(mission_id)
                     if mos is None:
-                        mos = self._make(mission_id)
+                        mos = self._make(mission_id, msg)
                         if mos is not None:
                             self.mosaics[mission_id] = mos
                     if mos is not None:

@@ -61,7 +61,11 @@ def serve(ctx: ServiceContext) -> None:
     except OSError as exc:
         ctx.log.error("cannot listen on %s:%d: %s", gs_cfg.host, gs_cfg.port, exc)
         raise SystemExit(4) from None
-    station = GroundStation(ctx.cfg, ctx.bus, ctx.clock)
+    try:
+        station = GroundStation(ctx.cfg, ctx.bus, ctx.clock)
+    except ValueError as exc:  # a bad basemap etc.: say so, do not loop
+        ctx.log.error("%s", exc)
+        raise SystemExit(2) from None
     try:
         app = create_app(station)
     except ValueError as exc:  # bad tokens file etc.: say so, do not loop

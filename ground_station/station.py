@@ -127,6 +127,16 @@ class GroundStation:
         self._ingest_thread = threading.Thread(target=self._ingest_loop, daemon=True,
                                                name="gs-ingest")
         self._ingest_thread.start()
+        self.mosaic = None
+        mc = self.gs.mosaic
+        if mc.enabled:
+            from ground_station.mosaic import MosaicWorker
+            self.mosaic = MosaicWorker(self._make_mosaic, mc.min_frame_spacing_m,
+                                       mc.min_altitude_m, mc.flush_interval_s)
+        self.basemap = None
+        if self.gs.basemap:
+            from ground_station.basemap import TileSource
+            self.basemap = TileSource(self.gs.basemap)
         self._subscribe()
 
     # ------------------------------------------------------------------ bus in
@@ -141,6 +151,39 @@ class GroundStation:
         b.subscribe_topic("events", lambda k, msg: self._enqueue(("event", k, msg)))
         b.subscribe_topic("autopilot/ack", lambda k, msg: self._enqueue(("ack", k, msg)))
         b.subscribe(tp.HEALTH_WILDCARD, m.ServiceHealthMsg, self._on_health)
+        if self.mosaic is not None:
+            b.subscribe_topic("camera/frame", self._on_frame)
+
+    # ------------------------------------------------------------------ mosaic
+    def _on_frame(self, key: str, msg: m.CameraFrameMsg) -> None:
+        live = self._vehicle(key)
+        if live is None:
+            return
+        mission_id = live.mission.mission_id if live.mission is not None else ""
+        self.mosaic.offer(live.vehicle, mission_id or "no-mission", msg)
+
+    def _make_mosaic(self, mission_id: str, frame: m.CameraFrameMsg):
+        from ground_station.mosaic import Mosaic, zoom_for_gsd
+        home = self.home()
+        fx = float(frame.K[0]) if frame.K else 0.0
+        if home is None or not fx > 0:
+            return None
+        mc = self.gs.mosaic
+        zoom = mc.max_zoom or zoom_for_gsd(home.lat, max(float(frame.cam_pos[2]), 1.0) / fx)
+        return Mosaic(self.store, mission_id, home, zoom, mc.levels, mc.cache_tiles)
+
+    def mosaic_info(self) -> dict | None:
+        """The newest mission's mosaic (what the page draws), with its version."""
+        try:
+            found = self.store.mosaic_missions()
+        except StoreUnavailable:
+            return None
+        if not found:
+            return None
+        info = found[0]
+        live = self.mosaic.mosaics.get(info["mission_id"]) if self.mosaic else None
+        info["version"] = live.version if live else 0
+        return info
 
     def _vehicle(self, key: str) -> VehicleLive | None:
         v = key.split("/")[1]
@@ -537,7 +580,10 @@ class GroundStation:
                     c.push_telemetry(live.vehicle, text)
             if n % health_every == 0 and self.clients:
                 links = {live.vehicle: self.link(live) for live in lives}
+                home = self.home()
                 text = json.dumps({"type": "link", "vehicles": links,
+                                   "home": plain(home.__dict__) if home else None,
+                                   "mosaic": plain(self.mosaic_info()) if self.mosaic else None,
                                    "db": {"available": self.store.available,
                                           "error": self.store.error}}, separators=(",", ":"))
                 for c in list(self.clients):
@@ -559,9 +605,14 @@ class GroundStation:
     def stats(self) -> dict:
         return {"clients": len(self.clients), "clients_dropped": self.clients_dropped,
                 "ingest_queue": self._ingest.qsize(), "ingest_dropped": self.ingest_dropped,
-                "persist_failures": self.persist_failures}
+                "persist_failures": self.persist_failures,
+                **(self.mosaic.stats() if self.mosaic else {})}
 
     def close(self) -> None:
         self._stop.set()
         self._ingest_thread.join(timeout=2)
+        if self.mosaic is not None:
+            self.mosaic.close()
+        if self.basemap is not None:
+            self.basemap.close()
         self.store.close()

@@ -110,3 +110,173 @@ def test_page_shows_vehicle_detection_and_commands_reach_bus(browser, tmp_path):
         obs.close()
         gs.stop()
         router.stop()
+
+
+def screenshot(browser):
+    import cv2
+    import numpy as np
+    return cv2.imdecode(np.frombuffer(browser.get_screenshot_as_png(), np.uint8),
+                        cv2.IMREAD_COLOR)
+
+
+def page_xy(browser, lat, lon):
+    """Where the page's map draws (lat, lon), in screenshot pixels."""
+    return browser.execute_script(
+        "const p = gsMap.latLngToContainerPoint([arguments[0], arguments[1]]);"
+        "const r = gsMap.getContainer().getBoundingClientRect();"
+        "return [p.x + r.left, p.y + r.top];", lat, lon)
+
+
+def near_colour(img, xy, bgr, radius=4, tol=40) -> bool:
+    import numpy as np
+    x, y = int(round(xy[0])), int(round(xy[1]))
+    patch = img[max(y - radius, 0):y + radius + 1, max(x - radius, 0):x + radius + 1]
+    d = np.abs(patch.astype(int) - np.array(bgr)).max(axis=2)
+    return bool((d <= tol).any())
+
+
+def publish_frames(cfg, vehicle: str, centre_enu, n: int = 3):
+    """Camera frames of the sim's renderer over centre_enu, as the sim publishes them."""
+    import math
+    from services.common.frames import rotmat_to_quat
+    from services.common.messages import CameraFrameMsg
+    from services.shared.camera import BodyCamera, level_pose
+    from services.shared.camera_config import CameraConfig, WorldConfig
+    from services.shared.world import generate_world
+    world = generate_world(WorldConfig(seed=5, origin_m=(centre_enu[0] - 40, centre_enu[1] - 40),
+                                       size_m=(80.0, 80.0), n_persons=1, n_distractors=2))
+    cam = BodyCamera(CameraConfig(), world)
+    bus = Bus(cfg, "sim", vehicle, liveliness=False, health=False)
+    try:
+        for i in range(n):
+            pos, q = level_pose(centre_enu[0] + 6.0 * (i - 1), centre_enu[1], 15.0)
+            f = cam.capture(0.1 * i, pos, q)
+            bus.publish("camera/frame", CameraFrameMsg(
+                frame_id=i, jpeg=f.jpeg, width=f.pose.width_px, height=f.pose.height_px,
+                K=[float(v) for v in f.pose.k.ravel()],
+                cam_pos=[float(v) for v in f.pose.t_world_cam],
+                cam_q=[float(v) for v in rotmat_to_quat(f.pose.r_world_cam)]), vehicle=vehicle)
+            time.sleep(0.3)   # the mosaic keeps the newest frames of a burst
+        _ = math
+    finally:
+        bus.close()
+
+
+def test_map_draws_where_it_should_review_and_confirmations_round_trip(browser, tmp_path):
+    """Pixel checks of the geographic map (search area edge and fill, the vehicle, the person,
+    the mosaic), first contact without a token, the RTL confirmation naming its target, and a
+    person's review from the page to the store and the planner's command key."""
+    from selenium.webdriver.common.by import By
+    import pymap3d
+    router = RouterProcess().start()
+    cfg = gs_config(bus_config(router.endpoint), tmp_path / "gs.sqlite3")
+    cfg.ground_station.mosaic.flush_interval_s = 0.5
+    gs = GroundStationProcess(cfg, log_path=tmp_path / "gs.log").start()
+    seen: dict[str, list] = {"autopilot": [], "mission": []}
+    obs = Bus(cfg, "test_observer", liveliness=False, health=False)
+    obs.subscribe_topic("autopilot/command", lambda k, m: seen["autopilot"].append((k, m)))
+    obs.subscribe_topic("mission/command", lambda k, m: seen["mission"].append(m))
+    veh = fake_vehicle(cfg, "v0", rate=50, det_period=1.0, log_path=tmp_path / "v0.log")
+    area = [[-25, -15], [105, -15], [105, 65], [-25, 65], [-25, -15]]
+    box = {"type": "FeatureCollection", "frame": "enu", "features": [{
+        "type": "Feature", "properties": {"role": "search_area"},
+        "geometry": {"type": "Polygon", "coordinates": [area]}}]}
+    js = browser.execute_script
+    try:
+        r = httpx.post(gs.url + "/api/v1/missions", json={"name": "field", "area": box},
+                       headers={"Authorization": "Bearer dev-operator"})
+        assert r.status_code == 201, r.text
+        # first contact: no token anywhere, a loopback ground station with dev tokens
+        browser.get(gs.url + "/")
+        assert wait_until(lambda: "dev-viewer (viewer)" in browser.find_element(
+            By.ID, "who").text, 15), browser.find_element(By.ID, "who").text
+        assert "dev-operator" in browser.find_element(By.ID, "signin-hint").text
+        browser.get(gs.url + "/#token=dev-operator")
+        browser.refresh()
+        assert wait_until(lambda: js("return window.gsState && gsState.wsOpen && "
+                                     "gsState.home !== null && !!gsState.vehicles.v0 && "
+                                     "!!gsState.vehicles.v0.state"), 20)
+        assert wait_until(lambda: js("return Object.keys(gsState.persons).length > 0"), 15)
+        home = js("return gsState.home")
+        to_ll = lambda e, n: pymap3d.enu2geodetic(e, n, 0.0, home["lat"], home["lon"],  # noqa
+                                                  home["alt"])[:2]
+        # the mosaic: frames over the area's west part, drawn under everything
+        publish_frames(cfg, "v0", (0.0, 20.0))
+        assert wait_until(lambda: httpx.get(gs.url + "/api/v1/basemaps", headers={
+            "Authorization": "Bearer dev-viewer"}).json()["mosaic"] is not None, 20)
+        info = httpx.get(gs.url + "/api/v1/basemaps",
+                         headers={"Authorization": "Bearer dev-viewer"}).json()["mosaic"]
+        assert info["max_zoom"] == 23 and info["tiles"] > 20
+        assert wait_until(lambda: js("return !!gsState.mosaicLayer && "
+                                     "document.querySelectorAll('.mosaic img.leaflet-tile-loaded')"
+                                     ".length > 0"), 20), "no mosaic tile drawn"
+        time.sleep(1.0)
+        img = screenshot(browser)
+        # the area's west edge: its outline colour #7fa8ff, where the map says
+        assert near_colour(img, page_xy(browser, *to_ll(-25.0, 50.0)), (255, 168, 127)), \
+            "search area edge not drawn where expected"
+        # inside the area (no mosaic there) the fill is bluer than just outside it
+        inside = img[tuple(int(v) for v in page_xy(browser, *to_ll(95.0, -10.0))[::-1])]
+        outside = img[tuple(int(v) for v in page_xy(browser, *to_ll(95.0, -25.0))[::-1])]
+        assert int(inside[0]) - int(outside[0]) >= 8, (inside, outside)
+        # the vehicle: a dot of its colour (#4fc3f7) at its reported position
+        pos = js("return gsState.vehicles.v0.state.pos")
+        img = screenshot(browser)
+        assert near_colour(img, page_xy(browser, *to_ll(pos[0], pos[1])), (247, 195, 79), 6), \
+            f"vehicle not drawn at {pos}"
+        # the person: a red (#ff1744) marker at its lat/lon
+        person = httpx.get(gs.url + "/api/v1/persons",
+                           headers={"Authorization": "Bearer dev-viewer"}).json()[0]
+        # (its ring of radius 14 px: detections may be drawn over its centre)
+        assert near_colour(img, page_xy(browser, person["lat"], person["lon"]), (68, 23, 255),
+                           16)
+        # the mosaic pixels are the camera's ground, not the page's background
+        xy = page_xy(browser, *to_ll(0.0, 20.0))
+        patch = img[int(xy[1]) - 20:int(xy[1]) + 20, int(xy[0]) - 20:int(xy[0]) + 20]
+        assert patch.std() > 8 and abs(patch.mean(axis=(0, 1)) - (43, 38, 32)).max() > 15
+
+        # RTL names its target and waits for the operator's confirmation
+        browser.find_element(By.CSS_SELECTOR, "#target option[value='v0']").click()
+        n = len(seen["autopilot"])
+        browser.find_element(By.ID, "btn-rtl").click()
+        assert wait_until(lambda: js("return document.getElementById('confirm').open"), 5)
+        assert browser.find_element(By.ID, "confirm-text").text == "RTL v0?"
+        browser.find_element(By.ID, "confirm-no").click()
+        time.sleep(0.5)
+        assert len(seen["autopilot"]) == n, "RTL went out without confirmation"
+        browser.find_element(By.ID, "btn-rtl").click()
+        assert wait_until(lambda: js("return document.getElementById('confirm').open"), 5)
+        browser.find_element(By.ID, "confirm-yes").click()
+        assert wait_until(lambda: len(seen["autopilot"]) > n, 5)
+        assert seen["autopilot"][-1][1].command == "rtl"
+        assert seen["autopilot"][-1][0] == "sar/v0/autopilot/command"
+
+        # a person's review from the page: stored, shown, sent to the planner
+        key = f"{person['vehicle']}-{person['person_id']}"
+        browser.find_element(By.CSS_SELECTOR, f"#person-{key} button[data-v='rejected']").click()
+        assert wait_until(lambda: any(m.command == "review" for m in seen["mission"]), 5)
+        cmd = next(m for m in seen["mission"] if m.command == "review")
+        assert cmd.args["verdict"] == "rejected" and cmd.issued_by == "dev-operator"
+        stored = httpx.get(gs.url + "/api/v1/persons",
+                           headers={"Authorization": "Bearer dev-viewer"}).json()[0]
+        assert stored["review"] == "rejected"
+        assert wait_until(lambda: browser.find_element(By.ID, f"person-{key}").get_attribute(
+            "data-status") == "REJECTED", 5)
+        xy = page_xy(browser, person["lat"], person["lon"])
+        # the map redraws at 4 Hz: wait for the frame that shows the verdict
+        assert wait_until(lambda: near_colour(screenshot(browser), xy, (136, 136, 136), 16,
+                                              tol=20), 5, 0.2), "rejected person not greyed"
+        assert not near_colour(screenshot(browser), xy, (68, 23, 255), 16, tol=30), \
+            "still drawn as a find"
+        keep = REPO / "logs" / "ground_station_map.png"
+        keep.parent.mkdir(exist_ok=True)
+        browser.save_screenshot(str(keep))
+        print(f"screenshot: {keep}")
+        severe = [e["message"] for e in browser.get_log("browser") if e["level"] == "SEVERE"
+                  and "/mosaic/" not in e["message"]]   # tiles outside the mosaic are 404s
+        assert not severe, f"page errors: {severe}"
+    finally:
+        veh.stop()
+        obs.close()
+        gs.stop()
+        router.stop()

@@ -23,15 +23,17 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from ground_station.api.deps import API
-from ground_station.api.routes import (commands, detections, missions, records, stream, system,
-                                       vehicles)
+from ground_station.api.routes import (commands, detections, maps, missions, records, stream,
+                                       system, vehicles)
 from ground_station.auth import RefusalLimiter, TokenAuth
 from ground_station.station import GroundStation
 from ground_station.store import StoreUnavailable
 
 log = logging.getLogger("sar.ground_station.api")
 WEB = Path(__file__).resolve().parents[1] / "web"
-ROUTERS = (system, vehicles, missions, commands, detections, records, stream)
+ROUTERS = (system, vehicles, missions, commands, detections, records, maps, stream)
+# Leaflet, installed from npm by `make web` (ground_station/web/package-lock.json)
+LEAFLET = WEB / "node_modules" / "leaflet" / "dist"
 
 
 class BodyLimit:
@@ -137,5 +139,6 @@ def create_app(station: GroundStation) -> FastAPI:
     def index():
         return FileResponse(WEB / "index.html", headers={"Cache-Control": "no-cache"})
 
+    app.mount("/vendor/leaflet", StaticFiles(directory=LEAFLET, check_dir=False), name="leaflet")
     app.mount("/static", StaticFiles(directory=WEB), name="static")
     return app

@@ -1,5 +1,8 @@
-// SAR ground station page: plain JS + canvas, no external resources (works offline).
-// Map in local ENU metres around home (x east, y north). Data: REST /api/v1 + WebSocket stream.
+// SAR ground station page: plain JS + Leaflet (served by the ground station from its npm
+// package: no CDN, works offline). The map is geographic (WGS84 lat/lon, web mercator): the
+// stack's ENU metres around home are converted with the home the stream reports. Basemaps: the
+// live mosaic of the camera frames and an optional field-laptop tile source, both served by the
+// ground station. Data: REST /api/v1 + WebSocket stream.
 "use strict";
 
 const API = "/api/v1";
@@ -10,11 +13,10 @@ const MAX_TRACK = 20000;
 const S = window.gsState = {
   token: "", role: "", vehicles: {}, order: [], tracks: {}, footprints: {}, detections: [],
   detIds: new Set(), persons: {}, plans: {}, preview: null, missions: [], home: null,
-  view: { cx: 0, cy: 0, scale: 2, fitted: false, auto: true }, ws: null, wsOpen: false, alerted: new Set(),
-  stateMsgs: 0, lastCommand: null,
+  view: { fitted: false, auto: true }, ws: null, wsOpen: false, alerted: new Set(),
+  stateMsgs: 0, lastCommand: null, signin: null, basemaps: null,
 };
 const $ = (id) => document.getElementById(id);
-const canvas = $("map"), ctx = canvas.getContext("2d");
 const thumbs = {};
 
 // ------------------------------------------------------------------ token and HTTP
@@ -23,6 +25,15 @@ function initToken() {
   if (m) { S.token = decodeURIComponent(m[1]); localStorage.setItem("gs_token", S.token); }
   else S.token = localStorage.getItem("gs_token") || "";
   $("token").value = S.token;
+}
+// First contact: the ground station says how to sign in (no token needed to ask). On a
+// loopback ground station with development tokens the page signs in as viewer by itself.
+async function signinHint() {
+  try { S.signin = await (await fetch(API + "/signin")).json(); } catch (e) { S.signin = null; }
+  const h = S.signin;
+  if (!h) return;
+  if (!S.token && h.dev_viewer_token) { S.token = h.dev_viewer_token; $("token").value = S.token; }
+  $("signin-hint").textContent = h.hint || "";
 }
 async function api(method, path, body, raw) {
   const opt = { method, headers: { Authorization: "Bearer " + S.token } };
@@ -87,7 +98,7 @@ function vehicle(v) {
 function onMessage(msg) {
   switch (msg.type) {
     case "snapshot":
-      S.home = msg.home;
+      if (msg.home) setHome(msg.home);
       for (const vv of msg.vehicles) {
         const o = vehicle(vv.vehicle);
         o.link = vv.link; o.mission = vv.mission;
@@ -97,6 +108,8 @@ function onMessage(msg) {
       setDb(msg.db); break;
     case "state": onState(msg); break;
     case "link":
+      if (msg.home) setHome(msg.home);
+      if (msg.mosaic) onMosaic(msg.mosaic);
       for (const [v, l] of Object.entries(msg.vehicles)) vehicle(v).link = l;
       setDb(msg.db); renderLinks(); break;
     case "mission_status": vehicle(msg.vehicle).mission = msg; break;
@@ -105,6 +118,7 @@ function onMessage(msg) {
     case "detection": addDetection(msg, true); break;
     case "review": updateDetection(msg); break;
     case "person": onPerson(msg); break;
+    case "person_review": onPersonReview(msg); break;
     case "event": addEvent(msg); break;
   }
   renderVehicles();
@@ -122,7 +136,6 @@ function onState(t) {
       if (fps.length > MAX_FOOTPRINTS) fps.shift();
     }
   }
-  if (!S.view.fitted) fit();
 }
 function pushTrack(v, p) {
   const tr = S.tracks[v] || (S.tracks[v] = []), last = tr[tr.length - 1];
@@ -167,9 +180,14 @@ function renderVehicles() {
     const spd = t ? fmt(Math.hypot(t.vel[0], t.vel[1])) + " m/s" : "";
     const bat = l && l.battery_frac !== null && l.battery_frac !== undefined ? " bat " + fmt(l.battery_frac * 100, 0) + "%" : "";
     const mis = mi ? ` &middot; ${esc(mi.state)} lanes ${mi.lanes_done}/${mi.lanes_total} cov ${fmt(mi.coverage * 100, 0)}%` : "";
+    const link = l ? `link <span class="tag-${linkClass(l)}">${linkClass(l)}</span> ${fmt(l.state_age_s * 1000, 0)} ms` +
+      (l.failsafe ? ` failsafe ${esc(l.failsafe)}` : "") : "no link data";
+    const ack = l && l.last_ack ? ` &middot; last ack: ${esc(l.last_ack.command)} ` +
+      `${l.last_ack.accepted ? "accepted" : "REFUSED " + esc(l.last_ack.result || "")}` : "";
     return `<li id="vehicle-${esc(v)}" data-x="${t ? t.pos[0] : ""}" data-y="${t ? t.pos[1] : ""}">` +
       `<span class="dot" style="background:${o.color}"></span><b>${esc(v)}</b> ${pos} ${spd}` +
-      `<div class="small">${l ? esc(l.mode || "") : ""}${bat}${mis}</div></li>`;
+      `<div class="small">${l ? esc(l.mode || "") : ""}${bat}${mis}</div>` +
+      `<div class="small" id="vehicle-${esc(v)}-link">${link}${ack}</div></li>`;
   }).join("");
 }
 
@@ -183,7 +201,8 @@ function addDetection(d, live) {
     S.detIds.add(d.id);
   }
   S.detections.push(d);
-  if (S.detections.length > 2000) S.detections.shift();
+  if (S.detections.length > 5000) S.detections.shift();
+  drawDetection(d);
   const li = document.createElement("li");
   li.className = "detection " + (d.review || "unreviewed");
   li.id = "det-" + d.id;
@@ -205,16 +224,21 @@ function updateDetection(d) {
   const li = $("det-" + d.id);
   if (li) li.className = "detection " + d.review;
   const x = S.detections.find((e) => e.id === d.id);
-  if (x) x.review = d.review;
+  if (x) { x.review = d.review; drawDetection(x); }
 }
 async function review(id, verdict) {
   try { await api("POST", "/detections/" + id + "/review", { verdict }); status("detection " + id + " " + verdict); }
   catch (e) { status("review failed: " + e.message, true); }
 }
+function personStatus(p) {
+  if (p.review === "rejected") return "REJECTED";
+  return p.review === "confirmed" || p.verified ? "PERSON" : "CANDIDATE";
+}
 function onPerson(p) {
-  const key = p.vehicle + "/" + p.person_id;
+  const key = p.vehicle + "/" + p.person_id, old = S.persons[key];
   // once verified, stays verified (a later report of the same person may be a weaker view)
-  if (S.persons[key] && S.persons[key].verified) p.verified = true;
+  if (old && old.verified) p.verified = true;
+  if (old && p.review === undefined) { p.review = old.review; p.reviewed_by = old.reviewed_by; }
   S.persons[key] = p;
   if (p.has_crop) p.thumb = thumb(API + "/persons/" + p.vehicle + "/" + p.person_id + "/crop.jpg");
   if (!S.alerted.has(key)) {
@@ -223,6 +247,36 @@ function onPerson(p) {
       `lat ${fmt(p.lat, 6)}, lon ${fmt(p.lon, 6)} | local E ${fmt(p.world_pos[0])} m, N ${fmt(p.world_pos[1])} m`;
     $("alert").classList.remove("hidden");
   }
+  renderPersons();
+}
+function onPersonReview(r) {
+  const p = S.persons[r.vehicle + "/" + r.person_id];
+  if (p) { p.review = r.review; p.reviewed_by = r.reviewed_by; renderPersons(); }
+}
+function renderPersons() {
+  const list = Object.values(S.persons);
+  $("person-count").textContent = "(" + list.length + ")";
+  $("persons").innerHTML = list.map((p) => {
+    const st = personStatus(p), id = `person-${esc(p.vehicle)}-${esc(p.person_id)}`;
+    const img = p.has_crop ? `<img src="${API}/persons/${esc(p.vehicle)}/${esc(p.person_id)}/crop.jpg?token=${encodeURIComponent(S.token)}" alt="crop">` : "";
+    return `<li id="${id}" class="${esc(p.review || "unreviewed")}" data-status="${st}">${img}<div>` +
+      `<span class="tag ${st}">${st}</span> <b>${esc(p.person_id)}</b> by ${esc(p.vehicle)} score ${fmt(p.score, 2)}<br>` +
+      `<span class="small">lat ${fmt(p.lat, 6)} lon ${fmt(p.lon, 6)}${p.verified ? " &middot; verified by inspection" : ""}` +
+      `${p.reviewed_by ? " &middot; " + esc(p.review) + " by " + esc(p.reviewed_by) : ""}</span><br>` +
+      `<button class="op" data-v="confirmed" data-k="${esc(p.vehicle)}/${esc(p.person_id)}">confirm</button> ` +
+      `<button class="op warn" data-v="rejected" data-k="${esc(p.vehicle)}/${esc(p.person_id)}">reject</button></div></li>`;
+  }).join("");
+  for (const b of $("persons").querySelectorAll("button")) {
+    b.disabled = S.role !== "operator";
+    b.onclick = () => reviewPerson(b.dataset.k, b.dataset.v);
+  }
+}
+async function reviewPerson(key, verdict) {
+  const [v, pid] = key.split("/");
+  try {
+    const p = await api("POST", `/persons/${encodeURIComponent(v)}/${encodeURIComponent(pid)}/review`, { verdict });
+    onPerson({ ...S.persons[key], ...p }); status(`person ${key} ${verdict}`);
+  } catch (e) { status("review failed: " + e.message, true); }
 }
 function addEvent(e) {
   const li = document.createElement("li");
@@ -234,15 +288,35 @@ function addEvent(e) {
 }
 
 // ------------------------------------------------------------------ commands and missions
+// RTL, LAND and abort act on real aircraft: a confirmation step that names the targets.
+function targetNames() {
+  const v = $("target").value;
+  return v ? [v] : S.order.slice();
+}
+function confirmAction(what) {
+  const names = targetNames();
+  const who = $("target").value ? names.join(", ") : `the WHOLE FLEET (${names.join(", ") || "no vehicle seen"})`;
+  $("confirm-text").textContent = `${what.toUpperCase()} ${who}?`;
+  const dlg = $("confirm");
+  return new Promise((resolve) => {
+    $("confirm-yes").onclick = () => { dlg.close(); resolve(true); };
+    $("confirm-no").onclick = () => { dlg.close(); resolve(false); };
+    dlg.oncancel = () => resolve(false);
+    dlg.showModal();
+  });
+}
+const NEEDS_CONFIRM = new Set(["rtl", "land", "abort"]);
 async function missionAction(action) {
   const mid = $("mission").value;
   if (!mid) { status("create or choose a mission first", true); return; }
+  if (NEEDS_CONFIRM.has(action) && !(await confirmAction(action))) { status(action + " cancelled"); return; }
   try {
     const r = await api("POST", `/missions/${mid}/${action}`, { vehicle: $("target").value });
     S.lastCommand = r; status(`${action} sent (${r.command_id})`);
   } catch (e) { status(action + " failed: " + e.message, true); }
 }
 async function autopilot(command) {
+  if (NEEDS_CONFIRM.has(command) && !(await confirmAction(command))) { status(command + " cancelled"); return; }
   try {
     const r = await api("POST", "/commands", { command, vehicle: $("target").value });
     S.lastCommand = r; status(`${command} sent to ${r.targets.join(", ")} (${r.command_id})`);
@@ -263,7 +337,7 @@ async function validateMission() {
     const { spec, data } = await missionSpec();
     if (data.fileType === "Plan") { status("a .plan is checked when created"); return; }
     const r = await api("POST", "/missions/validate", { ...spec, area: data });
-    S.preview = r.preview; S.view.fitted = false; fit(); showSummary(r.preview.summary);
+    S.preview = r.preview; S.view.fitted = false; showSummary(r.preview.summary);
   } catch (e) { status("invalid: " + e.message, true); }
 }
 async function createMission() {
@@ -296,7 +370,7 @@ async function loadPreview(id) {
 }
 async function loadHistory() {
   try {
-    const dets = await api("GET", "/detections?limit=200");
+    const dets = await api("GET", "/detections?limit=1000");
     for (const d of dets.reverse()) addDetection(d, false);
     const evs = await api("GET", "/events?limit=100");
     for (const e of evs.reverse()) addEvent(e);
@@ -313,121 +387,207 @@ async function loadHistory() {
 }
 
 // ------------------------------------------------------------------ map
-function resize() {
-  const r = canvas.getBoundingClientRect(), dpr = window.devicePixelRatio || 1;
-  canvas.width = Math.max(r.width * dpr, 1); canvas.height = Math.max(r.height * dpr, 1);
-  ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+// ENU metres around home <-> WGS84, on the ellipsoid's local radii of curvature (what
+// pymap3d's enu2geodetic gives within millimetres over a search area's few hundred metres).
+const WGS84_A = 6378137.0, WGS84_E2 = 6.69437999014e-3, DEG = Math.PI / 180;
+function radii(lat) {
+  const s = Math.sin(lat * DEG), w = Math.sqrt(1 - WGS84_E2 * s * s);
+  return { N: WGS84_A / w, M: WGS84_A * (1 - WGS84_E2) / (w * w * w) };
 }
-const W = () => canvas.getBoundingClientRect().width, H = () => canvas.getBoundingClientRect().height;
-const sx = (x) => W() / 2 + (x - S.view.cx) * S.view.scale;
-const sy = (y) => H() / 2 - (y - S.view.cy) * S.view.scale;
+function enuToLatLon(x, y) {
+  const h = S.home; if (!h) return null;
+  const r = radii(h.lat), alt = h.alt || 0;
+  return [h.lat + y / (r.M + alt) / DEG, h.lon + x / ((r.N + alt) * Math.cos(h.lat * DEG)) / DEG];
+}
+function latLonToEnu(lat, lon) {
+  const h = S.home; if (!h) return null;
+  const r = radii(h.lat), alt = h.alt || 0;
+  return [(lon - h.lon) * DEG * (r.N + alt) * Math.cos(h.lat * DEG), (lat - h.lat) * DEG * (r.M + alt)];
+}
+window.gsEnuToLatLon = enuToLatLon;
+const ll = (p) => enuToLatLon(p[0], p[1]);
+const lls = (pts) => (pts || []).map(ll).filter((q) => q);
+
+let map = null;
+const L_ = {};     // layer groups
+function setHome(h) {
+  const moved = !S.home || S.home.lat !== h.lat || S.home.lon !== h.lon;
+  S.home = h;
+  if (moved && map) { rebuildStatic(); rebuildDetections(); S.view.fitted = false; }
+}
+function initMap() {
+  if (!window.L) {
+    $("mapmsg").textContent = "map library missing: install it with `make web` (npm ci --prefix ground_station/web)";
+    $("mapmsg").classList.remove("hidden");
+    return;
+  }
+  map = window.gsMap = L.map("map", { preferCanvas: true, zoomControl: true, doubleClickZoom: false,
+    maxZoom: 24, attributionControl: false, center: [0, 0], zoom: 2 });   // integer zooms: TileLayer.redraw() keeps a fractional one unrounded
+  L.control.scale({ metric: true, imperial: false, maxWidth: 160 }).addTo(map);
+  for (const k of ["basemap", "grid", "area", "covered", "tracks", "detections", "persons", "vehicles"])
+    L_[k] = L.layerGroup().addTo(map);
+  const stop = () => { S.view.auto = false; };
+  map.getContainer().addEventListener("wheel", stop, { passive: true });
+  map.getContainer().addEventListener("mousedown", stop);
+  map.on("dblclick", () => { S.view.auto = true; fit(); });
+  map.on("mousemove", (e) => {
+    const enu = latLonToEnu(e.latlng.lat, e.latlng.lng);
+    $("cursor").textContent = `lat ${e.latlng.lat.toFixed(6)}, lon ${e.latlng.lng.toFixed(6)}` +
+      (enu ? ` | E ${fmt(enu[0])} m, N ${fmt(enu[1])} m` : "");
+  });
+  map.on("moveend zoomend", drawGrid);
+  setInterval(redraw, 250);
+}
+function addBasemaps(b) {
+  if (!map || !b) return;
+  S.basemaps = b;
+  if (b.tiles && !S.tileLayer) {
+    S.tileLayer = L.tileLayer(API + "/basemap/{z}/{x}/{y}?token=" + encodeURIComponent(S.token),
+      { maxNativeZoom: b.tiles.max_zoom, minNativeZoom: b.tiles.min_zoom, maxZoom: 24 });
+    L_.basemap.addLayer(S.tileLayer);
+  }
+  if (b.mosaic) onMosaic(b.mosaic);
+}
+// the live mosaic: one layer for the newest mission's; redrawn when new tiles were written
+function onMosaic(m) {
+  if (!map) return;
+  if (!S.mosaicLayer || S.mosaicMission !== m.mission_id) {
+    if (S.mosaicLayer) L_.basemap.removeLayer(S.mosaicLayer);
+    S.mosaicMission = m.mission_id; S.mosaicVersion = m.version;
+    S.mosaicLayer = L.tileLayer(API + "/mosaic/{z}/{x}/{y}.jpg?mission=" + encodeURIComponent(m.mission_id) +
+      "&token=" + encodeURIComponent(S.token) + "&v={v}",
+      { maxNativeZoom: m.max_zoom, minNativeZoom: m.min_zoom, maxZoom: 24, v: () => S.mosaicVersion, className: "mosaic" });
+    L_.basemap.addLayer(S.mosaicLayer);
+  } else if (m.version !== S.mosaicVersion) {
+    S.mosaicVersion = m.version; S.mosaicLayer.redraw();
+  }
+}
+function drawGrid() {
+  if (!map) return;
+  L_.grid.clearLayers();
+  const b = map.getBounds(), z = map.getZoom();
+  // a step in degrees that puts lines about 100 px apart
+  const pxPerDeg = 256 * Math.pow(2, z) / 360;
+  const steps = [1e-6, 2e-6, 5e-6, 1e-5, 2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1, 2, 5, 10, 30];
+  const step = steps.find((d) => d * pxPerDeg >= 100) || 30;
+  const digits = Math.max(0, Math.ceil(-Math.log10(step)));
+  const style = { color: "#56616b", weight: 1, opacity: 0.6, interactive: false };
+  for (let lon = Math.ceil(b.getWest() / step) * step; lon <= b.getEast(); lon += step) {
+    L_.grid.addLayer(L.polyline([[b.getSouth(), lon], [b.getNorth(), lon]], style));
+    L_.grid.addLayer(L.marker([b.getNorth(), lon], { interactive: false, icon: L.divIcon(
+      { className: "gridlabel", html: lon.toFixed(digits) + "°", iconAnchor: [-2, -2] }) }));
+  }
+  for (let lat = Math.ceil(b.getSouth() / step) * step; lat <= b.getNorth(); lat += step) {
+    L_.grid.addLayer(L.polyline([[lat, b.getWest()], [lat, b.getEast()]], style));
+    L_.grid.addLayer(L.marker([lat, b.getWest()], { interactive: false, icon: L.divIcon(
+      { className: "gridlabel", html: lat.toFixed(digits) + "°", iconAnchor: [-2, 12] }) }));
+  }
+}
 function fit() {
+  if (!map || !S.home) return;
   const pts = [];
   if (S.preview) pts.push(...S.preview.area);
   for (const p of Object.values(S.plans)) pts.push(...(p.area || []));
   for (const v of S.order) { const t = S.vehicles[v].state; if (t) pts.push(t.pos); }
-  for (const d of S.detections) pts.push(d.world_pos);
   for (const p of Object.values(S.persons)) pts.push(p.world_pos);
-  for (const v of S.order) for (const p of (S.tracks[v] || []).slice(-2000)) pts.push(p);
   if (!pts.length) return;
-  let [x0, y0, x1, y1] = [Infinity, Infinity, -Infinity, -Infinity];
-  for (const p of pts) { x0 = Math.min(x0, p[0]); x1 = Math.max(x1, p[0]); y0 = Math.min(y0, p[1]); y1 = Math.max(y1, p[1]); }
-  const span = Math.max(x1 - x0, y1 - y0, 60);
-  S.view.cx = (x0 + x1) / 2; S.view.cy = (y0 + y1) / 2;
-  S.view.scale = Math.min(W(), H()) / (span * 1.3);
+  const b = L.latLngBounds(lls(pts));
+  if (!b.isValid()) return;
+  map.fitBounds(b.pad(0.15), { animate: false, maxZoom: 21 });
   S.view.fitted = true;
 }
-function poly(pts, close) {
-  ctx.beginPath();
-  pts.forEach((p, i) => (i ? ctx.lineTo(sx(p[0]), sy(p[1])) : ctx.moveTo(sx(p[0]), sy(p[1]))));
-  if (close) ctx.closePath();
+function areaLayers(area, noFly, lanes, into) {
+  if (area && area.length) into.addLayer(L.polygon(lls(area), { color: "#7fa8ff", weight: 2,
+    fillColor: "#78aaff", fillOpacity: 0.12, interactive: false, className: "search-area" }));
+  for (const z of noFly || []) into.addLayer(L.polygon(lls(z), { color: "#ff5050", weight: 1.5,
+    fillColor: "#ff3c3c", fillOpacity: 0.18, interactive: false }));
+  if (lanes && lanes.length) into.addLayer(L.polyline(lls(lanes), { color: "#c8d2e6", weight: 1,
+    opacity: 0.55, dashArray: "6 4", interactive: false }));
 }
-function grid() {
-  const step = [5, 10, 20, 50, 100, 200, 500, 1000].find((s) => s * S.view.scale > 60) || 1000;
-  const x0 = S.view.cx - W() / 2 / S.view.scale, x1 = S.view.cx + W() / 2 / S.view.scale;
-  const y0 = S.view.cy - H() / 2 / S.view.scale, y1 = S.view.cy + H() / 2 / S.view.scale;
-  ctx.strokeStyle = "#2d353c"; ctx.fillStyle = "#6d7a85"; ctx.lineWidth = 1; ctx.font = "10px sans-serif";
-  for (let x = Math.ceil(x0 / step) * step; x <= x1; x += step) {
-    ctx.beginPath(); ctx.moveTo(sx(x), 0); ctx.lineTo(sx(x), H()); ctx.stroke(); ctx.fillText(x + " m", sx(x) + 2, 10);
-  }
-  for (let y = Math.ceil(y0 / step) * step; y <= y1; y += step) {
-    ctx.beginPath(); ctx.moveTo(0, sy(y)); ctx.lineTo(W(), sy(y)); ctx.stroke(); ctx.fillText(y + " m", 2, sy(y) - 2);
-  }
-  ctx.strokeStyle = "#56616b"; ctx.beginPath(); ctx.arc(sx(0), sy(0), 6, 0, 7); ctx.stroke();
-  ctx.fillText("home", sx(0) + 8, sy(0) + 4);
+let staticKey = "";
+function rebuildStatic() {
+  if (!map || !S.home) return;
+  staticKey = JSON.stringify([S.home, S.preview && S.preview.summary, Object.keys(S.plans).map((v) => [v, (S.plans[v].path || []).length])]);
+  L_.area.clearLayers();
+  if (S.preview) areaLayers(S.preview.area, [...(S.preview.no_fly || []), ...(S.preview.holes || [])], S.preview.search, L_.area);
+  for (const p of Object.values(S.plans)) areaLayers(p.area, p.no_fly, p.path, L_.area);
 }
-function drawArea(area, noFly, lanes) {
-  if (area && area.length) {
-    ctx.fillStyle = "rgba(120,170,255,0.07)"; ctx.strokeStyle = "#7fa8ff"; ctx.lineWidth = 2;
-    poly(area, true); ctx.fill(); ctx.stroke();
-  }
-  for (const z of noFly || []) {
-    ctx.fillStyle = "rgba(255,60,60,0.18)"; ctx.strokeStyle = "#ff5050"; ctx.lineWidth = 1.5;
-    poly(z, true); ctx.fill(); ctx.stroke();
-  }
-  if (lanes && lanes.length) {
-    ctx.strokeStyle = "rgba(200,210,230,0.55)"; ctx.lineWidth = 1; ctx.setLineDash([6, 4]);
-    poly(lanes, false); ctx.stroke(); ctx.setLineDash([]);
-  }
+const detMarkers = new Map();
+function detColor(d) { return d.review === "rejected" ? "#777777" : d.review === "confirmed" ? "#3fdc7a" : "#ffa726"; }
+function drawDetection(d) {
+  if (!map || !S.home) return;
+  const key = d.id ?? ("u" + detMarkers.size), q = ll(d.world_pos);
+  if (!q) return;
+  let m = detMarkers.get(key);
+  if (!m) {
+    m = L.circleMarker(q, { radius: 4, stroke: false, fillOpacity: 0.9, fillColor: detColor(d) });
+    m.bindTooltip(`${esc(d.vehicle)} #${d.id ?? "-"} score ${fmt(d.score, 2)}`);
+    L_.detections.addLayer(m); detMarkers.set(key, m);
+  } else m.setStyle({ fillColor: detColor(d) });
 }
-let lastAutoFit = 0;
-function draw() {
-  // keep everything in view until the operator pans or zooms (double-click: fit again)
-  if (S.view.auto && performance.now() - lastAutoFit > 1000) { lastAutoFit = performance.now(); fit(); }
-  ctx.clearRect(0, 0, W(), H());
-  grid();
-  if (S.preview) drawArea(S.preview.area, [...(S.preview.no_fly || []), ...(S.preview.holes || [])], S.preview.search);
-  for (const p of Object.values(S.plans)) drawArea(p.area, p.no_fly, p.path);
-  // covered area: every footprint the cameras swept, translucent
-  for (const v of S.order) {
-    ctx.fillStyle = "rgba(90,200,120,0.10)";
-    for (const f of S.footprints[v] || []) { poly(f.poly, true); ctx.fill(); }
-  }
-  for (const v of S.order) {
-    const tr = S.tracks[v];
-    if (tr && tr.length > 1) { ctx.strokeStyle = S.vehicles[v].color; ctx.globalAlpha = 0.8; ctx.lineWidth = 1.5; poly(tr, false); ctx.stroke(); ctx.globalAlpha = 1; }
-  }
-  for (const d of S.detections) {
-    const x = sx(d.world_pos[0]), y = sy(d.world_pos[1]);
-    ctx.fillStyle = d.review === "rejected" ? "#777" : d.review === "confirmed" ? "#3fdc7a" : "#ffa726";
-    ctx.beginPath(); ctx.arc(x, y, 4, 0, 7); ctx.fill();
-  }
-  const lastDet = S.detections[S.detections.length - 1];
-  if (lastDet && lastDet.thumb && lastDet.thumb.complete && lastDet.thumb.naturalWidth) {
-    const x = sx(lastDet.world_pos[0]), y = sy(lastDet.world_pos[1]);
-    ctx.drawImage(lastDet.thumb, x + 8, y - 44, 36, 36); ctx.strokeStyle = "#ffa726"; ctx.strokeRect(x + 8, y - 44, 36, 36);
-  }
-  for (const p of Object.values(S.persons)) {
-    const x = sx(p.world_pos[0]), y = sy(p.world_pos[1]);
-    ctx.strokeStyle = "#ff1744"; ctx.lineWidth = 3; ctx.beginPath(); ctx.arc(x, y, 14, 0, 7); ctx.stroke();
-    if (p.thumb && p.thumb.complete && p.thumb.naturalWidth) ctx.drawImage(p.thumb, x - 60, y - 60, 44, 44);
-    ctx.fillStyle = "#ff1744"; ctx.font = "bold 12px sans-serif"; ctx.fillText((p.verified ? "PERSON " : "CANDIDATE ") + p.person_id, x + 16, y + 4);
+function rebuildDetections() {
+  if (!map) return;
+  L_.detections.clearLayers(); detMarkers.clear();
+  for (const d of S.detections) drawDetection(d);
+}
+const vehMarkers = {}, trackLines = {}, footprintLines = {}, personMarkers = {};
+let coveredDrawn = {};
+function redraw() {
+  if (!map || !S.home) return;
+  const key = JSON.stringify([S.home, S.preview && S.preview.summary, Object.keys(S.plans).map((v) => [v, (S.plans[v].path || []).length])]);
+  if (key !== staticKey) rebuildStatic();
+  if (!S.view.fitted || S.view.auto && performance.now() - (S.view.lastFit || 0) > 3000) {
+    S.view.lastFit = performance.now(); fit();
   }
   for (const v of S.order) {
     const o = S.vehicles[v], t = o.state;
+    // covered area: every footprint the cameras swept, translucent (incremental)
+    const fps = S.footprints[v] || [], done = coveredDrawn[v] || 0;
+    for (let i = done; i < fps.length; i++) L_.covered.addLayer(L.polygon(lls(fps[i].poly),
+      { stroke: false, fillColor: "#5ac878", fillOpacity: 0.10, interactive: false }));
+    coveredDrawn[v] = fps.length;
+    const tr = lls(S.tracks[v] || []);
+    if (tr.length > 1) {
+      if (!trackLines[v]) trackLines[v] = L.polyline(tr, { color: o.color, weight: 1.5, opacity: 0.8, interactive: false }).addTo(L_.tracks);
+      else trackLines[v].setLatLngs(tr);
+    }
     if (!t) continue;
-    if (t.footprint) { ctx.strokeStyle = o.color; ctx.lineWidth = 1; poly(t.footprint, true); ctx.stroke(); }
-    const x = sx(t.pos[0]), y = sy(t.pos[1]), a = -t.yaw;
-    ctx.save(); ctx.translate(x, y); ctx.rotate(a);
-    ctx.fillStyle = o.color; ctx.strokeStyle = "#000"; ctx.lineWidth = 1;
-    ctx.beginPath(); ctx.moveTo(12, 0); ctx.lineTo(-8, 7); ctx.lineTo(-4, 0); ctx.lineTo(-8, -7); ctx.closePath(); ctx.fill(); ctx.stroke();
-    ctx.restore();
-    ctx.fillStyle = "#fff"; ctx.font = "bold 11px sans-serif"; ctx.fillText(v + " " + fmt(t.pos[2], 0) + " m", x + 12, y - 10);
+    const q = ll(t.pos);
+    if (t.footprint) {
+      const fp = lls(t.footprint);
+      if (!footprintLines[v]) footprintLines[v] = L.polygon(fp, { color: o.color, weight: 1, fill: false, interactive: false }).addTo(L_.vehicles);
+      else footprintLines[v].setLatLngs(fp);
+    }
+    if (!vehMarkers[v]) {
+      const dot = L.circleMarker(q, { radius: 7, color: "#000", weight: 1, fillColor: o.color, fillOpacity: 1 });
+      const head = L.polyline([q, q], { color: o.color, weight: 3, interactive: false });
+      const label = L.marker(q, { interactive: false, icon: L.divIcon({ className: "maplabel", html: "", iconAnchor: [-10, 18] }) });
+      vehMarkers[v] = { dot, head, label };
+      for (const x of [head, dot, label]) L_.vehicles.addLayer(x);
+    }
+    const mk = vehMarkers[v];
+    mk.dot.setLatLng(q); mk.label.setLatLng(q);
+    const tip = ll([t.pos[0] + 6 * Math.cos(t.yaw), t.pos[1] + 6 * Math.sin(t.yaw)]);
+    mk.head.setLatLngs([q, tip]);
+    mk.label.getElement() && (mk.label.getElement().textContent = `${v} ${fmt(t.pos[2], 0)} m`);
   }
-  requestAnimationFrame(draw);
-}
-function mapEvents() {
-  let drag = null;
-  canvas.addEventListener("mousedown", (e) => { S.view.auto = false; drag = [e.clientX, e.clientY, S.view.cx, S.view.cy]; });
-  window.addEventListener("mouseup", () => { drag = null; });
-  canvas.addEventListener("mousemove", (e) => {
-    const r = canvas.getBoundingClientRect();
-    const x = S.view.cx + (e.clientX - r.left - W() / 2) / S.view.scale, y = S.view.cy - (e.clientY - r.top - H() / 2) / S.view.scale;
-    $("cursor").textContent = `E ${fmt(x)} m, N ${fmt(y)} m`;
-    if (drag) { S.view.cx = drag[2] - (e.clientX - drag[0]) / S.view.scale; S.view.cy = drag[3] + (e.clientY - drag[1]) / S.view.scale; }
-  });
-  canvas.addEventListener("wheel", (e) => { e.preventDefault(); S.view.auto = false; S.view.scale *= e.deltaY < 0 ? 1.2 : 1 / 1.2; }, { passive: false });
-  canvas.addEventListener("dblclick", () => { S.view.auto = true; fit(); });
+  for (const [k, p] of Object.entries(S.persons)) {
+    const q = p.lat !== null && p.lat !== undefined ? [p.lat, p.lon] : ll(p.world_pos);
+    if (!q) continue;
+    const st = personStatus(p), color = st === "REJECTED" ? "#888888" : "#ff1744";
+    if (!personMarkers[k]) {
+      const ring = L.circleMarker(q, { radius: 14, color, weight: 3, fill: false, interactive: false });
+      const dot = L.circleMarker(q, { radius: 6, stroke: false, fillColor: color, fillOpacity: 1 });
+      const label = L.marker(q, { interactive: false, icon: L.divIcon({ className: "maplabel person", html: "", iconAnchor: [-18, 6] }) });
+      personMarkers[k] = { ring, dot, label };
+      for (const x of [ring, dot, label]) L_.persons.addLayer(x);
+    }
+    const pm = personMarkers[k];
+    pm.ring.setStyle({ color }); pm.dot.setStyle({ fillColor: color });
+    for (const x of [pm.ring, pm.dot, pm.label]) x.setLatLng(q);
+    const el = pm.label.getElement();
+    if (el) { el.textContent = `${st} ${p.person_id}`; el.style.color = color; }
+  }
 }
 
 // ------------------------------------------------------------------ start
@@ -445,13 +605,13 @@ function bind() {
   $("btn-alert-ack").onclick = () => $("alert").classList.add("hidden");
 }
 async function start() {
+  if (!S.token) await signinHint();
   await whoami();
-  if (!S.role) return;
+  if (!S.role) { if (!S.signin) await signinHint(); return; }
+  try { addBasemaps(await api("GET", "/basemaps")); } catch (e) { status("basemaps: " + e.message, true); }
   await loadHistory();
   await loadMissions();
   connect();
 }
-initToken(); bind(); resize(); mapEvents();
-window.addEventListener("resize", resize);
-requestAnimationFrame(draw);
+initToken(); bind(); initMap();
 start();
