@@ -102,6 +102,25 @@ class StreamClient:
         return out
 
 
+class PreviewCache:
+    """Mission previews by mission id (stored missions never change), newest kept."""
+
+    def __init__(self, size: int = 32):
+        self._d: collections.OrderedDict = collections.OrderedDict()
+        self._lock = threading.Lock()
+        self.size = size
+
+    def get(self, mission_id: str):
+        with self._lock:
+            return self._d.get(mission_id)
+
+    def put(self, mission_id: str, preview: dict) -> None:
+        with self._lock:
+            self._d[mission_id] = preview
+            while len(self._d) > self.size:
+                self._d.popitem(last=False)
+
+
 class GroundStation:
     def __init__(self, cfg: Any, bus: Bus, clock: Clock | None = None):
         """`cfg`: the run's whole config (sar_app.config.SarConfig)."""
@@ -133,6 +152,7 @@ class GroundStation:
             from ground_station.mosaic import MosaicWorker
             self.mosaic = MosaicWorker(self._make_mosaic, mc.min_frame_spacing_m,
                                        mc.min_altitude_m, mc.flush_interval_s)
+        self.previews = PreviewCache()
         self.basemap = None
         if self.gs.basemap:
             from ground_station.basemap import TileSource

@@ -31,6 +31,7 @@ COMMAND_MODULES = [
     "sar_app.bench.camera",
     "sar_app.bench.detector_pool",
     "sar_app.bench.ground_station",     # gs
+    "sar_app.bench.gs_page",            # gs-page
     "sar_app.bench.fleet",
     "sar_app.bench.mission",
 ]

@@ -148,3 +148,33 @@ def test_mosaic_tiles_survive_a_restart_and_build_the_pyramid(world, tmp_path):
     pos, q = level_pose(0.0, 0.0, 15.0, pitch=math.radians(80))
     assert up.add_frame(img, f.pose.k, [0, 0, 15.0], rotmat_to_quat(
         f.pose.r_world_cam @ cv2.Rodrigues(np.array([math.radians(100), 0, 0]))[0])) == 0
+
+
+def test_basemap_sources_mbtiles_and_xyz(tmp_path):
+    """A field laptop's cached tiles: MBTiles rows count from the south (TMS), XYZ folders
+    from the north; both serve the same tile for the same (z, x, y); bad sources say why."""
+    import sqlite3
+    from ground_station.basemap import TileSource
+    png = cv2.imencode(".png", np.full((TILE, TILE, 3), 90, np.uint8))[1].tobytes()
+    mb = tmp_path / "area.mbtiles"
+    db = sqlite3.connect(mb)
+    db.executescript("CREATE TABLE metadata (name TEXT, value TEXT);"
+                     "CREATE TABLE tiles (zoom_level INT, tile_column INT, tile_row INT, "
+                     "tile_data BLOB);")
+    db.executemany("INSERT INTO metadata VALUES (?, ?)", [("name", "area"), ("format", "png")])
+    db.execute("INSERT INTO tiles VALUES (?, ?, ?, ?)", (16, 34000, (1 << 16) - 1 - 22900, png))
+    db.commit()
+    db.close()
+    src = TileSource(str(mb))
+    assert src.info["kind"] == "mbtiles" and src.info["max_zoom"] == 16
+    assert src.tile(16, 34000, 22900) == (png, "image/png")
+    assert src.tile(16, 34000, 22901) is None and src.tile(40, 0, 0) is None
+    xyz = tmp_path / "xyz"
+    (xyz / "16" / "34000").mkdir(parents=True)
+    (xyz / "16" / "34000" / "22900.png").write_bytes(png)
+    assert TileSource(str(xyz)).tile(16, 34000, 22900) == (png, "image/png")
+    with pytest.raises(ValueError, match="not found"):
+        TileSource(str(tmp_path / "missing.mbtiles"))
+    (tmp_path / "junk.mbtiles").write_text("not sqlite")
+    with pytest.raises(ValueError, match="not an MBTiles file"):
+        TileSource(str(tmp_path / "junk.mbtiles"))

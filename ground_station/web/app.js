@@ -195,7 +195,7 @@ function thumb(url) {
   if (!thumbs[url]) { const im = new Image(); im.src = url + "?token=" + encodeURIComponent(S.token); thumbs[url] = im; }
   return thumbs[url];
 }
-function addDetection(d, live) {
+function addDetection(d, live, listed = true) {
   if (d.id !== null && d.id !== undefined) {
     if (S.detIds.has(d.id)) return;
     S.detIds.add(d.id);
@@ -203,11 +203,13 @@ function addDetection(d, live) {
   S.detections.push(d);
   if (S.detections.length > 5000) S.detections.shift();
   drawDetection(d);
+  $("det-count").textContent = "(" + S.detections.length + ")";
+  if (!listed) return;
   const li = document.createElement("li");
   li.className = "detection " + (d.review || "unreviewed");
   li.id = "det-" + d.id;
   const url = d.id !== null && d.has_crop ? API + "/detections/" + d.id + "/crop.jpg" : null;
-  li.innerHTML = (url ? `<img src="${url}?token=${encodeURIComponent(S.token)}" alt="crop">` : "<span>no crop</span>") +
+  li.innerHTML = (url ? `<img src="${url}?token=${encodeURIComponent(S.token)}" alt="crop" loading="lazy">` : "<span>no crop</span>") +
     `<div><b>${esc(d.vehicle)}</b> #${d.id ?? "unsaved"} score ${fmt(d.score, 2)}<br>` +
     `<span class="small">E ${fmt(d.world_pos[0])} N ${fmt(d.world_pos[1])} m</span><br>` +
     `<button class="op" data-v="confirmed">confirm</button> <button class="op warn" data-v="rejected">reject</button></div>`;
@@ -217,8 +219,6 @@ function addDetection(d, live) {
   }
   const ul = $("detections"); ul.insertBefore(li, ul.firstChild);
   while (ul.children.length > 200) ul.removeChild(ul.lastChild);
-  $("det-count").textContent = "(" + S.detections.length + ")";
-  if (url) d.thumb = thumb(url);
 }
 function updateDetection(d) {
   const li = $("det-" + d.id);
@@ -358,10 +358,12 @@ function showSummary(s) {
 }
 async function loadMissions(select) {
   try {
+    mark("missions_start");
     S.missions = await api("GET", "/missions");
     $("mission").innerHTML = S.missions.map((m) => `<option value="${esc(m.id)}">${esc(m.name)} (${esc(m.id)}, ${esc(m.state)})</option>`).join("");
     const id = select || (S.missions.length ? S.missions[S.missions.length - 1].id : "");
     if (id) { $("mission").value = id; await loadPreview(id); }
+    mark("missions_done");
   } catch (e) { status("missions: " + e.message, true); }
 }
 async function loadPreview(id) {
@@ -370,18 +372,20 @@ async function loadPreview(id) {
 }
 async function loadHistory() {
   try {
-    const dets = await api("GET", "/detections?limit=1000");
-    for (const d of dets.reverse()) addDetection(d, false);
-    const evs = await api("GET", "/events?limit=100");
+    // one round trip's time for all of it: the requests run side by side
+    const [dets, evs, persons, tr] = await Promise.all([api("GET", "/detections?limit=1000"),
+      api("GET", "/events?limit=100"), api("GET", "/persons"), api("GET", "/tracks?limit=20000")]);
+    mark("history_fetched");
+    const listed = dets.length - 200;   // the list shows the newest 200; the map all of them
+    dets.reverse().forEach((d, i) => addDetection(d, false, i >= listed));
+    mark("detections_added");
     for (const e of evs.reverse()) addEvent(e);
-    const persons = await api("GET", "/persons");
     for (const p of persons) { S.alerted.add(p.vehicle + "/" + p.person_id); onPerson(p); }
     if (persons.length) {
       const p = persons[persons.length - 1];
       $("alert-text").textContent = `${p.person_id} (by ${p.vehicle}): lat ${fmt(p.lat, 6)}, lon ${fmt(p.lon, 6)} | local E ${fmt(p.world_pos[0])} m, N ${fmt(p.world_pos[1])} m`;
       $("alert").classList.remove("hidden");
     }
-    const tr = await api("GET", "/tracks?limit=20000");
     for (const [v, pts] of Object.entries(tr)) { vehicle(v); S.tracks[v] = pts.map((p) => [p[1], p[2]]).concat(S.tracks[v] || []); }
   } catch (e) { status("history: " + e.message, true); }
 }
@@ -413,7 +417,7 @@ const L_ = {};     // layer groups
 function setHome(h) {
   const moved = !S.home || S.home.lat !== h.lat || S.home.lon !== h.lon;
   S.home = h;
-  if (moved && map) { rebuildStatic(); rebuildDetections(); S.view.fitted = false; }
+  if (moved && map) { rebuildStatic(); rebuildDetections(); S.view.fitted = false; redraw(); }
 }
 function initMap() {
   if (!window.L) {
@@ -443,7 +447,8 @@ function addBasemaps(b) {
   S.basemaps = b;
   if (b.tiles && !S.tileLayer) {
     S.tileLayer = L.tileLayer(API + "/basemap/{z}/{x}/{y}?token=" + encodeURIComponent(S.token),
-      { maxNativeZoom: b.tiles.max_zoom, minNativeZoom: b.tiles.min_zoom, maxZoom: 24 });
+      { maxNativeZoom: b.tiles.max_zoom, minNativeZoom: b.tiles.min_zoom, maxZoom: 24,
+        minZoom: Math.max(0, b.tiles.min_zoom - 2) });
     L_.basemap.addLayer(S.tileLayer);
   }
   if (b.mosaic) onMosaic(b.mosaic);
@@ -456,7 +461,11 @@ function onMosaic(m) {
     S.mosaicMission = m.mission_id; S.mosaicVersion = m.version;
     S.mosaicLayer = L.tileLayer(API + "/mosaic/{z}/{x}/{y}.jpg?mission=" + encodeURIComponent(m.mission_id) +
       "&token=" + encodeURIComponent(S.token) + "&v={v}",
-      { maxNativeZoom: m.max_zoom, minNativeZoom: m.min_zoom, maxZoom: 24, v: () => S.mosaicVersion, className: "mosaic" });
+      // minZoom: below it nothing is drawn; far below minNativeZoom Leaflet would ask for
+      // every native tile of the view (the whole world at zoom 2)
+      { maxNativeZoom: m.max_zoom, minNativeZoom: m.min_zoom, minZoom: Math.max(0, m.min_zoom - 2),
+        maxZoom: 24, v: () => S.mosaicVersion, className: "mosaic" });
+    S.mosaicLayer.once("load", () => { S.mosaicLoadedAt = S.mosaicLoadedAt || performance.now(); });
     L_.basemap.addLayer(S.mosaicLayer);
   } else if (m.version !== S.mosaicVersion) {
     S.mosaicVersion = m.version; S.mosaicLayer.redraw();
@@ -534,6 +543,7 @@ const vehMarkers = {}, trackLines = {}, footprintLines = {}, personMarkers = {};
 let coveredDrawn = {};
 function redraw() {
   if (!map || !S.home) return;
+  if (S.historyLoaded && !S.drawnAt) S.drawnAtPending = true;
   const key = JSON.stringify([S.home, S.preview && S.preview.summary, Object.keys(S.plans).map((v) => [v, (S.plans[v].path || []).length])]);
   if (key !== staticKey) rebuildStatic();
   if (!S.view.fitted || S.view.auto && performance.now() - (S.view.lastFit || 0) > 3000) {
@@ -588,6 +598,8 @@ function redraw() {
     const el = pm.label.getElement();
     if (el) { el.textContent = `${st} ${p.person_id}`; el.style.color = color; }
   }
+  // the first frame with the whole history on the map (sar bench gs-page reads it)
+  if (S.drawnAtPending && !S.drawnAt) { S.drawnAt = performance.now(); S.drawnAtPending = false; }
 }
 
 // ------------------------------------------------------------------ start
@@ -604,13 +616,23 @@ function bind() {
   $("mission").onchange = () => loadPreview($("mission").value);
   $("btn-alert-ack").onclick = () => $("alert").classList.add("hidden");
 }
+// load stages in ms since navigation start (sar bench gs-page prints them)
+const mark = (name) => { (S.marks = S.marks || {})[name] = Math.round(performance.now()); };
 async function start() {
+  mark("script");
   if (!S.token) await signinHint();
-  await whoami();
+  const [, b] = await Promise.all([whoami(), api("GET", "/basemaps").catch((e) => {
+    status("basemaps: " + e.message, true); return null; })]);
   if (!S.role) { if (!S.signin) await signinHint(); return; }
-  try { addBasemaps(await api("GET", "/basemaps")); } catch (e) { status("basemaps: " + e.message, true); }
-  await loadHistory();
-  await loadMissions();
+  mark("signed_in");
+  if (b && b.home) setHome(b.home);   // draw at once, before the stream's snapshot
+  await Promise.all([loadHistory(), loadMissions()]);
+  mark("history");
+  S.historyLoaded = true;
+  redraw();
+  // tiles last: dozens of them would hold the browser's few connections to the ground
+  // station while the history (what the coordinator needs first) waits behind them
+  if (b) addBasemaps(b);
   connect();
 }
 initToken(); bind(); initMap();

@@ -38,9 +38,11 @@ def signin(request: Request):
 @router.get("/basemaps")
 def basemaps(station: GroundStation = Depends(get_station), p: Principal = Depends(principal)):
     """What the page can draw under the search: the newest mission's live mosaic and the
-    configured tile source (ground_station.basemap)."""
+    configured tile source (ground_station.basemap), and the geodetic home of the ENU frame."""
+    home = station.home()
     return {"mosaic": station.mosaic_info() if station.mosaic else None,
-            "tiles": station.basemap.info if station.basemap else None}
+            "tiles": station.basemap.info if station.basemap else None,
+            "home": home.__dict__ if home else None}
 
 
 @router.get("/mosaic/{z}/{x}/{y}.jpg", response_class=Response)

@@ -32,6 +32,7 @@ def create(station: GroundStation, spec: ms.MissionSpec, who: Principal) -> dict
     summary = ms.summary(area, mission_plan)
     mission = station.store.add_mission(mid, who.subject, spec.name,
                                         spec.model_dump(mode="json"), summary)
+    station.previews.put(mid, ms.preview(area, mission_plan))
     station.audit(level="info", actor=who.subject, action="mission.create",
                   text=f"{who.subject}: created mission {mid} ({spec.name}, "
                   f"{summary['lanes']} lanes, {summary['area_m2']:.0f} m2)",
@@ -117,8 +118,13 @@ def get_mission(mission_id: str, station: GroundStation = Depends(get_station),
 @router.get("/missions/{mission_id}/preview")
 def preview_mission(mission_id: str, station: GroundStation = Depends(get_station),
                     p: Principal = Depends(principal)):
-    """The plan in ENU metres (area, lanes, route) plus its GeoJSON."""
-    return ms.preview(*stored_plan(station, stored(station, mission_id)))
+    """The plan in ENU metres (area, lanes, route) plus its GeoJSON. A stored mission never
+    changes: its plan is computed once (it takes the planner hundreds of ms)."""
+    got = station.previews.get(mission_id)
+    if got is None:
+        got = ms.preview(*stored_plan(station, stored(station, mission_id)))
+        station.previews.put(mission_id, got)
+    return got
 
 
 @router.get("/missions/{mission_id}/export.plan", tags=["exports"])

@@ -1,0 +1,147 @@
+"""`sar bench gs-page`: how fast the ground station's page loads and draws a long mission.
+
+Seeds a ground-station database with what a 20-minute mission leaves (two vehicles' tracks at
+the stored 1 Hz, >= 1000 detections with crops, persons, the live mosaic of the sim camera's
+frames along the lanes), serves it with a real ground-station process, and loads the page in
+headless Chromium `--loads` times. Per load: `drawn_ms`, navigation start to the first map
+frame with the whole history drawn (window.gsState.drawnAt), and `mosaic_ms`, to the mosaic
+layer's first complete tile load. Prints medians (the machine is shared: medians, not means).
+"""
+from __future__ import annotations
+
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+HOME = (47.397742, 8.545594, 488.0)
+AREA = [[0, 0], [120, 0], [120, 80], [0, 80], [0, 0]]
+
+
+def seed(db_path: Path, n_detections: int, minutes: float) -> dict:
+    import cv2
+    import numpy as np
+
+    from ground_station.mosaic import Mosaic
+    from ground_station.store import Store
+    from services.common.frames import rotmat_to_quat
+    from services.shared.camera import BodyCamera, level_pose
+    from services.shared.camera_config import CameraConfig, WorldConfig
+    from services.shared.planning.areas import GeoPoint
+    from services.shared.world import generate_world
+    rng = np.random.default_rng(0)
+    store = Store(str(db_path))
+    crop = cv2.imencode(".jpg", rng.integers(0, 255, (48, 48, 3), dtype=np.uint8))[1].tobytes()
+    rows = []
+    for i in range(n_detections):
+        x, y = rng.uniform(0, 120), rng.uniform(0, 80)
+        rows.append((f"v{i % 2}", i, i * 0.5, time.time(), "person", float(rng.uniform(0.3, 0.9)),
+                     json.dumps([0, 0, 10, 10]), x, y, 0.0, json.dumps([0.1, 0, 0, 0.1]), crop))
+    store.add_detections(rows)
+    pts = []
+    n = int(minutes * 60)
+    for v, off in (("v0", 0.0), ("v1", 40.0)):
+        for k in range(n):   # lawnmower lanes, 6 m apart
+            lane, s = divmod(k * 5.0, 120.0)
+            x = s if int(lane) % 2 == 0 else 120 - s
+            pts.append((v, float(k), x, (off + lane * 6.0) % 80, 15.0))
+    store.add_track_points(pts)
+    world = generate_world(WorldConfig(seed=1, origin_m=(-10.0, -10.0), size_m=(140.0, 100.0),
+                                       n_persons=3, n_distractors=6))
+    cam = BodyCamera(CameraConfig(), world)
+    mos = Mosaic(store, "bench", GeoPoint(*HOME), max_zoom=23)
+    frames = 0
+    for lane_y in range(5, 80, 10):
+        for x in range(5, 120, 5):
+            pos, q = level_pose(float(x), float(lane_y), 15.0)
+            f = cam.capture(frames * 0.1, pos, q)
+            img = cv2.imdecode(np.frombuffer(f.jpeg, np.uint8), cv2.IMREAD_COLOR)
+            mos.add_frame(img, f.pose.k, f.pose.t_world_cam, rotmat_to_quat(f.pose.r_world_cam))
+            frames += 1
+        mos.flush()
+    counts = {"detections": store.count("detections"), "track_points": store.count("tracks"),
+              "mosaic_tiles": store.count("mosaic_tiles"), "mosaic_frames": frames}
+    store.close()
+    return counts
+
+
+def run(args) -> dict:
+    import httpx
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    from sar_app.bench.gs_harness import GroundStationProcess, gs_config
+    from sar_app.config import load_config
+    tmp = Path(tempfile.mkdtemp(prefix="sar-gs-page-"))
+    counts = seed(tmp / "gs.sqlite3", args.detections, args.minutes)
+    base = load_config(env={}, overrides=[
+        'run.clock="wall"', 'bus.mode="peer"', "bus.connect=[]", "bus.listen=[]",
+        f"ground_station.home_lat={HOME[0]}", f"ground_station.home_lon={HOME[1]}",
+        f"ground_station.home_alt={HOME[2]}"])
+    cfg = gs_config(base, tmp / "gs.sqlite3")
+    gs = GroundStationProcess(cfg, log_path=tmp / "gs.log").start()
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = args.chromium
+    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                 "--window-size=1400,900", "--disable-background-networking",
+                 f"--user-data-dir={tmp / 'chrome-profile'}"):
+        opts.add_argument(flag)
+    drv = webdriver.Chrome(service=Service(args.chromedriver), options=opts)
+    loads = []
+    try:
+        r = httpx.post(gs.url + "/api/v1/missions", json={"name": "bench", "area": {
+            "type": "FeatureCollection", "frame": "enu", "features": [{
+                "type": "Feature", "properties": {"role": "search_area"},
+                "geometry": {"type": "Polygon", "coordinates": [AREA]}}]}},
+            headers={"Authorization": "Bearer dev-operator"})
+        r.raise_for_status()
+        for _ in range(args.loads):
+            drv.get("about:blank")
+            drv.get(gs.url + "/#token=dev-viewer")
+            deadline = time.monotonic() + 60
+            got = None
+            while time.monotonic() < deadline:
+                got = drv.execute_script(
+                    "const s = window.gsState; return s && s.drawnAt ? [s.drawnAt, "
+                    "s.mosaicLoadedAt || null, s.detections.length, s.marks] : null")
+                if got and got[1] is not None:
+                    break
+                time.sleep(0.05)
+            if not got:
+                raise RuntimeError("the page never drew its history")
+            loads.append({"drawn_ms": round(got[0], 1),
+                          "mosaic_ms": round(got[1], 1) if got[1] else None,
+                          "detections_drawn": got[2], "stages_ms": got[3]})
+    finally:
+        drv.quit()
+        gs.stop()
+    drawn = [x["drawn_ms"] for x in loads]
+    mosaic = [x["mosaic_ms"] for x in loads if x["mosaic_ms"] is not None]
+    return {"data": counts, "loads": loads,
+            "drawn_ms_median": statistics.median(drawn),
+            "mosaic_ms_median": statistics.median(mosaic) if mosaic else None,
+            "target_ms": 1000.0, "ok": statistics.median(drawn) < 1000.0}
+
+
+def cmd(args) -> int:
+    res = run(args)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"data: {res['data']}")
+        print(f"page drawn (median of {len(res['loads'])}): {res['drawn_ms_median']:.0f} ms; "
+              f"mosaic tiles loaded: {res['mosaic_ms_median']} ms; target < 1000 ms")
+    return 0 if res["ok"] else 1
+
+
+def add_commands(sub, bench) -> None:
+    p = bench.add_parser("gs-page", help="page load and draw time with a 20-minute mission's "
+                         "data (headless Chromium)")
+    p.add_argument("--detections", type=int, default=1200)
+    p.add_argument("--minutes", type=float, default=20.0)
+    p.add_argument("--loads", type=int, default=5)
+    p.add_argument("--chromium", default="/usr/bin/chromium")
+    p.add_argument("--chromedriver", default="/usr/bin/chromedriver")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd)
