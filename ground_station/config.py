@@ -45,10 +45,12 @@ class MosaicConfig(BaseModel):
                                  "sample distance at the first frame's altitude")
     levels: int = Field(6, ge=0, le=12, description="coarser zooms built below max_zoom")
     # frames closer than this to the vehicle's last used one are skipped: at 15 m a frame
-    # covers 18 x 10 m, so 4 m still overlaps each ground point several times
-    min_frame_spacing_m: float = Field(4.0, ge=0.0)
+    # covers 18 m across the lane and 10 m along it, so 8 m still leaves no gap along a lane
+    min_frame_spacing_m: float = Field(8.0, ge=0.0)
     min_altitude_m: float = Field(5.0, ge=0.0, description="frames below (take-off) skipped")
-    flush_interval_s: float = Field(2.0, gt=0.0, description="dirty tiles written this often")
+    flush_interval_s: float = Field(5.0, gt=0.0, description="dirty tiles written this often")
+    nice: int = Field(10, ge=0, le=19, description="scheduling niceness of the mosaic thread: "
+                      "the map must not take CPU from the detector and the control loop")
     cache_tiles: int = Field(160, ge=8, description="decoded tiles kept in memory")
 
 

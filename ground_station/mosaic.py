@@ -280,7 +280,7 @@ class MosaicWorker:
     vehicle's last used one skipped, a flush every flush_interval_s."""
 
     def __init__(self, make_mosaic, min_spacing_m: float, min_altitude_m: float,
-                 flush_interval_s: float, queue_len: int = 4):
+                 flush_interval_s: float, queue_len: int = 4, nice: int = 10):
         import queue
         self._make = make_mosaic            # (mission_id, first frame) -> Mosaic | None
         self.min_spacing_m, self.min_altitude_m = min_spacing_m, min_altitude_m
@@ -292,6 +292,7 @@ class MosaicWorker:
         self.skipped = 0
         self.errors = 0
         self._stop = threading.Event()
+        self.nice = nice
         self._th = threading.Thread(target=self._run, name="mosaic", daemon=True)
         self._th.start()
 
@@ -320,6 +321,12 @@ class MosaicWorker:
         import logging
         import queue
         log = logging.getLogger("sar.ground_station.mosaic")
+        if self.nice:   # Linux: a thread is a task with its own niceness
+            import os
+            try:
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
+            except (AttributeError, OSError) as exc:
+                log.info("mosaic thread keeps its priority (%s)", exc)
         next_flush = time.monotonic() + self.flush_interval_s
         while not self._stop.is_set():
             try:

@@ -151,7 +151,7 @@ class GroundStation:
         if mc.enabled:
             from ground_station.mosaic import MosaicWorker
             self.mosaic = MosaicWorker(self._make_mosaic, mc.min_frame_spacing_m,
-                                       mc.min_altitude_m, mc.flush_interval_s)
+                                       mc.min_altitude_m, mc.flush_interval_s, nice=mc.nice)
         self.previews = PreviewCache()
         self.basemap = None
         if self.gs.basemap:

@@ -171,6 +171,7 @@ def test_map_draws_where_it_should_review_and_confirmations_round_trip(browser, 
     router = RouterProcess().start()
     cfg = gs_config(bus_config(router.endpoint), tmp_path / "gs.sqlite3")
     cfg.ground_station.mosaic.flush_interval_s = 0.5
+    cfg.ground_station.mosaic.min_frame_spacing_m = 0.0
     gs = GroundStationProcess(cfg, log_path=tmp_path / "gs.log").start()
     seen: dict[str, list] = {"autopilot": [], "mission": []}
     obs = Bus(cfg, "test_observer", liveliness=False, health=False)
