@@ -4,8 +4,9 @@ search (the ground that was searched, at the camera's own resolution).
 Each frame is projected onto the ground plane (z = 0 in ENU: the flat ground the stack's
 geolocation assumes) with its pose and intrinsics: ground (X, Y) -> pixel is the homography
     H = K R^T [e1  e2  -C]        (R: camera optical frame -> ENU, C: camera centre)
-and every map tile the frame's footprint touches is filled by sampling the frame through
-    tile pixel -> ENU (the tile's corners converted exactly, pymap3d) -> H -> frame pixel.
+and the map tiles the frame's footprint touches are filled by sampling the frame through
+    map pixel -> ENU (the block's corners converted exactly, pymap3d) -> H -> frame pixel,
+one warp over the block of tiles, then cut into tiles.
 A later frame overwrites what an earlier one showed where they overlap (the newest view).
 
 Tiles live at max_zoom (the zoom whose metres per pixel are closest to the camera's ground
@@ -106,14 +107,6 @@ class Mosaic:
                                            self.home.alt)
         return float(lat), float(lon)
 
-    def _tile_to_enu(self, z: int, tx: int, ty: int) -> np.ndarray:
-        """Homography tile pixel (u, v, 1) -> ENU (X, Y, 1), exact at the tile's corners."""
-        src = np.array([[0, 0], [TILE, 0], [TILE, TILE], [0, TILE]], np.float64)
-        dst = np.array([self._enu(*pixel_to_latlon(tx * TILE + u, ty * TILE + v, z))
-                        for u, v in src])
-        return cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32)
-                                           ).astype(np.float64)
-
     def footprint(self, H: np.ndarray, width: int, height: int) -> np.ndarray | None:
         """The frame's corners on the ground (ENU), or None when a corner's ray misses it."""
         Hi = np.linalg.inv(H)
@@ -150,27 +143,34 @@ class Mosaic:
         ty0, ty1 = int(min(gy) // TILE), int(max(gy) // TILE)
         if (tx1 - tx0 + 1) * (ty1 - ty0 + 1) > 400:   # a far oblique view: not a map
             return 0
-        poly = np.array(corners, np.float64)
-        ones = np.full((h, w), 255, np.uint8)
+        # One warp of the whole frame onto the tile-aligned pixel grid of its bounding tiles
+        # (mercator -> ENU is projective to well under a millimetre across a footprint), then
+        # cut into tiles: one OpenCV call per frame instead of two per tile.
+        x0, y0 = tx0 * TILE, ty0 * TILE
+        W, Hh = (tx1 - tx0 + 1) * TILE, (ty1 - ty0 + 1) * TILE
+        src = np.array([[0, 0], [W, 0], [W, Hh], [0, Hh]], np.float64)
+        dst = np.array([self._enu(*pixel_to_latlon(x0 + u, y0 + v, z)) for u, v in src])
+        G = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
+        M = H @ G.astype(np.float64)     # raster pixel -> frame pixel
+        raster = cv2.warpPerspective(image_bgr, M, (W, Hh),
+                                     flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                     borderMode=cv2.BORDER_CONSTANT)
+        seen_all = cv2.warpPerspective(np.full((h, w), 255, np.uint8), M, (W, Hh),
+                                       flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                       borderMode=cv2.BORDER_CONSTANT)
         touched = 0
         with self._lock:
             for tx in range(tx0, tx1 + 1):
                 for ty in range(ty0, ty1 + 1):
-                    if not _rect_meets_poly(tx * TILE, ty * TILE, poly):
-                        continue
-                    M = H @ self._tile_to_enu(z, tx, ty)     # tile pixel -> frame pixel
-                    warped = cv2.warpPerspective(image_bgr, M, (TILE, TILE),
-                                                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                                 borderMode=cv2.BORDER_CONSTANT)
-                    seen = cv2.warpPerspective(ones, M, (TILE, TILE),
-                                               flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                                               borderMode=cv2.BORDER_CONSTANT)
+                    sl = (slice((ty - ty0) * TILE, (ty - ty0 + 1) * TILE),
+                          slice((tx - tx0) * TILE, (tx - tx0 + 1) * TILE))
+                    seen = seen_all[sl]
                     if not seen.any():
                         continue
                     t = self._get(z, tx, ty, create=True)
-                    sel = seen > 0
-                    t.rgb[sel] = warped[sel]
-                    t.mask[sel] = 255
+                    # copyto with a where mask: boolean-index gathers cost ms per tile
+                    np.copyto(t.rgb, raster[sl], where=(seen > 0)[:, :, None])
+                    np.maximum(t.mask, seen, out=t.mask)
                     t.dirty = True
                     touched += 1
                     self._parents.add((z - 1, tx // 2, ty // 2))
@@ -245,15 +245,6 @@ class Mosaic:
             if n:
                 self.version += 1
             return n
-
-
-def _rect_meets_poly(x0: float, y0: float, poly: np.ndarray) -> bool:
-    """Does the tile square [x0, x0+TILE] x [y0, y0+TILE] meet the convex polygon? (bounding
-    test on the polygon's edges: conservative, a few extra tiles are checked by their mask)."""
-    rect = np.array([[x0, y0], [x0 + TILE, y0], [x0 + TILE, y0 + TILE], [x0, y0 + TILE]],
-                    np.float32)
-    inter, _ = cv2.intersectConvexConvex(rect, poly.astype(np.float32))
-    return inter > 0
 
 
 def _encode(t: _Tile, quality: int) -> tuple[str, bytes, bytes]:

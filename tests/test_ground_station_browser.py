@@ -1,11 +1,12 @@
 """The ground station page in headless Chromium (Debian's chromium + chromium-driver, driven by
 selenium): it loads, a vehicle moves, a detection appears with its thumbnail, the PERSON FOUND
-alert shows, and clicking HOLD puts an AutopilotCommand on the bus (seen by a plain subscriber).
-Saves a screenshot (path printed; kept under the test's tmp dir and copied to logs/)."""
+alert shows, and clicking HOLD puts an AutopilotCommand on the bus (seen by a plain subscriber);
+and the map is checked by its pixels (where the area, the vehicle, the person and the mosaic
+are drawn), with the RTL confirmation, a person's review and the sign-in without a token.
+Screenshots go to logs/ (paths printed)."""
 from __future__ import annotations
 
 import os
-import shutil
 import time
 from pathlib import Path
 
@@ -40,6 +41,18 @@ def browser(tmp_path):
     drv.set_page_load_timeout(30)
     yield drv
     drv.quit()
+
+
+def keep_screenshot(browser, name: str) -> None:
+    keep = REPO / "logs" / name
+    keep.parent.mkdir(exist_ok=True)
+    browser.save_screenshot(str(keep))
+    print(f"screenshot: {keep}")
+
+
+def page_errors(browser, ignore: str | None = None) -> list[str]:
+    return [e["message"] for e in browser.get_log("browser") if e["level"] == "SEVERE"
+            and not (ignore and ignore in e["message"])]
 
 
 def test_page_shows_vehicle_detection_and_commands_reach_bus(browser, tmp_path):
@@ -96,15 +109,8 @@ def test_page_shows_vehicle_detection_and_commands_reach_bus(browser, tmp_path):
         assert msg.issued_by == "dev-operator"
         assert wait_until(lambda: "HOLD" in element("link-v0", "textContent"), 5)
         time.sleep(0.5)  # let the map draw the latest frame
-        shot = tmp_path / "ground_station_page.png"
-        browser.save_screenshot(str(shot))
-        assert shot.stat().st_size > 10_000
-        keep = REPO / "logs" / "ground_station_page.png"
-        keep.parent.mkdir(exist_ok=True)
-        shutil.copy(shot, keep)
-        print(f"screenshot: {keep}")
-        severe = [e["message"] for e in browser.get_log("browser") if e["level"] == "SEVERE"]
-        assert not severe, f"page errors: {severe}"
+        keep_screenshot(browser, "ground_station_page.png")
+        assert not page_errors(browser)
     finally:
         veh.stop()
         obs.close()
@@ -269,13 +275,8 @@ def test_map_draws_where_it_should_review_and_confirmations_round_trip(browser, 
                                               tol=20), 5, 0.2), "rejected person not greyed"
         assert not near_colour(screenshot(browser), xy, (68, 23, 255), 16, tol=30), \
             "still drawn as a find"
-        keep = REPO / "logs" / "ground_station_map.png"
-        keep.parent.mkdir(exist_ok=True)
-        browser.save_screenshot(str(keep))
-        print(f"screenshot: {keep}")
-        severe = [e["message"] for e in browser.get_log("browser") if e["level"] == "SEVERE"
-                  and "/mosaic/" not in e["message"]]   # tiles outside the mosaic are 404s
-        assert not severe, f"page errors: {severe}"
+        keep_screenshot(browser, "ground_station_map.png")
+        assert not page_errors(browser, ignore="/mosaic/")   # tiles beyond the mosaic: 404
     finally:
         veh.stop()
         obs.close()
