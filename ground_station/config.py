@@ -52,6 +52,9 @@ class MosaicConfig(BaseModel):
     nice: int = Field(10, ge=0, le=19, description="scheduling niceness of the mosaic thread: "
                       "the map must not take CPU from the detector and the control loop")
     cache_tiles: int = Field(160, ge=8, description="decoded tiles kept in memory")
+    # a 15 m mosaic of make run's 200 x 150 m area is ~66 MB of tiles: the database keeps the
+    # newest few missions' mosaics (0 = all)
+    keep_missions: int = Field(5, ge=0, description="mosaics kept in the database")
 
 
 class GroundStationConfig(BaseModel):

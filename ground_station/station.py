@@ -190,6 +190,11 @@ class GroundStation:
             return None
         mc = self.gs.mosaic
         zoom = mc.max_zoom or zoom_for_gsd(home.lat, max(float(frame.cam_pos[2]), 1.0) / fx)
+        if mc.keep_missions:
+            gone = self.store.prune_mosaics(mc.keep_missions, mission_id)
+            if gone:
+                log.info("mosaic: the tiles of %d older mission(s) deleted "
+                         "(ground_station.mosaic.keep_missions=%d)", gone, mc.keep_missions)
         return Mosaic(self.store, mission_id, home, zoom, mc.levels, mc.cache_tiles)
 
     def mosaic_info(self) -> dict | None:

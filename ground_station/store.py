@@ -354,6 +354,16 @@ class Store:
             "updated) VALUES (?,?,?,?,?,?,?,?)",
             [(mission_id, z, x, y, media, data, mask, now) for z, x, y, media, data, mask in rows]))
 
+    def prune_mosaics(self, keep: int, current: str) -> int:
+        """Delete the tiles of all but the `keep` newest mosaics (and `current`); returns the
+        number of missions whose tiles went."""
+        older = [m["mission_id"] for m in self.mosaic_missions() if m["mission_id"] != current]
+        drop = older[max(keep - 1, 0):]
+        if drop:
+            self._write(lambda db: db.executemany(
+                "DELETE FROM mosaic_tiles WHERE mission_id=?", [(m,) for m in drop]))
+        return len(drop)
+
     def mosaic_missions(self) -> list[dict]:
         """Missions with mosaic tiles, newest first: id, zoom range, tiles, last update."""
         rows = self._read("SELECT mission_id, MIN(z), MAX(z), COUNT(*), MAX(updated) FROM "

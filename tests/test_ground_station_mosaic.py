@@ -143,6 +143,11 @@ def test_mosaic_tiles_survive_a_restart_and_build_the_pyramid(world, tmp_path):
     gx, gy = latlon_to_pixel(HOME.lat, HOME.lon, 23)
     media, data, mask = again.get_tile("m1", 23, int(gx // TILE), int(gy // TILE))
     assert media == "image/jpeg" and data[:2] == b"\xff\xd8"       # fully seen: JPEG
+    # only the newest mosaics are kept
+    again.put_tiles("m0", [(23, 1, 1, "image/jpeg", b"x", b"y")])
+    again.put_tiles("m3", [(23, 1, 1, "image/jpeg", b"x", b"y")])
+    assert again.prune_mosaics(keep=2, current="m4") == 2
+    assert [m["mission_id"] for m in again.mosaic_missions()] == ["m3"]
     # nothing is drawn from a frame whose view does not reach the ground
     up = Mosaic(again, "m2", HOME, max_zoom=23)
     pos, q = level_pose(0.0, 0.0, 15.0, pitch=math.radians(80))
