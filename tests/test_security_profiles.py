@@ -169,7 +169,8 @@ def test_tls_profile_needs_tls_endpoints(certs):
     cfg = sec_config("tcp/127.0.0.1:7447", "tls", certs)
     with pytest.raises(ValueError, match="is not tls/HOST:PORT"):
         open_session(cfg.bus, mode="client")
-    cfg = sec_config("tls/127.0.0.1:7447", "tls", certs / "missing")
+    cfg = sec_config("tls/127.0.0.1:7447", "tls", certs / "missing",
+                     identities_dir=str(certs / "missing-identities"))
     with pytest.raises(ValueError, match="CA .* not found.*sar certs"):
         open_session(cfg.bus, mode="client")
 
