@@ -17,7 +17,6 @@ const S = window.gsState = {
   stateMsgs: 0, lastCommand: null, signin: null, basemaps: null,
 };
 const $ = (id) => document.getElementById(id);
-const thumbs = {};
 
 // ------------------------------------------------------------------ token and HTTP
 function initToken() {
@@ -191,10 +190,6 @@ function renderVehicles() {
   }).join("");
 }
 
-function thumb(url) {
-  if (!thumbs[url]) { const im = new Image(); im.src = url + "?token=" + encodeURIComponent(S.token); thumbs[url] = im; }
-  return thumbs[url];
-}
 function addDetection(d, live, listed = true) {
   if (d.id !== null && d.id !== undefined) {
     if (S.detIds.has(d.id)) return;
@@ -240,7 +235,6 @@ function onPerson(p) {
   if (old && old.verified) p.verified = true;
   if (old && p.review === undefined) { p.review = old.review; p.reviewed_by = old.reviewed_by; }
   S.persons[key] = p;
-  if (p.has_crop) p.thumb = thumb(API + "/persons/" + p.vehicle + "/" + p.person_id + "/crop.jpg");
   if (!S.alerted.has(key)) {
     S.alerted.add(key);
     $("alert-text").textContent = `${p.verified ? "" : "CANDIDATE, inspecting: "}${p.person_id} (by ${p.vehicle}, score ${fmt(p.score, 2)}): ` +
