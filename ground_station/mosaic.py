@@ -26,6 +26,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from services.common.frames import quat_normalize, quat_to_rotmat
+from services.shared.planning.areas import latlon_to_enu
+
 TILE = 256
 EARTH_CIRCUMFERENCE_M = 2 * math.pi * 6378137.0
 
@@ -54,19 +57,10 @@ def latlon_to_pixel(lat: float, lon: float, zoom: int) -> tuple[float, float]:
     return (lon + 180.0) / 360.0 * n, (0.5 - math.log((1 + s) / (1 - s)) / (4 * math.pi)) * n
 
 
-def quat_to_rotmat(q) -> np.ndarray:
-    w, x, y, z = (float(v) for v in q)
-    n = math.sqrt(w * w + x * x + y * y + z * z) or 1.0
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
 def ground_homography(K, cam_pos, cam_q) -> np.ndarray:
     """Ground plane (X, Y, 1) ENU -> image pixel (u, v, 1)."""
     Kt = np.asarray(K, float).reshape(3, 3)
-    Rt = quat_to_rotmat(cam_q).T
+    Rt = quat_to_rotmat(quat_normalize(cam_q)).T
     C = np.asarray(cam_pos, float)[:3]
     return Kt @ Rt @ np.column_stack([[1.0, 0, 0], [0, 1.0, 0], -C])
 
@@ -92,14 +86,12 @@ class Mosaic:
         self._lock = threading.RLock()
         self.frames = 0
         self.tiles_written = 0
+        self._stored: set[tuple] = set()   # (z, x, y) of every tile in the store
         self.version = 0           # bumps at each flush: the page re-asks for tiles
 
     # ---------------------------------------------------------------- geometry
     def _enu(self, lat: float, lon: float) -> tuple[float, float]:
-        import pymap3d
-        e, n, _ = pymap3d.geodetic2enu(lat, lon, 0.0, self.home.lat, self.home.lon,
-                                       self.home.alt)
-        return float(e), float(n)
+        return latlon_to_enu(lat, lon, self.home, "mosaic tile corner")
 
     def _latlon(self, x: float, y: float) -> tuple[float, float]:
         import pymap3d
@@ -125,7 +117,7 @@ class Mosaic:
         h, w = image_bgr.shape[:2]
         H = ground_homography(K, cam_pos, cam_q)
         # every corner ray must point down to the ground in front of the camera
-        R = quat_to_rotmat(cam_q)
+        R = quat_to_rotmat(quat_normalize(cam_q))
         Kinv = np.linalg.inv(np.asarray(K, float).reshape(3, 3))
         for u, v in ((0, 0), (w, 0), (w, h), (0, h)):
             ray = R @ (Kinv @ np.array([u, v, 1.0]))
@@ -207,6 +199,7 @@ class Mosaic:
         self.store.put_tiles(self.mission_id, rows)
         for t in tiles.values():
             t.dirty = False
+        self._stored.update(tiles)
         self.tiles_written += len(rows)
 
     def flush(self) -> int:
@@ -245,6 +238,14 @@ class Mosaic:
             if n:
                 self.version += 1
             return n
+
+
+    def info(self) -> dict:
+        """What the page needs to draw it (the store's mosaic_missions() rows), from memory."""
+        with self._lock:
+            return {"mission_id": self.mission_id, "min_zoom": self.min_zoom,
+                    "max_zoom": self.max_zoom, "tiles": len(self._stored),
+                    "version": self.version}
 
 
 def _encode(t: _Tile, quality: int) -> tuple[str, bytes, bytes]:
@@ -351,6 +352,11 @@ class MosaicWorker:
                 mos.flush()
             except Exception as exc:   # the store down: tiles stay dirty for the next flush
                 logging.getLogger("sar.ground_station.mosaic").warning("mosaic flush: %s", exc)
+
+    def newest(self) -> "Mosaic | None":
+        """The mosaic that last had tiles written (the one the page draws), or None."""
+        written = [m for m in list(self.mosaics.values()) if m.version]
+        return written[-1] if written else None
 
     def stats(self) -> dict:
         return {"mosaic_frames": sum(m.frames for m in self.mosaics.values()),

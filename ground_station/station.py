@@ -153,6 +153,7 @@ class GroundStation:
             self.mosaic = MosaicWorker(self._make_mosaic, mc.min_frame_spacing_m,
                                        mc.min_altitude_m, mc.flush_interval_s, nice=mc.nice)
         self.previews = PreviewCache()
+        self._stored_mosaic: dict | None = None   # the newest stored mosaic, read once
         self.basemap = None
         if self.gs.basemap:
             from ground_station.basemap import TileSource
@@ -198,17 +199,18 @@ class GroundStation:
         return Mosaic(self.store, mission_id, home, zoom, mc.levels, mc.cache_tiles)
 
     def mosaic_info(self) -> dict | None:
-        """The newest mission's mosaic (what the page draws), with its version."""
-        try:
-            found = self.store.mosaic_missions()
-        except StoreUnavailable:
-            return None
-        if not found:
-            return None
-        info = found[0]
-        live = self.mosaic.mosaics.get(info["mission_id"]) if self.mosaic else None
-        info["version"] = live.version if live else 0
-        return info
+        """The mosaic the page draws: the one being built (from memory: this runs on the
+        stream's event loop every second), else the newest stored one (read once)."""
+        live = self.mosaic.newest() if self.mosaic else None
+        if live is not None:
+            return live.info()
+        if self._stored_mosaic is None:
+            try:
+                found = self.store.mosaic_missions()
+            except StoreUnavailable:
+                return None
+            self._stored_mosaic = {**found[0], "version": 0} if found else {}
+        return self._stored_mosaic or None
 
     def _vehicle(self, key: str) -> VehicleLive | None:
         v = key.split("/")[1]

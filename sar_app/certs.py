@@ -65,7 +65,7 @@ def _write_cert(path: Path, cert) -> None:
     path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
 
 
-def _write_private(path: Path, text: str) -> None:
+def write_private(path: Path, text: str) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write(text)
@@ -169,20 +169,20 @@ def make_dev_certs(out_dir: str | os.PathLike, hosts: list[str] | tuple[str, ...
     d = bundle(ROUTER_IDENTITY)
     _write_cert(d / "router.pem", router_cert)
     _write_key(d / "router-key.pem", router_key)
-    _write_private(d / "users.txt", "".join(f"{u}:{pw}\n" for u, pw in credentials.items()))
+    write_private(d / "users.txt", "".join(f"{u}:{pw}\n" for u, pw in credentials.items()))
     for ident in identities or []:
         d = bundle(ident)
         key, cert = ca.leaf(ident, False, hosts)
         _write_cert(d / "client.pem", cert)
         _write_key(d / "client-key.pem", key)
         if ident in credentials:
-            _write_private(d / "credentials.txt", f"{ident}:{credentials[ident]}\n")
+            write_private(d / "credentials.txt", f"{ident}:{credentials[ident]}\n")
         if ident == "ground_station":  # its HTTPS server certificate (ground_station.https)
             key, cert = ca.leaf(ident, True, hosts)
             _write_cert(d / "https.pem", cert)
             _write_key(d / "https-key.pem", key)
             # the API's tokens: empty until `sar gs token --file <this>` (re-read on change)
-            _write_private(d / "tokens.txt", "# role subject sha256:<digest> [expires=...]\n")
+            write_private(d / "tokens.txt", "# role subject sha256:<digest> [expires=...]\n")
         result[f"identity:{ident}"] = str(d)
     return result
 
@@ -287,8 +287,8 @@ def add_commands(sub, bench) -> None:
     ssub = p.add_subparsers(dest="security_cmd", required=True)
     q = ssub.add_parser("router-config", help="print the zenohd config of a profile, or write "
                         "all of them with --out")
-    q.add_argument("--profile", default="acl", help=" | ".join(
-        ("none", "tls", "mtls", "userpass", "acl", "mtls-acl")))
+    from services.common.security import PROFILES
+    q.add_argument("--profile", default="acl", help=" | ".join(PROFILES))
     q.add_argument("--out", help="write router-<profile>.json5 for every profile here")
     q.set_defaults(func=cmd_router_config)
 

@@ -8,8 +8,7 @@ import json
 import re
 from pathlib import Path
 
-from services.common.security import (OPERATOR_USER, PROFILES, ROUTER_IDENTITY,
-                                      SecurityConfig, identity)
+from services.common.security import OPERATOR_USER, PROFILES, SecurityConfig, identity
 
 
 # ------------------------------------------------------------------------------ ACL
@@ -191,11 +190,9 @@ def make_dev_credentials(path: str | Path, users: list[str] | None = None,
     from services.common import topics as tp
     users = users or [*(i for i, _, _ in identities(tp.vehicle_ids(COMPOSE_VEHICLES))),
                       OPERATOR_USER]
+    from sar_app.certs import write_private
     creds = {u: secrets.token_urlsafe(18) for u in users}
     p.parent.mkdir(parents=True, exist_ok=True)
-    import os
-    fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        # zenoh's dictionary format has no comments: user:password lines only
-        f.writelines(f"{u}:{pw}\n" for u, pw in creds.items())
+    # zenoh's dictionary format has no comments: user:password lines only
+    write_private(p, "".join(f"{u}:{pw}\n" for u, pw in creds.items()))
     return creds

@@ -507,10 +507,12 @@ function areaLayers(area, noFly, lanes, into) {
   if (lanes && lanes.length) into.addLayer(L.polyline(lls(lanes), { color: "#c8d2e6", weight: 1,
     opacity: 0.55, dashArray: "6 4", interactive: false }));
 }
+// what the static layers (area, no-fly zones, lanes) are drawn from: redrawn when it changes
+const staticState = () => JSON.stringify([S.home, S.preview && S.preview.summary, Object.keys(S.plans).map((v) => [v, (S.plans[v].path || []).length])]);
 let staticKey = "";
 function rebuildStatic() {
   if (!map || !S.home) return;
-  staticKey = JSON.stringify([S.home, S.preview && S.preview.summary, Object.keys(S.plans).map((v) => [v, (S.plans[v].path || []).length])]);
+  staticKey = staticState();
   L_.area.clearLayers();
   if (S.preview) areaLayers(S.preview.area, [...(S.preview.no_fly || []), ...(S.preview.holes || [])], S.preview.search, L_.area);
   for (const p of Object.values(S.plans)) areaLayers(p.area, p.no_fly, p.path, L_.area);
@@ -538,8 +540,7 @@ let coveredDrawn = {};
 function redraw() {
   if (!map || !S.home) return;
   if (S.historyLoaded && !S.drawnAt) S.drawnAtPending = true;
-  const key = JSON.stringify([S.home, S.preview && S.preview.summary, Object.keys(S.plans).map((v) => [v, (S.plans[v].path || []).length])]);
-  if (key !== staticKey) rebuildStatic();
+  if (staticState() !== staticKey) rebuildStatic();
   if (!S.view.fitted || S.view.auto && performance.now() - (S.view.lastFit || 0) > 3000) {
     S.view.lastFit = performance.now(); fit();
   }

@@ -311,11 +311,9 @@ class SimMavlinkEndpoint:
                 self._setup_signing(m)
 
     def _setup_signing(self, m) -> None:
+        # with a key active the parser admitted this only because it is signed with it
         key = bytes(m.secret_key)
         active = self.links[0].mav.signing.secret_key is not None
-        if active and not m.get_signed():   # unreachable while unsigned is refused: kept explicit
-            self.counters["signing_setup_refused"] += 1
-            return
         if not any(key) and m.initial_timestamp == 0:
             if not active:
                 return
