@@ -16,12 +16,12 @@ pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py che
 
 
 def test_controller_sigkill_mid_search_holds_restarts_and_completes(tmp_path):
-    # In lockstep the sim waits controller_stall_s (wall) for a dead controller's answer before
-    # time goes on without it; a restart inside that wait would never be seen by the autopilot.
-    # So: a 0.5 s stall, the restart 1.5 s (wall) after the exit, and a hold (15 s sim, x3)
-    # long enough for the restarted controller to be streaming again before LAND.
-    cfg = chain_config(speed=3.0, **{"sim.lockstep.controller_stall_s": 0.5,
-                                     "sim.failsafe.hold_s": 15.0})
+    # In lockstep the sim stops waiting for the controller's answer once its liveliness token
+    # is gone (a live but silent one would be waited for controller_stall_s); a restart inside
+    # that wait would never be seen by the autopilot. The restart comes 1.5 s (wall) after the
+    # exit, and the hold (15 s sim, x3) is long enough for the restarted controller to be
+    # streaming again before LAND.
+    cfg = chain_config(speed=3.0, **{"sim.failsafe.hold_s": 15.0})
     cfg.launcher.restart_backoff_s = [1.5]
     with Chain(cfg, tmp_path) as ch:
         rec = ch.rec
@@ -41,6 +41,7 @@ def test_controller_sigkill_mid_search_holds_restarts_and_completes(tmp_path):
         assert (t_held - t_kill) * cfg.run.speed >= 1.0, t_held - t_kill
         assert wait_until(lambda: rec.has_text("holding until the controller streams again"),
                           10), rec.texts()
+        assert rec.has_text("controller gone from the bus"), rec.texts()   # not a 10 s wait
         # The launcher restarts it; the planner resumes once it streams and OFFBOARD is back.
         assert wait_until(lambda: ch.pid("controller") != pid0, 15), ch.console
         assert wait_until(lambda: rec.has_text("controller streaming again"), 30), rec.texts()

@@ -82,6 +82,24 @@ def test_controller_joins_when_it_answers_a_recent_state_then_every_state_waits(
     assert g.controller_in_sync and g.joins[-1] == (4.95, "controller")
 
 
+
+def test_a_slow_live_controller_is_waited_for_but_one_gone_from_the_bus_is_not():
+    g = _gates()
+    g.state_sent(0.0)
+    g.answered(0.0)
+    g.state_sent(0.01)
+    assert g.blocker(0.01) == "controller"
+    assert g.stall_limit("controller") == g.stall_s["controller"] >= 5.0   # a loaded machine
+    g.chain_liveliness("mavlink_gateway", False)  # its token went: no answer can come
+    assert g.blocker(0.01) == "controller" and g.stall_limit("controller") == 0.0
+    s = g.stall("controller", 0.01, 0.0)
+    assert "mavlink_gateway gone from the bus" in s.detail and not g.controller_in_sync
+    g.chain_liveliness("mavlink_gateway", True)   # restarted: waited for again once it answers
+    assert g.stall_limit("controller") == g.stall_s["controller"]
+    g.state_sent(3.0)
+    g.answered(3.0)
+    assert g.controller_in_sync and g.joins[-1] == (3.0, "controller")
+
 def test_controller_leaves_without_a_stall_while_the_autopilot_flies_an_auto_mode():
     """The planner's hand-over to AUTO.LAND: the controller may stop answering, nobody waits."""
     g = _gates()

@@ -150,7 +150,9 @@ class LockstepConfig(BaseModel):
     # `clock` goes out at this rate of sim time (and whenever a member is due): every process
     # decodes each one, so not at every control tick
     clock_hz: float = Field(50.0, gt=0.0, le=1000.0)
-    controller_stall_s: float = Field(2.0, gt=0.0, description="wall s without the answer")
+    # A controller (or gateway) gone from the bus is not waited for at all (its liveliness
+    # token); a live one that has not answered for this long is left out.
+    controller_stall_s: float = Field(10.0, gt=0.0, description="wall s without the answer")
     detector_stall_s: float = Field(30.0, gt=0.0, description="wall s without a frame done")
     planner_stall_s: float = Field(10.0, gt=0.0, description="wall s without its tick")
     sim_stall_s: float = Field(10.0, gt=0.0, description="owner: wall s without a vehicle's tick")

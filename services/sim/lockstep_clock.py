@@ -58,7 +58,7 @@ class LockstepGates:
     """What holds one vehicle's (and, for the owner, the fleet's) next tick back."""
     max_frames_in_flight: int = 2
     controller_join_s: float = 0.1
-    stall_s: dict = field(default_factory=lambda: {"controller": 2.0, "detector": 30.0,
+    stall_s: dict = field(default_factory=lambda: {"controller": 10.0, "detector": 30.0,
                                                     "planner": 10.0, "sim": 10.0,
                                                     "camera": 30.0})
     # controller, through the link: sim times of the newest state sent / answered
@@ -66,6 +66,9 @@ class LockstepGates:
     answer_t: float = -math.inf
     controller_in_sync: bool = False
     controller_wanted: bool = True
+    # the controller's and the gateway's bus tokens: with either gone no answer can come, so
+    # the tick is not held for one (unknown = present: a stand-in may declare none)
+    chain_gone: set = field(default_factory=set)
     leaves: list = field(default_factory=list)   # sim times the controller left on purpose
     # camera
     frame_triggered: int = -1
@@ -99,6 +102,13 @@ class LockstepGates:
             self.controller_in_sync = False
             self.leaves.append(self.state_t)
         self.controller_wanted = wanted
+
+    def chain_liveliness(self, service: str, alive: bool) -> None:
+        """The controller's or the gateway's liveliness token appeared (alive) or went."""
+        if alive:
+            self.chain_gone.discard(service)
+        else:
+            self.chain_gone.add(service)
 
     def answered(self, t: float) -> None:
         """A setpoint answering the state of sim time t arrived."""
@@ -199,6 +209,8 @@ class LockstepGates:
             self.controller_in_sync = False
             detail = (f"no setpoint answering the state of t={self.state_t:.2f} s "
                       f"(newest answer t={self.answer_t:.2f} s)")
+            if self.chain_gone:
+                detail += f"; {' and '.join(sorted(self.chain_gone))} gone from the bus"
         elif who == "camera":
             detail = f"frame {self.frame_triggered} not rendered"
             self.frame_rendered = self.frame_triggered
@@ -214,6 +226,10 @@ class LockstepGates:
         return s
 
     def stall_limit(self, who: str) -> float:
+        """Wall seconds `who` may hold a tick. A live controller that is slow (a loaded
+        machine) is waited for; one whose chain left the bus is not waited for at all."""
+        if who == "controller" and self.chain_gone:
+            return 0.0
         return self.stall_s.get(who.split("/", 1)[0], 10.0)
 
     def info(self) -> dict:

@@ -465,6 +465,10 @@ def _loop_wall(ctx, wc, quad, link, trigger, dt) -> None:
             w0, t_win, ticks, busy_wall = w_now, quad.t, 0, 0.0
 
 
+# the services a setpoint passes through on its way to the sim
+CHAIN_SERVICES = ("controller", "mavlink_gateway")
+
+
 class _LockstepWiring:
     """The bus side of the gates: acks and liveliness in, this sim's own ack and the clock
     out. Callbacks run on zenoh's threads; the gates are guarded by `lock`."""
@@ -478,7 +482,8 @@ class _LockstepWiring:
         bus.subscribe_topic("lockstep/ack", self._on_ack, None if owner else ctx.vehicle)
         self.ack_pub = bus.publisher("lockstep/ack")
         self.clock_pub = bus.publisher("clock") if owner else None
-        watch = [tp.alive_key(ctx.vehicle, "detector"), tp.alive_key(tp.FLEET, "planner")]
+        watch = [tp.alive_key(ctx.vehicle, "detector"), tp.alive_key(tp.FLEET, "planner"),
+                 *(tp.alive_key(ctx.vehicle, s) for s in CHAIN_SERVICES)]
         if owner:
             watch.append("sar/*/alive/sim")
         self._live = []
@@ -508,6 +513,11 @@ class _LockstepWiring:
         if len(parts) != 4:
             return
         vehicle, service = parts[1], parts[3]
+        if vehicle == self.ctx.vehicle and service in CHAIN_SERVICES:
+            with self.lock:
+                self.gates.chain_liveliness(service, sample.kind != zenoh.SampleKind.DELETE)
+            self.changed.set()
+            return
         name = (self._member_name(vehicle, service) if vehicle != tp.FLEET else service)
         if name is None or sample.kind != zenoh.SampleKind.DELETE:
             return
