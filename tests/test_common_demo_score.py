@@ -30,3 +30,26 @@ def test_score_counts_verified_reports_only():
     cands = s["unverified_candidates"]
     assert [(c["reported_xy"], c["near_a_person"]) for c in cands] == [
         ([50.0, 51.0], True), ([130.0, 20.0], False)]
+
+
+def test_mission_bench_says_what_differs_between_two_runs_of_a_seed():
+    from sar_app.bench.mission import differences
+
+    def run(found=(True, True), xy=((1.0, 2.0), (5.0, 6.0)), cov=100.0, state="DONE", fa=0):
+        return {"per_person": [{"found": f, "reported_xy": list(p) if f else None}
+                               for f, p in zip(found, xy)],
+                "coverage_pct": cov, "states": {"v0": state}, "false_alarms": fa}
+
+    a = run()
+    assert differences(a, run()) == []
+    assert differences(a, run(xy=((1.04, 2.0), (5.0, 5.97)))) == []        # within 0.05 m
+    assert differences(a, run(xy=((1.0, 2.0), (5.0, 6.2)))) == \
+        ["person 1 reported at [5.0, 6.0] vs [5.0, 6.2]"]
+    assert differences(a, run(found=(True, False))) == ["person 1 found True vs False"]
+    d = differences(a, run(cov=97.5, state="RTL", fa=1))
+    assert len(d) == 3 and "coverage" in d[0] and "states" in d[1] and "false alarms" in d[2]
+    # another fleet size: only the persons found count
+    assert differences(a, run(xy=((3.0, 2.0), (5.0, 6.0)), cov=99.0, state="RTL"),
+                       same_fleet=False) == []
+    assert differences(a, run(found=(False, True)), same_fleet=False) == \
+        ["person 0 found True vs False"]

@@ -101,3 +101,26 @@ def test_whole_image_path_gives_tf_boxes_in_pixels(model, backend):
     want = torch.tensor([[x0 * w, y0 * h, x1 * w, y1 * h]])
     assert float(box_iou(want, torch.tensor([dets[0].box_xyxy_px]))[0, 0]) >= 0.95
     assert abs(dets[0].score - strong[0]["score"]) <= 0.02
+
+
+def test_the_detectors_tile_preprocessing_is_the_models_to_the_bit(model):
+    """PersonDetector feeds the engine its own float32 preprocessing of the tile batch (cheaper
+    than torch's): it must be SSD.preprocess exactly, or every backend sees other inputs."""
+    rng = np.random.default_rng(3)
+    batch = rng.integers(0, 256, (3, *model.spec.input_hw, 3), dtype=np.uint8)
+    batch[0, 0, :3] = [(0, 255, 127), (1, 254, 128), (255, 0, 2)]   # both ends of the range
+
+    class Seen(Exception):
+        pass
+
+    def runner(x):
+        raise Seen(x)
+
+    det = PersonDetector(model, DetectorConfig(), backend="onnxruntime")
+    det.runner = runner
+    with pytest.raises(Seen) as got:
+        det._forward_batch(batch)
+    x = got.value.args[0]
+    want = model.preprocess(torch.from_numpy(batch)).numpy()
+    assert x.dtype == np.float32 and x.flags["C_CONTIGUOUS"]
+    assert np.array_equal(x, want)

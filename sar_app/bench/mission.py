@@ -1,4 +1,8 @@
-"""`sar bench mission`: the demo mission over seeds, one vehicle and a fleet, in lockstep."""
+"""`sar bench mission`: the demo mission over seeds, one vehicle and a fleet, in lockstep, at
+one or more speed ceilings. With several ceilings (or fleet sizes) it says whether each seed's
+mission result is the same at every one of them (the lockstep's promise, docs/ARCHITECTURE.md
+"Time"): the same persons found, reported within AGREE_M of each other, the same coverage and
+final states; and whether a fleet finds every person the single vehicle finds."""
 from __future__ import annotations
 
 import json
@@ -8,51 +12,99 @@ from pathlib import Path
 
 from sar_app.demo import demo_area, demo_config, run_mission
 
+AGREE_M = 0.05   # person reports of two runs of one seed within this of each other
+
+
+def differences(a: dict, b: dict, same_fleet: bool = True) -> list[str]:
+    """What differs between two missions of one seed (empty: the same result). A fleet of
+    another size only has to find the same persons."""
+    out = []
+    for i, (pa, pb) in enumerate(zip(a["per_person"], b["per_person"])):
+        if pa["found"] != pb["found"]:
+            out.append(f"person {i} found {pa['found']} vs {pb['found']}")
+        elif same_fleet and pa["found"] and max(
+                abs(x - y) for x, y in zip(pa["reported_xy"], pb["reported_xy"])) > AGREE_M:
+            out.append(f"person {i} reported at {pa['reported_xy']} vs {pb['reported_xy']}")
+    if same_fleet:
+        if abs(a["coverage_pct"] - b["coverage_pct"]) > 0.05:
+            out.append(f"coverage {a['coverage_pct']} vs {b['coverage_pct']} %")
+        if a["states"] != b["states"]:
+            out.append(f"states {a['states']} vs {b['states']}")
+        if a["false_alarms"] != b["false_alarms"]:
+            out.append(f"false alarms {a['false_alarms']} vs {b['false_alarms']}")
+    return out
+
+
+def summarise(runs: list[dict]) -> dict:
+    ttf = [p["time_to_find_s"] for s in runs for p in s["per_person"] if p["found"]]
+    errs = [e for s in runs for e in s["geo_err_m"]]
+    rmses = [s["rmse_m"] for s in runs if s["rmse_m"]]
+    return {
+        "runs": len(runs),
+        "found_frac": round(sum(s["found"] for s in runs) / max(1, sum(s["persons"] for s in runs)), 3),
+        "time_to_find_s": {"median": round(statistics.median(ttf), 1) if ttf else None},
+        "false_alarms": sum(s["false_alarms"] for s in runs),
+        "geo_err_m": {"median": round(statistics.median(errs), 2) if errs else None},
+        "coverage": round(statistics.mean(s["coverage_pct"] for s in runs) / 100, 3),
+        "rmse_m": [round(statistics.mean(r[i] for r in rmses), 3) for i in range(3)] if rmses else None,
+        "frames_per_mission": round(statistics.median(
+            sum(d.get("frames_processed") or 0 for d in s["detector"].values()) for s in runs)),
+        "frames_dropped": sum(d.get("frames_dropped_queue") or 0
+                              for s in runs for d in s["detector"].values()),
+        "detector_cpu_s_per_mission": round(statistics.median(
+            sum(d.get("cpu_s") or 0 for d in s["detector"].values()) for s in runs), 1),
+        "lockstep_stalls": sum(d.get("lockstep_stalls") or 0
+                               for s in runs for d in s["lockstep"].values()),
+        "controller_silent_events": sum(s["controller_silent_events"] for s in runs),
+        "wall_s": {"median": round(statistics.median(s["wall_s"] for s in runs), 1)},
+        "per_seed": {str(s["seed"]): {"found": s["found"], "persons": s["persons"],
+                                      "geo_err_m": s["geo_err_m"],
+                                      "mission_time_s": s["mission_time_s"],
+                                      "wall_s": s["wall_s"]}
+                     for s in runs},
+    }
+
 
 def cmd_bench_mission(args) -> int:
     fleets = [int(x) for x in args.fleets.split(",")]
+    speeds = [float(x) for x in args.speeds.split(",")] if args.speeds else [args.speed]
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     out: dict = {"vehicles": {}}
     # demo_config fills in speed and the demo's --set defaults on args: start each run from
     # what the user gave (a fleet must not inherit the single vehicle's speed)
-    speed0, sets0 = args.speed, list(args.set or [])
+    sets0 = list(args.set or [])
+    runs: dict = {}      # (fleet, ceiling, seed) -> summary
     for n in fleets:
-        runs = []
-        for seed in range(args.first_seed, args.first_seed + args.seeds):
-            args.vehicles, args.seed = n, seed
-            args.speed, args.set = speed0, list(sets0)
-            cfg = demo_config(args)
-            s = run_mission(cfg, Path(f"runs/bench-mission/v{n}-seed{seed}"), args.timeout,
-                            quiet=True, say=lambda *_: None, area_m=demo_area(args))
-            runs.append(s)
-            print(f"vehicles {n} seed {seed}: found {s['found']}/{s['persons']}, "
-                  f"fa {s['false_alarms']}, wall {s['wall_s']} s", file=sys.stderr)
-        ttf = [p["time_to_find_s"] for s in runs for p in s["per_person"] if p["found"]]
-        errs = [e for s in runs for e in s["geo_err_m"]]
-        rmses = [s["rmse_m"] for s in runs if s["rmse_m"]]
-        out["vehicles"][str(n)] = {
-            "runs": len(runs),
-            "found_frac": round(sum(s["found"] for s in runs) / max(1, sum(s["persons"] for s in runs)), 3),
-            "time_to_find_s": {"median": round(statistics.median(ttf), 1) if ttf else None},
-            "false_alarms": sum(s["false_alarms"] for s in runs),
-            "geo_err_m": {"median": round(statistics.median(errs), 2) if errs else None},
-            "coverage": round(statistics.mean(s["coverage_pct"] for s in runs) / 100, 3),
-            "rmse_m": [round(statistics.mean(r[i] for r in rmses), 3) for i in range(3)] if rmses else None,
-            "frames_per_mission": round(statistics.median(
-                sum(d.get("frames_processed") or 0 for d in s["detector"].values()) for s in runs)),
-            "frames_dropped": sum(d.get("frames_dropped_queue") or 0
-                                  for s in runs for d in s["detector"].values()),
-            "detector_cpu_s_per_mission": round(statistics.median(
-                sum(d.get("cpu_s") or 0 for d in s["detector"].values()) for s in runs), 1),
-            "lockstep_stalls": sum(d.get("lockstep_stalls") or 0
-                                   for s in runs for d in s["lockstep"].values()),
-            "wall_s": {"median": round(statistics.median(s["wall_s"] for s in runs), 1)},
-            "per_seed": {str(s["seed"]): {"found": s["found"], "persons": s["persons"],
-                                          "geo_err_m": s["geo_err_m"],
-                                          "mission_time_s": s["mission_time_s"]}
-                         for s in runs},
-        }
+        for seed in seeds:
+            for sp in speeds:
+                args.vehicles, args.seed = n, seed
+                args.speed, args.set = sp, list(sets0)
+                cfg = demo_config(args)
+                tag = f"v{n}-seed{seed}" + (f"-x{cfg.run.speed:g}" if len(speeds) > 1 else "")
+                s = run_mission(cfg, Path(f"runs/bench-mission/{tag}"), args.timeout,
+                                quiet=True, say=lambda *_: None, area_m=demo_area(args))
+                runs[(n, sp, seed)] = s
+                print(f"vehicles {n} seed {seed} ceiling x{cfg.run.speed:g}: found "
+                      f"{s['found']}/{s['persons']}, fa {s['false_alarms']}, "
+                      f"wall {s['wall_s']} s", file=sys.stderr)
+        if len(speeds) == 1:
+            out["vehicles"][str(n)] = summarise([runs[(n, speeds[0], k)] for k in seeds])
+        else:
+            out["vehicles"][str(n)] = {
+                "ceilings": {f"{sp:g}": summarise([runs[(n, sp, k)] for k in seeds])
+                             for sp in speeds},
+                # every ceiling against the first, seed by seed
+                "same_across_ceilings": {str(k): differences(runs[(n, speeds[0], k)],
+                                                             runs[(n, sp, k)]) or "same"
+                                         for k in seeds for sp in speeds[1:]},
+            }
     if len(fleets) > 1:
-        a, b = out["vehicles"][str(fleets[0])], out["vehicles"][str(fleets[-1])]
+        out["fleets_find_what_one_finds"] = {
+            f"{n} vehicles, seed {k}, x{sp:g}": differences(
+                runs[(fleets[0], sp, k)], runs[(n, sp, k)], same_fleet=False) or "same"
+            for n in fleets[1:] for k in seeds for sp in speeds}
+        a = summarise([runs[(fleets[0], speeds[0], k)] for k in seeds])
+        b = summarise([runs[(fleets[-1], speeds[0], k)] for k in seeds])
         if a["time_to_find_s"]["median"] and b["time_to_find_s"]["median"]:
             out["fleet_speedup_time_to_find"] = round(
                 a["time_to_find_s"]["median"] / b["time_to_find_s"]["median"], 2)
@@ -67,6 +119,8 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--fleets", default="1,3", help="comma-separated fleet sizes")
+    p.add_argument("--speeds", help="comma-separated speed ceilings, each seed flown at each "
+                                    "(0 = no ceiling), e.g. 1,2.5,0; default: --speed")
     p.add_argument("--area", help="search area W,H in metres (default: the demo's 200,150)")
     p.add_argument("--realtime", action="store_true")
     p.add_argument("--timeout", type=float, default=900.0)

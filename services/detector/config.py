@@ -120,10 +120,13 @@ class DetectorConfig(BaseModel):
     tile_overlap_px: int = Field(32, ge=0, description="minimum overlap between neighbouring "
                                                        "tiles, source pixels")
     max_tiles: int = Field(64, ge=1, description="cap per frame (low altitude = many tiles)")
-    # One thread in the service: beside the sim, gateway and controller on a 2-core machine,
-    # torch's OpenMP workers spin-wait for a busy core and a frame took 1.7 s on 2 threads
-    # against 0.26 s on 1 (measured with the demo running). Benches use bench_threads.
-    threads: int = Field(1, ge=1, le=64, description="torch intra-op threads (service, detect)")
+    # The inference engine's threads in the service. onnxruntime's workers sleep when idle
+    # (no spinning, services/detector/runtime.py), and the niced detector then takes the idle
+    # cycles the lockstep chain leaves: a make run on 2 threads is about 5 % shorter than on
+    # 1. torch's own work (box decoding, NMS; the forward pass of the torch backend) stays on
+    # one thread: its OpenMP workers spin-wait for a busy core, and a frame took 1.7 s on 2
+    # threads against 0.26 s on 1 with the demo running. Benches use bench_threads.
+    threads: int = Field(2, ge=1, le=64, description="inference threads (service, detect)")
     # Perception yields the CPU to the flight-critical processes (sim or autopilot link,
     # gateway, controller): at x3 sim speed COM_OF_LOSS_T = 1 s is 0.33 s of wall time, and a
     # detector competing at equal priority on 2 cores starved the setpoint stream into PX4's
