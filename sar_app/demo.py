@@ -383,8 +383,11 @@ def _finished(rec: MissionRecord, v: str) -> bool:
 
 
 def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = False,
-                say=print, area_m: tuple[float, float] = DEMO_AREA_M) -> dict:
-    """Start the stack, fly the default mission through the ground station's API, score it."""
+                say=print, area_m: tuple[float, float] = DEMO_AREA_M,
+                post_delay_s: float = 0.0) -> dict:
+    """Start the stack, fly the default mission through the ground station's API, score it.
+    post_delay_s: wall seconds between the ground station coming up and the mission being
+    posted (a slower operator: in lockstep the flight must not change)."""
     import httpx
 
     from sar_app.launcher import Launcher
@@ -402,6 +405,7 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
         say(f"ground station: {base}/  (token for commands: dev-operator)")
         if not _wait_http(f"{base}/api/v1/health", 60):
             raise RuntimeError("the ground station did not come up within 60 s")
+        time.sleep(post_delay_s)
         headers = {"Authorization": "Bearer dev-operator"}
         spec = {"name": f"demo-seed{cfg.run.seed}",
                 "area": {"type": "Polygon", "coordinates": [area_ring(*area_m)], "frame": "enu"},

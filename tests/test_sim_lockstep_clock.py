@@ -167,6 +167,16 @@ def test_periodic_member_is_due_at_its_next_tick_and_pending_commands_hold_time(
     assert not g.members["planner"].stalled
 
 
+def test_a_member_holding_time_on_purpose_is_never_a_stall():
+    """The planner holds time at first_mission_at_s until the first mission is started."""
+    g = _gates()
+    g.ack("planner", 2.00, period_s=0.02, t_now=2.00, holding=True)
+    assert g.blocker(2.00) == "planner" and g.stall_limit("planner") == math.inf
+    g.ack("planner", 2.00, period_s=0.02, t_now=2.00, holding=False)   # the mission came
+    assert g.blocker(2.00) is None and g.stall_limit("planner") == g.stall_s["planner"]
+    assert g.blocker(2.02) == "planner"                 # and its ticks pace time again
+
+
 def test_owner_waits_for_every_other_sim_to_finish_the_tick():
     g = _gates()
     g.ack("sim/v1", 0.99, t_now=1.0)

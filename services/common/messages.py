@@ -433,6 +433,8 @@ class LockstepAckMsg(Message):
     period_s: float = 0.0        # [s] sim
     frame_id: int = -1
     pending: int = 0             # commands it sent that take effect when answered (planner)
+    holding: bool = False        # it holds time on purpose (the planner before the first
+                                 # mission): not a stall, however long
 
 
 # ---------------------------------------------------------------------------- health

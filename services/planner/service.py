@@ -273,6 +273,10 @@ class PlannerService:
             self.bus.publish("mission/status", msg, vehicle=v)
 
     # ------------------------------------------------------------------ loop
+    def _mission_started(self) -> bool:
+        m = self.core.mission
+        return m is not None and any(slot.started for slot in m.slots.values())
+
     def _drain_commands(self) -> None:
         while True:
             try:
@@ -325,6 +329,13 @@ class PlannerService:
         self.log.info("planner up: vehicles %s, lockstep ticks every %.0f ms sim",
                       ", ".join(self.run_vehicles), dt * 1e3)
 
+        # The first mission is taken only while time stands at first_mission_at_s (commands
+        # that came earlier wait in the queue): its flight then starts at the same sim time in
+        # every run of a seed, whenever the operator (or the demo) posted it.
+        hold_at = self.s.first_mission_at_s
+        first_taken = hold_at <= 0
+        holding = False
+
         def ack(t: float) -> None:
             nonlocal last_ack
             with self.lock:
@@ -336,20 +347,26 @@ class PlannerService:
                     del self.pending_cmds[c]
                 pending = len(self.pending_cmds)
             for pub in acks.values():
-                pub.put(LockstepAckMsg(service="planner", period_s=dt, pending=pending),
-                        stamp=t)
+                pub.put(LockstepAckMsg(service="planner", period_s=dt, pending=pending,
+                                       holding=holding), stamp=t)
             last_ack = time.monotonic()
 
         while not self.ctx.stopping.is_set():
             if not clock.wait_until(t_next - 1e-9, self.ctx.stopping, 0.02):
-                self._drain_commands()    # commands are taken while time stands still too
+                changed = False
+                if first_taken or holding:
+                    self._drain_commands()    # commands are taken while time stands still too
+                if holding and self._mission_started():
+                    holding, first_taken, changed = False, True, True
+                    self.log.info("first mission taken at t=%.2f s: time goes on", t_done)
                 self._watch_bus(time.monotonic())   # (time stands when the bus is down)
-                changed = self.pending_changed.is_set()
+                changed |= self.pending_changed.is_set()
                 self.pending_changed.clear()
                 if t_done > -math.inf and (changed or time.monotonic() - last_ack > 0.2):
                     ack(t_done)           # an answered command, or a lost ack: say so again
                 continue
-            self._drain_commands()
+            if first_taken:
+                self._drain_commands()
             self._await_states(t_next)
             self.tick(t_next)
             if t_next >= next_status - 1e-9:
@@ -357,6 +374,10 @@ class PlannerService:
                 next_status = t_next + status_dt
             t_done = t_next
             self.pending_changed.clear()
+            if not first_taken and not holding and t_done >= hold_at - 1e-9:
+                holding = True
+                self.log.info("time stands at t=%.2f s until the first mission is started",
+                              t_done)
             ack(t_done)
             # the clock cannot pass an unacknowledged tick, but it may have started ahead of us
             k_next = max(k_next + 1, math.ceil(clock.now() / dt - 1e-6))

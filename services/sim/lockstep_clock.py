@@ -43,6 +43,7 @@ class Member:
     stalled: bool = False
     joined: bool = False
     pending: int = 0            # its commands in flight (time stands until they are answered)
+    holding: bool = False       # holds time on purpose (never a stall)
 
 
 @dataclass
@@ -128,7 +129,8 @@ class LockstepGates:
         self.frame_rendered = max(self.frame_rendered, frame_id)
 
     def ack(self, name: str, t_done: float, period_s: float = 0.0, frame_id: int = -1,
-            wall: float | None = None, t_now: float | None = None, pending: int = 0) -> None:
+            wall: float | None = None, t_now: float | None = None, pending: int = 0,
+            holding: bool = False) -> None:
         m = self.members.get(name)
         if m is None or not m.alive:
             m = m or Member(name)
@@ -140,6 +142,7 @@ class LockstepGates:
         m.period_s = max(0.0, period_s)
         if t_done >= m.t_done:
             m.pending = max(0, pending)
+            m.holding = bool(holding)
         m.t_done = max(m.t_done, t_done)
         m.frame_id = max(m.frame_id, frame_id)
         m.last_ack_wall = time.monotonic() if wall is None else wall
@@ -163,7 +166,7 @@ class LockstepGates:
         if m.service == "detector" or m.service.startswith("sim/"):
             return not self._member_blocks(m, t_now) or \
                 (m.service.startswith("sim/") and m.t_done >= t_now - 0.1)
-        return m.pending == 0 and m.t_done + m.period_s >= t_now - EPS
+        return m.pending == 0 and not m.holding and m.t_done + m.period_s >= t_now - EPS
 
     def _member_blocks(self, m: Member, t_now: float) -> bool:
         if m.service == "detector":
@@ -179,8 +182,9 @@ class LockstepGates:
             return m.t_done < t_now - EPS
         # periodic members (the planner): due again at t_done + period; the clock may reach
         # that time but not pass it before the member has done it, nor while a command it
-        # sent is unanswered
-        return m.pending > 0 or (m.period_s > 0 and t_now + EPS >= m.t_done + m.period_s)
+        # sent is unanswered, nor while it holds time on purpose
+        return m.pending > 0 or m.holding or \
+            (m.period_s > 0 and t_now + EPS >= m.t_done + m.period_s)
 
     def due_at(self, t: float) -> bool:
         """A periodic member's work falls due at t (the clock must be published there)."""
@@ -230,6 +234,9 @@ class LockstepGates:
         machine) is waited for; one whose chain left the bus is not waited for at all."""
         if who == "controller" and self.chain_gone:
             return 0.0
+        m = self.members.get(who)
+        if m is not None and m.holding:
+            return math.inf
         return self.stall_s.get(who.split("/", 1)[0], 10.0)
 
     def info(self) -> dict:

@@ -504,7 +504,7 @@ class _LockstepWiring:
             return
         with self.lock:
             self.gates.ack(name, msg.stamp, msg.period_s, msg.frame_id, t_now=self.t_now,
-                           pending=msg.pending)
+                           pending=msg.pending, holding=msg.holding)
         self.changed.set()
 
     def _on_alive(self, sample) -> None:

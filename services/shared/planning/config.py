@@ -105,6 +105,11 @@ class PlannerServiceSettings(BaseModel):
     # one phase against the autopilot's periodic telemetry (the slowest, HOME_POSITION at
     # 0.5 Hz, is on a 2 s grid) and the same seed flies the same flight; 0 = at once
     start_grid_s: float = Field(2.0, ge=0)
+    # lockstep: sim time stands here until the first mission is started, and a mission posted
+    # before is taken here too, so a scripted run's flight starts at the same sim time however
+    # long the services took to come up (a mission taken at 1.99 s or 2.01 s would stream
+    # from 2 s or 4 s: another flight); at 1 s it streams from 2 s; 0 = off
+    first_mission_at_s: float = Field(1.0, ge=0)
     offboard_stream_s: float = Field(1.5, ge=0, description="stream the ground reference this "
                                      "long before asking for OFFBOARD (PX4 needs > 1 s)")
     ack_timeout_wall_s: float = Field(10.0, gt=0, description="no autopilot/ack this long "
