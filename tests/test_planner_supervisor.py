@@ -446,3 +446,26 @@ def test_operator_verdicts_on_persons_steer_the_inspections():
     done = next(t for t in f.texts() if "mission 'm-1' complete" in t)
     assert "1 person(s) found" in done and "1 candidate(s) rejected" in done, done
     assert not f.has("person p2 found")
+
+
+def test_first_mission_hold_stands_time_until_the_first_mission_then_never_again():
+    from services.planner.service import FirstMissionHold
+    h = FirstMissionHold(1.0)
+    h.tick(0.0)
+    assert not h.takes_commands(standing=False) and not h.takes_commands(standing=True)
+    assert not h.ticked(0.98)                     # before the hold time: commands wait
+    h.tick(1.0)
+    assert not h.takes_commands(standing=False)   # not at the tick itself: while standing
+    assert h.ticked(1.0) and h.holding and not h.ticked(1.0)
+    assert h.takes_commands(standing=True)
+    assert not h.release(False) and h.holding     # a mission created, not started: still holds
+    assert h.release(True) and not h.holding and h.done
+    assert h.takes_commands(standing=False) and not h.ticked(5.0)
+    # a planner restarted mid-run never holds
+    late = FirstMissionHold(1.0)
+    late.tick(300.0)
+    assert late.takes_commands(standing=False) and not late.ticked(300.0) and not late.holding
+    # off
+    off = FirstMissionHold(0.0)
+    off.tick(0.0)
+    assert off.takes_commands(standing=False) and not off.ticked(0.0)

@@ -329,12 +329,7 @@ class PlannerService:
         self.log.info("planner up: vehicles %s, lockstep ticks every %.0f ms sim",
                       ", ".join(self.run_vehicles), dt * 1e3)
 
-        # The first mission is taken only while time stands at first_mission_at_s (commands
-        # that came earlier wait in the queue): its flight then starts at the same sim time in
-        # every run of a seed, whenever the operator (or the demo) posted it.
-        hold_at = self.s.first_mission_at_s
-        first_taken = hold_at <= 0
-        holding = False
+        hold = FirstMissionHold(self.s.first_mission_at_s)
 
         def ack(t: float) -> None:
             nonlocal last_ack
@@ -348,16 +343,15 @@ class PlannerService:
                 pending = len(self.pending_cmds)
             for pub in acks.values():
                 pub.put(LockstepAckMsg(service="planner", period_s=dt, pending=pending,
-                                       holding=holding), stamp=t)
+                                       holding=hold.holding), stamp=t)
             last_ack = time.monotonic()
 
         while not self.ctx.stopping.is_set():
             if not clock.wait_until(t_next - 1e-9, self.ctx.stopping, 0.02):
-                changed = False
-                if first_taken or holding:
+                if hold.takes_commands(standing=True):
                     self._drain_commands()    # commands are taken while time stands still too
-                if holding and self._mission_started():
-                    holding, first_taken, changed = False, True, True
+                changed = hold.release(self._mission_started())
+                if changed:
                     self.log.info("first mission taken at t=%.2f s: time goes on", t_done)
                 self._watch_bus(time.monotonic())   # (time stands when the bus is down)
                 changed |= self.pending_changed.is_set()
@@ -365,7 +359,8 @@ class PlannerService:
                 if t_done > -math.inf and (changed or time.monotonic() - last_ack > 0.2):
                     ack(t_done)           # an answered command, or a lost ack: say so again
                 continue
-            if first_taken:
+            hold.tick(t_next)
+            if hold.takes_commands(standing=False):
                 self._drain_commands()
             self._await_states(t_next)
             self.tick(t_next)
@@ -374,14 +369,51 @@ class PlannerService:
                 next_status = t_next + status_dt
             t_done = t_next
             self.pending_changed.clear()
-            if not first_taken and not holding and t_done >= hold_at - 1e-9:
-                holding = True
+            if hold.ticked(t_done):
                 self.log.info("time stands at t=%.2f s until the first mission is started",
                               t_done)
             ack(t_done)
             # the clock cannot pass an unacknowledged tick, but it may have started ahead of us
             k_next = max(k_next + 1, math.ceil(clock.now() / dt - 1e-6))
             t_next = k_next * dt
+
+
+class FirstMissionHold:
+    """Lockstep: the planner takes the first mission only while time stands at `at_s` (its
+    commands that came earlier wait in the queue), so the flight starts at the same sim time in
+    every run of a seed, whenever the operator (or the demo) posted it. A planner whose first
+    tick is later than that (restarted mid-run) takes commands as they come: it must never
+    stand time still for a mission it may not get again. at_s = 0: off."""
+
+    def __init__(self, at_s: float):
+        self.at_s = at_s
+        self.done = at_s <= 0          # the first mission was taken (or there is no hold)
+        self.holding = False
+        self._first_tick = True
+
+    def tick(self, t: float) -> None:
+        """Before the planner's tick at t."""
+        if self._first_tick and t > self.at_s + 1e-9:
+            self.done = True
+        self._first_tick = False
+
+    def ticked(self, t: float) -> bool:
+        """After the tick at t: whether time must stand from here (True once, when it starts)."""
+        if self.done or self.holding or t < self.at_s - 1e-9:
+            return False
+        self.holding = True
+        return True
+
+    def takes_commands(self, standing: bool) -> bool:
+        """Whether mission commands are taken now (at a tick, or while time stands)."""
+        return self.done or (standing and self.holding)
+
+    def release(self, mission_started: bool) -> bool:
+        """Time goes on once the first mission started (True once, when it does)."""
+        if self.holding and mission_started:
+            self.holding, self.done = False, True
+            return True
+        return False
 
 
 def _drain(q: queue.Queue) -> list:
