@@ -30,7 +30,13 @@ PUBLISHER = textwrap.dedent("""
         bus = Bus(cfg, "sim", "v0", session=session)
     else:
         bus = Bus(cfg, "sim", "v0")
-    time.sleep(float(sys.argv[4]))
+    # publish once the test's subscriber is there (a fixed delay lost the first messages on a
+    # loaded machine), at least argv[4] s after the start
+    probe = bus.session.declare_publisher("sar/v0/state")
+    t0 = time.monotonic()
+    while not probe.matching_status.matching and time.monotonic() - t0 < 60:
+        time.sleep(0.05)
+    time.sleep(max(0.0, float(sys.argv[4]) - (time.monotonic() - t0)))
     for i in range(n):
         bus.publish("state", VehicleStateMsg(pos=[float(i), 2.0, 15.0], armed=True))
         time.sleep(0.005)
@@ -67,8 +73,16 @@ def test_typed_messages_peer_to_peer():
     proc = _spawn_publisher("peer", endpoint, 30, 1.5)
     got = []
     try:
-        time.sleep(0.5)
-        session = open_session(cfg.bus, mode="peer", connect=[endpoint], listen=[])
+        # the publisher listens: connect once it does (it publishes when this subscriber is there)
+        session = None
+        deadline = time.monotonic() + 30
+        while session is None:
+            try:
+                session = open_session(cfg.bus, mode="peer", connect=[endpoint], listen=[])
+            except Exception:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
         with Bus(cfg, "controller", "v0", session=session) as bus:
             bus.subscribe_topic("state", lambda k, msg: got.append(msg), vehicle="v0")
             assert proc.wait(30) == 0

@@ -121,7 +121,7 @@ def test_controller_leaves_without_a_stall_while_the_autopilot_flies_an_auto_mod
 
 
 def test_detector_frames_in_flight_and_the_detection_latency():
-    g = _gates(frames=2, latency=1.0)
+    g = _gates(frames=2, latency=1.0, tick_s=0.01)
     g.ack("detector", 0.0, frame_id=-1, t_now=0.0)     # a detector is here: its frames count
     for k, t in enumerate((1.0, 1.5, 2.0)):
         g.frame(k, t)
@@ -129,9 +129,12 @@ def test_detector_frames_in_flight_and_the_detection_latency():
     assert g.blocker(2.0) == "detector"                 # 3 in flight > 2
     g.ack("detector", 1.0, frame_id=0, t_now=2.0)
     assert g.blocker(2.0) is None                       # 2 in flight, frame 1 due at 2.5
-    assert g.blocker(2.5) == "detector"                 # frame 1 not done by 1.5 + 1.0
-    g.ack("detector", 1.5, frame_id=1, t_now=2.5)
-    assert g.blocker(2.5) is None and g.blocker(2.99) is None and g.blocker(3.0) == "detector"
+    assert g.blocker(2.48) is None
+    # frame 1 must be done before time reaches 1.5 + 1.0: the planner takes its persons at the
+    # tick of 2.5, whose clock goes out as soon as time is there
+    assert g.blocker(2.49) == "detector"
+    g.ack("detector", 1.5, frame_id=1, t_now=2.49)
+    assert g.blocker(2.49) is None and g.blocker(2.98) is None and g.blocker(2.99) == "detector"
     g.gone("detector")                                  # its token went away: not waited for
     assert g.blocker(10.0) is None
     # back (a restart): the frames from before it came are not its to finish

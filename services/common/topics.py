@@ -66,9 +66,10 @@ CONTROL = QoS("REAL_TIME", "DROP", True)
 STATE = QoS("INTERACTIVE_HIGH", "DROP", True)
 COMMAND = QoS("INTERACTIVE_LOW", "BLOCK")
 RESULT = QoS("DATA_HIGH", "BLOCK")
-# Lockstep progress: on the results' priority and FIFO behind them, so that a detector's
-# persons reach the bus before the ack that lets time move past their frame; express (no
-# batching delay: every lockstep tick waits for some ack)
+# Lockstep progress and the clock: on the results' priority and FIFO behind them, so that a
+# detector's persons reach the bus before the ack that lets time move past their frame, and
+# every subscriber before the tick that follows; express (no batching delay: every lockstep
+# tick waits for some ack)
 LOCKSTEP = QoS("DATA_HIGH", "BLOCK", True)
 STATUS = QoS("DATA", "DROP")
 BULK = QoS("DATA_LOW", "DROP")
@@ -131,9 +132,11 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
     Topic("world/truth", m.WorldTruthMsg, RESULT, "fleet", "sim", "demo scoring only",
           "on start + zenoh get", "ENU"),
     # Lockstep time (run.clock = "lockstep"): the sim owns the clock; the members that hold it
-    # back report how far they got. The clock on CONTROL QoS (each tick supersedes the last,
-    # and a late one holds the whole run back).
-    Topic("clock", m.ClockMsg, CONTROL, "fleet", "sim", "every service",
+    # back report how far they got. The clock on the results' priority, FIFO behind them: a
+    # tick the sim could publish only after the detector's ack reaches the planner after the
+    # persons the detector published before that ack (on a higher priority a tick overtook a
+    # person report in the router's queue and the planner took it a tick later).
+    Topic("clock", m.ClockMsg, LOCKSTEP, "fleet", "sim", "every service",
           "50 Hz sim and when a member is due (the sim of sim.lockstep.owner)", "-"),
     Topic("lockstep/ack", m.LockstepAckMsg, LOCKSTEP, "vehicle", "detector, planner, sim",
           "sim (clock owner: its vehicle's and the other sims')",

@@ -75,6 +75,11 @@ class LockstepGates:
     frame_triggered: int = -1
     frame_rendered: int = -1
     detection_latency_s: float = 1.0
+    # the control tick: blocker(t) is asked before time moves from t to t + tick_s, and a frame
+    # must be done before time *reaches* its capture + detection_latency_s (the planner takes
+    # the frame's persons at the tick of that time, and the clock of that tick goes out as
+    # soon as time gets there)
+    tick_s: float = 0.0
     frame_times: dict = field(default_factory=dict)   # frame number -> capture sim time
     members: dict = field(default_factory=dict)    # name -> Member ("detector", "planner", "sim/v1")
     waited_s: collections.Counter = field(default_factory=collections.Counter)
@@ -82,8 +87,8 @@ class LockstepGates:
     joins: list = field(default_factory=list)      # (t, who) rejoined after a stall / first time
 
     @classmethod
-    def from_config(cls, lc) -> "LockstepGates":
-        return cls(max_frames_in_flight=lc.max_frames_in_flight,
+    def from_config(cls, lc, tick_s: float = 0.0) -> "LockstepGates":
+        return cls(max_frames_in_flight=lc.max_frames_in_flight, tick_s=tick_s,
                    controller_join_s=lc.controller_join_s,
                    detection_latency_s=lc.detection_latency_s,
                    stall_s={"controller": lc.controller_stall_s, "detector": lc.detector_stall_s,
@@ -175,9 +180,9 @@ class LockstepGates:
                 del self.frame_times[k]
             if self.frame_triggered - done > self.max_frames_in_flight:
                 return True
-            # the oldest frame not done must be done before its capture + the latency
+            # the oldest frame not done must be done before time reaches its capture + the latency
             oldest = min(self.frame_times.values(), default=math.inf)
-            return t_now + EPS >= oldest + self.detection_latency_s
+            return t_now + self.tick_s + EPS >= oldest + self.detection_latency_s
         if m.service.startswith("sim/"):
             return m.t_done < t_now - EPS
         # periodic members (the planner): due again at t_done + period; the clock may reach

@@ -548,7 +548,7 @@ def _loop_lockstep(ctx, wc, quad, link, trigger, dt) -> None:
     sim = ctx.cfg.sim
     lc = sim.lockstep
     owner = ctx.vehicle == lc.owner
-    gates = LockstepGates.from_config(lc)
+    gates = LockstepGates.from_config(lc, dt)
     wiring = _LockstepWiring(ctx, gates, owner)
     ceiling = ctx.cfg.run.speed
     pacer = CeilingPacer(ceiling, lc.max_behind_s)
