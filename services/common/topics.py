@@ -66,10 +66,13 @@ CONTROL = QoS("REAL_TIME", "DROP", True)
 STATE = QoS("INTERACTIVE_HIGH", "DROP", True)
 COMMAND = QoS("INTERACTIVE_LOW", "BLOCK")
 RESULT = QoS("DATA_HIGH", "BLOCK")
-# Lockstep progress and the clock: on the results' priority and FIFO behind them, so that a
-# detector's persons reach the bus before the ack that lets time move past their frame, and
-# every subscriber before the tick that follows; express (no batching delay: every lockstep
-# tick waits for some ack)
+# Persons: express too, never held for a batch. In lockstep the planner takes a person at the
+# tick its frame's capture + detection_latency_s reaches, announced by a clock on a higher
+# priority right after the detector's ack: a batched report came a tick late.
+PERSON = QoS("DATA_HIGH", "BLOCK", True)
+# Lockstep progress: on the results' priority and FIFO behind them, so that a detector's
+# persons reach the bus before the ack that lets time move past their frame; express (no
+# batching delay: every lockstep tick waits for some ack)
 LOCKSTEP = QoS("DATA_HIGH", "BLOCK", True)
 STATUS = QoS("DATA", "DROP")
 BULK = QoS("DATA_LOW", "DROP")
@@ -109,7 +112,7 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
           "optical (x right, y down, z fwd) -> ENU"),
     Topic("detections", m.DetectionBatchMsg, RESULT, "vehicle", "detector",
           "ground_station", "per frame", "image px; ENU"),
-    Topic("persons", m.ConfirmedPersonMsg, RESULT, "vehicle", "detector",
+    Topic("persons", m.ConfirmedPersonMsg, PERSON, "vehicle", "detector",
           "planner, ground_station", "on confirmation", "ENU + WGS-84"),
     Topic("mission/status", m.MissionStatusMsg, STATUS, "vehicle", "planner", "ground_station",
           "2 Hz", "-"),
@@ -132,11 +135,10 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
     Topic("world/truth", m.WorldTruthMsg, RESULT, "fleet", "sim", "demo scoring only",
           "on start + zenoh get", "ENU"),
     # Lockstep time (run.clock = "lockstep"): the sim owns the clock; the members that hold it
-    # back report how far they got. The clock on the results' priority, FIFO behind them: a
-    # tick the sim could publish only after the detector's ack reaches the planner after the
-    # persons the detector published before that ack (on a higher priority a tick overtook a
-    # person report in the router's queue and the planner took it a tick later).
-    Topic("clock", m.ClockMsg, LOCKSTEP, "fleet", "sim", "every service",
+    # back report how far they got. The clock on CONTROL QoS (each tick supersedes the last,
+    # and a late one holds the whole run back; on the results' BLOCK priority a slow ground
+    # station held every tick back: make run 4 % slower).
+    Topic("clock", m.ClockMsg, CONTROL, "fleet", "sim", "every service",
           "50 Hz sim and when a member is due (the sim of sim.lockstep.owner)", "-"),
     Topic("lockstep/ack", m.LockstepAckMsg, LOCKSTEP, "vehicle", "detector, planner, sim",
           "sim (clock owner: its vehicle's and the other sims')",
