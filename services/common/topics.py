@@ -66,9 +66,9 @@ CONTROL = QoS("REAL_TIME", "DROP", True)
 STATE = QoS("INTERACTIVE_HIGH", "DROP", True)
 COMMAND = QoS("INTERACTIVE_LOW", "BLOCK")
 RESULT = QoS("DATA_HIGH", "BLOCK")
-# Persons: express too, never held for a batch. In lockstep the planner takes a person at the
-# tick its frame's capture + detection_latency_s reaches, announced by a clock on a higher
-# priority right after the detector's ack: a batched report came a tick late.
+# Persons: express, never held for a batch. In lockstep the planner takes a person at the
+# tick its frame's capture + detection_latency_s reaches, whose clock (a higher priority) can
+# go out right after the detector's ack: a batched report would reach the planner after it.
 PERSON = QoS("DATA_HIGH", "BLOCK", True)
 # Lockstep progress: on the results' priority and FIFO behind them, so that a detector's
 # persons reach the bus before the ack that lets time move past their frame; express (no
@@ -136,8 +136,8 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
           "on start + zenoh get", "ENU"),
     # Lockstep time (run.clock = "lockstep"): the sim owns the clock; the members that hold it
     # back report how far they got. The clock on CONTROL QoS (each tick supersedes the last,
-    # and a late one holds the whole run back; on the results' BLOCK priority a slow ground
-    # station held every tick back: make run 4 % slower).
+    # and a late one holds the whole run back; on a BLOCK priority a slow subscriber, the
+    # ground station, would hold every tick back).
     Topic("clock", m.ClockMsg, CONTROL, "fleet", "sim", "every service",
           "50 Hz sim and when a member is due (the sim of sim.lockstep.owner)", "-"),
     Topic("lockstep/ack", m.LockstepAckMsg, LOCKSTEP, "vehicle", "detector, planner, sim",
