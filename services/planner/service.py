@@ -122,7 +122,8 @@ class PlannerService:
         need = t - self.sim_dt - 1e-6
         deadline = time.monotonic() + STATE_WAIT_WALL_S
         with self.lock:
-            for v, hist in self.state_history.items():
+            # a snapshot: the wait below lets the bus thread add a vehicle's first state
+            for v, hist in list(self.state_history.items()):
                 if not hist or t - hist[-1][0].stamp > 1.0 or v in self.states_late:
                     continue
                 while hist[-1][0].stamp < need:
