@@ -186,6 +186,8 @@ def test_owner_waits_for_every_other_sim_to_finish_the_tick():
     assert g.blocker(1.0) == "sim/v1"
     g.ack("sim/v1", 1.0, t_now=1.0)
     assert g.blocker(1.0) is None
+    # and publishes the clock at every tick for it: a follower sim ticks only with the clock
+    assert all(g.due_at(t) for t in (1.01, 1.02, 1.03))
 
 
 def test_ceiling_pacer_holds_the_rate_and_never_bursts():

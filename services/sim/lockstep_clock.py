@@ -192,10 +192,15 @@ class LockstepGates:
             (m.period_s > 0 and t_now + EPS >= m.t_done + m.period_s)
 
     def due_at(self, t: float) -> bool:
-        """A periodic member's work falls due at t (the clock must be published there)."""
+        """Someone needs the clock at t: a periodic member's work falls due there, or (owner)
+        another vehicle's sim is in the lockstep, which ticks only with the clock (published
+        every other tick, its odd ticks waited for the owner's 0.1 s re-send)."""
         for m in self.members.values():
-            if m.alive and not m.stalled and m.period_s > 0 and \
-                    abs(m.t_done + m.period_s - t) < EPS * 10:
+            if not m.alive or m.stalled:
+                continue
+            if m.service.startswith("sim/"):
+                return True
+            if m.period_s > 0 and abs(m.t_done + m.period_s - t) < EPS * 10:
                 return True
         return False
 
