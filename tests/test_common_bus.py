@@ -73,16 +73,9 @@ def test_typed_messages_peer_to_peer():
     proc = _spawn_publisher("peer", endpoint, 30, 1.5)
     got = []
     try:
-        # the publisher listens: connect once it does (it publishes when this subscriber is there)
-        session = None
-        deadline = time.monotonic() + 30
-        while session is None:
-            try:
-                session = open_session(cfg.bus, mode="peer", connect=[endpoint], listen=[])
-            except Exception:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.2)
+        # a peer retries its connect until the publisher listens; the publisher waits for
+        # this subscriber before it publishes
+        session = open_session(cfg.bus, mode="peer", connect=[endpoint], listen=[])
         with Bus(cfg, "controller", "v0", session=session) as bus:
             bus.subscribe_topic("state", lambda k, msg: got.append(msg), vehicle="v0")
             assert proc.wait(30) == 0

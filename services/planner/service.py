@@ -274,10 +274,6 @@ class PlannerService:
             self.bus.publish("mission/status", msg, vehicle=v)
 
     # ------------------------------------------------------------------ loop
-    def _mission_started(self) -> bool:
-        m = self.core.mission
-        return m is not None and any(slot.started for slot in m.slots.values())
-
     def _drain_commands(self) -> None:
         while True:
             try:
@@ -351,7 +347,8 @@ class PlannerService:
             if not clock.wait_until(t_next - 1e-9, self.ctx.stopping, 0.02):
                 if hold.takes_commands(standing=True):
                     self._drain_commands()    # commands are taken while time stands still too
-                changed = hold.release(self._mission_started())
+                m = self.core.mission
+                changed = hold.release(m is not None and m.started)
                 if changed:
                     self.log.info("first mission taken at t=%.2f s: time goes on", t_done)
                 self._watch_bus(time.monotonic())   # (time stands when the bus is down)

@@ -200,6 +200,11 @@ class Mission:
         return list(self.slots)
 
     @property
+    def started(self) -> bool:
+        """Any vehicle of it was started (it may have finished since)."""
+        return any(s.started for s in self.slots.values())
+
+    @property
     def active(self) -> bool:
         return any(s.started and not s.finished and not s.lost for s in self.slots.values())
 

@@ -193,8 +193,7 @@ class LockstepGates:
 
     def due_at(self, t: float) -> bool:
         """Someone needs the clock at t: a periodic member's work falls due there, or (owner)
-        another vehicle's sim is in the lockstep, which ticks only with the clock (published
-        every other tick, its odd ticks waited for the owner's 0.1 s re-send)."""
+        another vehicle's sim is in the lockstep: it ticks only with the clock, every tick."""
         for m in self.members.values():
             if not m.alive or m.stalled:
                 continue
