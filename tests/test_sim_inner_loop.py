@@ -7,13 +7,14 @@ import pytest
 from services.common.flight import GRAVITY, AttitudeThrust
 from services.common.frames import euler_to_quat
 from services.shared.airframes import f450_jetson, px4_sih_quadx
-from services.sim.config import InnerLoopConfig
-from services.sim.inner_loop import attitude_rate_setpoint, mix, pack_inner_params
+from services.sim.config import InnerLoopConfig, SimConfig
+from services.sim.inner_loop import (N_S_INNER, S_TAU, attitude_rate_setpoint, butterworth2,
+                                     inner_loop_update, mix, pack_inner_params)
 from services.sim.quadrotor import Quadrotor
 
 
-def _step_response(af, roll=0.0, pitch=0.0, yaw=0.0, seconds=1.5):
-    quad = Quadrotor(af)
+def _step_response(af, roll=0.0, pitch=0.0, yaw=0.0, seconds=1.5, config=None):
+    quad = Quadrotor(af, config=config)
     quad.reset(pos=(0, 0, 20), airborne=True)
     tilt = math.cos(roll) * math.cos(pitch)
     sp = AttitudeThrust(thrust_n=af.mass_kg * GRAVITY / tilt, q_d=euler_to_quat(roll, pitch, yaw))
@@ -78,8 +79,38 @@ def test_tilt_is_prioritised_over_yaw():
 def test_mixer_unsaturated_is_exact():
     u, un = mix(0.5, 0.05, -0.03, 0.02)
     assert np.allclose(un, 0.0)
-    assert np.allclose(u, 0.5 + 0.05 * np.array([-1, 1, 1, -1]) - 0.03 * np.array([-1, 1, -1, 1])
-                       + 0.02 * np.array([-1, -1, 1, 1]))
+    # PX4's normalised quad-X allocation: +-1/sqrt(2) per rotor for roll and pitch, +-1 for yaw
+    k = 1 / math.sqrt(2)
+    assert np.allclose(u, 0.5 + 0.05 * k * np.array([-1, 1, 1, -1])
+                       - 0.03 * k * np.array([-1, 1, -1, 1]) + 0.02 * np.array([-1, -1, 1, 1]))
+
+
+def test_gyro_lowpass_is_px4s_butterworth():
+    """IMU_GYRO_CUTOFF: unit gain at DC, -3 dB at the cutoff, pass-through at 0 or at and
+    above half the sample rate (PX4 disables the filter there)."""
+    fs, fc = 250.0, 40.0
+    b0, b1, b2, a1, a2 = butterworth2(fs, fc)
+    assert (b0 + b1 + b2) / (1 + a1 + a2) == pytest.approx(1.0)
+    z = np.exp(-1j * 2 * np.pi * fc / fs)
+    h = (b0 + b1 * z + b2 * z * z) / (1 + a1 * z + a2 * z * z)
+    assert abs(h) == pytest.approx(1 / math.sqrt(2), rel=1e-6)
+    assert butterworth2(fs, 0.0) == (1.0, 0.0, 0.0, 0.0, 0.0)
+    assert butterworth2(fs, 125.0) == (1.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def test_gyro_lowpass_is_in_the_rate_loop():
+    """Gyro noise above the cutoff reaches the torque setpoint much weaker with the filter on."""
+    def torque_swing(cutoff_hz):
+        c = pack_inner_params(InnerLoopConfig(gyro_cutoff_hz=cutoff_hz))
+        S = np.zeros(N_S_INNER)
+        sp = np.array([1.0, 0.0, 0.0, 0.0, 0.5, 0.0])
+        dt, taus = 1 / 250, []
+        for k in range(500):
+            g = 0.2 * math.sin(2 * math.pi * 100.0 * k * dt)   # 100 Hz vibration on roll
+            inner_loop_update(S, c, 1.0, 0.0, 0.0, 0.0, g, 0.0, 0.0, sp, dt, False)
+            taus.append(S[S_TAU])
+        return np.ptp(taus[250:])
+    assert torque_swing(40.0) < 0.3 * torque_swing(0.0)
 
 
 def test_mixer_gives_up_yaw_first():
@@ -95,7 +126,8 @@ def test_mixer_gives_up_yaw_first():
 def test_mixer_lowers_thrust_to_keep_roll():
     u, un = mix(0.95, 0.2, 0.0, 0.0)
     assert abs(un[1]) < 1e-6         # full roll delivered
-    assert un[0] > 0.1               # by giving up collective thrust (never raising it)
+    # by giving up collective thrust (never raising it): the top rotor ends at exactly 1
+    assert un[0] == pytest.approx(0.95 + 0.2 / math.sqrt(2) - 1.0)
     assert u.max() == pytest.approx(1.0)
     u, un = mix(0.05, 0.2, 0.0, 0.0)  # at the floor, thrust is not raised (airmode off)
     assert un[0] >= -1e-9 and un[1] > 0.0

@@ -20,9 +20,11 @@ from services.sim.px4_config import Px4SitlConfig
 class InnerLoopConfig(BaseModel):
     """PX4's attitude + rate controller (mc_att_control / mc_rate_control) defaults
     (PX4-FACTS.md; rate limits, yaw weight, integrator limits and D-term filter are PX4's own
-    parameter defaults: MC_*RATE_MAX, MC_YAW_WEIGHT, MC_*R_INT_LIM, IMU_DGYRO_CUTOFF).
+    parameter defaults: MC_*RATE_MAX, MC_YAW_WEIGHT, MC_*R_INT_LIM, IMU_GYRO_CUTOFF, IMU_DGYRO_CUTOFF,
+    as in the PX4 tree of docs/PX4_SITL.md).
     Rate gains are in PX4's normalised torque units (1 = the torque of full differential
-    thrust/drag on the mixer's normalised scale); the sim converts through the airframe."""
+    thrust/drag on the mixer's normalised scale, +-1/sqrt(2) per rotor for roll and pitch on a
+    quad X, as PX4's allocator); the sim converts through the airframe."""
     model_config = ConfigDict(extra="forbid")
     roll_p: float = 6.5
     pitch_p: float = 6.5
@@ -41,7 +43,9 @@ class InnerLoopConfig(BaseModel):
     yaw_rate_i: float = 0.1
     yaw_rate_d: float = 0.0
     rate_int_lim: float = Field(0.3, ge=0.0, description="MC_RR/PR/YR_INT_LIM")
-    dgyro_cutoff_hz: float = Field(30.0, gt=0.0, description="IMU_DGYRO_CUTOFF (D-term filter)")
+    dgyro_cutoff_hz: float = Field(30.0, gt=0.0, description="IMU_DGYRO_CUTOFF (D-term filter, first order)")
+    gyro_cutoff_hz: float = Field(40.0, ge=0.0, description="IMU_GYRO_CUTOFF (2nd-order Butterworth "
+                                  "on the rate loop's gyro; 0: off)")
     # PX4 control allocator: yaw may use 15 % headroom above full throttle before giving way.
     yaw_headroom: float = 0.15
 

@@ -7,19 +7,27 @@ SET_ATTITUDE_TARGET), written from PX4's documented algorithms:
    divided by that weight so the small-angle yaw gain stays MC_YAW_P). The error quaternion
    qe = q^-1 * qd gives the rate setpoint 2 * sign(qe_w) * imag(qe) .* [P_roll, P_pitch, P_yaw],
    plus the yaw-rate feed-forward along body z of the world z axis, clipped to MC_*RATE_MAX.
-2. Body-rate PID (mc_rate_control, RateControl::update): torque = P e + I + FF - D * filtered
+2. Gyro filtering (sensors/vehicle_angular_velocity): the rate controller sees the gyro through
+   a second-order Butterworth low-pass at IMU_GYRO_CUTOFF (math::LowPassFilter2p, direct form
+   II, bilinear transform); its angular acceleration is the backward difference of that filtered
+   rate through a first-order low-pass at IMU_DGYRO_CUTOFF (an AlphaFilter in the PX4 tree
+   flown beside this sim: first order, although the parameter's text says Butterworth).
+3. Body-rate PID (mc_rate_control, RateControl::update): torque = P e + I + FF - D * filtered
    angular acceleration (D on the measurement), integrator frozen while landed, not wound up
    in a direction the mixer reports saturated, gain cut for large errors
    (factor max(0, 1 - (e / 400 deg/s)^2)), clamped to MC_*R_INT_LIM.
-3. Quad-X mixer with PX4's sequential desaturation, airmode off
+4. Quad-X mixer with PX4's sequential desaturation, airmode off
    (ControlAllocationSequentialDesaturation::mixAirmodeDisabled): mix thrust + roll + pitch;
    desaturate by lowering thrust only, then by scaling back roll, then pitch; then add yaw,
    desaturate with yaw alone (allowing 15 % headroom above full output), and finally lower
    thrust only. Thrust, roll and pitch are kept; yaw authority is given up first.
 
-Units: torques are PX4's normalised ones (the mixer's scale: +-1 roll = all four rotors moved
-by +-1 of their full thrust differentially); collective thrust is normalised by the total
-maximum thrust; rotor commands u in [0, 1] map to thrust u * T_max per rotor.
+Units: torques are PX4's normalised ones. PX4's allocator (ControlAllocationPseudoInverse,
+normalised roll/pitch) scales the pseudo-inverse's roll and pitch columns so that their squared
+norm is half the number of rotors they use: on a quad X each rotor gets +-1/sqrt(2) of a unit
+roll or pitch torque; yaw's column is scaled to a largest entry of 1. Collective thrust is
+normalised by the total maximum thrust; rotor commands u in [0, 1] map to thrust u * T_max per
+rotor.
 
 All functions here are scalar code compiled by numba (`services.sim._jit`); the physics kernel
 in `dynamics.py` calls `inner_loop_update` at the rate-loop rate.
@@ -33,9 +41,10 @@ import numpy as np
 from services.sim._jit import njit
 
 # ---- mixer geometry: PX4 quad-X order in FLU body (1 FR CCW, 2 RL CCW, 3 FL CW, 4 RR CW) ----
-MIX_ROLL = np.array([-1.0, 1.0, 1.0, -1.0])    # sign of rotor y (left +)
-MIX_PITCH = np.array([-1.0, 1.0, -1.0, 1.0])   # minus sign of rotor x (nose down positive)
-MIX_YAW = np.array([-1.0, -1.0, 1.0, 1.0])     # CCW rotors push the body clockwise (-z)
+_RP = 1.0 / math.sqrt(2.0)
+MIX_ROLL = _RP * np.array([-1.0, 1.0, 1.0, -1.0])    # sign of rotor y (left +)
+MIX_PITCH = _RP * np.array([-1.0, 1.0, -1.0, 1.0])   # minus sign of rotor x (nose down positive)
+MIX_YAW = np.array([-1.0, -1.0, 1.0, 1.0])           # CCW rotors push the body clockwise (-z)
 
 # ---- controller parameter vector (see pack_inner_params) ----
 C_ATT_P = 0        # 3: roll, pitch, yaw P (yaw already divided by the yaw weight)
@@ -47,11 +56,12 @@ C_RATE_D = 13      # 3
 C_INT_LIM = 16
 C_DGYRO_FC = 17    # [Hz]
 C_YAW_HEAD = 18
-N_C = 19
+C_GYRO_FC = 19     # [Hz], 0: no gyro low-pass
+N_C = 20
 
 # ---- inner-loop state, the first slots of the kernel's state vector S ----
 S_INT = 0          # 3 rate integrators
-S_GPREV = 3        # 3 previous gyro sample
+S_GPREV = 3        # 3 previous filtered gyro sample
 S_DGF = 6          # 3 filtered angular acceleration
 S_SATP = 9         # 3 mixer saturated positive (1.0 / 0.0)
 S_SATN = 12        # 3 saturated negative
@@ -61,7 +71,8 @@ S_RATESP = 22      # 3 rate setpoint [rad/s]
 S_MIXSAT = 25      # mixer could not allocate the demand (1.0 / 0.0)
 S_THR_ALLOC = 26   # allocated collective thrust (normalised)
 S_GINIT = 27       # gyro history valid
-N_S_INNER = 28
+S_GLP = 28         # 6 gyro low-pass delay elements (2 per axis)
+N_S_INNER = 34
 
 
 def pack_inner_params(cfg) -> np.ndarray:
@@ -79,7 +90,21 @@ def pack_inner_params(cfg) -> np.ndarray:
     c[C_INT_LIM] = cfg.rate_int_lim
     c[C_DGYRO_FC] = cfg.dgyro_cutoff_hz
     c[C_YAW_HEAD] = cfg.yaw_headroom
+    c[C_GYRO_FC] = cfg.gyro_cutoff_hz
     return c
+
+
+@njit
+def butterworth2(fs, fc):
+    """PX4 LowPassFilter2p coefficients (b0, b1, b2, a1, a2) for sample rate fs and cutoff fc;
+    b0 = 1 and the rest 0 (no filtering) when fc is 0 or not below fs / 2."""
+    if fc <= 0.0 or fc >= 0.5 * fs:
+        return 1.0, 0.0, 0.0, 0.0, 0.0
+    ohm = math.tan(math.pi * fc / fs)
+    k = 2.0 * math.cos(math.pi / 4.0) * ohm
+    c = 1.0 + k + ohm * ohm
+    b0 = ohm * ohm / c
+    return b0, 2.0 * b0, b0, 2.0 * (ohm * ohm - 1.0) / c, (1.0 - k + ohm * ohm) / c
 
 
 @njit
@@ -197,9 +222,10 @@ def mix_quad_x(thrust, roll, pitch, yaw, yaw_headroom, u, unalloc):
         r_a += MIX_ROLL[i] * u[i]
         p_a += MIX_PITCH[i] * u[i]
         y_a += MIX_YAW[i] * u[i]
+    # allocated = the mixer's least-squares inverse (its columns are orthogonal)
     unalloc[0] = thrust - 0.25 * t_a
-    unalloc[1] = roll - 0.25 * r_a
-    unalloc[2] = pitch - 0.25 * p_a
+    unalloc[1] = roll - 0.5 * r_a
+    unalloc[2] = pitch - 0.5 * p_a
     unalloc[3] = yaw - 0.25 * y_a
 
 
@@ -211,9 +237,24 @@ def inner_loop_update(S, C, qw, qx, qy, qz, g0, g1, g2, sp, dt, landed):
     S[S_RATESP] = r0
     S[S_RATESP + 1] = r1
     S[S_RATESP + 2] = r2
-    # D term on the filtered derivative of the measured rate (IMU_DGYRO_CUTOFF low-pass)
+    # gyro low-pass (IMU_GYRO_CUTOFF), direct form II; reset to the first sample as PX4 does
+    b0, b1, b2, a1, a2 = butterworth2(1.0 / dt, C[C_GYRO_FC])
+    graw = (g0, g1, g2)
+    gs = np.empty(3)
+    if S[S_GINIT] < 0.5:
+        for i in range(3):
+            d = graw[i] / (1.0 + a1 + a2)
+            S[S_GLP + 2 * i] = d
+            S[S_GLP + 2 * i + 1] = d
+    for i in range(3):
+        d1 = S[S_GLP + 2 * i]
+        d2 = S[S_GLP + 2 * i + 1]
+        d0 = graw[i] - d1 * a1 - d2 * a2
+        gs[i] = d0 * b0 + d1 * b1 + d2 * b2
+        S[S_GLP + 2 * i + 1] = d1
+        S[S_GLP + 2 * i] = d0
+    # D term on the filtered derivative of the filtered rate (IMU_DGYRO_CUTOFF low-pass)
     alpha = dt / (dt + 1.0 / (2.0 * math.pi * C[C_DGYRO_FC]))
-    gs = (g0, g1, g2)
     rs = (r0, r1, r2)
     if S[S_GINIT] < 0.5:
         for i in range(3):
