@@ -15,6 +15,12 @@ written from its documented structure, in ENU (z up) instead of PX4's NED; PX4 d
 5. Anti-windup: vertical integrator stops when thrust is at its floor/ceiling and the error
    pushes further; horizontal "tracking" anti-windup (Rundqwist 1990) feeds back the part of the
    acceleration the saturation removed with gain 2/K_p; vertical integral clamped to +-g.
+6. Hover thrust (MPC_USE_HTE = 1, PX4's default): PX4's hover-thrust estimator
+   (services/shared/hover_thrust.py) learns the hover thrust in the air from the measured
+   vertical acceleration and the thrust that produced it; once its estimate is valid the
+   controller takes it, moving the vertical integrator so the thrust does not jump
+   (PositionControl::updateHoverThrust). Both inputs go through the same MPC_VELD_LP low-pass,
+   so the acceleration (a filtered velocity derivative) is compared with the thrust of its time.
 
 Normalised thrust 1.0 = the airframe's max thrust (VehicleLimits.thrust_max_n), so newtons =
 normalised * thrust_max_n, and the hover thrust is m g / thrust_max_n unless MPC_THR_HOVER is
@@ -28,6 +34,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from services.common.flight import GRAVITY, AttitudeThrust, Reference, VehicleLimits, VehicleState
+from services.shared.hover_thrust import HoverThrustEstimator, HoverThrustParams
 from services.shared.position_law import PositionLaw, check_update_args, thrust_vector_to_setpoint
 
 
@@ -52,9 +59,11 @@ class PidGains(BaseModel):
     mpc_z_vel_max_up: float = Field(3.0, gt=0.0, description="m/s")
     mpc_z_vel_max_dn: float = Field(1.5, gt=0.0, description="m/s")
     mpc_veld_lp_hz: float = Field(5.0, gt=0.0, description="low-pass on the velocity derivative (D term)")
-    # None: take the hover thrust from the airframe (m g / thrust_max), what PX4's hover-thrust
-    # estimator converges to on the nominal vehicle. A number: fixed MPC_THR_HOVER (0..1).
+    # None: the initial hover thrust from the airframe (m g / thrust_max), the nominal vehicle's
+    # true value. A number: MPC_THR_HOVER (0..1).
     mpc_thr_hover: float | None = Field(None, gt=0.0, lt=1.0)
+    mpc_use_hte: bool = Field(True, description="MPC_USE_HTE: learn the hover thrust in flight")
+    hte: HoverThrustParams = Field(default_factory=HoverThrustParams)
 
 
 def constrain_xy(v0: np.ndarray, v1: np.ndarray, max_norm: float) -> np.ndarray:
@@ -106,11 +115,18 @@ class Px4PositionControl(PositionLaw):
         self.tilt_max = min(math.radians(g.mpc_tiltmax_air_deg), limits.tilt_max_rad)
         # PX4 uses MPC_TILTMAX_LND until the land detector reports "in air"
         self.tilt_max_takeoff = min(self.tilt_max, self.limits_takeoff.tilt_max_rad)
-        self.hover_thrust = (g.mpc_thr_hover if g.mpc_thr_hover is not None
-                             else limits.mass_kg * GRAVITY / limits.thrust_max_n)
+        self.hover_thrust_initial = (g.mpc_thr_hover if g.mpc_thr_hover is not None
+                                     else limits.mass_kg * GRAVITY / limits.thrust_max_n)
+        self.hte = (HoverThrustEstimator(self.hover_thrust_initial, g.hte) if g.mpc_use_hte
+                    else None)
+        self.hover_thrust = self.hover_thrust_initial
         self.reset()
 
     def reset(self) -> None:
+        """The loop's states. The hover thrust in use and its estimator are kept, as PX4 keeps
+        them across mode switches; the estimator starts over whenever the vehicle is not in the
+        air (PX4: disarmed), while the last learnt value stays in use until a new one is valid."""
+        self._thrust_up_lpf: float | None = None
         self.vel_int = np.zeros(3)
         self._vel_prev: np.ndarray | None = None
         self.vel_dot = np.zeros(3)
@@ -132,6 +148,25 @@ class Px4PositionControl(PositionLaw):
         self.vel_dot = self.vel_dot + dt / (dt + rc) * (raw - self.vel_dot)
         return self.vel_dot
 
+    def _learn_hover_thrust(self, state: VehicleState, vel_dot: np.ndarray, dt: float,
+                            in_air: bool) -> None:
+        """Feed the estimator the vertical thrust the last setpoint asked for (along the body
+        z axis the vehicle has now) and take its estimate once valid."""
+        q = np.asarray(state.q, float)
+        r33 = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])
+        thrust_up = float(np.linalg.norm(self.thr_sp)) * r33
+        a = dt / (dt + 1.0 / (2.0 * math.pi * self.gains.mpc_veld_lp_hz))
+        prev = self._thrust_up_lpf
+        self._thrust_up_lpf = thrust_up if prev is None else prev + a * (thrust_up - prev)
+        if not in_air:
+            self.hte.reset()
+            return
+        if self.hte.update(float(vel_dot[2]), self._thrust_up_lpf, state.vel, dt, state.t):
+            h_old, h_new = self.hover_thrust, self.hte.hover_thrust
+            # the same thrust with the new hover thrust: move the integrator by the difference
+            self.vel_int[2] += (self.acc_sp[2] + GRAVITY) * h_old / h_new - GRAVITY - self.acc_sp[2]
+            self.hover_thrust = h_new
+
     def update(self, state: VehicleState, ref: Reference, dt: float) -> AttitudeThrust:
         check_update_args(state, ref, dt)
         g = self.gains
@@ -140,6 +175,8 @@ class Px4PositionControl(PositionLaw):
         vel_dot = self._velocity_derivative(vel, dt)
         low = self.taking_off(state)
         tilt_max = self.tilt_max_takeoff if low else self.tilt_max
+        if self.hte is not None:
+            self._learn_hover_thrust(state, vel_dot, dt, self.integration_enabled and not low)
 
         # 1. P position control with velocity feed-forward and velocity limits.
         vel_sp_pos = self.kp_pos * (np.asarray(ref.pos, float) - pos)
