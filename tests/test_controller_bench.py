@@ -132,3 +132,36 @@ def test_autopilot_trajectories_are_smooth_with_a_scored_part(name, speed):
     if speed is not None:
         assert np.allclose(v, speed, atol=1e-6)
     assert np.all(np.isclose(s["pos"][:, 2], 15.0, atol=3.01))
+
+
+def test_segment_rmse_scores_only_the_named_segments():
+    from services.controller.metrics import segment_rmse
+    traj, scored = autopilot_trajectories()["circle"]
+    t = np.arange(0.0, traj.duration, 0.02)
+    ref = np.array([traj(x).pos for x in t])
+    pos = ref.copy()
+    ramp = np.array([traj.segment_at(x) not in scored for x in t])
+    pos[ramp, 0] += 5.0                       # errors in the ramps are not scored
+    pos[~ramp, 1] += 0.3
+    r = segment_rmse(t, ref, pos, traj, scored)
+    assert r["rmse_xyz"] == [0.0, 0.3, 0.0] and r["rmse_3d"] == 0.3
+    assert r["samples"] == int((~ramp).sum())
+    with pytest.raises(ValueError, match="no samples"):
+        segment_rmse(t, ref, pos, traj, ("nothing",))
+
+
+def test_trajectory_bench_on_the_sim_and_its_fidelity_ratios():
+    from sar_app.bench.tracking import fidelity, run_trajectory_bench
+    res = run_trajectory_bench(["circle"], ("sfthosmc", "pid"))
+    c = res["trajectories"]["circle"]
+    assert c["sfthosmc"]["samples"] > 500 and c["sfthosmc"]["rate_hz"] == pytest.approx(50, abs=1)
+    # nominal profile: perfect sensors, the estimate is the truth
+    assert c["pid"]["rmse_3d"] == c["pid"]["truth"]["rmse_3d"]
+    assert c["sfthosmc"]["rmse_3d"] < c["pid"]["rmse_3d"]
+    sitl = {"trajectories": {"circle": {"px4": {"rmse_3d": 2 * c["pid"]["rmse_3d"]},
+                                        "pid": {"rmse_3d": c["pid"]["rmse_3d"]},
+                                        "sfthosmc": {"error": "did not reach the start point"}}}}
+    f = fidelity(sitl, res)["circle"]
+    assert f == {"pid_vs_px4": 0.5, "pid": 1.0}
+    with pytest.raises(ValueError, match="unknown trajectory"):
+        run_trajectory_bench(["spiral"])

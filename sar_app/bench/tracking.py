@@ -137,6 +137,86 @@ def run_tracking_bench(scenario: str = "outdoor", seeds: int = 5, airframe: str 
     return out
 
 
+SETTLE_S = 4.0   # as the PX4 sortie (tracking_autopilot.SETTLE_S): hover at the start first
+TRAJECTORY_CONTROL_HZ = 50.0   # the PX4 sortie's setpoint rate
+
+
+def run_trajectory_bench(trajectories=None, laws: tuple[str, ...] = ("sfthosmc", "pid"),
+                         scenario: str = "nominal", airframe: str = "px4_sih_quadx",
+                         seeds: int = 1, cfg: ControllerConfig | None = None,
+                         control_hz: float = TRAJECTORY_CONTROL_HZ) -> dict:
+    """The trajectories `sar bench tracking --autopilot` flies through PX4, flown on the sim the
+    same way: from a hover at the first point (SETTLE_S), at the sortie's setpoint rate, RMSE
+    over the same constant-speed segments (services.controller.metrics.segment_rmse) of the
+    position the law saw (on PX4, its estimate; `truth` beside). On the sim, PX4's own position
+    controller is the PID replica: the sim's PX4-like autopilot flies the same code."""
+    from services.controller.trajectories import autopilot_trajectories
+    from services.controller.metrics import segment_rmse
+    from services.shared import airframes as af_mod
+    from services.sim.lockstep import simulate
+    from services.sim.quadrotor import Quadrotor
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; choose one of {', '.join(SCENARIOS)}")
+    if airframe not in AIRFRAMES:
+        raise ValueError(f"unknown airframe {airframe!r}; choose one of {', '.join(AIRFRAMES)}")
+    cfg = cfg or ControllerConfig()
+    trajs = autopilot_trajectories()
+    names = list(trajectories or trajs)
+    for n in names:
+        if n not in trajs:
+            raise ValueError(f"unknown trajectory {n!r}; choose from {', '.join(trajs)}")
+    for name in laws:
+        if name not in LAW_NAMES:
+            raise ValueError(f"unknown law {name!r}; choose from {', '.join(LAW_NAMES)}")
+    out: dict = {"scenario": scenario, "airframe": airframe, "seeds": seeds,
+                 "control_hz": control_hz, "trajectories": {}}
+    for tname in names:
+        traj, scored = trajs[tname]
+
+        def reference(t, traj=traj):
+            return traj(max(t - SETTLE_S, 0.0))
+        res = {}
+        for law_name in laws:
+            runs = []
+            for seed in range(seeds):
+                quad = Quadrotor(getattr(af_mod, airframe)(), seed=seed, disturbances=scenario)
+                quad.reset(traj(0.0).pos, traj(0.0).yaw, airborne=True)
+                law = make_law(law_name, quad.limits, cfg)
+                log = simulate(quad, law, reference, SETTLE_S + traj.duration,
+                               control_hz=control_hz)
+                tl = log.t - log.t[0] - SETTLE_S
+                flying = tl >= 0.0
+                est = segment_rmse(tl[flying], log.ref_pos[flying], log.meas_pos[flying], traj,
+                                   scored)
+                est["truth"] = segment_rmse(tl[flying], log.ref_pos[flying], log.pos[flying],
+                                            traj, scored)
+                runs.append(est)
+            res[law_name] = runs[0] if seeds == 1 else {
+                "rmse_3d": round(float(np.mean([r["rmse_3d"] for r in runs])), 3),
+                "rmse_xyz": np.round(np.mean([r["rmse_xyz"] for r in runs], axis=0), 3).tolist(),
+                "truth_rmse_3d": round(float(np.mean([r["truth"]["rmse_3d"] for r in runs])), 3),
+                "per_seed": [r["rmse_3d"] for r in runs]}
+        out["trajectories"][tname] = res
+    return out
+
+
+def fidelity(sitl: dict, sim: dict) -> dict:
+    """Per trajectory: the sim's figure over PX4 SITL's. `pid_vs_px4`: the PID replica on the
+    sim against PX4's own position controller on SITL (the issue's 20 % target); `pid`,
+    `sfthosmc`: each law on the sim against the same law flown through PX4."""
+    out = {}
+    for tname, s in sim["trajectories"].items():
+        p = sitl["trajectories"].get(tname, {})
+        r = {}
+        if "pid" in s and "rmse_3d" in p.get("px4", {}):
+            r["pid_vs_px4"] = round(s["pid"]["rmse_3d"] / p["px4"]["rmse_3d"], 3)
+        for law in ("pid", "sfthosmc", "smc"):
+            if law in s and "rmse_3d" in p.get(law, {}):
+                r[law] = round(s[law]["rmse_3d"] / p[law]["rmse_3d"], 3)
+        out[tname] = r
+    return out
+
+
 def format_table(res: dict) -> str:
     lines = [f"tracking bench: scenario={res['scenario']} seeds={res['seeds']} (means over seeds; "
              "metrics on true position)"]
@@ -206,21 +286,43 @@ def write_plots(logs: dict[str, dict], out_dir: Path, scenario: str) -> list[Pat
 
 def cmd_tracking(args: argparse.Namespace) -> int:
     from sar_app.cli import config_from_args
+    trajectories = [t for t in args.trajectories.split(",") if t] or None
+    controllers = tuple(c for c in args.controllers.split(",") if c)
     if args.autopilot:
         from sar_app.bench import tracking_autopilot as ta
         quiet = (lambda *_: None) if args.json else print
-        res = ta.run(args.autopilot, controllers=tuple(args.controllers.split(",")),
-                     trajectories=[t for t in args.trajectories.split(",") if t] or None,
-                     airframe=args.airframe if args.airframe != "f450_jetson" else "px4_sih_quadx",
-                     say=quiet)
+        airframe = args.airframe if args.airframe != "f450_jetson" else "px4_sih_quadx"
+        res = ta.run(args.autopilot, controllers=controllers, trajectories=trajectories,
+                     airframe=airframe, say=quiet)
+        # the same trajectories on the sim, side by side: how far the sim's PX4 is from this one
+        res["sim"] = run_trajectory_bench(trajectories, tuple(c for c in controllers
+                                                              if c in LAW_NAMES),
+                                          airframe=airframe)
+        res["fidelity"] = fidelity(res, res["sim"])
         print(json.dumps(res) if args.json else ta.format_table(res))
         return 0
     cfg = config_from_args(args).controller
+    if trajectories:
+        res = run_trajectory_bench(trajectories, tuple(c for c in controllers if c != "px4"),
+                                   scenario=args.scenario, airframe=args.airframe,
+                                   seeds=args.seeds, cfg=cfg)
+        print(json.dumps(res) if args.json else format_trajectory_table(res))
+        return 0
     res = run_tracking_bench(scenario=args.scenario, seeds=args.seeds, airframe=args.airframe,
                              cfg=cfg, plots_dir=args.plots)
     res.pop("_detail", None)
     print(json.dumps(res) if args.json else format_table(res))
     return 0
+
+
+def format_trajectory_table(res: dict) -> str:
+    laws = sorted({c for r in res["trajectories"].values() for c in r})
+    lines = [f"trajectories on the sim ({res['airframe']}, {res['scenario']}, "
+             f"{res['control_hz']:g} Hz; RMSE 3D over the constant-speed part, m)",
+             f"{'trajectory':10s} " + " ".join(f"{c:>9s}" for c in laws)]
+    for name, r in res["trajectories"].items():
+        lines.append(f"{name:10s} " + " ".join(f"{r[c]['rmse_3d']:9.3f}" for c in laws))
+    return "\n".join(lines)
 
 
 def cmd_control_rate(args: argparse.Namespace) -> int:
@@ -271,9 +373,12 @@ def add_commands(sub, bench) -> None:
                    "(e.g. udpin:0.0.0.0:14540 for `sar px4 sitl`): sar_app/bench/"
                    "tracking_autopilot.py; the airframe defaults to px4_sih_quadx")
     p.add_argument("--controllers", default="sfthosmc,pid,px4",
-                   help="with --autopilot: laws and/or px4 (its own position controller)")
-    p.add_argument("--trajectories", default="", help="with --autopilot: paper,circle,figure8,"
-                   "lawnmower (default: all)")
+                   help="with --autopilot or --trajectories: laws and/or px4 (PX4's own position "
+                   "controller; on the sim that is the PID replica)")
+    p.add_argument("--trajectories", default="", help="paper,circle,figure8,lawnmower: the "
+                   "sortie --autopilot flies (default there: all); without --autopilot, the same "
+                   "trajectories on the sim, scored the same way (try --airframe px4_sih_quadx "
+                   "--scenario nominal --seeds 1)")
     add_common_run_args(p)
     p.set_defaults(func=cmd_tracking)
 

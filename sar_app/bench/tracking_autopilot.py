@@ -24,6 +24,7 @@ from services.common.flight import Reference
 from services.common.messages import AttitudeSetpointMsg, VehicleStateMsg
 from services.controller.config import ControllerConfig
 from services.controller.laws import make_law
+from services.controller.metrics import segment_rmse
 from services.controller.service import state_from_msg
 from services.controller.trajectories import autopilot_trajectories
 
@@ -108,13 +109,7 @@ def _fly(link: _Link, controller: str, traj, offset: np.ndarray, limits, cfg) ->
 
 
 def _rmse(rows: np.ndarray, traj, names: tuple[str, ...]) -> dict:
-    keep = np.array([traj.segment_at(t) in names for t in rows[:, 0]])
-    e = rows[keep, 4:7] - rows[keep, 1:4]
-    return {"rmse_xyz": [round(float(v), 3) for v in np.sqrt((e**2).mean(axis=0))],
-            "rmse_3d": round(float(np.sqrt((e**2).sum(axis=1).mean())), 3),
-            "max_err_m": round(float(np.linalg.norm(e, axis=1).max()), 3),
-            "samples": int(keep.sum()),
-            "rate_hz": round(float(len(rows) / max(rows[-1, 0] - rows[0, 0], 1e-9)), 1)}
+    return segment_rmse(rows[:, 0], rows[:, 1:4], rows[:, 4:7], traj, names)
 
 
 def run(connection: str, controllers=CONTROLLERS, trajectories=None, altitude_m: float = 15.0,
@@ -187,5 +182,10 @@ def format_table(res: dict) -> str:
         lines.append(f"{name:10s} " + " ".join(
             f"{r[c]['rmse_3d']:9.3f}" if c in r and "rmse_3d" in r[c] else f"{'-':>9s}"
             for c in ctrls))
+    for name, r in res.get("sim", {}).get("trajectories", {}).items():
+        lines.append(f"{name + ' sim':14s} " + "  ".join(f"{c} {v['rmse_3d']:.3f}"
+                                                      for c, v in r.items()))
+    for name, r in res.get("fidelity", {}).items():
+        lines.append(f"{name + ' sim/PX4':14s} " + "  ".join(f"{k} {v:.2f}" for k, v in r.items()))
     return "\n".join(lines)
 

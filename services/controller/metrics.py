@@ -50,6 +50,23 @@ def tracking_metrics(t, pos, ref_pos, acc_cmd, saturated, *, settle_s: float = 0
     }
 
 
+def segment_rmse(t, ref_pos, pos, traj, names) -> dict:
+    """RMSE per axis and 3D of pos against ref_pos over the samples whose trajectory segment
+    (`traj.segment_at(t)`, t on the trajectory's own clock) is one of `names`: the
+    constant-speed part both tracking benches score, through PX4 and on the sim."""
+    t = np.asarray(t, float)
+    pos, ref_pos = np.asarray(pos, float), np.asarray(ref_pos, float)
+    keep = np.array([traj.segment_at(x) in names for x in t], dtype=bool)
+    if not keep.any():
+        raise ValueError(f"no samples in the segments {tuple(names)}")
+    e = pos[keep] - ref_pos[keep]
+    return {"rmse_xyz": [round(float(v), 3) for v in np.sqrt((e ** 2).mean(axis=0))],
+            "rmse_3d": round(float(np.sqrt((e ** 2).sum(axis=1).mean())), 3),
+            "max_err_m": round(float(np.linalg.norm(e, axis=1).max()), 3),
+            "samples": int(keep.sum()),
+            "rate_hz": round(float(len(t) / max(t[-1] - t[0], 1e-9)), 1)}
+
+
 def log_metrics(log, **kw) -> dict:
     """tracking_metrics on a flight log (dict from plant.fly or the sim's FlightLog)."""
     return tracking_metrics(
