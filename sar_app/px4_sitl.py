@@ -204,7 +204,9 @@ def fly_mission(px4_binary: Path, work: Path, area_m: tuple[float, float] = (40.
     with Px4Sitl(px4_binary, log_path=work / "px4.log") as px4:
         sets = [f"ground_station.port={gs_port}", f'bus.connect=["{ep}"]',
                 f'bus.router_listen=["{ep}"]', f'ground_station.db_path="{work / "gs.sqlite3"}"',
-                f'run.log_dir="{work / "logs"}"']
+                f'run.log_dir="{work / "logs"}"',
+                # the controller's nominal model (mass, limits, drag) is SIH's quadrotor
+                'sim.airframe="px4_sih_quadx"']
         cmd = [sys.executable, "-m", "sar_app.cli", "up", "--speed", "1",
                "--autopilot", OFFBOARD_CONNECTION] + [a for s in sets for a in ("--set", s)]
         up = subprocess.Popen(cmd, cwd=REPO, stdout=open(work / "sar-up.log", "w"),

@@ -142,3 +142,29 @@ def test_finite_time_convergence_on_the_simulator():
     err = np.linalg.norm(log.pos - target, axis=1)
     t_in = _first_entry_and_stay(log.t - log.t[0], err, 0.05)
     assert t_in < 10.0, f"entered the 5 cm ball for good only at {t_in}"
+
+
+def test_d_hat_is_the_nominal_drag_at_the_reference_velocity():
+    """On the reference (zero error, fresh law) F_d is xi_d_ddot minus d_hat, where d_hat is the
+    airframe's drag at the reference velocity; off, F_d is xi_d_ddot alone."""
+    lim = VehicleLimits(mass_kg=2.0, thrust_max_n=60.0, thrust_min_n=2.0,
+                        drag_lin=(1.0, 1.0, 0.5), drag_quad=(0.1, 0.1, 0.0))
+    v = np.array([4.0, -2.0, 1.0])
+    ref = Reference(t=0.0, pos=np.zeros(3), vel=v, acc=np.array([0.5, 0.0, 0.0]))
+    st = VehicleState(t=0.0, pos=np.zeros(3), vel=v.copy())
+    f = Sfthosmc(lim).desired_acceleration(st, ref, 0.01)
+    drag = -(np.array([1.0, 1.0, 0.5]) * v + np.array([0.1, 0.1, 0.0]) * np.abs(v) * v) / 2.0
+    assert np.allclose(lim.drag_acceleration(v), drag)
+    assert np.allclose(f, ref.acc - drag)
+    off = Sfthosmc(lim, SfthosmcGains(drag_feedforward=False)).desired_acceleration(st, ref, 0.01)
+    assert np.allclose(off, ref.acc)
+
+
+def test_d_hat_removes_most_of_the_drag_error_on_the_sih_airframe():
+    """PX4 SIH's 1 N/(m/s) drag on 1 kg dominates the figure-8's error; d_hat takes it out."""
+    from sar_app.bench.tracking import run_trajectory_bench
+    from services.controller.config import ControllerConfig
+    with_ff = run_trajectory_bench(["figure8"], ("sfthosmc",))["trajectories"]["figure8"]
+    cfg = ControllerConfig(sfthosmc=SfthosmcGains(drag_feedforward=False))
+    without = run_trajectory_bench(["figure8"], ("sfthosmc",), cfg=cfg)["trajectories"]["figure8"]
+    assert with_ff["sfthosmc"]["rmse_3d"] < 0.25 * without["sfthosmc"]["rmse_3d"]

@@ -82,7 +82,8 @@ def fly_one(law_name: str, scenario: str, seed: int, airframe: str, cfg: Control
 
 def run_tracking_bench(scenario: str = "outdoor", seeds: int = 5, airframe: str = "f450_jetson",
                        cfg: ControllerConfig | None = None, plots_dir: str | None = None,
-                       laws: tuple[str, ...] = LAW_NAMES, duration_s: float | None = None) -> dict:
+                       laws: tuple[str, ...] = LAW_NAMES, duration_s: float | None = None,
+                       first_seed: int = 0) -> dict:
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; choose one of {', '.join(SCENARIOS)}")
     if airframe not in AIRFRAMES:
@@ -104,9 +105,9 @@ def run_tracking_bench(scenario: str = "outdoor", seeds: int = 5, airframe: str 
     first_logs: dict[str, dict] = {}
     for name in laws:
         runs, binds = [], []
-        for seed in range(seeds):
+        for seed in range(first_seed, first_seed + seeds):
             log = fly_one(name, scenario, seed, airframe, cfg, ref, duration)
-            if seed == 0:
+            if seed == first_seed:
                 first_logs[name] = log
             if "binding" in log:
                 binds.append(log.pop("binding"))
@@ -124,7 +125,7 @@ def run_tracking_bench(scenario: str = "outdoor", seeds: int = 5, airframe: str 
         if name == "sfthosmc":
             m["u_bound_axis"] = bound.tolist()
         per_law[name] = m
-    out = {"scenario": scenario, "seeds": seeds,
+    out = {"scenario": scenario, "seeds": seeds, "first_seed": first_seed,
            "laws": {k: {f: v[f] for f in ("rmse", "ise", "max_err", "iadu", "sat_frac", "u_max",
                                           "u_bound", "sat_binding")}
                     for k, v in per_law.items()}}
@@ -144,7 +145,7 @@ TRAJECTORY_CONTROL_HZ = 50.0   # the PX4 sortie's setpoint rate
 def run_trajectory_bench(trajectories=None, laws: tuple[str, ...] = ("sfthosmc", "pid"),
                          scenario: str = "nominal", airframe: str = "px4_sih_quadx",
                          seeds: int = 1, cfg: ControllerConfig | None = None,
-                         control_hz: float = TRAJECTORY_CONTROL_HZ) -> dict:
+                         control_hz: float = TRAJECTORY_CONTROL_HZ, first_seed: int = 0) -> dict:
     """The trajectories `sar bench tracking --autopilot` flies through PX4, flown on the sim the
     same way: from a hover at the first point (SETTLE_S), at the sortie's setpoint rate, RMSE
     over the same constant-speed segments (services.controller.metrics.segment_rmse) of the
@@ -169,6 +170,7 @@ def run_trajectory_bench(trajectories=None, laws: tuple[str, ...] = ("sfthosmc",
         if name not in LAW_NAMES:
             raise ValueError(f"unknown law {name!r}; choose from {', '.join(LAW_NAMES)}")
     out: dict = {"scenario": scenario, "airframe": airframe, "seeds": seeds,
+                 "first_seed": first_seed,
                  "control_hz": control_hz, "trajectories": {}}
     for tname in names:
         traj, scored = trajs[tname]
@@ -178,7 +180,7 @@ def run_trajectory_bench(trajectories=None, laws: tuple[str, ...] = ("sfthosmc",
         res = {}
         for law_name in laws:
             runs = []
-            for seed in range(seeds):
+            for seed in range(first_seed, first_seed + seeds):
                 quad = Quadrotor(getattr(af_mod, airframe)(), seed=seed, disturbances=scenario)
                 quad.reset(traj(0.0).pos, traj(0.0).yaw, airborne=True)
                 law = make_law(law_name, quad.limits, cfg)
@@ -305,11 +307,11 @@ def cmd_tracking(args: argparse.Namespace) -> int:
     if trajectories:
         res = run_trajectory_bench(trajectories, tuple(c for c in controllers if c != "px4"),
                                    scenario=args.scenario, airframe=args.airframe,
-                                   seeds=args.seeds, cfg=cfg)
+                                   seeds=args.seeds, cfg=cfg, first_seed=args.first_seed)
         print(json.dumps(res) if args.json else format_trajectory_table(res))
         return 0
     res = run_tracking_bench(scenario=args.scenario, seeds=args.seeds, airframe=args.airframe,
-                             cfg=cfg, plots_dir=args.plots)
+                             cfg=cfg, plots_dir=args.plots, first_seed=args.first_seed)
     res.pop("_detail", None)
     print(json.dumps(res) if args.json else format_table(res))
     return 0
@@ -366,6 +368,9 @@ def add_commands(sub, bench) -> None:
                                           "trajectory under identical seeds (Table 1)")
     p.add_argument("--scenario", choices=["nominal", "outdoor"], default="outdoor")
     p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="seeds first-seed .. first-seed + seeds - 1; Table 1 reports 0-4, gains "
+                   "are chosen on 100 and up")
     p.add_argument("--airframe", choices=["f450_jetson", "px4_sih_quadx"], default="f450_jetson")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p.add_argument("--plots", metavar="DIR", help="write PNGs like the paper's Figs. 5-7 here")

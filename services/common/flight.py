@@ -55,8 +55,18 @@ class AttitudeThrust:
 @dataclass(frozen=True)
 class VehicleLimits:
     """Physical limits every law honours the same way: max total thrust [N], min thrust [N]
-    (PX4 MPC_THR_MIN scaled), tilt limit [rad] (MPC_TILTMAX_AIR)."""
+    (PX4 MPC_THR_MIN scaled), tilt limit [rad] (MPC_TILTMAX_AIR); and what the laws may know of
+    the nominal airframe: its mass and its drag per axis (linear [N/(m/s)], quadratic
+    [N/(m/s)^2], against the air), which a law may use as a disturbance estimate."""
     mass_kg: float
     thrust_max_n: float
     thrust_min_n: float
     tilt_max_rad: float = np.deg2rad(45.0)
+    drag_lin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    drag_quad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def drag_acceleration(self, vel) -> np.ndarray:
+        """The nominal drag's acceleration [m/s^2] at air-relative velocity vel (opposes it)."""
+        v = np.asarray(vel, float)
+        return -(np.asarray(self.drag_lin) * v + np.asarray(self.drag_quad) * np.abs(v) * v) \
+            / self.mass_kg

@@ -48,6 +48,8 @@ class SfthosmcGains(BaseModel):
     # every axis of `sar bench tracking --scenario outdoor --seeds 5`
     # (see services/controller/sfthosmc.py).
     time_scale: float = Field(2.0, gt=0.0, le=10.0)
+    # eq. 15's d_hat: the nominal airframe's drag at the reference velocity (sfthosmc.py)
+    drag_feedforward: bool = True
     # Anti-windup: "freeze" stops the surface integral and w on the axes whose command the
     # physical limiter cut (and everything on the ground); "none" integrates regardless.
     anti_windup: Literal["freeze", "none"] = "freeze"

@@ -6,7 +6,13 @@ in shared/paper/CONTROL-NOTES.md. Per axis xi in {x, y, z} (ENU, z up):
          a1 = alpha/(2 - alpha),  a2 = alpha
     u_r = -k1 sat_eps2(sig(s)^(1/2)) + w                                      (eq. 10, stabilising sign)
     w_dot = -k2 sign(s) - k3 w                                                (eq. 11 = eq. 16 fixed)
-    F_d = xi_d_ddot - l1 sat_eps1(sig(e1)^a1) - l2 sat_eps1(sig(e2)^a2) + u_r (eq. 14-15, no d_hat)
+    F_d = xi_d_ddot - l1 sat_eps1(sig(e1)^a1) - l2 sat_eps1(sig(e2)^a2) + u_r - d_hat (eq. 14-15)
+
+d_hat (`drag_feedforward`, on by default): the nominal airframe's drag (VehicleLimits.drag_lin,
+drag_quad, per unit mass) at the reference velocity, a feed-forward of the acceleration the
+airframe loses to drag while following the reference in still air. Wind and drag-model errors
+are left to the sliding terms. PX4's position controller (and its replica, the PID baseline)
+has no drag model.
 
 F_d then goes through the shared limiter and extraction (services.controller.laws).
 
@@ -92,7 +98,9 @@ class Sfthosmc(PositionLaw):
         self.bind_counts["e2"] += np.abs(e2) ** self.alpha2 >= g.eps1
         self.bind_counts["s"] += np.sqrt(np.abs(self.s)) >= g.eps2
         self._sigma_rate = surf
-        return np.asarray(ref.acc, float) - surf + u_r                   # eq. 15
+        d_hat = (self.limits.drag_acceleration(ref.vel) if g.drag_feedforward
+                 else np.zeros(3))
+        return np.asarray(ref.acc, float) - surf + u_r - d_hat           # eq. 15
 
     def after_limits(self, sat_axes: np.ndarray, dt: float) -> None:
         self.bind_counts["limiter"] += np.asarray(sat_axes, bool)

@@ -109,7 +109,8 @@ class Airframe:
             raise ValueError(f"tilt_max_deg must be in (0, 90), got {tilt_max_deg}")
         return VehicleLimits(mass_kg=self.mass_kg, thrust_max_n=self.thrust_max_n,
                              thrust_min_n=thr_min * self.thrust_max_n,
-                             tilt_max_rad=math.radians(tilt_max_deg))
+                             tilt_max_rad=math.radians(tilt_max_deg),
+                             drag_lin=tuple(self.drag_lin), drag_quad=tuple(self.drag_quad))
 
     def perturbed(self, mass_factor: float = 1.0, inertia_factor: float = 1.0) -> "Airframe":
         """The 'true' airframe under model uncertainty (e.g. an undeclared payload)."""
