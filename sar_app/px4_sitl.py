@@ -261,6 +261,8 @@ def fly_mission(px4_binary: Path, work: Path, area_m: tuple[float, float] = (40.
     home = next((e[0] for e in out["events"] if "-> LAND (home reached)" in e[2]), None)
     down = next((e[0] for e in out["events"] if "landed and disarmed" in e[2]), None)
     out["home_to_disarmed_s"] = round(down - home, 1) if home is not None and down else None
+    up_at = next((e[0] for e in out["events"] if "-> TAKEOFF" in e[2]), None)
+    out["flight_s"] = round(down - up_at, 1) if up_at is not None and down else None
     out["controller_silent"] = sum("controller silent" in t for t in texts)
     out["persons_found"] = sum(" found by " in t for t in texts)
     return out

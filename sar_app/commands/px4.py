@@ -56,7 +56,8 @@ def _mission(args: argparse.Namespace) -> int:
     else:
         print(f"complete {r['complete']}, states {' '.join(r['states'])}, persons found "
               f"{r['persons_found']}, home to disarmed {r['home_to_disarmed_s']} s, controller "
-              f"silent {r['controller_silent']}, wall {r.get('wall_s')} s")
+              f"silent {r['controller_silent']}, flight (take-off to disarmed) {r.get('flight_s')} s, "
+              f"wall {r.get('wall_s')} s")
     return 0 if r["complete"] else 1
 
 

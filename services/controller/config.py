@@ -44,9 +44,8 @@ class SfthosmcGains(BaseModel):
     # k3/kappa. Default 2, not the paper's 1: with the printed gains (time_scale = 1, still
     # selectable: `--set controller.sfthosmc.time_scale=1`) the loop limit-cycles in hover at
     # about +-0.3 m behind PX4's default attitude loop (MC_ROLL_P 6.5, ~0.15 s lag, unmodelled
-    # by the law); at 2 the cycle shrinks to +-1.6 cm and SFTHOSMC beats the PX4-PID replica on
-    # every axis of `sar bench tracking --scenario outdoor --seeds 5`
-    # (see services/controller/sfthosmc.py).
+    # by the law). Chosen on the outdoor seeds 100-104, which Table 1 does not report (README,
+    # "what is tuned on what"; see services/controller/sfthosmc.py).
     time_scale: float = Field(2.0, gt=0.0, le=10.0)
     # eq. 15's d_hat: the nominal airframe's drag at the reference velocity (sfthosmc.py)
     drag_feedforward: bool = True
