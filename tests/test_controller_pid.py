@@ -111,3 +111,23 @@ def test_gains_come_from_config():
     lim = PointMassQuad().limits
     law = Px4PositionControl(lim, PidGains(mpc_xy_p=0.5, mpc_tiltmax_air_deg=30.0))
     assert law.kp_pos[0] == 0.5 and law.tilt_max == pytest.approx(math.radians(30))
+
+
+def test_gain_scale_is_p_times_c_and_i_times_c_squared():
+    from services.common.flight import Reference, VehicleState
+    from services.shared.airframes import f450_jetson
+    from services.shared.px4_pid import PidGains, Px4PositionControl
+    lim = f450_jetson().limits()
+    g = PidGains()
+    explicit = PidGains(mpc_xy_p=2 * g.mpc_xy_p, mpc_z_p=2 * g.mpc_z_p,
+                        mpc_xy_vel_p_acc=2 * g.mpc_xy_vel_p_acc,
+                        mpc_z_vel_p_acc=2 * g.mpc_z_vel_p_acc,
+                        mpc_xy_vel_i_acc=4 * g.mpc_xy_vel_i_acc,
+                        mpc_z_vel_i_acc=4 * g.mpc_z_vel_i_acc)
+    a = Px4PositionControl(lim, PidGains(gain_scale=2.0))
+    b = Px4PositionControl(lim, explicit)
+    for k in range(50):
+        st = VehicleState(t=0.01 * k, pos=np.array([0.3, -0.2, 10.0]), vel=np.array([0.1, 0, 0]))
+        ref = Reference(t=0.01 * k, pos=np.array([0.0, 0.0, 10.5]))
+        sa, sb = a.update(st, ref, 0.01), b.update(st, ref, 0.01)
+        assert sa.thrust_n == pytest.approx(sb.thrust_n) and np.allclose(sa.q_d, sb.q_d)

@@ -46,11 +46,13 @@ def test_tracking_through_px4_sfthosmc_beats_px4s_own_position_controller(tmp_pa
     from sar_app.bench import tracking_autopilot as ta
     from sar_app.px4_sitl import OFFBOARD_CONNECTION, Px4Sitl
     with Px4Sitl(_px4(), log_path=tmp_path / "px4.log"):
+        # the median of three flights: PX4's estimator makes flights of one trajectory differ
         res = ta.run(OFFBOARD_CONNECTION, controllers=("sfthosmc", "px4"),
-                     trajectories=["circle"], say=lambda *_: None)
+                     trajectories=["circle"], say=lambda *_: None, repeats=3)
     circle = res["trajectories"]["circle"]
     assert res["landed_disarmed"], res
     for c in ("sfthosmc", "px4"):
         assert circle[c]["samples"] > 500 and circle[c]["rate_hz"] > 40, circle[c]
+    assert len(circle["sfthosmc"]["runs"]) == 3, circle
     assert circle["sfthosmc"]["rmse_3d"] <= 0.3, circle
     assert circle["sfthosmc"]["rmse_3d"] < circle["px4"]["rmse_3d"], circle

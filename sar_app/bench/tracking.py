@@ -290,20 +290,20 @@ def cmd_tracking(args: argparse.Namespace) -> int:
     from sar_app.cli import config_from_args
     trajectories = [t for t in args.trajectories.split(",") if t] or None
     controllers = tuple(c for c in args.controllers.split(",") if c)
+    cfg = config_from_args(args).controller
     if args.autopilot:
         from sar_app.bench import tracking_autopilot as ta
         quiet = (lambda *_: None) if args.json else print
         airframe = args.airframe if args.airframe != "f450_jetson" else "px4_sih_quadx"
         res = ta.run(args.autopilot, controllers=controllers, trajectories=trajectories,
-                     airframe=airframe, say=quiet)
+                     airframe=airframe, say=quiet, repeats=args.repeats, cfg=cfg)
         # the same trajectories on the sim, side by side: how far the sim's PX4 is from this one
         res["sim"] = run_trajectory_bench(trajectories, tuple(c for c in controllers
                                                               if c in LAW_NAMES),
-                                          airframe=airframe)
+                                          airframe=airframe, cfg=cfg)
         res["fidelity"] = fidelity(res, res["sim"])
         print(json.dumps(res) if args.json else ta.format_table(res))
         return 0
-    cfg = config_from_args(args).controller
     if trajectories:
         res = run_trajectory_bench(trajectories, tuple(c for c in controllers if c != "px4"),
                                    scenario=args.scenario, airframe=args.airframe,
@@ -384,6 +384,8 @@ def add_commands(sub, bench) -> None:
                    "sortie --autopilot flies (default there: all); without --autopilot, the same "
                    "trajectories on the sim, scored the same way (try --airframe px4_sih_quadx "
                    "--scenario nominal --seeds 1)")
+    p.add_argument("--repeats", type=int, default=1, help="with --autopilot: fly each "
+                   "trajectory and controller this many times; the median flight is reported")
     add_common_run_args(p)
     p.set_defaults(func=cmd_tracking)
 

@@ -113,13 +113,19 @@ def _rmse(rows: np.ndarray, traj, names: tuple[str, ...]) -> dict:
 
 
 def run(connection: str, controllers=CONTROLLERS, trajectories=None, altitude_m: float = 15.0,
-        airframe: str = "px4_sih_quadx", say=print) -> dict:
+        airframe: str = "px4_sih_quadx", say=print, repeats: int = 1,
+        cfg: ControllerConfig | None = None) -> dict:
+    """One sortie; with repeats > 1 each flight is flown that many times in a row and the
+    figures are the median flight's (by RMSE 3D), with every flight's RMSE 3D in `runs`: PX4
+    SITL's estimator makes two flights of the same trajectory differ."""
+    if not isinstance(repeats, int) or repeats < 1:
+        raise ValueError(f"repeats must be an integer >= 1, got {repeats!r}")
     from sar_app.config import load_config
     from services.shared.airframes import get_airframe
     af = get_airframe(airframe)
     sim = load_config(env={}).sim
     limits = af.limits(sim.thr_min, sim.tilt_max_deg)   # the controller service's (nominal)
-    cfg = ControllerConfig()
+    cfg = cfg or ControllerConfig()
     trajs = autopilot_trajectories(altitude_m)
     names = list(trajectories or trajs)
     for n in names:
@@ -131,7 +137,7 @@ def run(connection: str, controllers=CONTROLLERS, trajectories=None, altitude_m:
     link = _Link(connection, af.mass_kg, say)
     gw = link.gw.start()
     out: dict = {"connection": connection, "airframe": airframe, "control_hz": CONTROL_HZ,
-                 "trajectories": {}}
+                 "repeats": repeats, "trajectories": {}}
     try:
         if not gw.wait_connected(60):
             raise RuntimeError(f"no HEARTBEAT on {connection} within 60 s")
@@ -156,12 +162,20 @@ def run(connection: str, controllers=CONTROLLERS, trajectories=None, altitude_m:
             res = {}
             for c in controllers:
                 offset = top - np.array([0.0, 0.0, altitude_m])
-                if not _goto(link, traj(0.0).pos + offset, 90):
+                flights = []
+                for _ in range(repeats):
+                    if not _goto(link, traj(0.0).pos + offset, 90):
+                        break
+                    flights.append(_rmse(_fly(link, c, traj, offset, limits, cfg), traj, scored))
+                    say(f"{name:9s} {c:8s} RMSE 3D {flights[-1]['rmse_3d']:.3f} m, x/y/z "
+                        f"{flights[-1]['rmse_xyz']} m ({flights[-1]['rate_hz']} Hz)")
+                if not flights:
                     res[c] = {"error": "did not reach the start point"}
                     continue
-                res[c] = _rmse(_fly(link, c, traj, offset, limits, cfg), traj, scored)
-                say(f"{name:9s} {c:8s} RMSE 3D {res[c]['rmse_3d']:.3f} m, x/y/z "
-                    f"{res[c]['rmse_xyz']} m ({res[c]['rate_hz']} Hz)")
+                flights.sort(key=lambda f: f["rmse_3d"])
+                res[c] = dict(flights[(len(flights) - 1) // 2])
+                if repeats > 1:
+                    res[c]["runs"] = [f["rmse_3d"] for f in flights]
             out["trajectories"][name] = res
         _goto(link, top, 60)
         ack = gw.command("land")

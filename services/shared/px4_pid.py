@@ -63,6 +63,10 @@ class PidGains(BaseModel):
     # true value. A number: MPC_THR_HOVER (0..1).
     mpc_thr_hover: float | None = Field(None, gt=0.0, lt=1.0)
     mpc_use_hte: bool = Field(True, description="MPC_USE_HTE: learn the hover thrust in flight")
+    # Not a PX4 parameter: the tuning comparison's one knob, as SFTHOSMC's time_scale. c > 1
+    # makes the position and velocity loops c times faster with the same shape (P gains x c,
+    # I gains x c^2, D unchanged). 1 = PX4's defaults, the paper's stock-PX4 baseline.
+    gain_scale: float = Field(1.0, gt=0.0, le=10.0)
     hte: HoverThrustParams = Field(default_factory=HoverThrustParams)
 
 
@@ -105,9 +109,10 @@ class Px4PositionControl(PositionLaw):
         g = gains or PidGains()
         super().__init__(limits, g.mpc_thr_xy_marg, **takeoff)
         self.gains = g
-        self.kp_pos = np.array([g.mpc_xy_p, g.mpc_xy_p, g.mpc_z_p])
-        self.kp_vel = np.array([g.mpc_xy_vel_p_acc, g.mpc_xy_vel_p_acc, g.mpc_z_vel_p_acc])
-        self.ki_vel = np.array([g.mpc_xy_vel_i_acc, g.mpc_xy_vel_i_acc, g.mpc_z_vel_i_acc])
+        c = g.gain_scale
+        self.kp_pos = c * np.array([g.mpc_xy_p, g.mpc_xy_p, g.mpc_z_p])
+        self.kp_vel = c * np.array([g.mpc_xy_vel_p_acc, g.mpc_xy_vel_p_acc, g.mpc_z_vel_p_acc])
+        self.ki_vel = c * c * np.array([g.mpc_xy_vel_i_acc, g.mpc_xy_vel_i_acc, g.mpc_z_vel_i_acc])
         self.kd_vel = np.array([g.mpc_xy_vel_d_acc, g.mpc_xy_vel_d_acc, g.mpc_z_vel_d_acc])
         # The same physical limits as every law: PX4's parameters, never looser than the airframe.
         self.thr_max = min(g.mpc_thr_max, 1.0)
