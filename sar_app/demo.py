@@ -382,6 +382,37 @@ def _finished(rec: MissionRecord, v: str) -> bool:
     return s.state == "IDLE" and len(rec.states_seen.get(v, set()) - {"IDLE"}) > 0
 
 
+class MissionTimeLimit:
+    """When a demo mission is given up. With the wall clock: timeout_s wall seconds. In
+    lockstep the outcome does not depend on the machine, so neither may the limit: the mission
+    gets the sim time it would have had in timeout_s at its speed ceiling (x10 with none), and
+    a sim clock that stops advancing for STALL_S wall seconds ends it. A slow or loaded machine
+    then flies the same mission to the end, only slower."""
+    STALL_S = 120.0
+    NO_CEILING_FACTOR = 10.0
+
+    def __init__(self, cfg: SarConfig, timeout_s: float, wall0: float):
+        self.lockstep = cfg.run.clock == "lockstep"
+        pace = cfg.run.speed if cfg.run.speed > 0 else self.NO_CEILING_FACTOR
+        self.sim_budget_s = timeout_s * pace
+        self.deadline = wall0 + timeout_s
+        self._sim_t = 0.0
+        self._advanced_at = wall0
+        self._sim_t0: float | None = None
+
+    def sim_time(self, t: float, wall: float) -> None:
+        if t > self._sim_t:
+            self._sim_t, self._advanced_at = t, wall
+            if self._sim_t0 is None:
+                self._sim_t0 = t
+
+    def reached(self, wall: float) -> bool:
+        if not self.lockstep:
+            return wall >= self.deadline
+        used = self._sim_t - (self._sim_t0 if self._sim_t0 is not None else 0.0)
+        return used >= self.sim_budget_s or wall - self._advanced_at >= self.STALL_S
+
+
 def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = False,
                 say=print, area_m: tuple[float, float] = DEMO_AREA_M,
                 post_delay_s: float = 0.0) -> dict:
@@ -423,12 +454,14 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
             f"{area_m[1]:g} m at 15 m")
         tty = sys.stdout.isatty()
         last_print = 0.0
-        deadline = wall0 + timeout_s
-        while time.monotonic() < deadline:
+        limit = MissionTimeLimit(cfg, timeout_s, wall0)
+        while not limit.reached(time.monotonic()):
             time.sleep(0.5)
             with monitor.lock:
                 done = all(_finished(monitor.rec, v) for v in vehicles)
                 line = _progress_line(monitor.rec, vehicles, wall0)
+                limit.sim_time(max((s.stamp for s in monitor.rec.status.values()), default=0.0),
+                               time.monotonic())
             if not quiet and (tty or time.monotonic() - last_print > 10):
                 print(("\r" + line[:200]) if tty else line, end="" if tty else "\n", flush=True)
                 last_print = time.monotonic()
@@ -541,7 +574,9 @@ def add_commands(sub, bench) -> None:
     p = sub.add_parser("demo", help="fly a full simulated SAR mission and write a report")
     add_common_run_args(p)
     p.add_argument("--realtime", action="store_true", help="fly at x1 and count the ticks behind it (default: --speed 4, a ceiling)")
-    p.add_argument("--timeout", type=float, default=600.0, help="wall-clock limit [s]")
+    p.add_argument("--timeout", type=float, default=600.0,
+                   help="wall-clock limit [s]; in lockstep the sim time that buys at the speed "
+                   "ceiling, and a sim clock stalled 120 s (sar_app/demo.py MissionTimeLimit)")
     p.add_argument("--out", help="report folder (default runs/demo-seed<S>-v<N>)")
     p.add_argument("--area", help="search area W,H in metres (default 200,150; the world is "
                                   "fitted around it)")
