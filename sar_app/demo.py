@@ -341,6 +341,11 @@ mission sim time {summary['mission_time_s']} s, wall {summary['wall_s']} s.</p>
 
 
 # ---------------------------------------------------------------------------------- the run
+def _sim_time(rec: MissionRecord) -> float:
+    """The newest sim time any vehicle's mission status carried."""
+    return max((s.stamp for s in rec.status.values()), default=0.0)
+
+
 def _progress_line(rec: MissionRecord, vehicles: list[str], t0: float) -> str:
     parts = []
     for v in vehicles:
@@ -351,8 +356,7 @@ def _progress_line(rec: MissionRecord, vehicles: list[str], t0: float) -> str:
         n, total = s.lanes_done, max(s.lanes_total, 1)
         bar = "#" * int(20 * n / total) + "-" * (20 - int(20 * n / total))
         parts.append(f"{v} {s.state:8} [{bar}] {n}/{s.lanes_total} lanes {100 * s.coverage:5.1f}%")
-    sim_t = max((s.stamp for s in rec.status.values()), default=0.0)
-    return (f"sim {sim_t:6.0f}s wall {time.monotonic() - t0:5.0f}s | " + " | ".join(parts)
+    return (f"sim {_sim_time(rec):6.0f}s wall {time.monotonic() - t0:5.0f}s | " + " | ".join(parts)
             # the planner's count: verified persons, each once (not every report heard)
             + f" | persons found: {sum(s.persons_found for s in rec.status.values())}")
 
@@ -460,8 +464,7 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
             with monitor.lock:
                 done = all(_finished(monitor.rec, v) for v in vehicles)
                 line = _progress_line(monitor.rec, vehicles, wall0)
-                limit.sim_time(max((s.stamp for s in monitor.rec.status.values()), default=0.0),
-                               time.monotonic())
+                limit.sim_time(_sim_time(monitor.rec), time.monotonic())
             if not quiet and (tty or time.monotonic() - last_print > 10):
                 print(("\r" + line[:200]) if tty else line, end="" if tty else "\n", flush=True)
                 last_print = time.monotonic()

@@ -20,7 +20,8 @@ from services.controller.config import ControllerConfig
 from services.controller.laws import LAW_NAMES, make_law
 from services.controller.metrics import log_metrics, mean_metrics, rdp
 from services.controller.sfthosmc import eq17_bound
-from services.controller.trajectories import bench_trajectory
+from services.controller.trajectories import (SORTIE_CONTROL_HZ, SORTIE_SETTLE_S,
+                                              bench_trajectory)
 
 SCENARIOS = ("nominal", "outdoor")
 AIRFRAMES = ("f450_jetson", "px4_sih_quadx")
@@ -138,17 +139,13 @@ def run_tracking_bench(scenario: str = "outdoor", seeds: int = 5, airframe: str 
     return out
 
 
-SETTLE_S = 4.0   # as the PX4 sortie (tracking_autopilot.SETTLE_S): hover at the start first
-TRAJECTORY_CONTROL_HZ = 50.0   # the PX4 sortie's setpoint rate
-
-
 def run_trajectory_bench(trajectories=None, laws: tuple[str, ...] = ("sfthosmc", "pid"),
                          scenario: str = "nominal", airframe: str = "px4_sih_quadx",
                          seeds: int = 1, cfg: ControllerConfig | None = None,
-                         control_hz: float = TRAJECTORY_CONTROL_HZ, first_seed: int = 0) -> dict:
+                         control_hz: float = SORTIE_CONTROL_HZ, first_seed: int = 0) -> dict:
     """The trajectories `sar bench tracking --autopilot` flies through PX4, flown on the sim the
-    same way: from a hover at the first point (SETTLE_S), at the sortie's setpoint rate, RMSE
-    over the same constant-speed segments (services.controller.metrics.segment_rmse) of the
+    same way: from a hover at the first point (SORTIE_SETTLE_S), at the sortie's setpoint rate,
+    RMSE over the same constant-speed segments (services.controller.metrics.segment_rmse) of the
     position the law saw (on PX4, its estimate; `truth` beside). On the sim, PX4's own position
     controller is the PID replica: the sim's PX4-like autopilot flies the same code."""
     from services.controller.trajectories import autopilot_trajectories
@@ -176,7 +173,7 @@ def run_trajectory_bench(trajectories=None, laws: tuple[str, ...] = ("sfthosmc",
         traj, scored = trajs[tname]
 
         def reference(t, traj=traj):
-            return traj(max(t - SETTLE_S, 0.0))
+            return traj(max(t - SORTIE_SETTLE_S, 0.0))
         res = {}
         for law_name in laws:
             runs = []
@@ -184,9 +181,9 @@ def run_trajectory_bench(trajectories=None, laws: tuple[str, ...] = ("sfthosmc",
                 quad = Quadrotor(getattr(af_mod, airframe)(), seed=seed, disturbances=scenario)
                 quad.reset(traj(0.0).pos, traj(0.0).yaw, airborne=True)
                 law = make_law(law_name, quad.limits, cfg)
-                log = simulate(quad, law, reference, SETTLE_S + traj.duration,
+                log = simulate(quad, law, reference, SORTIE_SETTLE_S + traj.duration,
                                control_hz=control_hz)
-                tl = log.t - log.t[0] - SETTLE_S
+                tl = log.t - log.t[0] - SORTIE_SETTLE_S
                 flying = tl >= 0.0
                 est = segment_rmse(tl[flying], log.ref_pos[flying], log.meas_pos[flying], traj,
                                    scored)

@@ -26,11 +26,12 @@ from services.controller.config import ControllerConfig
 from services.controller.laws import make_law
 from services.controller.metrics import segment_rmse
 from services.controller.service import state_from_msg
-from services.controller.trajectories import autopilot_trajectories
+from services.controller.trajectories import (SORTIE_CONTROL_HZ, SORTIE_SETTLE_S,
+                                              autopilot_trajectories)
 
 CONTROLLERS = ("sfthosmc", "pid", "px4")
-CONTROL_HZ = 50.0
-SETTLE_S = 4.0
+CONTROL_HZ = SORTIE_CONTROL_HZ
+SETTLE_S = SORTIE_SETTLE_S
 ARRIVE_M = 0.5
 
 

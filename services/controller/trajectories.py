@@ -225,6 +225,12 @@ def lawnmower(start=(0.0, 0.0, 15.0), leg_m: float = 40.0, legs: int = 3, spacin
     return PiecewiseTrajectory(segs)
 
 
+# How both tracking benches fly them (through PX4 and on the sim): hover this long at the first
+# point, then send setpoints at this rate.
+SORTIE_SETTLE_S = 4.0
+SORTIE_CONTROL_HZ = 50.0
+
+
 def autopilot_trajectories(altitude_m: float = 15.0) -> dict[str, tuple[PiecewiseTrajectory,
                                                                       tuple[str, ...]]]:
     """The trajectories `sar bench tracking --autopilot` flies (each from its first point, in
