@@ -2,6 +2,8 @@
 3 m; a verified report near no person is a false alarm; a candidate the inspection never
 verified is listed apart, neither found nor a false alarm; a second report of a found person
 is a duplicate."""
+import pytest
+
 from services.common import messages as m
 from sar_app.demo import MissionRecord, score
 
@@ -69,3 +71,34 @@ def test_mission_bench_compares_every_ceiling_with_the_first_on_each_seed():
     assert got == {"seed 3, x2.5 vs x1": ["person 0 found True vs False"],
                    "seed 3, x0 vs x1": "same", "seed 4, x2.5 vs x1": "same",
                    "seed 4, x0 vs x1": "same"}
+
+
+def test_mission_bench_compares_cameras_over_the_same_seeds():
+    from sar_app.bench.mission import across_cameras, camera_sets
+
+    def run(found, frames, cpu):
+        return {"per_person": [{"found": f, "reported_xy": [1.0, 2.0] if f else None}
+                               for f in found],
+                "found": sum(found), "persons": len(found), "coverage_pct": 100.0,
+                "states": {"v0": "DONE"}, "false_alarms": 0,
+                "detector": {"v0": {"frames_processed": frames, "cpu_s": cpu}}}
+
+    runs = {("commanded", 1): run((True, True), 300, 60.0),
+            ("commanded", 2): run((True, False), 200, 40.0),
+            ("10", 1): run((True, True), 2400, 480.0),
+            ("10", 2): run((False, True), 1800, 330.0)}
+    got = across_cameras(runs, [1, 2], ["commanded", "10"])
+    assert got["commanded"]["p_find"] == 0.75 and got["10"]["p_find"] == 0.75
+    assert "persons_found_vs_first" not in got["commanded"]
+    # the same P(find) can hide different persons: seed by seed says which
+    assert got["10"]["persons_found_vs_first"] == {
+        "seed 1": "same", "seed 2": ["person 0 found True vs False",
+                                     "person 1 found False vs True"]}
+    assert got["10"]["frames_per_mission"] == 2100 and got["commanded"]["frames_per_mission"] == 250
+    assert got["10"]["frames_ratio_to_first"] == 8.4
+    assert got["10"]["detector_cpu_ratio_to_first"] == 8.1
+    assert camera_sets("commanded") == ['sim.camera.trigger="commanded"']
+    assert camera_sets("10") == ['sim.camera.trigger="interval"', "sim.camera.rate_hz=10"]
+    for bad in ("fast", "0", "500"):
+        with pytest.raises(ValueError, match="--cameras"):
+            camera_sets(bad)

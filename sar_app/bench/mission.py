@@ -2,7 +2,10 @@
 one or more speed ceilings. With several ceilings (or fleet sizes) it says whether each seed's
 mission result is the same at every one of them (the lockstep's promise, docs/ARCHITECTURE.md
 "Time"): the same persons found, reported within AGREE_M of each other, the same coverage and
-final states; and whether a fleet finds every person the single vehicle finds."""
+final states; and whether a fleet finds every person the single vehicle finds. With several
+cameras (`--cameras commanded,10`: the mission's distance trigger against a fixed 10 Hz) it flies
+each seed with each and reports what the trigger saves (frames, detector CPU) and whether P(find)
+changes, person by person."""
 from __future__ import annotations
 
 import json
@@ -43,6 +46,49 @@ def across_ceilings(runs: dict, n: int, seeds: list[int], speeds: list[float]) -
             for k in seeds for sp in speeds[1:]}
 
 
+def camera_sets(camera: str) -> list[str]:
+    """--set overrides for one --cameras entry: "commanded" (the mission's triggers: by distance
+    along the lanes, by interval while inspecting) or a fixed rate in Hz (always on)."""
+    if camera == "commanded":
+        return ['sim.camera.trigger="commanded"']
+    try:
+        hz = float(camera)
+    except ValueError:
+        raise ValueError(f"--cameras: {camera!r} is neither 'commanded' nor a rate in Hz") from None
+    if not 0 < hz <= 120:
+        raise ValueError(f"--cameras: a fixed rate must be in (0, 120] Hz, got {camera}")
+    return ['sim.camera.trigger="interval"', f"sim.camera.rate_hz={hz:g}"]
+
+
+def across_cameras(runs: dict, seeds: list[int], cameras: list[str]) -> dict:
+    """Every camera against the first over the same seeds. runs: (camera, seed) -> mission
+    summary. P(find) and, seed by seed, which persons one camera found and the other did not;
+    frames and detector CPU per mission (medians) and their ratio to the first camera's."""
+    def p_find(cam):
+        return round(sum(runs[(cam, k)]["found"] for k in seeds)
+                     / max(1, sum(runs[(cam, k)]["persons"] for k in seeds)), 3)
+
+    def med(cam, field):
+        return statistics.median(sum(d.get(field) or 0 for d in runs[(cam, k)]["detector"].values())
+                                 for k in seeds)
+
+    first = cameras[0]
+    out = {}
+    for cam in cameras:
+        entry = {"p_find": p_find(cam), "frames_per_mission": med(cam, "frames_processed"),
+                 "detector_cpu_s_per_mission": round(med(cam, "cpu_s"), 1),
+                 "coverage_pct": [runs[(cam, k)]["coverage_pct"] for k in seeds]}
+        if cam != first:
+            entry["persons_found_vs_first"] = {
+                f"seed {k}": differences(runs[(first, k)], runs[(cam, k)], same_fleet=False)
+                or "same" for k in seeds}
+            for field, key in (("frames_processed", "frames"), ("cpu_s", "detector_cpu")):
+                base = med(first, field)
+                entry[f"{key}_ratio_to_first"] = round(med(cam, field) / base, 2) if base else None
+        out[cam] = entry
+    return out
+
+
 def summarise(runs: list[dict]) -> dict:
     ttf = [p["time_to_find_s"] for s in runs for p in s["per_person"] if p["found"]]
     errs = [e for s in runs for e in s["geo_err_m"]]
@@ -77,6 +123,8 @@ def cmd_bench_mission(args) -> int:
     fleets = [int(x) for x in args.fleets.split(",")]
     speeds = [float(x) for x in args.speeds.split(",")] if args.speeds else [args.speed]
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    if args.cameras:
+        return _bench_cameras(args, fleets, speeds, seeds)
     out: dict = {"vehicles": {}}
     # demo_config fills in speed and the demo's --set defaults on args: start each run from
     # what the user gave (a fleet must not inherit the single vehicle's speed)
@@ -117,6 +165,36 @@ def cmd_bench_mission(args) -> int:
     return 0
 
 
+def _bench_cameras(args, fleets: list[int], speeds: list[float], seeds: list[int]) -> int:
+    cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
+    try:
+        overrides = {c: camera_sets(c) for c in cameras}
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if len(cameras) < 2 or len(fleets) != 1 or len(speeds) != 1:
+        print("error: --cameras compares two or more cameras on one fleet size and one ceiling "
+              "(give --fleets N and at most one --speeds)", file=sys.stderr)
+        return 2
+    sets0 = list(args.set or [])
+    runs: dict = {}      # (camera, seed) -> summary
+    for seed in seeds:
+        for cam in cameras:
+            args.vehicles, args.seed = fleets[0], seed
+            args.speed, args.set = speeds[0], sets0 + overrides[cam]
+            cfg = demo_config(args)
+            s = run_mission(cfg, Path(f"runs/bench-mission/v{fleets[0]}-seed{seed}-camera-{cam}"),
+                            args.timeout, quiet=True, say=lambda *_: None, area_m=demo_area(args))
+            runs[(cam, seed)] = s
+            print(f"seed {seed} camera {cam}: found {s['found']}/{s['persons']}, fa "
+                  f"{s['false_alarms']}, wall {s['wall_s']} s", file=sys.stderr)
+    out = {"vehicles": fleets[0], "ceiling": speeds[0],
+           "cameras": {c: summarise([runs[(c, k)] for k in seeds]) for c in cameras},
+           "across_cameras": across_cameras(runs, seeds, cameras)}
+    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
+    return 0
+
+
 def add_commands(sub, bench) -> None:
     from sar_app.cli import add_common_run_args
     p = bench.add_parser("mission", help="demo missions over seeds, 1 and 3 vehicles")
@@ -127,6 +205,9 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--speeds", help="comma-separated speed ceilings, each seed flown at each "
                                     "(0 = no ceiling), e.g. 1,2.5,0; default: --speed")
     p.add_argument("--area", help="search area W,H in metres (default: the demo's 200,150)")
+    p.add_argument("--cameras", help="comma-separated cameras, each seed flown with each: "
+                                     "'commanded' (the mission's distance trigger, the default) "
+                                     "or a fixed rate in Hz, e.g. commanded,10")
     p.add_argument("--realtime", action="store_true")
     p.add_argument("--timeout", type=float, default=900.0)
     p.add_argument("--json", action="store_true")
