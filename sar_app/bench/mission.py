@@ -119,6 +119,20 @@ def summarise(runs: list[dict]) -> dict:
     }
 
 
+def _fly(args, vehicles: int, seed: int, speed: float | None, sets: list[str], tag: str,
+         label: str) -> dict:
+    """One mission of the bench (the demo's, with `sets` on top of the user's), its summary.
+    demo_config fills in speed and the demo's --set defaults on args, so each run starts from
+    what it is given (a fleet must not inherit the single vehicle's speed)."""
+    args.vehicles, args.seed, args.speed, args.set = vehicles, seed, speed, list(sets)
+    cfg = demo_config(args)
+    s = run_mission(cfg, Path(f"runs/bench-mission/{tag}"), args.timeout, quiet=True,
+                    say=lambda *_: None, area_m=demo_area(args))
+    print(f"{label.format(speed=cfg.run.speed)}: found {s['found']}/{s['persons']}, fa "
+          f"{s['false_alarms']}, wall {s['wall_s']} s", file=sys.stderr)
+    return s
+
+
 def cmd_bench_mission(args) -> int:
     fleets = [int(x) for x in args.fleets.split(",")]
     speeds = [float(x) for x in args.speeds.split(",")] if args.speeds else [args.speed]
@@ -126,23 +140,14 @@ def cmd_bench_mission(args) -> int:
     if args.cameras:
         return _bench_cameras(args, fleets, speeds, seeds)
     out: dict = {"vehicles": {}}
-    # demo_config fills in speed and the demo's --set defaults on args: start each run from
-    # what the user gave (a fleet must not inherit the single vehicle's speed)
-    sets0 = list(args.set or [])
+    sets0 = list(args.set or [])     # what the user gave: each run starts from it (_fly)
     runs: dict = {}      # (fleet, ceiling, seed) -> summary
     for n in fleets:
         for seed in seeds:
             for sp in speeds:
-                args.vehicles, args.seed = n, seed
-                args.speed, args.set = sp, list(sets0)
-                cfg = demo_config(args)
-                tag = f"v{n}-seed{seed}" + (f"-x{cfg.run.speed:g}" if len(speeds) > 1 else "")
-                s = run_mission(cfg, Path(f"runs/bench-mission/{tag}"), args.timeout,
-                                quiet=True, say=lambda *_: None, area_m=demo_area(args))
-                runs[(n, sp, seed)] = s
-                print(f"vehicles {n} seed {seed} ceiling x{cfg.run.speed:g}: found "
-                      f"{s['found']}/{s['persons']}, fa {s['false_alarms']}, "
-                      f"wall {s['wall_s']} s", file=sys.stderr)
+                tag = f"v{n}-seed{seed}" + (f"-x{sp:g}" if len(speeds) > 1 else "")
+                runs[(n, sp, seed)] = _fly(args, n, seed, sp, sets0, tag,
+                                           f"vehicles {n} seed {seed} ceiling x{{speed:g}}")
         if len(speeds) == 1:
             out["vehicles"][str(n)] = summarise([runs[(n, speeds[0], k)] for k in seeds])
         else:
@@ -180,14 +185,9 @@ def _bench_cameras(args, fleets: list[int], speeds: list[float], seeds: list[int
     runs: dict = {}      # (camera, seed) -> summary
     for seed in seeds:
         for cam in cameras:
-            args.vehicles, args.seed = fleets[0], seed
-            args.speed, args.set = speeds[0], sets0 + overrides[cam]
-            cfg = demo_config(args)
-            s = run_mission(cfg, Path(f"runs/bench-mission/v{fleets[0]}-seed{seed}-camera-{cam}"),
-                            args.timeout, quiet=True, say=lambda *_: None, area_m=demo_area(args))
-            runs[(cam, seed)] = s
-            print(f"seed {seed} camera {cam}: found {s['found']}/{s['persons']}, fa "
-                  f"{s['false_alarms']}, wall {s['wall_s']} s", file=sys.stderr)
+            runs[(cam, seed)] = _fly(args, fleets[0], seed, speeds[0], sets0 + overrides[cam],
+                                     f"v{fleets[0]}-seed{seed}-camera-{cam}",
+                                     f"seed {seed} camera {cam}")
     out = {"vehicles": fleets[0], "ceiling": speeds[0],
            "cameras": {c: summarise([runs[(c, k)] for k in seeds]) for c in cameras},
            "across_cameras": across_cameras(runs, seeds, cameras)}
