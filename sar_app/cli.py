@@ -20,7 +20,9 @@ COMMAND_MODULES = [
     "sar_app.commands.px4",             # px4 build|sitl|mission (a real PX4 SIH SITL)
     "sar_app.certs",                    # certs, security router-config, health-check
     "sar_app.demo",                     # demo
-    # benches: `sar bench NAME` is sar_app/bench/NAME.py (dashes as underscores)
+    # benches: `sar bench NAME` is sar_app/bench/NAME.py (dashes as underscores), each
+    # registered with sar_app.bench.harness.register; `sar bench report` renders docs/MEASURED.md
+    "sar_app.bench.report",
     "sar_app.bench.bus",
     "sar_app.bench.sim",
     "sar_app.bench.tracking",           # tracking, control-rate

@@ -111,9 +111,12 @@ def test_sar_plan_command(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_sar_bench_coverage_json_shape(capsys):
-    assert main(["bench", "coverage", "--json"]) == 0
-    out = json.loads(capsys.readouterr().out)
+def test_sar_bench_coverage_json_shape(capsys, tmp_path):
+    assert main(["bench", "coverage", "--json", "--record-dir", str(tmp_path)]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record["bench"] == "coverage" and record["command"] == "sar bench coverage"
+    assert [json.loads(p.read_text()) for p in tmp_path.glob("coverage-*.json")] == [record]
+    out = record["figures"]
     assert set(out["areas"]) == set(AREAS)
     for res in out["areas"].values():
         assert set(res) == {"parallel", "spiral", "expanding_square"}

@@ -23,6 +23,7 @@ import time
 
 import msgpack
 
+from sar_app.bench.harness import register, spread
 from services.common import topics as tp
 from services.common.bus import Bus, open_session, qos_kwargs
 from sar_app.config import load_config
@@ -170,38 +171,33 @@ def run_bench(n_rtt: int = 2000, frame_seconds: float = 2.0) -> dict:
         except subprocess.TimeoutExpired:
             echo.kill()
 
-    def stats(xs):
-        xs = sorted(x for x in xs if x == x)
-        return {"median": round(statistics.median(xs), 1),
-                "p99": round(xs[min(len(xs) - 1, int(0.99 * len(xs)))], 1), "n": len(xs)}
-
-    sar, raw = stats(rtts["sar"]), stats(rtts["raw"])
+    sar, raw = spread(rtts["sar"]), spread(rtts["raw"])
     return {"rtt_us": sar, "raw_rtt_us": raw,
             "overhead_ratio": round(sar["median"] / raw["median"], 3),
-            "bytes_rtt_us": stats(rtts["bytes"]),
+            "bytes_rtt_us": spread(rtts["bytes"]),
             "frames_per_s": round(statistics.median(fps["sar"]), 1),
             "raw_frames_per_s": round(statistics.median(fps["raw"]), 1),
             "frame_bytes": FRAME_BYTES}
 
 
-def cmd_bench_bus(args) -> int:
-    r = run_bench(args.n, args.frame_seconds)
-    if args.json:
-        print(json.dumps(r))
-    else:
-        print(f"RTT ~200 B: sar median {r['rtt_us']['median']} us p99 {r['rtt_us']['p99']} us;"
-              f" raw median {r['raw_rtt_us']['median']} us p99 {r['raw_rtt_us']['p99']} us;"
-              f" overhead x{r['overhead_ratio']}")
-        print(f"100 kB frames: sar {r['frames_per_s']}/s, raw {r['raw_frames_per_s']}/s")
-    return 0
+def run_bus(args, cfg) -> dict:
+    return run_bench(args.n, args.frame_seconds)
+
+
+def format_bus(r: dict) -> str:
+    return (f"RTT ~200 B: sar median {r['rtt_us']['median']} us p99 {r['rtt_us']['p99']} us;"
+            f" raw median {r['raw_rtt_us']['median']} us p99 {r['raw_rtt_us']['p99']} us;"
+            f" overhead x{r['overhead_ratio']}\n"
+            f"100 kB frames: sar {r['frames_per_s']}/s, raw {r['raw_frames_per_s']}/s")
 
 
 def add_commands(sub, bench) -> None:
-    p = bench.add_parser("bus", help="project bus vs raw zenoh: RTT and frame throughput")
-    p.add_argument("--json", action="store_true")
+    p = register(bench, "bus", run_bus, text=format_bus, run_args=False,
+                 help="project bus vs raw zenoh: RTT and frame throughput",
+                 headline={"bus round trip ~200 B, median [us]": "rtt_us.median",
+                           "bus RTT over raw zenoh-python + msgpack": "overhead_ratio"})
     p.add_argument("--n", type=int, default=2000, help="round trips per mode")
     p.add_argument("--frame-seconds", type=float, default=2.0)
-    p.set_defaults(func=cmd_bench_bus)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,6 @@
 """`sar bench camera`: the sim camera's cost (world generation, render and JPEG per frame)."""
 from __future__ import annotations
 
-import json
 import time
 
 import cv2
@@ -10,6 +9,8 @@ import numpy as np
 from services.shared.camera import CameraRenderer, encode_jpeg, level_pose
 from services.shared.camera_config import CameraConfig, WorldConfig
 from services.shared.world import generate_world
+
+from sar_app.bench.harness import register
 
 
 def bench_camera(n_frames: int = 40, altitude: float = 15.0, world_cfg: WorldConfig | None = None,
@@ -53,23 +54,17 @@ def bench_camera(n_frames: int = 40, altitude: float = 15.0, world_cfg: WorldCon
     }
 
 
-def cmd_bench_camera(args) -> int:
-    """The sim camera's cost: world generation, render and JPEG (services.shared.camera)."""
-    from sar_app.cli import config_from_args
-    from services.shared.camera import bench_camera
-    sim = config_from_args(args).sim
-    out = bench_camera(n_frames=args.frames, altitude=args.altitude, world_cfg=sim.world,
-                       camera_cfg=sim.camera)
-    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
-    return 0
+def run_camera(args, cfg) -> dict:
+    """The sim camera's cost with the run's sim.camera / sim.world config."""
+    return bench_camera(n_frames=args.frames, altitude=args.altitude, world_cfg=cfg.sim.world,
+                        camera_cfg=cfg.sim.camera)
 
 
 def add_commands(sub, bench) -> None:
-    from sar_app.cli import add_common_run_args
-    b = bench.add_parser("camera", help="sim camera: world generation, render + JPEG per frame "
-                         "(1280 x 720 by default, sim.camera / sim.world config)")
+    b = register(bench, "camera", run_camera,
+                 help="sim camera: world generation, render + JPEG per frame (1280 x 720 by "
+                      "default, sim.camera / sim.world config)",
+                 headline={"sim camera render + JPEG per frame, median [ms]":
+                           "render_plus_jpeg_ms.median"})
     b.add_argument("--frames", type=int, default=40)
     b.add_argument("--altitude", type=float, default=15.0)
-    b.add_argument("--json", action="store_true")
-    add_common_run_args(b)
-    b.set_defaults(func=cmd_bench_camera)

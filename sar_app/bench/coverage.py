@@ -2,11 +2,8 @@
 areas (a rectangle, an L-shape, a no-fly hole, the meadow) and the fleet makespan."""
 from __future__ import annotations
 
-import json
-import sys
-import time
-
-from sar_app.commands.planner import AREAS_DIR, _cfg
+from sar_app.bench.harness import register
+from sar_app.commands.planner import AREAS_DIR
 
 
 def bench_areas():
@@ -52,27 +49,25 @@ def bench_coverage(cfg) -> dict:
     return out
 
 
-def cmd_bench_coverage(args) -> int:
-    cfg = _cfg(args)
-    t0 = time.perf_counter()
-    out = bench_coverage(cfg)
-    if args.json:
-        print(json.dumps(out))
-    else:
-        for name, res in out["areas"].items():
-            for pat, r in res.items():
-                print(f"{name:18s} {pat:17s} coverage {100 * r['coverage']:6.2f} %  length x"
-                      f"{r['length_ratio']:.3f}  turns {r['turns']:3d}  {r['time_s']:7.1f} s  "
-                      f"{r['energy_wh']:6.2f} Wh")
-        for n, r in out["fleet"].items():
-            print(f"fleet N={n}: makespan {r['makespan_s']:.1f} s")
-        print(f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
-    return 0
+def run_coverage(args, cfg) -> dict:
+    return bench_coverage(cfg.planner)
+
+
+def format_coverage(out: dict) -> str:
+    lines = []
+    for name, res in out["areas"].items():
+        for pat, r in res.items():
+            lines.append(f"{name:18s} {pat:17s} coverage {100 * r['coverage']:6.2f} %  length x"
+                         f"{r['length_ratio']:.3f}  turns {r['turns']:3d}  {r['time_s']:7.1f} s  "
+                         f"{r['energy_wh']:6.2f} Wh")
+    for n, r in out["fleet"].items():
+        lines.append(f"fleet N={n}: makespan {r['makespan_s']:.1f} s")
+    return "\n".join(lines)
 
 
 def add_commands(sub, bench) -> None:
-    from sar_app.cli import add_common_run_args
-    b = bench.add_parser("coverage", help="coverage / length / turns / time / energy per pattern")
-    b.add_argument("--json", action="store_true")
-    add_common_run_args(b)
-    b.set_defaults(func=cmd_bench_coverage)
+    register(bench, "coverage", run_coverage, text=format_coverage,
+             help="coverage / length / turns / time / energy per pattern",
+             headline={"coverage, 200 x 150 m rectangle, parallel lanes":
+                       "areas.rectangle_200x150.parallel.coverage",
+                       "fleet makespan, 4 vehicles, 200 x 150 m [s]": "fleet.4.makespan_s"})

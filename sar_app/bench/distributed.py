@@ -20,14 +20,13 @@ Prints {"law", "scenario", "seed", "duration_s", "speed", "in_process": {"rmse":
 """
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 import tempfile
 import time
 
 import numpy as np
+
+from sar_app.bench.harness import register
 from sar_app.launcher import free_port
 
 LEAD_S = 12.0  # wall seconds between launch and sim time 0 (imports, numba loading: ~7 s loaded)
@@ -151,40 +150,33 @@ def run_distributed_bench(cfg, law: str = "sfthosmc", scenario: str = "outdoor",
             "within_20pct": bool(np.all(np.abs(ratio - 1.0) <= 0.2))}
 
 
-def _cmd(args: argparse.Namespace) -> int:
-    from sar_app.cli import config_from_args
-    cfg = config_from_args(args)
-    try:
-        res = run_distributed_bench(cfg, args.law, args.scenario, cfg.run.seed, args.duration,
-                                    cfg.run.speed if args.speed is not None else 1.0, args.lead)
-    except RuntimeError as exc:   # the services did not come up / fly: say so, no traceback
-        print(f"sar bench distributed: {exc}", file=sys.stderr)
-        return 1
-    if args.json:
-        print(json.dumps(res))
-    else:
-        f = lambda v: " / ".join(f"{x:.3f}" for x in v)  # noqa: E731
-        print(f"distributed bench: {res['law']} {res['scenario']} seed {res['seed']}, "
-              f"{res['duration_s']:g} s at x{res['speed']:g}")
-        print(f"  RMSE x/y/z in process  [m]: {f(res['in_process']['rmse'])}")
-        print(f"  RMSE x/y/z distributed [m]: {f(res['distributed']['rmse'])}  "
-              f"({res['distributed']['samples']} samples)")
-        print(f"  ratio: {f(res['rmse_ratio'])}  3-D {res['rmse3_ratio']:.3f}  within 20 %: "
-              f"{res['within_20pct']}")
-    return 0
+def run_distributed(args, cfg) -> dict:
+    return run_distributed_bench(cfg, args.law, args.scenario, cfg.run.seed, args.duration,
+                                 cfg.run.speed if args.speed is not None else 1.0, args.lead)
+
+
+def format_distributed(res: dict) -> str:
+    f = lambda v: " / ".join(f"{x:.3f}" for x in v)  # noqa: E731
+    return "\n".join([
+        f"distributed bench: {res['law']} {res['scenario']} seed {res['seed']}, "
+        f"{res['duration_s']:g} s at x{res['speed']:g}",
+        f"  RMSE x/y/z in process  [m]: {f(res['in_process']['rmse'])}",
+        f"  RMSE x/y/z distributed [m]: {f(res['distributed']['rmse'])}  "
+        f"({res['distributed']['samples']} samples)",
+        f"  ratio: {f(res['rmse_ratio'])}  3-D {res['rmse3_ratio']:.3f}  within 20 %: "
+        f"{res['within_20pct']}"])
 
 
 def add_commands(sub, bench) -> None:
-    from sar_app.cli import add_common_run_args
     from services.controller.laws import LAW_NAMES
-    p = bench.add_parser("distributed", help="sim and controller services over Zenoh in real "
-                                             "time against the in-process flight (RMSE)")
+    # --speed (default 1 = real time) and --seed are the harness's run arguments
+    p = register(bench, "distributed", run_distributed, text=format_distributed,
+                 help="sim and controller services over Zenoh in real time against the "
+                      "in-process flight (RMSE)",
+                 headline={"services over Zenoh vs in process, RMSE 3-D ratio": "rmse3_ratio"})
     p.add_argument("--law", choices=LAW_NAMES, default="sfthosmc")
     p.add_argument("--scenario", choices=["nominal", "outdoor"], default="outdoor")
     p.add_argument("--duration", type=float, default=60.0, help="sim seconds of the bench "
                                                                 "trajectory to fly")
     p.add_argument("--lead", type=float, default=LEAD_S, help="wall seconds the services get "
                                                               "to start before sim time 0")
-    p.add_argument("--json", action="store_true")
-    add_common_run_args(p)   # --speed (default 1 = real time), --seed, --set
-    p.set_defaults(func=_cmd)

@@ -15,36 +15,21 @@ a window:
                        from their health messages, health itself included)
   cpu_pct_per_vehicle  CPU time of the router and every child process over the window, % of
                        one core, divided by N (from /proc)
-Prints {"fleet": {"1": {...}, "2": {...}, ...}}.
+Figures: {"fleet": {"1": {...}, "2": {...}, ...}, "run": {speed, camera_hz, window_s, ...}}.
 """
 from __future__ import annotations
 
-import json
-import os
 import tempfile
 import threading
 import time
 
+from sar_app.bench.harness import comma_ints, cpu_seconds, progress, register
 from sar_app.launcher import free_port
 from services.common import topics as tp
 from services.common.messages import (AutopilotCommandMsg, AutopilotStatusMsg,
                                       ReferenceMsg, ServiceHealthMsg)
 
 BENCH_SERVICES = ("sim", "mavlink_gateway", "controller")
-
-
-def _cpu_seconds(pids: list[int]) -> float:
-    """utime + stime of these processes (and their waited-for children) in seconds."""
-    tick = os.sysconf("SC_CLK_TCK")
-    total = 0
-    for pid in pids:
-        try:
-            with open(f"/proc/{pid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        total += sum(int(x) for x in fields[11:15])  # utime stime cutime cstime
-    return total / tick
 
 
 class _MiniPlanner(threading.Thread):
@@ -143,12 +128,12 @@ def run_fleet(n: int, base_cfg, warmup_s: float, window_s: float, camera_hz: flo
         armed_at_start = len(planner.armed())
         log(f"N={n}: {armed_at_start}/{n} armed in OFFBOARD; measuring {window_s:g} s")
         pids = [c.proc.pid for c in launcher.children if c.proc]
-        c0, w0 = _cpu_seconds(pids), time.monotonic()
+        c0, w0 = cpu_seconds(pids), time.monotonic()
         with lock:
             health.clear()
             sim_t.clear()
         time.sleep(window_s)
-        c1, w1 = _cpu_seconds(pids), time.monotonic()
+        c1, w1 = cpu_seconds(pids), time.monotonic()
         with lock:
             snap = dict(health)
             sim_samples = {v: list(x) for v, x in sim_t.items()}
@@ -187,46 +172,34 @@ def run_fleet(n: int, base_cfg, warmup_s: float, window_s: float, camera_hz: flo
     }
 
 
-def comma_ints(text, flag: str, lo: int, hi: int, what: str) -> list[int]:
-    """`1,2,4` -> [1, 2, 4], each in lo..hi, else a ValueError naming the flag."""
-    try:
-        vals = [int(x) for x in str(text).split(",") if x.strip()]
-    except ValueError:
-        vals = []
-    if not vals or any(v < lo or v > hi for v in vals):
-        raise ValueError(f"{flag} must be comma-separated {what} in {lo}..{hi}, got {text!r}")
-    return vals
+# sar_app/bench/detector_pool.py imports these two from here until it runs on the harness
+_cpu_seconds = cpu_seconds
 
 
-def cmd_bench_fleet(args) -> int:
-    import sys
-    from sar_app.cli import config_from_args
+def run_fleet_bench(args, base) -> dict:
     counts = comma_ints(args.vehicles_list, "--n", 1, 32, "vehicle counts")
     if args.window <= 0 or args.warmup <= 0:
         raise ValueError("--window and --warmup must be > 0 seconds")
-    base = config_from_args(args)
+    say = progress(args)
     out: dict = {"fleet": {}}
-    say = (lambda s: print(s, file=sys.stderr, flush=True)) if not args.json else (lambda s: None)
     for n in counts:
         out["fleet"][str(n)] = run_fleet(n, base, args.warmup, args.window, args.camera_hz, say)
-        say(json.dumps({str(n): out["fleet"][str(n)]}))
-    out["machine"] = {"cpus": os.cpu_count(), "speed": base.run.speed,
-                      "camera_hz": args.camera_hz, "window_s": args.window,
-                      "control_target_hz": base.controller.control_hz}
-    print(json.dumps(out, indent=None if args.json else 1))
-    return 0
+        say(f"{n}: {out['fleet'][str(n)]}")
+    out["run"] = {"speed": base.run.speed, "camera_hz": args.camera_hz, "window_s": args.window,
+                  "control_target_hz": base.controller.control_hz}
+    return out
 
 
 def add_commands(sub, bench) -> None:
-    from sar_app.cli import add_common_run_args
-    p = bench.add_parser("fleet", help="N vehicles (sim + gateway + controller each): real-time "
-                         "factor, control rate, bus messages/s, CPU per vehicle")
+    p = register(bench, "fleet", run_fleet_bench,
+                 help="N vehicles (sim + gateway + controller each): real-time factor, control "
+                      "rate, bus messages/s, CPU per vehicle",
+                 headline={"fleet of 4 on this machine: slowest real-time factor": "fleet.4.rtf",
+                           "fleet of 4: CPU per vehicle [% of a core]":
+                           "fleet.4.cpu_pct_per_vehicle"})
     p.add_argument("--n", dest="vehicles_list", default="1,2,4,8",
                    help="vehicle counts to run, comma-separated (default %(default)s)")
     p.add_argument("--window", type=float, default=10.0, help="measurement window, wall s")
     p.add_argument("--warmup", type=float, default=40.0,
                    help="at most this long for every vehicle to arm in OFFBOARD, wall s")
     p.add_argument("--camera-hz", type=float, default=2.0, help="camera rate (reduced)")
-    p.add_argument("--json", action="store_true", help="print only the JSON figures")
-    add_common_run_args(p)
-    p.set_defaults(func=cmd_bench_fleet)

@@ -22,9 +22,10 @@ import numpy as np
 import websockets
 
 from sar_app.bench.gs_harness import GroundStationProcess, fake_vehicle, gs_config
+from sar_app.bench.harness import percentile, register
+from sar_app.config import load_config
 from sar_app.launcher import RouterProcess
 from services.common.clock import Clock, WallClock
-from sar_app.config import load_config
 
 
 def _stalled_client(host: str, port: int, token: str) -> socket.socket:
@@ -75,7 +76,8 @@ def _wait_for_telemetry(url: str, vehicles: int, timeout_s: float = 60.0) -> Non
 
 
 def _pct(x, q) -> float | None:
-    return round(float(np.percentile(x, q)) * 1e3, 1) if len(x) else None
+    """The q-th percentile of staleness samples in seconds, as milliseconds."""
+    return percentile(x, q, scale=1e3)
 
 
 def run_bench(clients: int = 20, stalled: int = 1, vehicles: int = 2, duration_s: float = 10.0,
@@ -151,27 +153,26 @@ def run_bench(clients: int = 20, stalled: int = 1, vehicles: int = 2, duration_s
     }
 
 
-def cmd_bench(args) -> int:
-    from sar_app.bench.ground_station import run_bench
-    res = run_bench(args.clients, args.stalled, args.vehicles, args.duration, args.rate)
-    if args.json:
-        print(json.dumps(res))
-    else:
-        s = res["staleness_ms"]
-        print(f"{res['clients']} clients (+{res['stalled_clients']} never reading), "
-              f"{res['vehicles']} vehicles at {res['state_rate_in_hz']:g} Hz: telemetry "
-              f"{res['telemetry_rate_per_vehicle_hz']['mean']} Hz/vehicle, staleness p50 "
-              f"{s['p50']} ms p95 {s['p95']} ms max {s['max']} ms; dropped clients "
-              f"{res['ground_station']['clients_dropped']}")
-    return 0
+def run_gs(args, _cfg) -> dict:
+    return run_bench(args.clients, args.stalled, args.vehicles, args.duration, args.rate)
+
+
+def format_gs(res: dict) -> str:
+    s = res["staleness_ms"]
+    return (f"{res['clients']} clients (+{res['stalled_clients']} never reading), "
+            f"{res['vehicles']} vehicles at {res['state_rate_in_hz']:g} Hz: telemetry "
+            f"{res['telemetry_rate_per_vehicle_hz']['mean']} Hz/vehicle, staleness p50 "
+            f"{s['p50']} ms p95 {s['p95']} ms max {s['max']} ms; dropped clients "
+            f"{res['ground_station']['clients_dropped']}")
 
 
 def add_commands(sub, bench) -> None:
-    b = bench.add_parser("gs", help="ground-station stream load: staleness seen by clients")
+    b = register(bench, "gs", run_gs, text=format_gs, run_args=False,
+                 help="ground-station stream load: staleness seen by clients",
+                 headline={"ground station stream, 20 clients: staleness p95 [ms]":
+                           "staleness_ms.p95"})
     b.add_argument("--clients", type=int, default=20)
     b.add_argument("--stalled", type=int, default=1, help="clients that never read")
     b.add_argument("--vehicles", type=int, default=2)
     b.add_argument("--duration", type=float, default=10.0)
     b.add_argument("--rate", type=float, default=50.0, help="state rate per vehicle [Hz]")
-    b.add_argument("--json", action="store_true")
-    b.set_defaults(func=cmd_bench)

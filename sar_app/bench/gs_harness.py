@@ -2,7 +2,6 @@
 and fake vehicles, each its own OS process on the bus given by the config."""
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -11,17 +10,9 @@ from pathlib import Path
 
 import httpx
 
+from sar_app.bench.harness import REPO, child_env
 from sar_app.config import SarConfig
 from sar_app.launcher import free_port
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _env(cfg: SarConfig) -> dict:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
-    env["SAR_CONFIG_JSON"] = cfg.model_dump_json()
-    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    return env
 
 
 class Proc:
@@ -31,7 +22,8 @@ class Proc:
 
     def start(self):
         out = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL
-        self.proc = subprocess.Popen([sys.executable, *self.argv], cwd=REPO, env=_env(self.cfg),
+        self.proc = subprocess.Popen([sys.executable, *self.argv], cwd=REPO,
+                                     env=child_env(self.cfg),
                                      stdout=out, stderr=subprocess.STDOUT)
         return self
 

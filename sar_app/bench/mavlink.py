@@ -14,22 +14,19 @@ flips, truncation, splices, extra bytes), sent to a UDP MAVLink port.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import random
 import socket
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
-from services.shared.mavlink.link import mavlink, new_parser
+from sar_app.bench.harness import REPO, child_env, register
 from sar_app.launcher import RouterProcess, free_port, stop_process
+from services.shared.mavlink.link import mavlink, new_parser
 
-REPO = Path(__file__).resolve().parents[2]
 FLOOD_RATES = {"ATTITUDE_QUATERNION": 100, "LOCAL_POSITION_NED": 100, "ATTITUDE": 100,
                "GLOBAL_POSITION_INT": 50, "SYS_STATUS": 20, "BATTERY_STATUS": 10,
                "EXTENDED_SYS_STATE": 10, "HOME_POSITION": 5, "SYSTEM_TIME": 5}   # 400 msg/s
@@ -129,8 +126,7 @@ def run_bench(duration_s: float = 10.0, warmup_s: float = 3.0, fuzz: int = 0) ->
     sets += [f"mavlink_gateway.rates.{k}={v}" for k, v in FLOOD_RATES.items()]
     sets.append('run.clock="wall"')   # the link in real time, the endpoint on this thread
     cfg = load_config(overrides=sets, env={})
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
-    env.update(SAR_CONFIG_JSON=cfg.model_dump_json(), PYTHONUNBUFFERED="1", SAR_LOG_LEVEL="WARNING")
+    env = dict(child_env(cfg), SAR_LOG_LEVEL="WARNING")
     procs = []
     runner = bus = None
     try:
@@ -207,39 +203,40 @@ def run_bench(duration_s: float = 10.0, warmup_s: float = 3.0, fuzz: int = 0) ->
             runner.stop()
 
 
-def main_json(**kw) -> str:
-    return json.dumps(run_bench(**kw))
-
-
-def cmd_bench(args: argparse.Namespace) -> int:
+def run_mavlink(args: argparse.Namespace, _cfg) -> dict:
     from sar_app.bench.cpu_hog import cpu_hog
-    from sar_app.bench.mavlink import run_bench
     runs = {"quiet": run_bench(duration_s=args.duration, fuzz=args.fuzz)}
-    if args.hog:
-        # side by side in one run: the same chain beside `--hog` busy-loop processes
-        with cpu_hog(args.hog):
-            runs[f"hog{args.hog}"] = run_bench(duration_s=args.duration, fuzz=args.fuzz)
-    res = runs["quiet"] if not args.hog else dict(runs, hog_processes=args.hog)
-    if args.json:
-        print(json.dumps(res))
-        return 0
+    if not args.hog:
+        return runs["quiet"]
+    # side by side in one run: the same chain beside `--hog` busy-loop processes
+    with cpu_hog(args.hog):
+        runs[f"hog{args.hog}"] = run_bench(duration_s=args.duration, fuzz=args.fuzz)
+    return dict(runs, hog_processes=args.hog)
+
+
+def format_mavlink(res: dict) -> str:
+    runs = {k: v for k, v in res.items() if isinstance(v, dict)} if "hog_processes" in res \
+        else {"quiet": res}
+    lines = []
     for name, r in runs.items():
         g, lat = r["gap_ms"], r["loop_latency_ms"]
-        print(f"{name}: setpoints {r['setpoint_hz']} Hz at the autopilot under "
-              f"{r['telemetry_msg_s']} telemetry msg/s; gaps median {g['median']} / p99 {g['p99']}"
-              f" / max {g['max']} ms (silent after {r['controller_timeout_ms']} ms: "
-              f"{r['gaps_over_timeout']} times); state->setpoint loop median {lat['median']} / "
-              f"p99 {lat['p99']} ms")
-    return 0
+        lines.append(f"{name}: setpoints {r['setpoint_hz']} Hz at the autopilot under "
+                     f"{r['telemetry_msg_s']} telemetry msg/s; gaps median {g['median']} / p99 "
+                     f"{g['p99']} / max {g['max']} ms (silent after {r['controller_timeout_ms']} "
+                     f"ms: {r['gaps_over_timeout']} times); state->setpoint loop median "
+                     f"{lat['median']} / p99 {lat['p99']} ms")
+    return "\n".join(lines)
 
 
 def add_commands(sub, bench) -> None:
-    p = bench.add_parser("mavlink", help="setpoint rate / gaps at the autopilot and the "
-                                         "state->setpoint loop latency under a 400 msg/s telemetry flood")
+    p = register(bench, "mavlink", run_mavlink, text=format_mavlink, run_args=False,
+                 help="setpoint rate / gaps at the autopilot and the state->setpoint loop "
+                      "latency under a 400 msg/s telemetry flood",
+                 headline={"MAVLink setpoint rate at the autopilot [Hz]": "setpoint_hz",
+                           "state -> setpoint loop over MAVLink + Zenoh, median [ms]":
+                           "loop_latency_ms.median"})
     p.add_argument("--duration", type=float, default=10.0, help="measured wall seconds")
     p.add_argument("--fuzz", type=int, default=0, metavar="N",
                    help="also fire N fuzz frames at the gateway during the measurement")
     p.add_argument("--hog", type=int, default=0, metavar="N",
                    help="measure again beside N busy-loop processes (side by side in one run)")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_bench)

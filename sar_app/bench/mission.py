@@ -8,11 +8,11 @@ each seed with each and reports what the trigger saves (frames, detector CPU) an
 changes, person by person."""
 from __future__ import annotations
 
-import json
 import statistics
 import sys
 from pathlib import Path
 
+from sar_app.bench.harness import register
 from sar_app.demo import demo_area, demo_config, run_mission
 
 AGREE_M = 0.05   # person reports of two runs of one seed within this of each other
@@ -133,7 +133,7 @@ def _fly(args, vehicles: int, seed: int, speed: float | None, sets: list[str], t
     return s
 
 
-def cmd_bench_mission(args) -> int:
+def run_mission_bench(args, _cfg) -> dict:
     fleets = [int(x) for x in args.fleets.split(",")]
     speeds = [float(x) for x in args.speeds.split(",")] if args.speeds else [args.speed]
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
@@ -166,21 +166,15 @@ def cmd_bench_mission(args) -> int:
         if a["time_to_find_s"]["median"] and b["time_to_find_s"]["median"]:
             out["fleet_speedup_time_to_find"] = round(
                 a["time_to_find_s"]["median"] / b["time_to_find_s"]["median"], 2)
-    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
-    return 0
+    return out
 
 
-def _bench_cameras(args, fleets: list[int], speeds: list[float], seeds: list[int]) -> int:
+def _bench_cameras(args, fleets: list[int], speeds: list[float], seeds: list[int]) -> dict:
     cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
-    try:
-        overrides = {c: camera_sets(c) for c in cameras}
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    overrides = {c: camera_sets(c) for c in cameras}
     if len(cameras) < 2 or len(fleets) != 1 or len(speeds) != 1:
-        print("error: --cameras compares two or more cameras on one fleet size and one ceiling "
-              "(give --fleets N and at most one --speeds)", file=sys.stderr)
-        return 2
+        raise ValueError("--cameras compares two or more cameras on one fleet size and one "
+                         "ceiling (give --fleets N and at most one --speeds)")
     sets0 = list(args.set or [])
     runs: dict = {}      # (camera, seed) -> summary
     for seed in seeds:
@@ -191,14 +185,18 @@ def _bench_cameras(args, fleets: list[int], speeds: list[float], seeds: list[int
     out = {"vehicles": fleets[0], "ceiling": speeds[0],
            "cameras": {c: summarise([runs[(c, k)] for k in seeds]) for c in cameras},
            "across_cameras": across_cameras(runs, seeds, cameras)}
-    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
-    return 0
+    return out
+
+
+def mission_seeds(args, _cfg) -> list[int]:
+    return list(range(args.first_seed, args.first_seed + args.seeds))
 
 
 def add_commands(sub, bench) -> None:
-    from sar_app.cli import add_common_run_args
-    p = bench.add_parser("mission", help="demo missions over seeds, 1 and 3 vehicles")
-    add_common_run_args(p)
+    p = register(bench, "mission", run_mission_bench, seeds=mission_seeds,
+                 help="demo missions over seeds, 1 and 3 vehicles",
+                 headline={"demo mission, one vehicle: persons found": "vehicles.1.found_frac",
+                           "demo mission, 3 vehicles: persons found": "vehicles.3.found_frac"})
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--fleets", default="1,3", help="comma-separated fleet sizes")
@@ -210,5 +208,3 @@ def add_commands(sub, bench) -> None:
                                      "or a fixed rate in Hz, e.g. commanded,10")
     p.add_argument("--realtime", action="store_true")
     p.add_argument("--timeout", type=float, default=900.0)
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_bench_mission)

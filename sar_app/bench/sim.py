@@ -11,12 +11,12 @@ simulator's own HoldLandLaw ("internal").
 """
 from __future__ import annotations
 
-import json
 import math
 import time
 
 import numpy as np
 
+from sar_app.bench.harness import register
 from services.common.flight import Reference
 
 
@@ -83,25 +83,20 @@ def bench_sim(duration_s: float = 60.0, law_name: str = "sfthosmc", profile: str
             if len(err) else None}
 
 
+def run_sim(args, cfg) -> dict:
+    return bench_sim(args.duration, args.law, args.profile or cfg.sim.disturbances,
+                     args.airframe, cfg, seed=cfg.run.seed)
+
+
+def format_sim(res: dict) -> str:
+    return "\n".join(f"{k:>13}: {v}" for k, v in res.items())
+
+
 def add_commands(sub, bench) -> None:
-    from sar_app.cli import add_common_run_args, config_from_args
-    p = bench.add_parser("sim", help="simulator real-time factor, one vehicle, in process")
-    add_common_run_args(p)
-    p.add_argument("--json", action="store_true", help="print JSON only")
+    p = register(bench, "sim", run_sim, text=format_sim,
+                 help="simulator real-time factor, one vehicle, in process",
+                 headline={"simulator real-time factor, one vehicle, lockstep": "rtf"})
     p.add_argument("--duration", type=float, default=60.0, help="sim seconds to fly")
     p.add_argument("--law", default="sfthosmc", choices=["sfthosmc", "pid", "smc", "internal"])
     p.add_argument("--profile", default=None, help="disturbance profile (default: config's)")
     p.add_argument("--airframe", default=None)
-
-    def run(args) -> int:
-        cfg = config_from_args(args)
-        res = bench_sim(args.duration, args.law, args.profile or cfg.sim.disturbances,
-                        args.airframe, cfg, seed=cfg.run.seed)
-        if args.json:
-            print(json.dumps(res))
-        else:
-            for k, v in res.items():
-                print(f"{k:>13}: {v}")
-        return 0
-
-    p.set_defaults(func=run)

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import math
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from sar_app.bench.harness import progress, register
 
 from services.controller.config import ControllerConfig
 from services.controller.laws import LAW_NAMES, make_law
@@ -283,35 +284,44 @@ def write_plots(logs: dict[str, dict], out_dir: Path, scenario: str) -> list[Pat
     return paths
 
 
-def cmd_tracking(args: argparse.Namespace) -> int:
-    from sar_app.cli import config_from_args
+def run_tracking(args: argparse.Namespace, run_cfg) -> dict:
     trajectories = [t for t in args.trajectories.split(",") if t] or None
     controllers = tuple(c for c in args.controllers.split(",") if c)
-    cfg = config_from_args(args).controller
+    cfg = run_cfg.controller
     if args.autopilot:
         from sar_app.bench import tracking_autopilot as ta
-        quiet = (lambda *_: None) if args.json else print
         airframe = args.airframe if args.airframe != "f450_jetson" else "px4_sih_quadx"
         res = ta.run(args.autopilot, controllers=controllers, trajectories=trajectories,
-                     airframe=airframe, say=quiet, repeats=args.repeats, cfg=cfg)
+                     airframe=airframe, say=progress(args), repeats=args.repeats, cfg=cfg)
         # the same trajectories on the sim, side by side: how far the sim's PX4 is from this one
         res["sim"] = run_trajectory_bench(trajectories, tuple(c for c in controllers
                                                               if c in LAW_NAMES),
                                           airframe=airframe, cfg=cfg)
         res["fidelity"] = fidelity(res, res["sim"])
-        print(json.dumps(res) if args.json else ta.format_table(res))
-        return 0
+        return res
     if trajectories:
-        res = run_trajectory_bench(trajectories, tuple(c for c in controllers if c != "px4"),
-                                   scenario=args.scenario, airframe=args.airframe,
-                                   seeds=args.seeds, cfg=cfg, first_seed=args.first_seed)
-        print(json.dumps(res) if args.json else format_trajectory_table(res))
-        return 0
+        return run_trajectory_bench(trajectories, tuple(c for c in controllers if c != "px4"),
+                                    scenario=args.scenario, airframe=args.airframe,
+                                    seeds=args.seeds, cfg=cfg, first_seed=args.first_seed)
     res = run_tracking_bench(scenario=args.scenario, seeds=args.seeds, airframe=args.airframe,
                              cfg=cfg, plots_dir=args.plots, first_seed=args.first_seed)
     res.pop("_detail", None)
-    print(json.dumps(res) if args.json else format_table(res))
-    return 0
+    return res
+
+
+def format_tracking(res: dict) -> str:
+    """The table of whichever run it was: through an autopilot, the sortie's trajectories on
+    the sim, or the Table 1 bench."""
+    if "connection" in res:
+        from sar_app.bench import tracking_autopilot as ta
+        return ta.format_table(res)
+    if "trajectories" in res:
+        return format_trajectory_table(res)
+    return format_table(res)
+
+
+def tracking_seeds(args: argparse.Namespace, _cfg) -> list[int]:
+    return [] if args.autopilot else list(range(args.first_seed, args.first_seed + args.seeds))
 
 
 def format_trajectory_table(res: dict) -> str:
@@ -324,17 +334,12 @@ def format_trajectory_table(res: dict) -> str:
     return "\n".join(lines)
 
 
-def cmd_control_rate(args: argparse.Namespace) -> int:
+def run_control_rate(args: argparse.Namespace, run_cfg) -> dict:
     """Time one law update (compute must allow >= 1 kHz)."""
     import time
 
-    import numpy as np
-
-    from sar_app.cli import config_from_args
     from services.common.flight import VehicleState
-    from services.controller.laws import LAW_NAMES, make_law
-    from services.controller.trajectories import bench_trajectory
-    cfg = config_from_args(args).controller
+    cfg = run_cfg.controller
     try:
         from services.shared.airframes import f450_jetson
         limits = f450_jetson().limits()
@@ -354,22 +359,26 @@ def cmd_control_rate(args: argparse.Namespace) -> int:
             law.update(s, r, 0.01)
         us = (time.perf_counter() - t0) / len(refs) * 1e6
         out[name] = {"update_us": round(us, 1), "max_rate_hz": round(1e6 / us)}
-    print(json.dumps(out) if args.json else "\n".join(f"{k}: {v['update_us']} us/update "
-                                                       f"(<= {v['max_rate_hz']} Hz)" for k, v in out.items()))
-    return 0
+    return out
+
+
+def format_control_rate(out: dict) -> str:
+    return "\n".join(f"{k}: {v['update_us']} us/update (<= {v['max_rate_hz']} Hz)"
+                     for k, v in out.items())
 
 
 def add_commands(sub, bench) -> None:
-    from sar_app.cli import add_common_run_args
-    p = bench.add_parser("tracking", help="fly sfthosmc / PX4-PID replica / sign SMC on the bench "
-                                          "trajectory under identical seeds (Table 1)")
+    p = register(bench, "tracking", run_tracking, text=format_tracking, seeds=tracking_seeds,
+                 help="fly sfthosmc / PX4-PID replica / sign SMC on the bench trajectory under "
+                      "identical seeds (Table 1)",
+                 headline={"tracking RMSE x/y/z, SFTHOSMC [m]": "laws.sfthosmc.rmse",
+                           "RDP of the RMSE, SFTHOSMC vs PID [%]": "rdp_rmse"})
     p.add_argument("--scenario", choices=["nominal", "outdoor"], default="outdoor")
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--first-seed", type=int, default=0,
                    help="seeds first-seed .. first-seed + seeds - 1; Table 1 reports 0-4, gains "
                    "are chosen on 100 and up")
     p.add_argument("--airframe", choices=["f450_jetson", "px4_sih_quadx"], default="f450_jetson")
-    p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p.add_argument("--plots", metavar="DIR", help="write PNGs like the paper's Figs. 5-7 here")
     p.add_argument("--autopilot", metavar="CONNECTION", help="fly through a real PX4 instead "
                    "(e.g. udpin:0.0.0.0:14540 for `sar px4 sitl`): sar_app/bench/"
@@ -383,10 +392,7 @@ def add_commands(sub, bench) -> None:
                    "--scenario nominal --seeds 1)")
     p.add_argument("--repeats", type=int, default=1, help="with --autopilot: fly each "
                    "trajectory and controller this many times; the median flight is reported")
-    add_common_run_args(p)
-    p.set_defaults(func=cmd_tracking)
 
-    p = bench.add_parser("control-rate", help="time one position-law update per law")
-    p.add_argument("--json", action="store_true")
-    add_common_run_args(p)
-    p.set_defaults(func=cmd_control_rate)
+    register(bench, "control-rate", run_control_rate, text=format_control_rate,
+             seeds=lambda *_: [0], help="time one position-law update per law",
+             headline={"SFTHOSMC law update [us]": "sfthosmc.update_us"})
