@@ -337,18 +337,38 @@ class MissionCommandMsg(Message):
     args: dict = field(default_factory=dict)
 
 
-@message("MissionStatus")
+@message("MissionStatus", version=2)
 class MissionStatusMsg(Message):
-    """Mission manager progress for one vehicle."""
+    """One vehicle's mission progress, from its executor (on board)."""
     mission_id: str = ""
     state: str = "IDLE"
     lanes_done: int = 0
     lanes_total: int = 0
-    coverage: float = 0.0     # fraction of the area imaged at the required GSD
+    coverage: float = 0.0     # fraction of the mission area this vehicle imaged at the GSD
     time_left_s: float = 0.0  # [s] estimated
     energy_left_wh: float = 0.0
     persons_found: int = 0
     detail: str = ""
+    lanes_flown: list[int] = field(default_factory=list)   # lane ids flown
+    covered_cells: bytes = b""   # CoverageGrid.packed() of its shots; b"" = unchanged
+    handover: dict = field(default_factory=dict)   # the search it gave up (SearchPath.to_dict)
+    handover_seq: int = 0        # +1 each time it gives lanes up
+    finished: bool = False       # its part of the mission is over (landed, aborted, lost)
+
+
+@message("FleetStatus")
+class FleetStatusMsg(Message):
+    """The fleet coordinator's picture (1 Hz wall, on the ground): also the executors'
+    heartbeat of the ground link."""
+    mission_id: str = ""
+    state: str = "IDLE"          # IDLE | RUNNING | COMPLETE
+    coverage: float = 0.0        # fraction of the mission area imaged by the whole fleet
+    persons_found: int = 0       # distinct persons (merged across vehicles)
+    lanes_done: int = 0
+    lanes_total: int = 0
+    # per vehicle: {"state": str, "link": "up" | "lost", "silent_s": float, "since": unix s}
+    vehicles: dict = field(default_factory=dict)
+    orders_pending: int = 0      # orders sent to executors and not acknowledged yet
 
 
 @message("MissionPlan", version=2)

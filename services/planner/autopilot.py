@@ -1,5 +1,5 @@
 """Autopilot sequencing for one vehicle, as pure classes driven by explicit inputs (no bus, no
-clock), stepped by the fleet supervisor (supervisor.py).
+clock), stepped by the mission executor (executor.py).
 
 PX4's offboard entry order: setpoints must already be streaming when OFFBOARD is asked for
 (PX4 refuses the mode switch otherwise, and drops out of it if the stream stops), then arm.
@@ -10,7 +10,7 @@ resending a refused or unanswered command after command_retry_s, up to max_comma
 then `failed` with the reason. `LandSequence` finishes a landing: land (PX4's own touchdown and
 auto-disarm), then disarm if the vehicle stays armed past disarm_timeout_s; still armed after
 land_timeout_s, or the land command refused to the last attempt, it is `stuck` with the reason
-(reported by the supervisor: a landing that cannot complete is never silent).
+(reported by the executor: a landing that cannot complete is never silent).
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ _ids = itertools.count(1)
 
 
 def new_command_id(vehicle: str, command: str) -> str:
-    return f"planner-{vehicle}-{command}-{next(_ids)}"
+    return f"executor-{vehicle}-{command}-{next(_ids)}"
 
 
 @dataclass

@@ -9,6 +9,7 @@ Only the cells within the pose's footprint bounding box are tested, so a pose co
 from __future__ import annotations
 
 import math
+import zlib
 
 import numpy as np
 import shapely
@@ -72,6 +73,24 @@ class CoverageGrid:
     @property
     def covered_area_m2(self) -> float:
         return float(np.count_nonzero(self.covered & self.mask)) * self.cell ** 2
+
+    def packed(self) -> bytes:
+        """The covered cells, bit-packed and compressed: what an executor reports so that the
+        coordinator can add the fleet's coverage up (a few hundred bytes for a 200 x 150 m
+        area)."""
+        return zlib.compress(np.packbits(self.covered.ravel()).tobytes(), 6)
+
+    def merge_packed(self, data: bytes) -> None:
+        """OR in another grid's `packed()` cells (the same mission area and cell size); data
+        of another shape raises ValueError."""
+        try:
+            bits = np.unpackbits(np.frombuffer(zlib.decompress(data), np.uint8))
+        except zlib.error as exc:
+            raise ValueError(f"coverage cells do not decompress: {exc}") from None
+        n = self.covered.size
+        if bits.size < n or bits.size >= n + 8:
+            raise ValueError(f"coverage cells for {bits.size} cells, this grid has {n}")
+        self.covered |= bits[:n].reshape(self.covered.shape).astype(bool)
 
     def uncovered_xy(self) -> np.ndarray:
         j, i = np.nonzero(self.mask & ~self.covered)

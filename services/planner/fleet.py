@@ -131,13 +131,57 @@ def remaining_lanes(search: SearchPath, done: set[int]) -> list[int]:
     return [ln for ln in dict.fromkeys(search.lane_of_leg) if ln >= 0 and ln not in done]
 
 
+def hand_out_lanes(orphan: SearchPath, done: set[int], lost: int,
+                   ends: dict[int, np.ndarray]) -> dict[int, SearchPath]:
+    """The unflown lanes of `orphan` (vehicle `lost`'s) in contiguous chunks of equal lane
+    length, one per taker; the chunk nearest the end of a taker's own remaining work (`ends`)
+    goes to it, flown from its nearer end. Lane ids of the pieces are offset by
+    1000 * (lost + 1) so they stay unique."""
+    from services.shared.planning.plan import slice_lanes
+    takers = [v for v in ends if v != lost]
+    if not takers:
+        raise ValueError("no vehicle left to take over the lanes")
+    lanes_left = remaining_lanes(orphan, done)
+    if not lanes_left:
+        return {}
+    lengths = []
+    lanes = orphan.lanes()
+    for ln in lanes_left:
+        a, b = lanes[ln]
+        lengths.append(float(np.linalg.norm(b - a)))
+    total, k = sum(lengths), len(takers)
+    chunks, cur, acc = [], [], 0.0
+    for ln, L in zip(lanes_left, lengths):
+        cur.append(ln)
+        acc += L
+        if acc >= total * (len(chunks) + 1) / k - 1e-9 and len(chunks) < k - 1:
+            chunks.append(cur)
+            cur = []
+    if cur:
+        chunks.append(cur)
+    free = set(takers)
+    out = {}
+    for chunk in chunks:
+        piece = slice_lanes(orphan, chunk)
+        piece = SearchPath(piece.pattern, piece.waypoints,
+                           [ln + 1000 * (lost + 1) if ln >= 0 else -1 for ln in piece.lane_of_leg],
+                           piece.spacing_m, piece.grid_angle_deg)
+        e = {v: np.asarray(ends[v], float)[:2] for v in free}
+        v = min(free, key=lambda v: min(np.linalg.norm(e[v] - piece.waypoints[0]),
+                                        np.linalg.norm(e[v] - piece.waypoints[-1])))
+        free.discard(v)
+        if np.linalg.norm(e[v] - piece.waypoints[-1]) < np.linalg.norm(e[v] - piece.waypoints[0]):
+            piece = SearchPath(piece.pattern, piece.waypoints[::-1].copy(),
+                               piece.lane_of_leg[::-1], piece.spacing_m, piece.grid_angle_deg)
+        out[v] = piece
+    return out
+
+
 def reassign_lanes(searches: dict[int, SearchPath], done: dict[int, set[int]], lost: int,
                    positions: dict[int, np.ndarray], router: NoFlyRouter | None = None
                    ) -> dict[int, SearchPath]:
     """New search paths for the surviving vehicles: each keeps its own unflown lanes and gets a
-    contiguous chunk of the lost vehicle's unflown lanes (chunks of equal lane length, the
-    chunk nearest the end of a vehicle's remaining work goes to it). Lane ids of taken-over
-    lanes are offset by 1000 * (lost + 1) so they stay unique."""
+    contiguous chunk of the lost vehicle's unflown lanes (hand_out_lanes), joined after them."""
     from services.shared.planning.plan import slice_lanes
     if lost not in searches:
         raise ValueError(f"unknown vehicle {lost}")
@@ -149,43 +193,12 @@ def reassign_lanes(searches: dict[int, SearchPath], done: dict[int, set[int]], l
     for v in alive:
         rem = remaining_lanes(searches[v], done.get(v, set()))
         own[v] = slice_lanes(searches[v], rem) if rem else None
-    orphan = remaining_lanes(searches[lost], done.get(lost, set()))
-    if not orphan:
-        return {v: s for v, s in own.items() if s is not None}
-    # Contiguous chunks of roughly equal lane length, one per surviving vehicle.
-    lengths = []
-    lanes = searches[lost].lanes()
-    for ln in orphan:
-        a, b = lanes[ln]
-        lengths.append(float(np.linalg.norm(b - a)))
-    total, k = sum(lengths), len(alive)
-    chunks, cur, acc = [], [], 0.0
-    for ln, L in zip(orphan, lengths):
-        cur.append(ln)
-        acc += L
-        if acc >= total * (len(chunks) + 1) / k - 1e-9 and len(chunks) < k - 1:
-            chunks.append(cur)
-            cur = []
-    if cur:
-        chunks.append(cur)
-    # Where each survivor will be when its own work is done.
     ends = {v: (own[v].waypoints[-1] if own[v] is not None else np.asarray(positions[v])[:2])
             for v in alive}
-    free = set(alive)
     out = dict(own)
-    for chunk in chunks:
-        piece = slice_lanes(searches[lost], chunk)
-        piece = SearchPath(piece.pattern, piece.waypoints,
-                           [ln + 1000 * (lost + 1) if ln >= 0 else -1 for ln in piece.lane_of_leg],
-                           piece.spacing_m, piece.grid_angle_deg)
-        v = min(free, key=lambda v: min(np.linalg.norm(ends[v] - piece.waypoints[0]),
-                                        np.linalg.norm(ends[v] - piece.waypoints[-1])))
-        free.discard(v)
-        if np.linalg.norm(ends[v] - piece.waypoints[-1]) < np.linalg.norm(ends[v] - piece.waypoints[0]):
-            piece = SearchPath(piece.pattern, piece.waypoints[::-1].copy(),
-                               piece.lane_of_leg[::-1], piece.spacing_m, piece.grid_angle_deg)
+    for v, piece in hand_out_lanes(searches[lost], done.get(lost, set()), lost, ends).items():
         out[v] = piece if out.get(v) is None else join_paths(out[v], piece, router)
-    return out
+    return {v: s for v, s in out.items() if s is not None}
 
 
 def join_paths(a: SearchPath, b: SearchPath, router: NoFlyRouter) -> SearchPath:
@@ -195,5 +208,5 @@ def join_paths(a: SearchPath, b: SearchPath, router: NoFlyRouter) -> SearchPath:
     return SearchPath(a.pattern, wps, legs, a.spacing_m, a.grid_angle_deg)
 
 
-__all__ = ["FleetPlan", "partition_area", "reassign_lanes", "remaining_lanes", "join_paths",
+__all__ = ["FleetPlan", "partition_area", "reassign_lanes", "hand_out_lanes", "remaining_lanes", "join_paths",
            "vehicle_altitudes", "as_polygons", "math"]

@@ -445,6 +445,28 @@ class MissionManager:
         self._start_rtl(reason)
         return True
 
+    def continue_from(self, t: float, pos, lanes_done, search: SearchPath | None,
+                      reason: str) -> None:
+        """Take over a flight in progress (the executor restarted in the air): from `pos`
+        (ENU) fly what is left of `search` (None: nothing, home), the lanes in `lanes_done`
+        already flown."""
+        p = np.asarray(pos, float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"continue_from: position must be a finite (x, y, z), got {pos!r}")
+        self.t = float(t)
+        self.last_ref = Reference(t=self.t, pos=p.copy(), yaw=self._yaw())
+        self.lanes_done = {int(x) for x in lanes_done}
+        self.autopilot_ready = self.services_ready = True
+        self.search_rem = search
+        if search is not None:
+            self.lanes_total = len(self.lanes_done | {ln for ln in search.lane_of_leg if ln >= 0})
+            self.lane_yaw = self._lane_yaws(search)
+        if self._search_left():
+            self._start_to_search(State.RESUME, reason)
+        else:
+            self.search_rem = None
+            self._start_rtl(reason)
+
     def hold_at(self, pos) -> bool:
         """Re-anchor a HOLD at `pos` (ENU): the autopilot's failsafe landed the vehicle while the
         mission held, so a later resume must start from where it is, not from the air. False

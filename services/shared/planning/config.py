@@ -130,6 +130,28 @@ class PlannerServiceSettings(BaseModel):
                                     "landing (land sent): send disarm")
     use_battery_reading: bool = Field(True, description="the autopilot's battery fraction "
                                       "overrides the energy model's estimate when reported")
+    # The field link (executor on board, coordinator on the ground).
+    ground_link_timeout_wall_s: float = Field(5.0, gt=0, description="executor: no coordinator "
+                                              "heartbeat this long [wall s]: the ground link "
+                                              "counts as lost")
+    lost_link_action: Literal["continue", "rtl", "hold"] = Field(
+        "continue", description="executor, ground link lost (PX4 NAV_DLL_ACT): continue the "
+        "search and come home at its end, return home, or hold; a mission's lost_link overrides")
+    lost_link_after_s: float = Field(10.0, ge=0, description="[wall s] the link lost this long "
+                                     "before lost_link_action (PX4 COM_DL_LOSS_T)")
+    link_lost_after_wall_s: float = Field(3.0, gt=0, description="coordinator: no status from a "
+                                          "vehicle this long [wall s]: its link is lost")
+    silent_vehicle: Literal["wait", "reassign"] = Field(
+        "wait", description="coordinator, a vehicle's link lost: wait for it (it flies its own "
+        "lanes on board), or hand its unflown lanes to the others after silent_reassign_after_s "
+        "(they may then be flown twice); a mission's silent_vehicle overrides")
+    silent_reassign_after_s: float = Field(60.0, gt=0, description="[wall s]")
+    order_retry_wall_s: float = Field(1.0, gt=0, description="coordinator: resend an order not "
+                                      "acknowledged by its executor after this long [wall s]")
+    order_expiry_wall_s: float = Field(120.0, gt=0, description="an order not acknowledged this "
+                                       "long [wall s] expires (reported, no longer sent)")
+    state_dir: str = Field("", description="executor: where it saves its flight for a restart "
+                           "(empty: runs/executor)")
 
 
 class PlannerConfig(BaseModel):

@@ -9,6 +9,8 @@ in the OpenAPI document), the planner service (MissionCommandMsg.args of load / 
      "inspect_altitude_m", "continue_after_find",
      "camera": {planner.camera fields; the others stay the planner's},
      "vehicles": [ids] | n,        # [] = the whole fleet (the planner decides)
+     "lost_link": {"action": "continue" | "rtl" | "hold", "after_s": s},   # on board
+     "silent_vehicle": {"action": "wait" | "reassign", "after_s": s},     # on the ground
      "name", "mission_id"}
 """
 from __future__ import annotations
@@ -30,6 +32,24 @@ CameraOverrides = create_model(
     "CameraOverrides", __config__=ConfigDict(extra="forbid"),
     **{name: (f.annotation | None, Field(None, description=f.description))
        for name, f in CameraSettings.model_fields.items()})
+
+
+class LostLinkSpec(BaseModel):
+    """What a vehicle does on board once its ground link has been lost for after_s (PX4's
+    NAV_DLL_ACT after COM_DL_LOSS_T): continue the search and come home at its end, return
+    home, or hold where it is."""
+    model_config = ConfigDict(extra="forbid")
+    action: Literal["continue", "rtl", "hold"] = "continue"
+    after_s: float = Field(10.0, ge=0, le=3600)
+
+
+class SilentVehicleSpec(BaseModel):
+    """What the coordinator does with a vehicle whose link is lost: wait for it (it flies its
+    lanes on board), or hand its unflown lanes to the others after after_s (they may then be
+    flown twice: by the others, and by it if it is still flying them)."""
+    model_config = ConfigDict(extra="forbid")
+    action: Literal["wait", "reassign"] = "wait"
+    after_s: float = Field(60.0, gt=0, le=3600)
 
 
 class HomeSpec(BaseModel):
@@ -70,6 +90,11 @@ class MissionSpec(BaseModel):
     camera: CameraOverrides | None = None  # type: ignore[valid-type]
     vehicles: list[str] | int = Field(default_factory=list, description="vehicle ids, or a count "
                                       "(v0..vN-1); [] = the whole fleet")
+    lost_link: LostLinkSpec | None = Field(None, description="on board, the ground link lost "
+                                           "(default: planner.service.lost_link_*)")
+    silent_vehicle: SilentVehicleSpec | None = Field(None, description="on the ground, a "
+                                                     "vehicle's link lost (default: "
+                                                     "planner.service.silent_*)")
 
     @field_validator("home", mode="before")
     @classmethod
@@ -116,6 +141,14 @@ class MissionSpec(BaseModel):
         if isinstance(self.vehicles, int):
             return tp.vehicle_ids(self.vehicles)
         return list(self.vehicles) or None
+
+    def lost_link_policy(self) -> tuple[str, float] | None:
+        """(action, after_s) if the mission sets one."""
+        return (self.lost_link.action, self.lost_link.after_s) if self.lost_link else None
+
+    def silent_vehicle_policy(self) -> tuple[str, float] | None:
+        return (self.silent_vehicle.action, self.silent_vehicle.after_s) \
+            if self.silent_vehicle else None
 
     def planner_config(self, base: PlannerConfig) -> PlannerConfig:
         """`base` with this mission's settings. Raises ValueError naming what is wrong."""

@@ -63,6 +63,29 @@ class SearchPath:
     def as_linestring(self) -> LineString:
         return LineString(self.waypoints)
 
+    def to_dict(self) -> dict:
+        """The path as plain data (an order to an executor, its saved state)."""
+        return {"pattern": self.pattern, "waypoints": np.asarray(self.waypoints, float).tolist(),
+                "lane_of_leg": [int(x) for x in self.lane_of_leg], "spacing_m": self.spacing_m,
+                "grid_angle_deg": self.grid_angle_deg}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SearchPath":
+        """The inverse of to_dict; malformed data raises ValueError naming the problem."""
+        try:
+            wps = np.asarray(d["waypoints"], float)
+            legs = [int(x) for x in d["lane_of_leg"]]
+            spacing = float(d["spacing_m"])
+            angle = d.get("grid_angle_deg")
+            path = cls(str(d.get("pattern", "parallel")), wps, legs, spacing,
+                       None if angle is None else float(angle))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"bad search path: {exc!r}") from None
+        if wps.ndim != 2 or wps.shape[1] != 2 or len(wps) != len(legs) + 1 or not legs \
+                or not np.all(np.isfinite(wps)):
+            raise ValueError("bad search path: needs (N, 2) finite waypoints and N - 1 legs")
+        return path
+
 
 def polyline_length(pts) -> float:
     pts = np.asarray(pts, float)

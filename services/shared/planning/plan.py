@@ -128,7 +128,10 @@ def route_legs(cfg: PlannerConfig, router: NoFlyRouter, start_xyz, search: Searc
         add([cur[0], cur[1], altitude], Leg("transit", -1, hs, vs, yaw))
     wp = search.waypoints
     for p in router.route(pts[-1][:2], wp[0])[1:]:
-        add([p[0], p[1], altitude], Leg("transit", -1, hs, vs, yaw))
+        # no zero-length leg (a resume from the search's own first point): Trajectory.through
+        # would merge it away, and the callers index the search's legs in this list
+        if np.linalg.norm(np.asarray(p, float) - pts[-1][:2]) > 1e-6:
+            add([p[0], p[1], altitude], Leg("transit", -1, hs, vs, yaw))
     for i, lane in enumerate(search.lane_of_leg):
         add([wp[i + 1][0], wp[i + 1][1], altitude],
             Leg("search" if lane >= 0 else "turn", lane, lim.search_speed_mps, vs, yaw))
