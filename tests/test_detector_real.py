@@ -180,12 +180,13 @@ def test_bench_detector_real_json(tmp_path, capsys):
     _voc(tmp_path)
     (tmp_path / "source.toml").write_text('person_classes = ["person", "human"]\ngsd_cm = 2\n'
                                           "altitude_m = 15\n")
-    assert main(["bench", "detector-real", "--data", str(tmp_path), "--weights", "finetuned",
-                 "--sim-scenes", "0", "--no-heridal", "--json"]) == 0
+    assert main(["bench", "detector-real", "--data", str(tmp_path), "--only-data", "--weights",
+                 "finetuned", "--sim-scenes", "0", "--no-heridal", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     r = out["weights"]["finetuned"]["real"]
     assert r["all"]["persons"] == 2 and r["all"]["frames"] == 1
-    assert set(r) == {"all", "altitude_band", "source", "view"}
+    assert set(r) == {"all", "altitude_band", "source", "view", "person_size"}
+    assert sum(b["persons"] for b in r["person_size"][tmp_path.name].values()) == 2
 
 
 def test_shipped_real_sets_load_with_their_licence():
@@ -202,7 +203,8 @@ def test_shipped_real_sets_load_with_their_licence():
 def test_finetune_mixes_real_train_frames_and_refuses_test_frames(tmp_path):
     from services.detector.config import DetectorConfig
     from services.detector.train import build_tiles, finetune, split_point
-    from services.detector.weights import fetch_pretrained, load_detector, write_manifest
+    from services.detector.manifest import real_record
+    from services.detector.weights import fetch_pretrained, load_detector
     cfg = DetectorConfig(threads=1)
     fetch_pretrained(cfg.cache_dir, log=lambda m: None)
     model = load_detector("pretrained", cfg.cache_dir, cfg.finetuned_path)
@@ -235,12 +237,9 @@ def test_finetune_mixes_real_train_frames_and_refuses_test_frames(tmp_path):
     with pytest.raises(ValueError, match="train"):
         finetune(model, cfg, n_frames=1, epochs=1, real_frames=real, log=lambda m: None)
     # the manifest names every real frame by hash
-    w = tmp_path / "w.pt"
-    w.write_bytes(b"weights")
-    real[0].split = "train"
-    man = json.loads(write_manifest(w, "pretrained", {"frames": 1, "seed": 0}, real).read_text())
-    assert man["real"][tmp_path.name]["persons"] == 2
-    assert len(man["real"][tmp_path.name]["files"]["a.jpg"]) == 64
+    rec = real_record(real)
+    assert rec[tmp_path.name]["persons"] == 2
+    assert len(rec[tmp_path.name]["files"]["a.jpg"]) == 64
 
 
 def test_frames_over_real_ground_keep_the_photo_and_add_the_scene(tmp_path):

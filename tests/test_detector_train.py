@@ -151,13 +151,36 @@ def test_pr_curve_threshold_choice_and_recall_at_precision():
         precision_gate(np.array([.9]), np.array([0]), 1, 0.5)
 
 
-def test_detector_calibrate_json(capsys):
+def test_detector_calibrate_json(capsys, tmp_path):
+    rec = tmp_path / "run.json"
     assert main(["detector", "calibrate", "--json", "--scenes", "1", "--frames-per-scene",
-                 "1"]) == 0
+                 "1", "--record", str(rec)]) == 0
     out = json.loads(capsys.readouterr().out)["calibration"]
     assert out["seeds"].startswith("800000") and out["frames"] == 1 and out["persons"] > 0
     assert 0.0 < out["threshold"] < 1.0 and 0.0 <= out["precision"] <= 1.0
-    assert out["configured"] == DetectorConfig().frame_threshold
-    assert out["peak_gate_configured"] == DetectorConfig().confirmation.min_peak_score
     assert out["peak_gate"]["p_min"] == 0.98 and (out["peak_gate"]["score"] is None
                                                   or 0.0 < out["peak_gate"]["score"] <= 1.0)
+    # the recorded run gives the same choice again without running anything
+    run = json.loads(rec.read_text())
+    assert len(run["scores"]) == len(run["tp"]) > 0 and run["persons"] == out["persons"]
+    assert main(["detector", "calibrate", "--json", "--from-record", str(rec)]) == 0
+    again = json.loads(capsys.readouterr().out)["calibration"]
+    assert (again["threshold"], again["precision"], again["recall"]) == (
+        out["threshold"], out["precision"], out["recall"])
+
+
+def test_configured_threshold_and_peak_gate_come_from_the_recorded_validation_run():
+    """services/detector/weights/ssdlite_sar_finetuned.calibration.json is the run of
+    `sar detector calibrate --json --record ...` (24 validation scenes, seeds 800000+, the
+    default weights and engine): the config's frame_threshold and min_peak_score must be what
+    calibrate's rules choose from it, and it must be a run of the shipped weights."""
+    import hashlib
+    from pathlib import Path
+    from sar_app.commands.detector import choices_from_run
+    weights = Path(__file__).resolve().parents[1] / DetectorConfig().finetuned_path
+    run = json.loads(weights.with_suffix(".calibration.json").read_text())
+    assert run["weights_sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
+    assert run["seeds"].startswith("800000") and run["backend"] == DetectorConfig().backend
+    got = choices_from_run(run)
+    assert got["threshold"] == DetectorConfig().frame_threshold
+    assert got["peak_gate"]["score"] == DetectorConfig().confirmation.min_peak_score

@@ -1,9 +1,13 @@
 """`sar bench detector-real`: person detection on real aerial frames with person boxes.
 
 Data: `data/real_aerial/` (the sources shipped with the project, each with its source,
-licence and split in its `source.toml`; data/real_aerial/README.md) or a team's own folder
-(`--data DIR`, VOC / YOLO / COCO / VisDrone labels, services/detector/datasets.py). By default
-only the real *test* split is scored: nothing is tuned on it.
+licence and split rule in its `source.toml`; data/real_aerial/README.md), and beside them each
+`--data DIR`: a team's own folder (VOC / YOLO / COCO / VisDrone / LabelMe labels,
+services/detector/datasets.py) or a clone of the ICG Semantic Drone Dataset mirror, read in
+place (`--only-data` drops the shipped sources). By default only the *test* part is scored
+(services/detector/splits.py): nothing is tuned on it. `--val-threshold` also chooses, per
+source with persons, the threshold on that source's *val* part (max of min(precision, recall),
+evaluate.choose_threshold) and scores the test part at it too.
 
 Beside the real figures: the HERIDAL frame in ../shared/data/heridal (a named case, when that
 folder is present: is its person found, how many false alarms above the threshold) and the
@@ -66,34 +70,87 @@ def _parity(model, cfg, frames, threshold: float) -> dict:
     return box_agreement(dets("onnxruntime"), dets("onnxruntime-int8"), threshold)
 
 
+def _val_thresholds(det, val_frames, test_results) -> dict:
+    """Per source with persons in its val part: the threshold chosen there, the val figures at
+    it, and the test part scored at it (the test part decides nothing)."""
+    from services.detector.evaluate import (choose_threshold, detect_real, real_scores,
+                                            score_real, by_person_size)
+    out = {}
+    for src in sorted({f.source for f in val_frames}):
+        vf = [f for f in val_frames if f.source == src]
+        if not any(len(f.boxes) for f in vf):
+            continue
+        vr = detect_real(det, vf)
+        try:
+            ch = choose_threshold(*real_scores(vr))
+        except ValueError as exc:
+            out[src] = {"error": str(exc)}
+            continue
+        test = [r for r in test_results if r["frame"].source == src]
+        out[src] = {"threshold": ch["threshold"], "val": score_real(vr, ch["threshold"]),
+                    "test": score_real(test, ch["threshold"]),
+                    "test_person_size": by_person_size(test, ch["threshold"])}
+    return out
+
+
 def cmd_bench_detector_real(args) -> int:
     from services.detector.datasets import load_sources, summary
     from services.detector.detect import PersonDetector
-    from services.detector.evaluate import (AP_MIN_SCORE, REAL_MAX_TILES, eval_frames, evaluate,
-                                            evaluate_real)
-    from services.detector.weights import load_detector
+    from services.detector.evaluate import (AP_MIN_SCORE, REAL_MAX_TILES, detect_real,
+                                            eval_frames, evaluate, summarise_real)
+    from services.detector.manifest import sha256_file, trained_files
+    from services.detector.weights import load_detector, resolve_weights
     cfg = _cfg(args, bench=True)
     log = (lambda m: print(m, file=sys.stderr, flush=True)) if not args.json else (lambda m: None)
-    data = Path(args.data) if args.data else DEFAULT_DATA
+    roots = [] if args.only_data and args.data else [DEFAULT_DATA]
+    roots += [Path(d) for d in args.data or ()]
     split = None if args.split == "all" else args.split
     t0 = time.monotonic()
-    frames = load_sources(data, gsd_cm=args.gsd_cm, altitude_m=args.altitude, fmt=args.format,
-                          split=split)
+
+    def load(part):
+        out = []
+        for root in roots:
+            user = root != DEFAULT_DATA
+            out += load_sources(root, gsd_cm=args.gsd_cm if user else None,
+                                altitude_m=args.altitude if user else None,
+                                fmt=args.format if user else None, split=part)
+        return out
+    frames = load(split)
     if not frames:
-        raise SystemExit(f"no {args.split} frames under {data}")
-    log(f"{len(frames)} frames, {sum(len(f.boxes) for f in frames)} persons from {data}")
+        raise SystemExit(f"no {args.split} frames under {', '.join(map(str, roots))}")
+    val = load("val") if args.val_threshold else []
+    log(f"{len(frames)} frames, {sum(len(f.boxes) for f in frames)} persons from "
+        f"{', '.join(map(str, roots))}")
     eval_cfg = cfg.model_copy(update={"score_threshold": min(AP_MIN_SCORE, cfg.score_threshold),
                                       "max_tiles": max(cfg.max_tiles, REAL_MAX_TILES)})
     threshold = cfg.frame_threshold if args.threshold is None else args.threshold
-    out = {"data": str(data), "split": args.split, "threshold": threshold,
+    out = {"data": [str(r) for r in roots], "split": args.split, "threshold": threshold,
            "backend": cfg.backend, "sets": summary(frames), "weights": {}}
     sim = eval_frames(args.sim_scenes, [15.0], 4)[15.0] if args.sim_scenes > 0 else []
+    digests: dict = {}
+
+    def digest(f):
+        if f.path not in digests:
+            digests[f.path] = sha256_file(f.path)
+        return digests[f.path]
     for name in args.weights:
+        path = resolve_weights(name, cfg.cache_dir, cfg.finetuned_path)
         model = load_detector(name, cfg.cache_dir, cfg.finetuned_path)
         det = PersonDetector(model, eval_cfg)
-        row = {"real": evaluate_real(det, frames, threshold)}
-        if name == cfg.weights and det.backend == "onnxruntime-int8":
-            row["int8_vs_float"] = _parity(model, eval_cfg, frames, threshold)
+        # a frame these weights were trained on (any stage of their manifest) is never scored
+        # for them, whatever part its source's rule now puts it in
+        trained = trained_files(path)
+        mine = [f for f in frames if not trained or digest(f) not in trained]
+        mine_val = [f for f in val if not trained or digest(f) not in trained]
+        results = detect_real(det, mine)
+        row = {"real": summarise_real(results, threshold),
+               "left_out_trained_on": {src: n for src in sorted({f.source for f in frames})
+                                       if (n := sum(1 for f in frames if f.source == src)
+                                           - sum(1 for f in mine if f.source == src))}}
+        if val:
+            row["val_threshold"] = _val_thresholds(det, mine_val, results)
+        if name == cfg.weights and det.backend == "onnxruntime-int8" and not args.no_parity:
+            row["int8_vs_float"] = _parity(model, eval_cfg, mine, threshold)
         if not args.no_heridal:
             row["heridal"] = heridal_case(det, threshold,
                                           Path(args.heridal) if args.heridal else HERIDAL_DIR)
@@ -112,10 +169,16 @@ def add_commands(sub, bench) -> None:
     from sar_app.cli import add_common_run_args
     b = bench.add_parser("detector-real", help="real aerial frames with person boxes: recall, "
                          "precision, AP@0.5, false alarms per frame and km^2 per altitude band")
-    b.add_argument("--data", help=f"a source folder or a folder of sources (default: "
-                                  f"{DEFAULT_DATA.relative_to(REPO_ROOT)})")
-    b.add_argument("--split", choices=("test", "train", "all"), default="test",
-                   help="which split of the sources to score (default: test, the held-out part)")
+    b.add_argument("--data", nargs="+", metavar="DIR",
+                   help=f"source folders, folders of sources or an ICG clone, scored beside "
+                        f"{DEFAULT_DATA.relative_to(REPO_ROOT)}")
+    b.add_argument("--only-data", action="store_true",
+                   help=f"score only --data, not {DEFAULT_DATA.relative_to(REPO_ROOT)}")
+    b.add_argument("--split", choices=("test", "val", "train", "all"), default="test",
+                   help="which part of the sources to score (default: test, the held-out part)")
+    b.add_argument("--val-threshold", action="store_true",
+                   help="also choose each source's threshold on its val part and score the "
+                        "test part at it")
     from services.detector.datasets import FORMATS
     b.add_argument("--format", choices=FORMATS,
                    help="label format of --data when it has no source.toml (default: found)")
@@ -130,6 +193,8 @@ def add_commands(sub, bench) -> None:
     b.add_argument("--heridal", help="folder with the HERIDAL frame (default: ../shared/data/"
                                      "heridal)")
     b.add_argument("--no-heridal", action="store_true")
+    b.add_argument("--no-parity", action="store_true",
+                   help="skip the int8-against-float box agreement (a second, float run)")
     b.add_argument("--json", action="store_true")
     add_common_run_args(b)
     b.set_defaults(func=cmd_bench_detector_real)

@@ -79,48 +79,170 @@ def cmd_quantize(args) -> int:
     return 0
 
 
+def finetune_args(args) -> dict:
+    """train.finetune's keyword arguments from `sar detector finetune`'s flags (what a manifest
+    stage records as `args`)."""
+    return {"n_frames": args.frames, "epochs": args.epochs, "batch": args.batch, "lr": args.lr,
+            "freeze_through": args.freeze_through, "seed": args.train_seed,
+            "altitude_m": list(args.altitudes), "clutter_frames": args.clutter_frames,
+            "mine_score": args.mine_score, "augment_p": args.augment,
+            "real_repeat": args.real_repeat, "ground_frames": args.real_ground_frames}
+
+
+def run_stage(model, cfg, fargs: dict, real, start_name: str, start_path, out, fp16: bool,
+              command: str, log) -> dict:
+    """One fine-tuning stage: train, save (no timings in the file, so the bytes are the same
+    on a rebuild), and write the manifest (the start's stages + this one)."""
+    from services.detector import manifest
+    from services.detector.convert import save_weights
+    from services.detector.train import finetune
+    summary = finetune(model, cfg, **{**fargs, "altitude_m": tuple(fargs["altitude_m"])},
+                       real_frames=real, log=log)
+    sd = {k: (v.half() if fp16 and v.is_floating_point() else v)
+          for k, v in model.state_dict().items()}
+    summary.update(start=start_name, tile_person_px=cfg.target_person_px,
+                   torch_threads=cfg.threads)
+    kept = {k: v for k, v in summary.items() if k not in manifest.TIMING_KEYS + ("history",)}
+    kept["history"] = [{k: v for k, v in h.items() if k != "s"} for h in summary["history"]]
+    save_weights(model.spec, sd, out, source=f"sar detector finetune from {start_name}",
+                 finetune=kept)
+    start_sha = manifest.sha256_file(start_path) if start_path else None
+    stage = manifest.stage_record(start_name, start_sha, fargs, summary, real,
+                                  manifest.sha256_file(out), cfg, command)
+    man = manifest.write(out, manifest.start_stages(start_path) + [stage])
+    log(f"manifest {man}")
+    return summary
+
+
+def _real_train(folders, gsd_cm, log) -> list:
+    from pathlib import Path
+    from services.detector.datasets import load_sources
+    real = []
+    for folder in folders or ():
+        got = load_sources(Path(folder), gsd_cm=gsd_cm, split="train")
+        if not got:
+            raise SystemExit(f"{folder}: no train-part frames (its split rule or `test` globs "
+                             "take every frame)")
+        log(f"real train frames: {len(got)} ({sum(len(f.boxes) for f in got)} persons) "
+            f"from {folder}")
+        real += got
+    return real
+
+
 def cmd_finetune(args) -> int:
     import time
     from pathlib import Path
-    from services.detector.convert import save_weights
-    from services.detector.train import finetune
-    from services.detector.weights import REPO_ROOT, resolve_weights
     from services.detector.convert import load_model
+    from services.detector.weights import REPO_ROOT, resolve_weights
     cfg = _cfg(args, bench=True)
     start = args.start or "pretrained"
-    model = load_model(resolve_weights(start, cfg.cache_dir, cfg.finetuned_path))
+    start_path = resolve_weights(start, cfg.cache_dir, cfg.finetuned_path)
+    model = load_model(start_path)
     out = Path(args.out or cfg.finetuned_path).expanduser()
     if not out.is_absolute():
         out = REPO_ROOT / out
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
     t0 = time.monotonic()
-    real = []
-    if args.real:
-        from services.detector.datasets import load_sources
-        real = load_sources(Path(args.real), gsd_cm=args.real_gsd_cm, split="train")
-        if not real:
-            raise SystemExit(f"{args.real}: no train-split frames (source.toml's `test` globs "
-                             "take every frame)")
-        log(f"real train frames: {len(real)} ({sum(len(f.boxes) for f in real)} persons) "
-            f"from {args.real}")
-    summary = finetune(model, cfg, n_frames=args.frames, epochs=args.epochs, batch=args.batch,
-                       lr=args.lr, freeze_through=args.freeze_through, seed=args.train_seed,
-                       altitude_m=tuple(args.altitudes), clutter_frames=args.clutter_frames,
-                       mine_score=args.mine_score, augment_p=args.augment, real_frames=real,
-                       real_repeat=args.real_repeat, ground_frames=args.real_ground_frames,
-                       log=log)
-    sd = {k: (v.half() if args.fp16 and v.is_floating_point() else v)
-          for k, v in model.state_dict().items()}
-    summary.update(start=start, tile_person_px=cfg.target_person_px,
-                   wall_s=round(time.monotonic() - t0, 1), torch_threads=cfg.threads)
-    save_weights(model.spec, sd, out, source=f"sar detector finetune from {start}",
-                 finetune=summary)
-    from services.detector.weights import write_manifest
-    man = write_manifest(out, start=start, summary=summary, real_frames=real,
-                         command="sar " + " ".join(sys.argv[1:]))
-    log(f"manifest {man}")
+    real = _real_train(args.real, args.real_gsd_cm, log)
+    summary = run_stage(model, cfg, finetune_args(args), real, start, start_path, out,
+                        args.fp16, "sar " + " ".join(sys.argv[1:]), log)
+    summary["wall_s"] = round(time.monotonic() - t0, 1)
     log(f"saved {out} ({out.stat().st_size / 1e6:.1f} MB) after {summary['wall_s']:.0f} s")
     print(json.dumps(summary))
+    return 0
+
+
+def cmd_rebuild(args) -> int:
+    """Make a weights file again from its manifest, stage by stage: each stage's start checked
+    by sha256, its real frames found by source, name and sha256, its recorded arguments and
+    detector settings used; each stage's output compared with the recorded sha256."""
+    from pathlib import Path
+    from services.detector import manifest
+    from services.detector.config import DetectorConfig
+    from services.detector.convert import load_model
+    from services.detector.weights import REPO_ROOT, resolve_weights
+    cfg = _cfg(args, bench=True)
+    log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+    man = json.loads(Path(args.manifest).read_text())
+    stages = man.get("stages", [])
+    if man.get("format") != manifest.MANIFEST_FORMAT or not stages:
+        raise SystemExit(f"{args.manifest}: not a format-{manifest.MANIFEST_FORMAT} manifest "
+                         "with stages")
+    first = args.from_stage - 1
+    if not 0 <= first < len(stages):
+        raise SystemExit(f"--from-stage must be 1..{len(stages)}")
+    roots = [REPO_ROOT / "data" / "real_aerial"] + [Path(d) for d in args.data or ()]
+    out = Path(args.out)
+    start = stages[first]["start"]
+    cur = (Path(args.start) if args.start else
+           resolve_weights(start["name"], cfg.cache_dir, cfg.finetuned_path)
+           if start["name"] in ("pretrained", "finetuned") else Path(start["name"]))
+    report = []
+    for i in range(first, len(stages)):
+        st = stages[i]
+        if "args" not in st:
+            raise SystemExit(f"stage {i + 1} records no arguments (made before manifests "
+                             "recorded them): rebuild from a later stage with --from-stage")
+        want = st["start"].get("sha256")
+        got = manifest.sha256_file(cur)
+        if want and got != want:
+            raise SystemExit(f"stage {i + 1}: start weights {cur} have sha256 {got[:12]}..., "
+                             f"the manifest says {want[:12]}... (give the right file with "
+                             "--start)")
+        dcfg = (DetectorConfig(**{**cfg.model_dump(), **st["detector_config"]})
+                if st.get("detector_config") else cfg)
+        dcfg.threads = args.threads or st.get("torch_threads") or dcfg.threads
+        real = manifest.find_frames(st.get("real", {}), roots)
+        dest = out if i == len(stages) - 1 else out.with_suffix(f".stage{i + 1}.pt")
+        log(f"stage {i + 1}/{len(stages)}: {len(real)} real frames, args {st['args']}")
+        run_stage(load_model(cur), dcfg, st["args"], real, st["start"]["name"], cur, dest,
+                  False,
+                  f"sar detector rebuild {args.manifest} (stage {i + 1})", log)
+        sha = manifest.sha256_file(dest)
+        report.append({"stage": i + 1, "out": str(dest), "sha256": sha,
+                       "recorded_sha256": st.get("out_sha256"),
+                       "identical": sha == st.get("out_sha256")})
+        cur = dest
+    print(json.dumps({"rebuild": report}))
+    return 0
+
+
+def cmd_info(args) -> int:
+    """The weights' file, hash, manifest stages and the terms of every training source."""
+    from services.detector import manifest
+    from services.detector.weights import resolve_weights
+    cfg = _cfg(args)
+    path = resolve_weights(args.weights or cfg.weights, cfg.cache_dir, cfg.finetuned_path)
+    out = {"weights": str(path), "sha256": manifest.sha256_file(path)}
+    m = manifest.manifest_path(path)
+    if m.is_file():
+        d = json.loads(m.read_text())
+        stages = d.get("stages", [])
+        out["manifest"] = str(m)
+        out["stages"] = [{"start": st.get("start"), "args": st.get("args"),
+                          "real": {k: {"frames": v.get("frames"), "persons": v.get("persons")}
+                                   for k, v in st.get("real", {}).items()},
+                          "steps": st.get("steps"), "out_sha256": st.get("out_sha256"),
+                          "command": st.get("command")} for st in stages]
+        out["licences"] = manifest.licences(stages) if stages else d.get("licences", {})
+        out["notes"] = d.get("notes", "")
+    elif path.name == "ssdlite_mobilenet_v2_pedestrian.pt":
+        out["licences"] = {"pretrained": manifest.PRETRAINED_LICENCE}
+    else:
+        out["licences"] = {}
+        out["notes"] = "no manifest beside these weights: their sources are not known"
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"{out['weights']}  sha256 {out['sha256']}")
+        for i, st in enumerate(out.get("stages", []), 1):
+            print(f"  stage {i}: from {st['start']['name']}, {st['steps']} steps, "
+                  f"real {st['real'] or 'none'}")
+        print("training sources and their terms:")
+        for src, lic in out["licences"].items():
+            print(f"  {src}: {lic}")
+        if out.get("notes"):
+            print(out["notes"])
     return 0
 
 
@@ -131,8 +253,8 @@ PEAK_GATE_PRECISION = 0.98
 
 
 def _calibrate_real(det, folder: str, gsd_cm: float | None) -> dict:
-    """The same choices on real validation frames: the *train* split of `folder` (never its
-    test split, which `sar bench detector-real` reports)."""
+    """The same choices on real validation frames: the *val* part of `folder` (never its test
+    part, which `sar bench detector-real` reports; services/detector/splits.py)."""
     from pathlib import Path
     from services.detector.datasets import load_sources
     from services.detector.detect import PersonDetector
@@ -140,11 +262,11 @@ def _calibrate_real(det, folder: str, gsd_cm: float | None) -> dict:
                                             precision_gate, real_scores)
     det = PersonDetector(det.model, det.cfg.model_copy(
         update={"max_tiles": max(det.cfg.max_tiles, REAL_MAX_TILES)}))
-    frames = load_sources(Path(folder), gsd_cm=gsd_cm, split="train")
+    frames = load_sources(Path(folder), gsd_cm=gsd_cm, split="val")
     if not frames:
-        raise SystemExit(f"{folder}: no train-split frames to calibrate on")
+        raise SystemExit(f"{folder}: no val-part frames to calibrate on")
     s, tp, n_gt = real_scores(detect_real(det, frames))
-    out = {"data": folder, "split": "train", "frames": len(frames), "persons": n_gt}
+    out = {"data": folder, "split": "val", "frames": len(frames), "persons": n_gt}
     try:
         out.update(choose_threshold(s, tp, n_gt))
         out["peak_gate"] = precision_gate(s, tp, n_gt, PEAK_GATE_PRECISION)
@@ -153,31 +275,57 @@ def _calibrate_real(det, folder: str, gsd_cm: float | None) -> dict:
     return out
 
 
+def choices_from_run(run: dict) -> dict:
+    """The threshold and peak gate a recorded validation run gives (calibrate's rules on the
+    run's scored detections): what `--from-record` prints and the config's values must equal."""
+    import numpy as np
+    from services.detector.evaluate import choose_threshold, precision_gate
+    s = np.asarray(run["scores"], float)
+    tp = np.asarray(run["tp"], np.int8)
+    out = dict(choose_threshold(s, tp, run["persons"]))
+    try:
+        out["peak_gate"] = precision_gate(s, tp, run["persons"], PEAK_GATE_PRECISION)
+    except ValueError as exc:   # too few scenes for the rule (the top detection a false alarm)
+        out["peak_gate"] = {"score": None, "p_min": PEAK_GATE_PRECISION, "error": str(exc)}
+    return out
+
+
 def cmd_calibrate(args) -> int:
     """The per-frame decision threshold, chosen on validation scenes (never the held-out ones):
-    the point of the precision/recall curve with the largest min(precision, recall)."""
-    from services.detector.detect import PersonDetector
-    from services.detector.evaluate import (AP_MIN_SCORE, choose_threshold, eval_frames,
-                                            precision_gate, scored_detections)
-    from services.detector.synth import EVAL_TERRAIN, VAL_SEED_BASE
-    from services.detector.weights import load_detector
+    the point of the precision/recall curve with the largest min(precision, recall).
+    `--record FILE` keeps the run's scored detections (and the weights' sha256), so the choice
+    can be made again from it (`--from-record FILE`) without rendering or running anything."""
+    from pathlib import Path
     cfg = _cfg(args, bench=True)
+    if args.from_record:
+        run = json.loads(Path(args.from_record).read_text())
+        out = {k: run[k] for k in run if k not in ("scores", "tp")}
+        out.update(choices_from_run(run), configured=cfg.frame_threshold,
+                   peak_gate_configured=cfg.confirmation.min_peak_score)
+        print(json.dumps({"calibration": out}) if args.json else json.dumps(out, indent=1))
+        return 0
+    from services.detector.detect import PersonDetector
+    from services.detector.evaluate import AP_MIN_SCORE, eval_frames, scored_detections
+    from services.detector.synth import EVAL_TERRAIN, VAL_SEED_BASE
+    from services.detector.weights import _sha256, load_detector, resolve_weights
     weights = args.weights or cfg.weights
+    path = resolve_weights(weights, cfg.cache_dir, cfg.finetuned_path)
     model = load_detector(weights, cfg.cache_dir, cfg.finetuned_path)
     det = PersonDetector(model, cfg.model_copy(update={"score_threshold": AP_MIN_SCORE}))
     frames = eval_frames(args.scenes, [args.altitude], args.frames_per_scene,
                          seed_base=VAL_SEED_BASE, terrain=EVAL_TERRAIN)[float(args.altitude)]
     s, tp, n_gt, _ = scored_detections(det, frames)
-    out = {"weights": weights, "backend": det.backend, "altitude_m": args.altitude,
-           "scenes": args.scenes, "frames": len(frames), "persons": n_gt,
+    run = {"weights": weights, "weights_sha256": _sha256(path), "backend": det.backend,
+           "altitude_m": args.altitude, "scenes": args.scenes,
+           "frames_per_scene": args.frames_per_scene, "frames": len(frames), "persons": n_gt,
            "seeds": f"{VAL_SEED_BASE}..{VAL_SEED_BASE + args.scenes - 1} ({EVAL_TERRAIN})",
-           **choose_threshold(s, tp, n_gt), "configured": cfg.frame_threshold,
-           # the track confirmation's peak gate (detector.confirmation.min_peak_score)
-           "peak_gate_configured": cfg.confirmation.min_peak_score}
-    try:
-        out["peak_gate"] = precision_gate(s, tp, n_gt, PEAK_GATE_PRECISION)
-    except ValueError as exc:   # too few scenes for the rule (the top detection a false alarm)
-        out["peak_gate"] = {"score": None, "p_min": PEAK_GATE_PRECISION, "error": str(exc)}
+           "scores": [round(float(v), 6) for v in s], "tp": [int(v) for v in tp]}
+    if args.record:
+        Path(args.record).write_text(json.dumps(run) + "\n")
+    out = {k: run[k] for k in run if k not in ("scores", "tp")}
+    out.update(choices_from_run(run), configured=cfg.frame_threshold,
+               # the track confirmation's peak gate (detector.confirmation.min_peak_score)
+               peak_gate_configured=cfg.confirmation.min_peak_score)
     if args.real:
         out["real"] = _calibrate_real(det, args.real, args.real_gsd_cm)
     print(json.dumps({"calibration": out}) if args.json else json.dumps(out, indent=1))
@@ -238,8 +386,9 @@ def add_commands(sub, bench) -> None:
     t.add_argument("--augment", type=float, default=0.0, metavar="P",
                    help="apply each photometric / sensor augmentation to a tile with "
                         "probability P (services/detector/augment.py)")
-    t.add_argument("--real", metavar="DIR", help="also train on the real *train* split of DIR "
-                   "(a source folder or a folder of sources: services/detector/datasets.py)")
+    t.add_argument("--real", metavar="DIR", nargs="+", help="also train on the real *train* "
+                   "part of each DIR (a source folder, a folder of sources or an ICG clone: "
+                   "services/detector/datasets.py, splits.py)")
     t.add_argument("--real-gsd-cm", type=float, help="GSD of --real's frames when its "
                                                      "source.toml does not give one")
     t.add_argument("--real-repeat", type=int, default=1,
@@ -253,14 +402,38 @@ def add_commands(sub, bench) -> None:
     add_common_run_args(t)
     t.set_defaults(func=cmd_finetune)
 
+    rb = dsub.add_parser("rebuild", help="make a weights file again from its manifest, stage "
+                         "by stage (start and real frames checked by sha256)")
+    rb.add_argument("manifest", help="a <weights>.manifest.json")
+    rb.add_argument("--out", required=True, help="where the rebuilt weights go")
+    rb.add_argument("--data", nargs="+", metavar="DIR", help="folders holding the stages' "
+                    "real frames beside data/real_aerial (e.g. an ICG clone)")
+    rb.add_argument("--from-stage", type=int, default=1, help="first stage to run (1-based)")
+    rb.add_argument("--start", help="that stage's start weights file (checked by sha256)")
+    rb.add_argument("--threads", type=int, help="torch threads (default: the stage's own; "
+                    "another count can change the bytes)")
+    add_common_run_args(rb)
+    rb.set_defaults(func=cmd_rebuild)
+
+    inf = dsub.add_parser("info", help="the weights' hash, stages and the terms (licences) "
+                          "of every source they were trained on")
+    inf.add_argument("--weights", help="pretrained | finetuned | PATH (default: detector.weights)")
+    inf.add_argument("--json", action="store_true")
+    add_common_run_args(inf)
+    inf.set_defaults(func=cmd_info)
+
     c = dsub.add_parser("calibrate", help="choose the per-frame decision threshold "
                         "(detector.frame_threshold) on validation scenes (seeds from 800000)")
     c.add_argument("--weights", help="pretrained | finetuned | PATH (default: detector.weights)")
     c.add_argument("--scenes", type=int, default=24)
     c.add_argument("--frames-per-scene", type=int, default=4)
     c.add_argument("--altitude", type=float, default=15.0)
-    c.add_argument("--real", metavar="DIR", help="also on the real train split of DIR "
-                                                 "(e.g. data/real_aerial)")
+    c.add_argument("--real", metavar="DIR", help="also on the real val part of DIR "
+                                                 "(e.g. data/real_aerial, an ICG clone)")
+    c.add_argument("--record", metavar="FILE", help="write the validation run's scored "
+                   "detections (what the choice is made from) to FILE")
+    c.add_argument("--from-record", metavar="FILE", help="make the choice again from a run "
+                   "written by --record (renders and runs nothing)")
     c.add_argument("--real-gsd-cm", type=float, help="GSD of --real's frames when its "
                                                      "source.toml does not give one")
     c.add_argument("--json", action="store_true")

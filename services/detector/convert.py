@@ -12,6 +12,8 @@ mis-shaped tensors.
 """
 from __future__ import annotations
 
+import io
+
 import re
 from pathlib import Path
 
@@ -352,8 +354,12 @@ def save_weights(spec: SSDSpec, state_dict: dict, path: str | Path, **meta) -> P
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
+    # through a buffer: torch.save names the archive's folder after the file, so the same
+    # weights saved under two names would differ in bytes
+    buf = io.BytesIO()
     torch.save({"format": WEIGHTS_FORMAT, "spec": spec.to_dict(), "state_dict": state_dict,
-                "meta": meta}, tmp)
+                "meta": meta}, buf)
+    tmp.write_bytes(buf.getvalue())
     tmp.replace(path)  # atomic: a crash never leaves a half-written cache file
     return path
 

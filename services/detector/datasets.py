@@ -7,8 +7,16 @@ Formats (`format` in a source's `source.toml`, or found by looking at the folder
 - `coco`: one COCO JSON file (`images`, `annotations`, `categories`; HIT-UAV, Roboflow);
 - `visdrone`: VisDrone-DET txt, `x,y,w,h,score,category,truncation,occlusion` (categories 1
   pedestrian and 2 people are persons; 0 is an ignored region);
+- `labelme`: LabelMe XML, one `.xml` per image, each object a polygon (the ICG Semantic
+  Drone Dataset's 4-point person boxes); coordinates scaled by `label_scale`, or by the image
+  size over the XML's `imagesize` (ICG's are in the 6000 x 4000 originals);
 - `negatives`: images known to hold no person (real ground: rocks, bushes, logs), no labels;
   training mines them for hard negatives, the benchmark counts their false alarms.
+
+A clone of the ICG mirror (github.com/nonari/semantic_drone_dataset) is recognised by its
+layout (`training_set/low_res_images`, `training_set/gt/bounding_box/label_me_xml`) and read in
+place with ICG_SOURCE below: its terms forbid redistributing the data, so nothing of it is
+copied into the repository.
 
 A *source* is a folder with images, labels and `source.toml`:
 
@@ -26,7 +34,10 @@ A *source* is a folder with images, labels and `source.toml`:
     terrain = "urban"
     licence = "..."
     origin = "repository@commit:path"
-    test = ["0000001_*", ...]  # globs of the frames in the real *test* split; the rest train
+    split_rule = "hit-uav"     # the source's rule in services/detector/splits.py, or:
+    test = ["0000001_*", ...]  # globs of the frames in the *test* split; the rest train
+    person_px = 40.0           # instead of a GSD: the nominal body width in px (a source
+                               # without altitudes: its GSD is 0.5 m / person_px)
     [frames."name.jpg"]        # per-frame overrides of gsd_cm, altitude_m, off_nadir_deg,
                                # view, terrain
     gsd_cm = 1.2
@@ -49,7 +60,7 @@ from pathlib import Path
 import numpy as np
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
-FORMATS = ("voc", "yolo", "coco", "visdrone", "negatives")
+FORMATS = ("voc", "yolo", "coco", "visdrone", "labelme", "negatives")
 VISDRONE_PERSONS = {1: "pedestrian", 2: "people"}
 # boxes this small (longest side, px) are labelled but not detectable at any tiling the
 # service uses: kept as "ignore" so they are neither required nor penalised
@@ -73,8 +84,10 @@ class RealFrame:
     altitude_m: float | None = None
     view: str = "nadir"
     terrain: str = ""
-    split: str = "test"         # train | test
+    split: str = "test"         # train | val | test | gap (services/detector/splits.py)
     kind: str = "labelled"      # labelled | negatives (a frame known to hold no person)
+    licence: str = ""           # the source's terms (a weights manifest records them)
+    origin: str = ""
 
     def load_rgb(self) -> np.ndarray:
         import cv2
@@ -115,6 +128,9 @@ class SourceMeta:
     frames: dict = field(default_factory=dict)
     licence: str = ""
     origin: str = ""
+    split_rule: str = ""
+    person_px: float | None = None
+    label_scale: float | None = None
 
 
 def _images_in(folder: Path) -> list[Path]:
@@ -159,7 +175,8 @@ def read_meta(folder: Path, gsd_cm: float | None = None, altitude_m: float | Non
         unknown = set(d) - {"name", "format", "images", "labels", "person_classes",
                             "ignore_classes", "gsd_cm", "hfov_deg", "off_nadir_deg",
                             "altitude_m", "view", "terrain", "test",
-                            "frames", "licence", "origin", "notes"}
+                            "frames", "licence", "origin", "notes", "split_rule",
+                            "person_px", "label_scale"}
         if unknown:
             raise DatasetError(f"{toml}: unknown keys {sorted(unknown)}")
         images = folder / d.get("images", ".")
@@ -173,7 +190,10 @@ def read_meta(folder: Path, gsd_cm: float | None = None, altitude_m: float | Non
             view=d.get("view", "nadir"),
             terrain=d.get("terrain", ""), test=list(d.get("test", ["*"])),
             frames=dict(d.get("frames", {})), licence=d.get("licence", ""),
-            origin=d.get("origin", ""))
+            origin=d.get("origin", ""), split_rule=d.get("split_rule", ""),
+            person_px=d.get("person_px"), label_scale=d.get("label_scale"))
+    elif icg_root(folder) is not None:
+        meta = icg_meta(icg_root(folder))
     else:
         # the person class names SAR exports use; "0": YOLO exports of COCO-ordered classes
         # and single-class person sets put persons at id 0
@@ -195,12 +215,49 @@ def read_meta(folder: Path, gsd_cm: float | None = None, altitude_m: float | Non
 
 
 def _split(meta: SourceMeta, name: str) -> str:
+    if meta.split_rule:
+        from services.detector.splits import rule
+        return rule(meta.split_rule).part(name)
     return "test" if any(fnmatch.fnmatch(name, g) for g in meta.test) else "train"
+
+
+# The ICG Semantic Drone Dataset as mirrored at github.com/nonari/semantic_drone_dataset
+# (commit d97b38a0): 400 frames 1500 x 1000 (downscaled from 6000 x 4000), 5-30 m, nadir,
+# suburban gardens, streets and roofs; person boxes in LabelMe XML at the original size.
+# No altitude per frame: tiles are sized from one nominal body width, ICG_PERSON_PX, set from
+# the *train* part's person boxes alone (short side: 10th percentile 27 px, median 53.5 px):
+# 40 px brings the median person to 33 px at model input and the small ones to 17 px; a
+# service without altitude would use one scale the same way.
+ICG_PERSON_PX = 40.0
+ICG_LICENCE = ("ICG Semantic Drone Dataset (TU Graz, www.dronedataset.icg.tugraz.at): "
+               "non-commercial research and education only; cite the site; the data and "
+               "modified versions must not be redistributed; models trained on it may be "
+               "distributed for non-commercial use")
+ICG_ORIGIN = "github.com/nonari/semantic_drone_dataset@d97b38a0:training_set"
+
+
+def icg_root(folder: Path) -> Path | None:
+    """The `training_set` folder of an ICG clone at or under `folder`, if it is one."""
+    for base in (folder, folder / "training_set"):
+        if ((base / "low_res_images").is_dir()
+                and (base / "gt" / "bounding_box" / "label_me_xml").is_dir()):
+            return base
+    return None
+
+
+def icg_meta(root: Path) -> SourceMeta:
+    return SourceMeta(name="icg", format="labelme", root=root, images=root / "low_res_images",
+                      labels=root / "gt" / "bounding_box" / "label_me_xml",
+                      person_classes=["person"], person_px=ICG_PERSON_PX, view="nadir",
+                      terrain="suburban", test=[], licence=ICG_LICENCE, origin=ICG_ORIGIN,
+                      split_rule="icg")
 
 
 def _gsd_m(meta: SourceMeta, name: str, width: int) -> tuple[float, float | None, str, str]:
     over = meta.frames.get(name, {})
     gsd = over.get("gsd_cm", meta.gsd_cm)
+    if gsd is None and meta.person_px:
+        gsd = 100.0 * 0.5 / meta.person_px
     alt = over.get("altitude_m", meta.altitude_m)
     hfov = over.get("hfov_deg", meta.hfov_deg)
     if gsd is None and hfov is not None and alt is not None:
@@ -228,7 +285,7 @@ def _frame(meta: SourceMeta, img: Path, w: int, h: int, persons: list, ignore: l
         ig = np.concatenate([ig, b[tiny]])
         b = b[~tiny]
     return RealFrame(meta.name, name, img, b, ig, w, h, gsd, alt, view, terrain,
-                     _split(meta, name), kind)
+                     _split(meta, name), kind, meta.licence, meta.origin)
 
 
 def _is_person(meta: SourceMeta, cls) -> str:
@@ -281,6 +338,42 @@ def load_voc(meta: SourceMeta) -> list[RealFrame]:
                 raise DatasetError(f"{xml}: an object's bndbox lacks xmin/ymin/xmax/ymax") from None
             difficult = obj.findtext("difficult", "0").strip() == "1"
             (ignore if kind == "ignore" or difficult else persons).append(box)
+        out.append(_frame(meta, img, w, h, persons, ignore))
+    return out
+
+
+def load_labelme(meta: SourceMeta) -> list[RealFrame]:
+    """LabelMe XML: every object named a person class (not `deleted`) becomes the box around
+    its polygon's points."""
+    out = []
+    for img in _images_in(meta.images):
+        xml = _label_path(meta, img, ".xml")
+        if not xml.exists():
+            continue
+        try:
+            root = ET.parse(xml).getroot()
+        except ET.ParseError as exc:
+            raise DatasetError(f"{xml}: {exc}") from None
+        w, h = image_size(img)
+        scale = meta.label_scale
+        if scale is None:
+            cols = root.findtext("imagesize/ncols")
+            scale = w / float(cols) if cols and float(cols) > 0 else 1.0
+        persons, ignore = [], []
+        for obj in root.iter("object"):
+            kind = _is_person(meta, obj.findtext("name", ""))
+            if not kind or obj.findtext("deleted", "0").strip() == "1":
+                continue
+            try:
+                pts = [(float(p.findtext("x")), float(p.findtext("y")))
+                       for p in obj.iter("pt")]
+            except (TypeError, ValueError):
+                raise DatasetError(f"{xml}: a polygon point lacks x or y") from None
+            if len(pts) < 2:
+                raise DatasetError(f"{xml}: an object has {len(pts)} polygon points")
+            xs, ys = [p[0] * scale for p in pts], [p[1] * scale for p in pts]
+            (ignore if kind == "ignore" else persons).append([min(xs), min(ys), max(xs),
+                                                              max(ys)])
         out.append(_frame(meta, img, w, h, persons, ignore))
     return out
 
@@ -400,7 +493,7 @@ def load_negatives(meta: SourceMeta) -> list[RealFrame]:
 
 
 LOADERS = {"voc": load_voc, "yolo": load_yolo, "coco": load_coco, "visdrone": load_visdrone,
-           "negatives": load_negatives}
+           "labelme": load_labelme, "negatives": load_negatives}
 
 
 def source_dirs(root: Path) -> list[Path]:
@@ -409,16 +502,17 @@ def source_dirs(root: Path) -> list[Path]:
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"{root} is not a folder")
-    if (root / "source.toml").exists():
+    if (root / "source.toml").exists() or icg_root(root) is not None:
         return [root]
     subs = sorted(p.parent for p in root.glob("*/source.toml"))
     return subs or [root]
 
 
 def load_sources(root: Path, gsd_cm: float | None = None, altitude_m: float | None = None,
-                 fmt: str | None = None, split: str | None = None) -> list[RealFrame]:
+                 fmt: str | None = None, split: str | None = None, with_gap: bool = False
+                 ) -> list[RealFrame]:
     """Every labelled frame under `root` (one source or a folder of sources); `split`:
-    'train' | 'test' | None (both)."""
+    'train' | 'val' | 'test' | None (all three; the `gap` frames never)."""
     out = []
     for d in source_dirs(Path(root)):
         meta = read_meta(d, gsd_cm, altitude_m, fmt)
@@ -428,18 +522,18 @@ def load_sources(root: Path, gsd_cm: float | None = None, altitude_m: float | No
                                f"{meta.labels}, images in {meta.images})")
         out += frames
     if split is not None:
-        if split not in ("train", "test"):
-            raise DatasetError(f"split must be train or test, got {split!r}")
+        if split not in ("train", "val", "test"):
+            raise DatasetError(f"split must be train, val or test, got {split!r}")
         out = [f for f in out if f.split == split]
-    return out
+    return out if with_gap else [f for f in out if f.split != "gap"]
 
 
 def summary(frames: list[RealFrame]) -> dict:
     """Counts per source and split (what a weights manifest records)."""
     out: dict = {}
     for f in frames:
-        s = out.setdefault(f.source, {"train": {"frames": 0, "persons": 0},
-                                      "test": {"frames": 0, "persons": 0}})
+        s = out.setdefault(f.source, {})
+        s.setdefault(f.split, {"frames": 0, "persons": 0})
         s[f.split]["frames"] += 1
         s[f.split]["persons"] += len(f.boxes)
     return out

@@ -43,10 +43,14 @@ def eval_frames(n_scenes: int, altitudes=(10.0, 15.0, 20.0), per_altitude: int =
 
 
 def match_frame(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray, ignore: np.ndarray,
-                iou_threshold: float = 0.5) -> np.ndarray:
-    """Per detection (in the given order): 1 = true positive, 0 = false alarm, -1 = ignored."""
+                iou_threshold: float = 0.5, gt_index: np.ndarray | None = None) -> np.ndarray:
+    """Per detection (in the given order): 1 = true positive, 0 = false alarm, -1 = ignored.
+    `gt_index` (optional, [len(scores)] int): filled with the matched person's index (-1
+    where none)."""
     order = np.argsort(-scores, kind="stable")
     res = np.zeros(len(scores), dtype=np.int8)
+    if gt_index is not None:
+        gt_index[:] = -1
     if len(scores) == 0:
         return res
     b = torch.as_tensor(boxes, dtype=torch.float32)
@@ -62,6 +66,8 @@ def match_frame(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray, ignore: n
             if cand[j] >= iou_threshold:
                 taken[j] = True
                 res[i] = 1
+                if gt_index is not None:
+                    gt_index[i] = j
                 continue
         res[i] = -1 if iou_ig[i] >= iou_threshold else 0
     return res
@@ -187,6 +193,49 @@ def altitude_band(alt: float | None) -> str:
     return "unknown"
 
 
+# person size bands of the real-frame benchmark: the box's short side in frame pixels (the
+# service's camera sees a standing person at 15 m about 35 px wide)
+SIZE_BANDS = ((0.0, 24.0), (24.0, 48.0), (48.0, 96.0), (96.0, 1e9))
+
+
+def size_band(box) -> str:
+    side = min(box[2] - box[0], box[3] - box[1])
+    for lo, hi in SIZE_BANDS:
+        if lo <= side < hi:
+            return f"{lo:g}-{hi:g}px" if hi < 1e9 else f">={lo:g}px"
+    return f">={SIZE_BANDS[-1][0]:g}px"
+
+
+def by_person_size(results: list[dict], threshold: float) -> dict:
+    """Per size band: recall (persons by their box's short side, matched at `threshold`) and
+    precision (detections >= threshold by their own box's short side)."""
+    out: dict = {}
+    for r in results:
+        f = r["frame"]
+        keep = r["scores"] >= threshold
+        boxes, scores = r["boxes"][keep], r["scores"][keep]
+        gi = np.empty(len(scores), int)
+        res = match_frame(boxes, scores, f.boxes, f.ignore, gt_index=gi)
+        found = set(gi[res == 1].tolist())
+        for j, b in enumerate(f.boxes):
+            o = out.setdefault(size_band(b), {"persons": 0, "found": 0, "tp": 0, "fa": 0})
+            o["persons"] += 1
+            o["found"] += int(j in found)
+        for b, m in zip(boxes, res):
+            if m < 0:
+                continue
+            o = out.setdefault(size_band(b), {"persons": 0, "found": 0, "tp": 0, "fa": 0})
+            o["tp" if m == 1 else "fa"] += 1
+    order = [size_band((0, 0, lo, lo)) for lo, _ in SIZE_BANDS]
+    return {k: {"persons": out[k]["persons"],
+                "recall": round(out[k]["found"] / out[k]["persons"], 4) if out[k]["persons"]
+                else None,
+                "detections": out[k]["tp"] + out[k]["fa"],
+                "precision": round(out[k]["tp"] / (out[k]["tp"] + out[k]["fa"]), 4)
+                if out[k]["tp"] + out[k]["fa"] else None}
+            for k in order if k in out}
+
+
 def detect_real(detector: PersonDetector, frames) -> list[dict]:
     """Run the detector on real frames (services.detector.datasets.RealFrame) as the service
     would (tiles sized from the GSD); per frame: scores, match result (1 TP / 0 FA / -1 ignored)
@@ -233,8 +282,14 @@ def score_real(results: list[dict], threshold: float) -> dict:
 
 
 def evaluate_real(detector: PersonDetector, frames, threshold: float) -> dict:
-    """score_real over all frames, and by altitude band, source and view."""
+    """score_real over all frames, and by altitude band, source and view; recall and precision
+    by person size per source."""
     results = detect_real(detector, frames)
+    return summarise_real(results, threshold)
+
+
+def summarise_real(results: list[dict], threshold: float) -> dict:
+    """evaluate_real's report of detect_real's results."""
     groups: dict[str, dict[str, list]] = {"altitude_band": {}, "source": {}, "view": {}}
     for r in results:
         f = r["frame"]
@@ -243,7 +298,10 @@ def evaluate_real(detector: PersonDetector, frames, threshold: float) -> dict:
         groups["view"].setdefault(f.view, []).append(r)
     return {"all": score_real(results, threshold),
             **{g: {k: score_real(v, threshold) for k, v in sorted(d.items())}
-               for g, d in groups.items()}}
+               for g, d in groups.items()},
+            "person_size": {k: by_person_size(v, threshold)
+                            for k, v in sorted(groups["source"].items())
+                            if any(len(r["frame"].boxes) for r in v)}}
 
 
 def box_agreement(ref: list, other: list, threshold: float, iou_min: float = 0.5) -> dict:

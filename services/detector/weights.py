@@ -113,38 +113,3 @@ def resolve_weights(choice: str, cache_dir: str | Path, finetuned_path: str | Pa
 
 def load_detector(choice: str, cache_dir: str | Path, finetuned_path: str | Path):
     return load_model(resolve_weights(choice, cache_dir, finetuned_path))
-
-
-def manifest_path(weights: Path) -> Path:
-    return Path(weights).with_suffix(".manifest.json")
-
-
-def write_manifest(weights: Path, start: str, summary: dict, real_frames=(), command: str = ""
-                   ) -> Path:
-    """What fine-tuned weights were trained on, beside them (`<name>.manifest.json`): the
-    synthetic scenes (seed ranges, terrains, counts), every real frame by source with its
-    sha256, the weights' own sha256 and the command. Real data too large to ship is named here
-    by its hashes, not committed."""
-    import json
-    from services.detector.synth import CLUTTER_SEED_BASE, TRAIN_SEED_BASE, TRAIN_TERRAINS
-    weights = Path(weights)
-    real: dict = {}
-    for f in real_frames:
-        s = real.setdefault(f.source, {"frames": 0, "persons": 0, "files": {}})
-        s["frames"] += 1
-        s["persons"] += len(f.boxes)
-        s["files"][f.name] = _sha256(f.path)
-    seed = summary.get("seed", 0)
-    man = {"weights": weights.name, "sha256": _sha256(weights), "start": start,
-           "command": command,
-           "synthetic": {"frames": summary.get("frames"),
-                         "seeds_from": TRAIN_SEED_BASE + seed * 10_000,
-                         "clutter_frames": summary.get("clutter_frames"),
-                         "clutter_seeds_from": CLUTTER_SEED_BASE + seed * 10_000,
-                         "terrains": list(TRAIN_TERRAINS)},
-           "augment_p": summary.get("augment_p", 0.0),
-           "real": real,
-           "finetune": {k: v for k, v in summary.items() if k != "history"}}
-    p = manifest_path(weights)
-    p.write_text(json.dumps(man, indent=1) + "\n")
-    return p
