@@ -55,16 +55,25 @@ CREATE TABLE IF NOT EXISTS mosaic_tiles (
 """
 
 DETECTION_COLS = ("id", "vehicle", "frame_id", "stamp", "received", "label", "score", "box",
-                  "x", "y", "z", "cov", "review", "reviewed_by", "reviewed_at", "note")
+                  "x", "y", "z", "cov", "review", "reviewed_by", "reviewed_at", "note",
+                  "mission_id")
 EVENT_COLS = ("id", "wall", "stamp", "level", "source", "actor", "action", "vehicle",
               "command_id", "accepted", "text", "detail")
 PERSON_COLS = ("person_id", "vehicle", "x", "y", "z", "cov", "lat", "lon", "n_detections",
                "n_frames", "score", "first_seen", "received", "verified", "review",
-               "reviewed_by", "reviewed_at", "note")
+               "reviewed_by", "reviewed_at", "note", "mission_id")
 # columns added after the first release: (name, declaration) for ALTER TABLE on old databases
 PERSON_MIGRATIONS = (("verified", "INTEGER NOT NULL DEFAULT 0"),
                      ("review", "TEXT NOT NULL DEFAULT 'unreviewed'"), ("reviewed_by", "TEXT"),
                      ("reviewed_at", "REAL"), ("note", "TEXT"))
+# the mission a row belongs to (per-mission picture of the page), and when a mission was last
+# loaded or started: (table, column, declaration)
+MISSION_MIGRATIONS = (("persons", "mission_id", "TEXT"), ("detections", "mission_id", "TEXT"),
+                      ("tracks", "mission_id", "TEXT"), ("missions", "started", "REAL"))
+# What arrives belongs to the mission loaded or started last, else (none ever was) to the one
+# created last: one planner flies one mission at a time.
+CURRENT_MISSION = ("(SELECT id FROM missions ORDER BY started IS NULL, started DESC, "
+                   "created DESC LIMIT 1)")
 
 
 class StoreUnavailable(RuntimeError):
@@ -108,6 +117,11 @@ class Store:
             for name, decl in PERSON_MIGRATIONS:   # a database from an earlier version
                 if name not in cols:
                     db.execute(f"ALTER TABLE persons ADD COLUMN {name} {decl}")
+            for table, name, decl in MISSION_MIGRATIONS:
+                if name not in {r[1] for r in db.execute(f"PRAGMA table_info({table})")}:
+                    db.execute(f"ALTER TABLE {table} ADD COLUMN {name} {decl}")
+            db.execute("CREATE INDEX IF NOT EXISTS detections_mission ON detections(mission_id)")
+            db.execute("CREATE INDEX IF NOT EXISTS tracks_mission ON tracks(mission_id, id)")
         except (sqlite3.Error, OSError) as exc:
             self.error = (_explain(exc, self.path) if isinstance(exc, sqlite3.Error)
                           else f"database {self.path} cannot be created: {exc}")
@@ -170,8 +184,20 @@ class Store:
         return self.get_mission(mission_id)
 
     def set_mission_state(self, mission_id: str, state: str) -> None:
-        self._write(lambda db: db.execute("UPDATE missions SET state=? WHERE id=?",
-                                          (state, mission_id)))
+        """A mission loaded or started becomes the current one: what arrives from now on
+        is its."""
+        if state in ("loaded", "started"):
+            self._write(lambda db: db.execute(
+                "UPDATE missions SET state=?, started=? WHERE id=?",
+                (state, time.time(), mission_id)))
+        else:
+            self._write(lambda db: db.execute("UPDATE missions SET state=? WHERE id=?",
+                                              (state, mission_id)))
+
+    def current_mission(self) -> str | None:
+        """The mission what arrives now is filed under (None: no mission yet)."""
+        rows = self._read("SELECT " + CURRENT_MISSION)
+        return rows[0][0] if rows else None
 
     @staticmethod
     def _mission_row(r) -> dict:
@@ -196,7 +222,8 @@ class Store:
             for r in rows:
                 cur = db.execute(
                     "INSERT INTO detections (vehicle, frame_id, stamp, received, label, score, "
-                    "box, x, y, z, cov, crop) VALUES (?,?,?,?,?,?,?,?,?,?,?,?)", r)
+                    "box, x, y, z, cov, crop, mission_id) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,"
+                    f"{CURRENT_MISSION})", r)
                 ids.append(cur.lastrowid)
             return ids
         return self._write(go)
@@ -204,11 +231,12 @@ class Store:
     def list_detections(self, vehicle: str | None = None, min_score: float | None = None,
                         review: str | None = None, since: float | None = None,
                         until: float | None = None, after_id: int | None = None,
-                        limit: int = 100, offset: int = 0) -> list[dict]:
+                        limit: int = 100, offset: int = 0,
+                        mission_id: str | None = None) -> list[dict]:
         where, args = [], []
         for cond, val in (("vehicle = ?", vehicle), ("score >= ?", min_score),
                           ("review = ?", review), ("stamp >= ?", since), ("stamp <= ?", until),
-                          ("id > ?", after_id)):
+                          ("id > ?", after_id), ("mission_id = ?", mission_id)):
             if val is not None:
                 where.append(cond)
                 args.append(val)
@@ -264,8 +292,11 @@ class Store:
             target = row[0] if row else None
             if target is None and not db.execute("SELECT 1 FROM persons WHERE key=?",
                                                  (key,)).fetchone():
+                # merged with a person of the same mission only: another mission's find at
+                # the same spot is that mission's
                 near = db.execute(
-                    "SELECT key, (x-?)*(x-?)+(y-?)*(y-?) AS d2 FROM persons ORDER BY d2 LIMIT 1",
+                    "SELECT key, (x-?)*(x-?)+(y-?)*(y-?) AS d2 FROM persons WHERE mission_id "
+                    f"IS {CURRENT_MISSION} ORDER BY d2 LIMIT 1",
                     (pos[0], pos[0], pos[1], pos[1])).fetchone()
                 if near is not None and near[1] <= merge_radius_m ** 2:
                     target = near[0]
@@ -290,8 +321,8 @@ class Store:
                 return target
             db.execute(
                 "INSERT INTO persons (key, person_id, vehicle, x, y, z, cov, lat, lon,"
-                " n_detections, n_frames, score, first_seen, received, crop, verified)"
-                " VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)"
+                " n_detections, n_frames, score, first_seen, received, crop, verified,"
+                f" mission_id) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,{CURRENT_MISSION})"
                 " ON CONFLICT(key) DO UPDATE SET x=excluded.x, y=excluded.y, z=excluded.z,"
                 " cov=excluded.cov, lat=excluded.lat, lon=excluded.lon,"
                 " n_detections=excluded.n_detections, n_frames=excluded.n_frames,"
@@ -302,9 +333,12 @@ class Store:
             return key
         return self._write(go)
 
-    def list_persons(self) -> list[dict]:
+    def list_persons(self, mission_id: str | None = None) -> list[dict]:
+        """Every person (one row per person: reports merged into it are its aliases), or
+        those of one mission."""
         rows = self._read(f"SELECT {', '.join(PERSON_COLS)}, crop IS NOT NULL FROM persons "
-                          "ORDER BY received")
+                          + ("WHERE mission_id = ? " if mission_id is not None else "")
+                          + "ORDER BY received", (mission_id,) if mission_id is not None else ())
         aliases: dict[str, list[str]] = {}
         for alias, key in self._read("SELECT alias, key FROM person_aliases ORDER BY rowid"):
             aliases.setdefault(key, []).append(alias)
@@ -405,15 +439,19 @@ class Store:
     def add_track_points(self, rows: list[tuple]) -> None:
         """rows: (vehicle, stamp, x, y, z)."""
         self._write(lambda db: db.executemany(
-            "INSERT INTO tracks (vehicle, stamp, x, y, z) VALUES (?,?,?,?,?)", rows))
+            "INSERT INTO tracks (vehicle, stamp, x, y, z, mission_id) VALUES (?,?,?,?,?,"
+            f"{CURRENT_MISSION})", rows))
 
-    def tracks(self, vehicle: str | None = None, limit: int = 20000) -> dict[str, list]:
-        if vehicle:
-            rows = self._read("SELECT vehicle, stamp, x, y, z FROM tracks WHERE vehicle=? "
-                              "ORDER BY id DESC LIMIT ?", (vehicle, limit))
-        else:
-            rows = self._read("SELECT vehicle, stamp, x, y, z FROM tracks ORDER BY id DESC "
-                              "LIMIT ?", (limit,))
+    def tracks(self, vehicle: str | None = None, limit: int = 20000,
+               mission_id: str | None = None) -> dict[str, list]:
+        where, args = [], []
+        for cond, val in (("vehicle = ?", vehicle), ("mission_id = ?", mission_id)):
+            if val is not None:
+                where.append(cond)
+                args.append(val)
+        rows = self._read("SELECT vehicle, stamp, x, y, z FROM tracks"
+                          + (" WHERE " + " AND ".join(where) if where else "")
+                          + " ORDER BY id DESC LIMIT ?", (*args, limit))
         out: dict[str, list] = {}
         for v, t, x, y, z in reversed(rows):
             out.setdefault(v, []).append([t, x, y, z])

@@ -28,6 +28,64 @@ class MissionValidation(BaseModel):
                                     "no_fly, search, route, lanes, summary, geojson")
 
 
+class PlanWarning(BaseModel):
+    code: Literal["no_fly", "geofence", "battery"] = Field(
+        description="no_fly: the area crosses a no-fly zone; geofence: lanes beyond the "
+        "geofence; battery: a vehicle's part exceeds its battery minus the reserve")
+    text: str = Field(description="what the coordinator reads")
+    zone: int | None = None
+    area_m2: float | None = Field(None, description="no_fly: area of the zone inside the area")
+    vehicle: str | None = None
+    max_distance_m: float | None = None
+    lanes_beyond: int | None = None
+    vehicles_needed: int | None = Field(None, description="battery: vehicles (one battery "
+                                        "each) the area needs at these settings")
+    area_fits_m2: float | None = Field(None, description="battery: area these vehicles cover")
+
+
+class VehiclePlan(BaseModel):
+    vehicle: str
+    altitude_m: float
+    lanes: int
+    spacing_m: float
+    gsd_cm: float
+    search: list[list[float]] = Field(description="search path waypoints, ENU [m] around home")
+    route: list[list[float]] = Field(description="the whole route [x, y, z]: take-off, transit, "
+                                     "search, return, landing")
+    home_xy: list[float] = Field(description="take-off point, ENU [m]")
+    flight_time_s: float
+    search_time_s: float
+    energy_wh: float
+    budget_wh: float = Field(description="usable battery minus the reserve")
+    reserve_wh: float
+    margin_wh: float = Field(description="budget - energy (negative: does not fit)")
+    fits: bool
+
+
+class PlanPreview(BaseModel):
+    """A plan computed by the planner's own code (services/planner/mission_plans.py) and not
+    started: what the page's live preview draws."""
+    frame: Literal["enu"]
+    home: dict[str, float] = Field(description="the ENU origin: lat, lon, alt")
+    area: list[list[float]]
+    holes: list[list[list[float]]]
+    no_fly: list[list[list[float]]]
+    vehicles: list[VehiclePlan]
+    left_over: list[list[list[float]]] = Field(description="battery short: search paths of the "
+                                               "sorties no vehicle is left for")
+    summary: dict[str, Any] = Field(description="area_m2, searched_m2, pattern, altitude_m, "
+                                    "gsd_cm, person_px [standing, lying], spacing_m, lanes, "
+                                    "flight_time_s, energy_wh, budget_wh, reserve_wh, fits, ...")
+    warnings: list[PlanWarning]
+    planning_ms: float = Field(description="time the planner's code took for this answer")
+
+
+class AreaImport(BaseModel):
+    area: dict[str, Any] = Field(description="GeoJSON FeatureCollection, [lon, lat], features "
+                                 "with role search_area, no_fly and home")
+    altitude_m: float | None = Field(description="the file's survey altitude (.plan), if any")
+
+
 class MissionCommandAnswer(BaseModel):
     """The command went on the bus; the planner's answer comes as an event with command_id."""
     command_id: str
@@ -60,6 +118,7 @@ class Detection(BaseModel):
     reviewed_at: float | None
     note: str | None
     has_crop: bool
+    mission_id: str | None = Field(None, description="the mission it was detected in")
 
 
 class Person(BaseModel):
@@ -81,6 +140,8 @@ class Person(BaseModel):
     note: str | None
     has_crop: bool
     merged: list[str] = Field(description="other reports (vehicle/person_id) of this person")
+    mission_id: str | None = Field(None, description="the mission it was found in (None: "
+                                   "found before any mission)")
 
 
 class Event(BaseModel):

@@ -13,6 +13,16 @@ from ground_station.station import GroundStation
 router = APIRouter(tags=["detections"])
 
 
+def mission_filter(mission: str | None = Query(
+        None, min_length=1, max_length=80, pattern=r"^[A-Za-z0-9_.:\-]+$",
+        description="only what this mission found or flew (a mission id); unset: all"),
+        station: GroundStation = Depends(get_station)) -> str | None:
+    if mission is not None and station.store.get_mission(mission) is None:
+        raise HTTPException(404, f"no mission {mission!r} (the mission filter names a mission "
+                            "id from GET /missions)")
+    return mission
+
+
 @router.get("/detections", response_model=list[models.Detection])
 def detections(vehicle: str | None = Query(None, pattern=VEHICLE_PATTERN),
                min_score: float | None = Query(None, ge=0, le=1),
@@ -22,11 +32,12 @@ def detections(vehicle: str | None = Query(None, pattern=VEHICLE_PATTERN),
                after_id: int | None = Query(None, ge=0, le=2**62),
                limit: int = Query(100, ge=1, le=1000),
                offset: int = Query(0, ge=0, le=10**9),
+               mission: str | None = Depends(mission_filter),
                station: GroundStation = Depends(get_station),
                p: Principal = Depends(principal)):
     """Stored detections, newest first."""
     return station.store.list_detections(vehicle, min_score, review, since, until,
-                                         after_id, limit, offset)
+                                         after_id, limit, offset, mission)
 
 
 @router.get("/detections/{det_id}", response_model=models.Detection)
@@ -65,8 +76,8 @@ def review_detection(review: Review, det_id: int = PathParam(ge=0, le=2**62),
     return d
 
 
-def persons_latlon(station: GroundStation) -> list[dict]:
-    out = station.store.list_persons()
+def persons_latlon(station: GroundStation, mission: str | None = None) -> list[dict]:
+    out = station.store.list_persons(mission)
     home = station.home()
     for q in out:
         if q["lat"] is None and home is not None:
@@ -76,9 +87,11 @@ def persons_latlon(station: GroundStation) -> list[dict]:
 
 
 @router.get("/persons", response_model=list[models.Person])
-def persons(station: GroundStation = Depends(get_station), p: Principal = Depends(principal)):
-    """Confirmed persons (from the detectors' cross-frame confirmation)."""
-    return persons_latlon(station)
+def persons(mission: str | None = Depends(mission_filter),
+            station: GroundStation = Depends(get_station), p: Principal = Depends(principal)):
+    """Confirmed persons (from the detectors' cross-frame confirmation), each once (reports
+    of the same person merged), with the mission it was found in."""
+    return persons_latlon(station, mission)
 
 
 @router.post("/persons/{vehicle}/{person_id}/review", response_model=models.Person)

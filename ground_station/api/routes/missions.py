@@ -1,10 +1,12 @@
-"""Missions: validate, create (JSON or an uploaded .plan / GeoJSON), list, preview, export as a
+"""Missions: plan without starting (the page's live preview), import a drawing (GeoJSON, .plan,
+KML), validate, create (JSON or an uploaded .plan / GeoJSON), list, preview, export as a
 QGroundControl .plan, and the actions that go to the planner (load, start, pause, resume,
 abort)."""
 from __future__ import annotations
 
 import asyncio
 import json
+import time
 import uuid
 from typing import Literal
 
@@ -26,10 +28,13 @@ def plan(station: GroundStation, spec: ms.MissionSpec):
         raise unprocessable("area", exc) from None
 
 
-def create(station: GroundStation, spec: ms.MissionSpec, who: Principal) -> dict:
+def create(station: GroundStation, spec: ms.MissionSpec, who: Principal,
+           geofence_m: float | None = None) -> dict:
     area, mission_plan = plan(station, spec)
     mid = "m-" + uuid.uuid4().hex[:10]
     summary = ms.summary(area, mission_plan)
+    if geofence_m is not None:
+        summary["geofence_m"] = geofence_m
     mission = station.store.add_mission(mid, who.subject, spec.name,
                                         spec.model_dump(mode="json"), summary)
     station.previews.put(mid, ms.preview(area, mission_plan))
@@ -51,6 +56,73 @@ def stored_plan(station: GroundStation, mis: dict):
     return plan(station, ms.MissionSpec.model_validate(mis["definition"]))
 
 
+def fleet_view(station: GroundStation, spec: ms.MissionSpec
+               ) -> tuple[list[str], dict[str, tuple[float, float]]]:
+    """The vehicles a plan is for (the mission's own, else those seen alive, else the run's)
+    and where each stands now (world ENU), as the planner would take them."""
+    now = time.monotonic()
+    with station.lock:
+        lives = {v: (live.state, live.state_rx) for v, live in station.vehicles.items()}
+    positions = {v: (float(s.pos[0]), float(s.pos[1])) for v, (s, _) in lives.items()
+                 if s is not None}
+    alive = sorted(v for v, (s, rx) in lives.items() if s is not None and now - rx < 3.0)
+    return spec.vehicle_ids() or alive or sorted(lives), positions
+
+
+GEOFENCE_QUERY = Query(None, gt=0, le=50_000, description="geofence: the largest horizontal "
+                       "distance [m] from a vehicle's take-off point its route may reach (PX4 "
+                       "GF_MAX_HOR_DIST); none: not checked")
+
+
+@router.post("/missions/plan", response_model=models.PlanPreview, responses={
+    422: {"description": "the definition or its area is invalid: detail names the field "
+          "and the problem"}})
+def plan_without_start(spec: ms.MissionSpec, geofence_m: float | None = GEOFENCE_QUERY,
+                       station: GroundStation = Depends(get_station),
+                       p: Principal = Depends(principal)):
+    """Plan a mission without storing or starting it: the planner's own code on the vehicles
+    that would fly it, where they stand. Answers each vehicle's lanes and route, flight time,
+    energy against its battery budget (usable minus reserve), GSD, a person's size in pixels,
+    and warnings: the area crossing a no-fly zone, lanes beyond the geofence, not enough
+    battery (how many vehicles, how much area would fit)."""
+    vehicles, positions = fleet_view(station, spec)
+    try:
+        return ms.plan_preview(spec, station.cfg.planner, vehicles, station.home(), positions,
+                               geofence_m)
+    except ValueError as exc:
+        raise unprocessable("area", exc) from None
+
+
+@router.post("/missions/import", response_model=models.AreaImport, openapi_extra={
+    "requestBody": {"required": True, "content": {"application/octet-stream": {"schema": {
+        "type": "string", "format": "binary",
+        "description": "a GeoJSON, QGroundControl .plan or KML file"}}}}})
+async def import_area(request: Request, filename: str = Query("", max_length=200),
+                      station: GroundStation = Depends(get_station),
+                      p: Principal = Depends(principal)):
+    """Read an area file (GeoJSON, .plan, KML) into the page's editable drawing: a lon/lat
+    FeatureCollection of the search area, no-fly zones and home. Nothing is stored."""
+    raw = await request.body()
+    try:
+        area, alt = ms.import_area(raw, filename, station.home())
+    except ValueError as exc:
+        raise unprocessable("file", exc) from None
+    return {"area": area, "altitude_m": alt}
+
+
+@router.post("/missions/export.plan", tags=["exports"])
+def export_drawn_plan(spec: ms.MissionSpec, station: GroundStation = Depends(get_station),
+                      p: Principal = Depends(principal)):
+    """A definition (the page's drawing) as a QGroundControl .plan, without storing it."""
+    area, mission_plan = plan(station, spec)
+    try:
+        doc = ms.qgc_plan(area, mission_plan)
+    except ValueError as exc:
+        raise HTTPException(409, str(exc)) from None
+    return Response(json.dumps(doc, indent=1), media_type="application/json", headers={
+        "Content-Disposition": 'attachment; filename="drawing.plan"'})
+
+
 @router.post("/missions/validate", response_model=models.MissionValidation)
 def validate_mission(spec: ms.MissionSpec, station: GroundStation = Depends(get_station),
                      p: Principal = Depends(principal)):
@@ -60,10 +132,13 @@ def validate_mission(spec: ms.MissionSpec, station: GroundStation = Depends(get_
 
 
 @router.post("/missions", status_code=201, response_model=models.MissionRecord)
-def create_mission(spec: ms.MissionSpec, station: GroundStation = Depends(get_station),
+def create_mission(spec: ms.MissionSpec, geofence_m: float | None = GEOFENCE_QUERY,
+                   station: GroundStation = Depends(get_station),
                    p: Principal = Depends(operator)):
-    """Create a mission from a GeoJSON area. Stored (committed) before the answer."""
-    return create(station, spec, p)
+    """Create a mission from a GeoJSON area (the page's drawing: search area, no-fly zones,
+    home) and its settings, kept as drawn in the record. Stored (committed) before the
+    answer."""
+    return create(station, spec, p, geofence_m)
 
 
 @router.post("/missions/upload", status_code=201, response_model=models.MissionRecord,
