@@ -92,3 +92,15 @@ def test_trained_frames_are_known_by_hash():
     assert len(trained) == 75
     assert manifest.sha256_file(hit / "1_60_30_0_00043.jpg") in trained
     assert manifest.sha256_file(hit / "1_60_30_0_00045.jpg") not in trained
+
+
+def test_frames_beside_training_frames_are_not_scored_for_those_weights():
+    hit = REPO / "data" / "real_aerial" / "hit-uav"
+    if not hit.exists():
+        pytest.skip("no data/real_aerial in this checkout")
+    from services.detector.datasets import load_sources
+    frames = {f.name: f for f in load_sources(hit, with_gap=True)}
+    seen = {f.name for f in manifest.seen_in_training(list(frames.values()), SHIPPED)}
+    assert "1_60_30_0_00043.jpg" in seen                 # trained on
+    assert "1_60_30_0_00045.jpg" in seen                 # two ids from it: same persons
+    assert "1_80_30_0_01145.jpg" not in seen             # no training frame near it

@@ -180,7 +180,9 @@ def test_configured_threshold_and_peak_gate_come_from_the_recorded_validation_ru
     weights = Path(__file__).resolve().parents[1] / DetectorConfig().finetuned_path
     run = json.loads(weights.with_suffix(".calibration.json").read_text())
     assert run["weights_sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
+    from services.detector.runtime import CALIBRATION_VERSION
     assert run["seeds"].startswith("800000") and run["backend"] == DetectorConfig().backend
+    assert run["int8_calibration"] == CALIBRATION_VERSION      # the graph the run used
     got = choices_from_run(run)
     assert got["threshold"] == DetectorConfig().frame_threshold
     assert got["peak_gate"]["score"] == DetectorConfig().confirmation.min_peak_score

@@ -98,7 +98,7 @@ def cmd_bench_detector_real(args) -> int:
     from services.detector.detect import PersonDetector
     from services.detector.evaluate import (AP_MIN_SCORE, REAL_MAX_TILES, detect_real,
                                             eval_frames, evaluate, summarise_real)
-    from services.detector.manifest import sha256_file, trained_files
+    from services.detector.manifest import seen_in_training
     from services.detector.weights import load_detector, resolve_weights
     cfg = _cfg(args, bench=True)
     log = (lambda m: print(m, file=sys.stderr, flush=True)) if not args.json else (lambda m: None)
@@ -127,21 +127,16 @@ def cmd_bench_detector_real(args) -> int:
     out = {"data": [str(r) for r in roots], "split": args.split, "threshold": threshold,
            "backend": cfg.backend, "sets": summary(frames), "weights": {}}
     sim = eval_frames(args.sim_scenes, [15.0], 4)[15.0] if args.sim_scenes > 0 else []
-    digests: dict = {}
-
-    def digest(f):
-        if f.path not in digests:
-            digests[f.path] = sha256_file(f.path)
-        return digests[f.path]
     for name in args.weights:
         path = resolve_weights(name, cfg.cache_dir, cfg.finetuned_path)
         model = load_detector(name, cfg.cache_dir, cfg.finetuned_path)
         det = PersonDetector(model, eval_cfg)
-        # a frame these weights were trained on (any stage of their manifest) is never scored
-        # for them, whatever part its source's rule now puts it in
-        trained = trained_files(path)
-        mine = [f for f in frames if not trained or digest(f) not in trained]
-        mine_val = [f for f in val if not trained or digest(f) not in trained]
+        # a frame these weights were trained on (any stage of their manifest), or one beside
+        # such a frame in its group, is never scored for them, whatever part its source's
+        # rule now puts it in
+        seen = {id(f) for f in seen_in_training(frames + val, path)}
+        mine = [f for f in frames if id(f) not in seen]
+        mine_val = [f for f in val if id(f) not in seen]
         results = detect_real(det, mine)
         row = {"real": summarise_real(results, threshold),
                "left_out_trained_on": {src: n for src in sorted({f.source for f in frames})

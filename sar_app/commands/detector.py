@@ -236,7 +236,7 @@ def cmd_info(args) -> int:
     else:
         print(f"{out['weights']}  sha256 {out['sha256']}")
         for i, st in enumerate(out.get("stages", []), 1):
-            print(f"  stage {i}: from {st['start']['name']}, {st['steps']} steps, "
+            print(f"  stage {i}: from {st['start']['name']}, {st['steps'] or '?'} steps, "
                   f"real {st['real'] or 'none'}")
         print("training sources and their terms:")
         for src, lic in out["licences"].items():
@@ -320,6 +320,10 @@ def cmd_calibrate(args) -> int:
            "frames_per_scene": args.frames_per_scene, "frames": len(frames), "persons": n_gt,
            "seeds": f"{VAL_SEED_BASE}..{VAL_SEED_BASE + args.scenes - 1} ({EVAL_TERRAIN})",
            "scores": [round(float(v), 6) for v in s], "tp": [int(v) for v in tp]}
+    if det.backend == "onnxruntime-int8":
+        from services.detector.runtime import CALIBRATION_VERSION
+        run = {**{k: v for k, v in run.items() if k not in ("scores", "tp")},
+               "int8_calibration": CALIBRATION_VERSION, "scores": run["scores"], "tp": run["tp"]}
     if args.record:
         Path(args.record).write_text(json.dumps(run) + "\n")
     out = {k: run[k] for k in run if k not in ("scores", "tp")}

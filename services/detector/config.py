@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-# Chosen by `sar detector calibrate --real data/real_aerial` on validation scenes (never the
-# held-out ones) for the sim's camera, which the mission flies; the same command's `real` part
-# gives the real train split's choice (0.287 for the stage-3 weights: thermal HIT-UAV frames and
-# RGB ground), for a deployment over real frames to set with --set detector.frame_threshold=...
-# The figures behind both are in README "Measured" and services/detector/README.md.
+# What `sar detector calibrate` chooses from its recorded validation run of the default weights
+# (weights/ssdlite_sar_finetuned.calibration.json, tested against this value) for the sim's
+# camera, which the mission flies; over a real camera a deployment sets its own from the
+# command's `--real` part (that source's val part): services/detector/README.md.
 FRAME_THRESHOLD = 0.376
 
 
@@ -50,20 +49,16 @@ class ConfirmationConfig(BaseModel):
     # flies a close look at (verify_score below decides), so the gate asks "worth a look", not
     # "surely a person": `sar detector calibrate` chooses it on the validation scenes (seeds
     # 800000+, never the held-out ones nor mission worlds) as the lowest score above which a
-    # detection is a person >= 98 % of the time (its PEAK_GATE_PRECISION): 0.600 on the default
-    # (stage-3) weights (0.70, p >= 0.99 on the stage-2 weights, left make run's seed-0 person
-    # with a 0.66 peak unfound). On the real train split the same rule gives 0.836 (recall 3 %).
+    # detection is a person >= 98 % of the time (its PEAK_GATE_PRECISION), from the same
+    # recorded run as FRAME_THRESHOLD (tested against this value).
     min_peak_score: float = Field(0.600, ge=0.0, le=1.0, description="best detection score a "
                                                                      "track needs to confirm")
     # Verification by the close look: a confirmed person is a *candidate* until one of its
     # detections reaches verify_score; the planner's inspection (views from 12 m, 14 deg off
     # the vertical, around every candidate: services/planner/README.md) gives that close look.
-    # Chosen for the hard-negative-trained weights on scenes no bench scores: the 36 persons of
-    # demo worlds seeds 10-21, rendered from the inspection's 4 oblique views, scored 0.75-1.0
-    # at best (standing persons 0.75-0.96, lying 0.99-1.0); the weights' best score on person-free
-    # clutter tiles (seeds 220000+, 1662 tiles) was <= 0.51 in 99 % of them. (The earlier 0.85
-    # with the first weights and an 8 m nadir hover left a standing person at 0.84 a candidate.)
-    # Planner, ground station and the mission report count only verified persons as found.
+    # Chosen on scenes no bench scores (services/detector/README.md "Verification" says on
+    # which, and what that choice is worth now). Planner, ground station and the mission
+    # report count only verified persons as found.
     verify_score: float = Field(0.75, ge=0.0, le=1.0, description="best detection score that "
                                 "verifies a confirmed person (candidates below it)")
     # Distinct viewpoints: that false alarm came from near-identical views of a hovering
@@ -74,8 +69,7 @@ class ConfirmationConfig(BaseModel):
                                   "frames must span this much (horizontal) to confirm; 0: off")
     # 120 s, not 30: a person near a lane edge is seen again from the next lane up to ~90 s
     # of sim time later (200 m lanes at 5 m/s, boustrophedon), and the two passes together
-    # often hold the three detections one pass lacks (a demo run missed a camouflaged person
-    # seen once on one pass and twice on the next, 77 s apart).
+    # often hold the three detections one pass lacks.
     track_timeout_s: float = Field(120.0, gt=0.0, description="unconfirmed tracks not seen "
                                                               "for this long [sim s] are forgotten")
 
@@ -92,10 +86,9 @@ class DetectorConfig(BaseModel):
     finetuned_path: str = Field("services/detector/weights/ssdlite_sar_finetuned.pt",
                                 description="fine-tuned weights (relative to the repo root)")
     backend: str = Field("onnxruntime-int8", description="onnxruntime-int8 | onnxruntime | torch: "
-                         "what runs the network (services/detector/runtime.py). int8: 1.7-2.4x "
-                         "faster per tile than float onnxruntime, same recall on the held-out "
-                         "scenes, precision 2-6 points lower (`sar bench detector`); the "
-                         "float engine is 2x faster than eager torch, the reference")
+                         "what runs the network (services/detector/runtime.py; speed and "
+                         "accuracy of each: `sar bench detector-latency`, `sar bench "
+                         "detector`, services/detector/README.md)")
     # Detections from score_threshold up are published and feed the tracks (and `sar detect`).
     score_threshold: float = Field(0.3, ge=0.0, le=1.0)
     # The per-frame person / no-person decision (the bench's precision and recall): chosen on
@@ -110,10 +103,8 @@ class DetectorConfig(BaseModel):
     tiling: bool = True
     target_person_px: float = Field(
         25.0, gt=0.0, description="body width wanted at model input (the fine-tuned weights "
-                                  "are trained at this scale). 25, not 30: at 15 m a 1280 x 720 "
-                                  "frame then needs 8 tiles of 425 px (one batch, ~7 frames/s "
-                                  "on 2 threads); 26-30 px needs 15-18 tiles because of the "
-                                  "1.8 m overlap (3.6 frames/s)")
+                                  "are trained at this scale; at 15 m a 1280 x 720 frame then "
+                                  "needs 8 tiles, one batch: services/detector/README.md)")
     person_width_m: float = Field(0.5, gt=0.0, description="body width used to size tiles")
     person_length_m: float = Field(1.8, gt=0.0, description="body length: tiles overlap by it "
                                                             "so a lying person fits in one")
@@ -121,11 +112,10 @@ class DetectorConfig(BaseModel):
                                                        "tiles, source pixels")
     max_tiles: int = Field(64, ge=1, description="cap per frame (low altitude = many tiles)")
     # The inference engine's threads in the service. onnxruntime's workers sleep when idle
-    # (no spinning, services/detector/runtime.py), and the niced detector then takes the idle
-    # cycles the lockstep chain leaves: a make run on 2 threads is about 5 % shorter than on
-    # 1. torch's own work (box decoding, NMS; the forward pass of the torch backend) stays on
-    # one thread: its OpenMP workers spin-wait for a busy core, and a frame took 1.7 s on 2
-    # threads against 0.26 s on 1 with the demo running. Benches use bench_threads.
+    # (no spinning, services/detector/runtime.py), so the niced detector takes the idle cycles
+    # the lockstep chain leaves. torch's own work (box decoding, NMS; the forward pass of the
+    # torch backend) stays on one thread: its OpenMP workers spin-wait for a busy core
+    # (services/detector/README.md "Threads"). Benches use bench_threads.
     threads: int = Field(2, ge=1, le=64, description="inference threads (service, detect)")
     # Perception yields the CPU to the flight-critical processes (sim or autopilot link,
     # gateway, controller): at x3 sim speed COM_OF_LOSS_T = 1 s is 0.33 s of wall time, and a

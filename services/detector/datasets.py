@@ -15,7 +15,7 @@ Formats (`format` in a source's `source.toml`, or found by looking at the folder
 
 A clone of the ICG mirror (github.com/nonari/semantic_drone_dataset) is recognised by its
 layout (`training_set/low_res_images`, `training_set/gt/bounding_box/label_me_xml`) and read in
-place with ICG_SOURCE below: its terms forbid redistributing the data, so nothing of it is
+place (icg_meta below): its terms forbid redistributing the data, so nothing of it is
 copied into the repository.
 
 A *source* is a folder with images, labels and `source.toml`:
@@ -88,6 +88,7 @@ class RealFrame:
     kind: str = "labelled"      # labelled | negatives (a frame known to hold no person)
     licence: str = ""           # the source's terms (a weights manifest records them)
     origin: str = ""
+    split_rule: str = ""        # the source's rule in services/detector/splits.py, if any
 
     def load_rgb(self) -> np.ndarray:
         import cv2
@@ -285,7 +286,7 @@ def _frame(meta: SourceMeta, img: Path, w: int, h: int, persons: list, ignore: l
         ig = np.concatenate([ig, b[tiny]])
         b = b[~tiny]
     return RealFrame(meta.name, name, img, b, ig, w, h, gsd, alt, view, terrain,
-                     _split(meta, name), kind, meta.licence, meta.origin)
+                     _split(meta, name), kind, meta.licence, meta.origin, meta.split_rule)
 
 
 def _is_person(meta: SourceMeta, cls) -> str:

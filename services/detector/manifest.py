@@ -142,6 +142,41 @@ def trained_files(weights: Path) -> set[str]:
     return out
 
 
+def trained_names(weights: Path) -> dict[str, set[str]]:
+    """Source -> names of the real frames any stage of `weights` was trained on."""
+    m = manifest_path(weights)
+    if not m.is_file():
+        return {}
+    d = json.loads(m.read_text())
+    out: dict[str, set[str]] = {}
+    for st in d.get("stages", []) or [d]:
+        for src, r in st.get("real", {}).items():
+            out.setdefault(src, set()).update(r.get("files", {}))
+    return out
+
+
+def seen_in_training(frames, weights: Path) -> list:
+    """The frames of `frames` that `weights` were trained on, or that have a trained-on
+    neighbour of their group under their source's split rule (a frame a few ids from a
+    training frame shows the same persons): never scored for those weights."""
+    from services.detector.splits import leaks, rule
+    digests = trained_files(weights)
+    names = trained_names(weights)
+    out = []
+    for f in frames:
+        if digests and sha256_file(f.path) in digests:
+            out.append(f)
+            continue
+        seen = names.get(f.source)
+        if seen and f.split_rule:
+            r = rule(f.split_rule)
+            parts = {n: "train" for n in seen if n != f.name}
+            parts[f.name] = "test"
+            if leaks(parts, r.key, r.radius):
+                out.append(f)
+    return out
+
+
 def find_frames(real: dict, roots) -> list:
     """The real frames a stage names, in its order, found under `roots` by source and name and
     checked by sha256; a clear error for one that is missing or changed."""

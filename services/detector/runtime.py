@@ -3,13 +3,12 @@ stay in torch, services.detector.model.SSD.postprocess).
 
 - `onnxruntime` (the default): the torch model is exported to ONNX in memory when a detector
   is made (about a second) and run by onnxruntime's CPU engine, which fuses conv + ReLU6 and
-  picks depthwise kernels that eager torch lacks: 14 ms per 300 x 300 tile on one thread
-  against 27.5 ms for eager torch (channels-last), 10.4 against 15.2 ms on two (measured side
-  by side with `sar bench detector-latency --json`, which prints both).
+  picks depthwise kernels that eager torch lacks (`sar bench detector-latency --json` times
+  every backend side by side; services/detector/README.md has the figures).
 - `onnxruntime-int8`: the same graph quantised to int8 (static, per-channel weights, QDQ)
   with onnxruntime's quantisation tool, calibrated on tiles the sim's renderer makes from
-  training scenes (never the held-out evaluation seeds). On this machine's VNNI cores about
-  1.7x faster per tile than float onnxruntime (`sar bench detector-latency --json`). Built once per weights file and
+  training scenes (never the held-out evaluation seeds); faster per tile than float where
+  the CPU has int8 dot-product instructions (VNNI). Built once per weights file and
   onnxruntime version and cached under `detector.cache_dir`/onnx (`sar detector quantize`,
   also run by `make venv`; the service builds it itself if it is missing). Its accuracy is
   measured, not assumed: `sar bench detector` evaluates every backend on the held-out scenes.
@@ -125,13 +124,15 @@ def int8_path(model: SSD, cache_dir: str | os.PathLike) -> Path:
 
 # Calibration: tiles of training-distribution scenes (seeds above the fine-tuning set's, on
 # its terrains; the held-out evaluation seeds are never used), cut as the service cuts them,
-# and tiles of the real frames' *train* split (data/real_aerial) when the checkout has it, so
-# the ranges cover what real frames bring too. On real frames int8 still reproduces only about
-# 60 % of the float graph's boxes with or without them (services/detector/README.md).
+# and tiles of the real frames' *train* part (data/real_aerial, services/detector/splits.py)
+# when the checkout has it, so the ranges cover what real frames bring too (how well int8
+# follows the float graph on real frames: services/detector/README.md).
 CALIBRATION_SEED_BASE = 500_000
 CALIBRATION_FRAMES = 12
 CALIBRATION_REAL_FRAMES = 12
-CALIBRATION_VERSION = "c2"   # in the cached graph's name: a new calibration, a new file
+# in the cached graph's name: a new calibration, a new file (c3: the train part of the group
+# split, which differs from the frame-level split c2 took its real tiles from)
+CALIBRATION_VERSION = "c3"
 
 
 def calibration_batch(model: SSD, cfg, n_frames: int = CALIBRATION_FRAMES) -> np.ndarray:
@@ -202,9 +203,8 @@ def build_int8(model: SSD, cfg, out: Path) -> Path:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             quant_pre_process(str(f32), str(pre))
-            # Min-max calibration: percentile (99.99 %) calibration gained little on the held-out
-            # scenes (precision 0.77 at 15 m either way) and took 3x as long to build; leaving
-            # the box predictors in float did not help either.
+            # Min-max calibration: percentile calibration and float box predictors were tried
+            # and gained little (services/detector/README.md).
             quantize_static(str(pre), str(q), Reader(), quant_format=QuantFormat.QDQ,
                             per_channel=True, activation_type=QuantType.QUInt8,
                             weight_type=QuantType.QInt8)
