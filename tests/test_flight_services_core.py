@@ -10,7 +10,7 @@ import pytest
 
 from sar_app.config import SarConfig
 from services.common.messages import AttitudeSetpointMsg, ReferenceMsg, VehicleStateMsg
-from services.controller.service import ControlCore, reference_at, vehicle_limits
+from services.controller.core import ControlCore, reference_at, vehicle_limits
 from services.sim.failsafe import FailsafeMode
 from services.sim.sim_runtime import (CameraWorker, PoseSnapshot, RateDivider, RealTimePacer,
                                       ZenohLinkAutopilot, setpoint_from_msg, start_position,

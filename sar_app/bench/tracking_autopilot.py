@@ -25,7 +25,7 @@ from services.common.messages import AttitudeSetpointMsg, VehicleStateMsg
 from services.controller.config import ControllerConfig
 from services.controller.laws import make_law
 from services.controller.metrics import segment_rmse
-from services.controller.service import state_from_msg
+from services.controller.core import state_from_msg
 from services.controller.trajectories import (SORTIE_CONTROL_HZ, SORTIE_SETTLE_S,
                                               autopilot_trajectories)
 
