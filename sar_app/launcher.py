@@ -51,7 +51,8 @@ SERVICES: list[ServiceSpec] = [
     ServiceSpec("mavlink_gateway", "services.mavlink_gateway.service", True),
     ServiceSpec("controller", "services.controller.service", True),
     ServiceSpec("detector", "services.detector.service", True),
-    ServiceSpec("planner", "services.planner.service", False),
+    ServiceSpec("executor", "services.planner.service_executor", True),
+    ServiceSpec("coordinator", "services.planner.service_coordinator", False),
     ServiceSpec("ground_station", "ground_station.service", False),
 ]
 ROUTER = ServiceSpec("router", "sar_app.router", False)

@@ -21,7 +21,7 @@ from sar_app.bench.gs_harness import gs_config
 from services.common import messages as m
 from services.common import topics as tp
 from support.fault_stack import SIGKILL, Chain
-from test_planner_service_support import SMALL_AREA
+from support.planner_procs import SMALL_AREA
 import pytest
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)

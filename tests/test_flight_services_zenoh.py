@@ -151,7 +151,7 @@ def test_hover_step_camera_world_truth_then_failsafe_on_controller_kill(router, 
         # the lockstep, nobody stalled
         assert si["clock"] == "lockstep" and si["rtf"] <= SPEED * 1.1, si
         assert si["controller_in_sync"] and si["lockstep_stalls"] == 0, si
-        assert "planner" in si["members"], si
+        assert "executor" in si["members"], si
 
         # camera: frames at 10 Hz sim, every one of them, rendered from the true pose
         got = []

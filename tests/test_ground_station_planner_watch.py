@@ -9,7 +9,7 @@ import pytest
 
 from conftest import free_port, wait_until
 from ground_station.planner_watch import PlannerMissionWatch, Resend
-from test_planner_service_support import SMALL_AREA, Observer, Proc, run_config
+from support.planner_procs import SMALL_AREA, Observer, Proc, logs, planner, run_config
 
 HEADERS = {"Authorization": "Bearer dev-operator"}
 
@@ -104,11 +104,11 @@ def test_a_planner_started_after_the_mission_still_flies_it(router, tmp_path):
         assert wait_until(lambda: http_up(base), 60), procs[0].log()
         mission_id = post_and_start(base, "late planner")
         # the start went out to nobody; now the planner comes up
-        procs.append(Proc(cfg, "services.planner.service", "fleet", tmp_path))
+        procs += planner(cfg, ["v0"], tmp_path)
         assert wait_until(lambda: (s := obs.last_status("v0")) is not None
                           and s.mission_id == mission_id and s.state not in ("IDLE",), 90), (
-            obs.texts(), procs[0].log(), procs[2].log())
-        assert obs.wait_state("v0", "SEARCH", 60), (obs.texts(), procs[2].log())
+            obs.texts(), logs(procs))
+        assert obs.wait_state("v0", "SEARCH", 60), (obs.texts(), logs(procs))
         assert any("resend 1" in t for t in event_texts(base)), event_texts(base)
     finally:
         obs.close()
@@ -125,20 +125,22 @@ def test_lockstep_a_start_resent_while_time_stands_is_taken_once(router, tmp_pat
     from services.common.messages import ClockMsg
     cfg, base = station_config(router, tmp_path, **{"run.clock": "lockstep", "run.speed": 0.0})
     procs = [Proc(cfg, "ground_station.service", "fleet", tmp_path),
-             Proc(cfg, "services.planner.service", "fleet", tmp_path)]
+             *planner(cfg, ["v0"], tmp_path)]
     obs = Observer(cfg)
     try:
         assert wait_until(lambda: http_up(base), 60), procs[0].log()
-        assert wait_until(lambda: obs.last_status("v0") is not None, 60), procs[1].log()
+        assert wait_until(lambda: obs.last_status("v0") is not None, 60), logs(procs)
         n0 = len(obs.status["v0"])
         mission_id = post_and_start(base, "lockstep")
         # time stands at 0 s: statuses still come, say "no mission", and the start goes again
         assert wait_until(lambda: any("resend 1" in t for t in event_texts(base)), 30), (
-            event_texts(base), procs[1].log())
+            event_texts(base), logs(procs))
         assert len(obs.status["v0"]) > n0 and obs.last_status("v0").mission_id == ""
         obs.bus.publish("clock", ClockMsg(stamp=1.0, tick_s=0.02))   # time reaches the hold
-        assert wait_until(lambda: obs.has_text("already taken"), 30), (obs.texts(),
-                                                                       procs[1].log())
+        # the resend is answered by the coordinator at once; the first start once the
+        # executor took it, at the hold
+        assert wait_until(lambda: obs.has_text("already taken") and obs.has_text("planned"),
+                          30), (obs.texts(), logs(procs))
         starts = [e for e in obs.texts_events() if "mission" in e.text and e.command_id]
         assert sum(1 for e in starts if e.accepted and "planned" in e.text) == 1, obs.texts()
         assert not any(not e.accepted for e in obs.texts_events() if e.command_id), obs.texts()

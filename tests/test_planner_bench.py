@@ -14,7 +14,7 @@ from sar_app.bench.coverage import bench_areas
 from sar_app.commands.planner import AREAS_DIR
 from services.shared.planning.config import PlannerConfig
 from services.planner.coverage import trajectory_coverage
-from services.planner.fleet import partition_area, reassign_lanes
+from services.shared.planning.fleet import partition_area, reassign_lanes
 from services.shared.planning.plan import build_plan
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)

@@ -9,18 +9,16 @@ import threading
 
 from conftest import wait_until
 from services.common.messages import VehicleStateMsg
-from test_planner_service_support import SMALL_AREA, Observer, Proc, run_config
+from support.planner_procs import SMALL_AREA, VEHICLE, Observer, Proc, logs, planner, run_config
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
-PLANNER = "services.planner.service"
-VEHICLE = "tests.support.service_pointmass"
 
 
 def two_vehicles(router, tmp_path, *v1_args: str):
     """The planner and two point-mass vehicles, up and streaming; the observer on the bus."""
     cfg = run_config(router, vehicles=2)
-    planner = Proc(cfg, PLANNER, "v0", tmp_path)
+    plan = planner(cfg, ["v0", "v1"], tmp_path)
     v0 = Proc(cfg, VEHICLE, "v0", tmp_path, "--start=0,-5")
     v1 = Proc(cfg, VEHICLE, "v1", tmp_path, "--start=4,-5", *v1_args)
     obs = Observer(cfg)
@@ -30,13 +28,14 @@ def two_vehicles(router, tmp_path, *v1_args: str):
         with lock:
             seen.add(key.split("/")[1])
     obs.bus.subscribe_topic("state", on_state)
-    assert wait_until(lambda: obs.last_status("v0") is not None and len(seen) == 2, 20), \
-        planner.log()
-    return planner, v0, v1, obs
+    assert wait_until(lambda: obs.last_status("v0") is not None and len(seen) == 2
+                      and obs.fleet, 20), \
+        logs(plan)
+    return plan, v0, v1, obs
 
 
 def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_path):
-    planner, v0, v1, obs = two_vehicles(router, tmp_path)
+    plan, v0, v1, obs = two_vehicles(router, tmp_path)
     try:
         ans = obs.answer(obs.send("start", area=SMALL_AREA, crs_enu=True))
         assert ans is not None and ans.accepted and "2 vehicle(s) (v0, v1)" in ans.text, \
@@ -47,15 +46,15 @@ def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_pat
         # Kill v1 once it has flown one lane and has more to fly.
         assert wait_until(lambda: (s := obs.last_status("v1")) is not None
                           and s.state == "SEARCH" and 1 <= s.lanes_done < s.lanes_total, 40), \
-            (obs.texts(), planner.log())
+            (obs.texts(), logs(plan))
         v1_done = obs.last_status("v1").lanes_done
         v1.kill()
-        assert wait_until(lambda: obs.has_text("v1 lost"), 10), obs.texts()
-        assert wait_until(lambda: obs.has_text("reassigned", "v0 takes"), 5), obs.texts()
-        assert obs.wait_state("v0", "DONE", 90), (obs.texts(), planner.log())
+        assert wait_until(lambda: obs.has_text("v1: lost"), 10), obs.texts()
+        assert wait_until(lambda: obs.has_text("handed out", "v0 takes"), 5), obs.texts()
+        assert obs.wait_state("v0", "DONE", 90), (obs.texts(), logs(plan))
         assert wait_until(lambda: obs.has_text("mission 'm1' complete"), 10), obs.texts()
     finally:
-        for p in (planner, v0, v1):
+        for p in (*plan, v0, v1):
             p.stop()
         obs.close()
     s0, s1 = obs.last_status("v0"), obs.last_status("v1")
@@ -64,12 +63,12 @@ def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_pat
     # v0 flew its own lanes and every lane v1 had left.
     assert v1_done <= s1.lanes_done <= v1_done + 1, s1
     assert s0.lanes_total == total - s1.lanes_done and s0.lanes_done == s0.lanes_total, s0
-    assert s0.coverage >= 0.95, s0
+    assert obs.fleet_coverage() >= 0.95, obs.fleet[-1:]
     assert len(obs.plans["v0"]) >= 2  # a new plan was published for v0
     done = [t for t in obs.texts() if "complete" in t][-1]
     assert "v1 lost" in done
     print(f"fleet: v1 killed after {v1_done} lane(s); v0 flew {s0.lanes_done} lanes; "
-          f"coverage {s0.coverage:.3f}; {done}")
+          f"coverage {obs.fleet_coverage():.3f}; {done}")
 
 
 # slow (make test-all): a second fleet mission (~15 s); the reserve's rule is tested without
@@ -78,25 +77,25 @@ def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_pat
 def test_energy_reserve_rtl_hands_lanes_over(router, tmp_path):
     """v1's battery drains fast: it returns at the reserve (RTL), lands, and v0 flies the lanes it
     left."""
-    planner, v0, v1, obs = two_vehicles(router, tmp_path, "--battery-drain=0.025")
+    plan, v0, v1, obs = two_vehicles(router, tmp_path, "--battery-drain=0.025")
     try:
         ans = obs.answer(obs.send("start", area=SMALL_AREA, crs_enu=True))
         assert ans is not None and ans.accepted, obs.texts()
         total = sum(p.lanes for p in obs.first_plans(("v0", "v1")).values())
         assert wait_until(lambda: obs.has_text("v1: ", "-> RTL (energy reserve reached)"), 40), \
             obs.texts()
-        assert wait_until(lambda: obs.has_text("v1 ended its search early", "v0 takes"), 5), \
+        assert wait_until(lambda: obs.has_text("v1 gave its lanes up", "handed out", "v0 takes"), 5), \
             obs.texts()
         assert wait_until(lambda: obs.has_text("mission 'm1' complete"), 90), \
-            (obs.texts(), planner.log())
+            (obs.texts(), logs(plan))
     finally:
-        for p in (planner, v0, v1):
+        for p in (*plan, v0, v1):
             p.stop()
         obs.close()
     s0, s1 = obs.last_status("v0"), obs.last_status("v1")
     assert s1.state == "DONE" and s1.lanes_done < 3, s1
     assert s0.lanes_done == s0.lanes_total == total - s1.lanes_done, s0
-    assert s0.coverage >= 0.95, s0
+    assert obs.fleet_coverage() >= 0.95
     # It turned back when what was left above the reserve ran out (drain ~1.7 Wh per sim s,
     # statuses every 0.5 s sim): searching with energy above the reserve, returning without.
     hist = obs.status["v1"]
@@ -107,4 +106,4 @@ def test_energy_reserve_rtl_hands_lanes_over(router, tmp_path):
     print(f"energy: v1 turned back after {s1.lanes_done} lane(s) with "
           f"{hist[i_rtl].energy_left_wh:.2f} Wh above the reserve (last search status "
           f"{before[-1].energy_left_wh:.2f} Wh); v0 flew {s0.lanes_done}; coverage "
-          f"{s0.coverage:.3f}")
+          f"{obs.fleet_coverage():.3f}")

@@ -10,13 +10,11 @@ import pymap3d
 
 from conftest import wait_until
 from services.common.messages import AutopilotCommandMsg, ConfirmedPersonMsg, ServiceHealthMsg
-from test_planner_service_support import SMALL_AREA, Observer, Proc, run_config
+from support.planner_procs import SMALL_AREA, VEHICLE, Observer, Proc, logs, planner, run_config
 import pytest
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
-PLANNER = "services.planner.service"
-VEHICLE = "tests.support.service_pointmass"
 
 
 class Recorder:
@@ -35,7 +33,7 @@ class Recorder:
 
 def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path):
     cfg = run_config(router)
-    procs = [Proc(cfg, PLANNER, "v0", tmp_path),
+    procs = [*planner(cfg, ["v0"], tmp_path),
              Proc(cfg, VEHICLE, "v0", tmp_path, "--refuse-arm", "1", "--start=-5,-5")]
     obs = Observer(cfg)
     refs = Recorder(obs, "reference", "v0")
@@ -43,12 +41,12 @@ def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path
     states = Recorder(obs, "state", "v0")
     try:
         assert wait_until(lambda: obs.last_status("v0") is not None and states.snapshot(), 30), \
-            (procs[0].log(), procs[1].log())
+            logs(procs)
         cid = obs.send("start", area=SMALL_AREA, crs_enu=True, altitude_m=15.0)
         ans = obs.answer(cid)
         assert ans is not None and ans.accepted, obs.texts()
         assert "4 lanes" in ans.text
-        assert obs.wait_state("v0", "SEARCH", 40), (obs.texts(), procs[0].log())
+        assert obs.wait_state("v0", "SEARCH", 40), (obs.texts(), logs(procs))
         # A second start while flying is refused, with the reason.
         again = obs.answer(obs.send("start"))
         assert again is not None and not again.accepted and "already running" in again.text
@@ -58,18 +56,18 @@ def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path
             person_id="p1", world_pos=[30.0, 20.0, 0.0], n_detections=4, n_frames=3,
             score=0.75), vehicle="v0")
         assert obs.wait_state("v0", "INSPECT", 10), obs.texts()
-        assert obs.has_text("candidate person p1 by v0"), obs.texts()
+        assert obs.has_text("v0: candidate person p1"), obs.texts()
         assert not any("person p1 found" in t for t in obs.texts()), obs.texts()
         obs.bus.publish("persons", ConfirmedPersonMsg(
             person_id="p1", world_pos=[30.2, 20.1, 0.0], n_detections=9, n_frames=6,
             score=0.93, verified=True), vehicle="v0")
-        assert wait_until(lambda: obs.has_text("person p1 found by v0"), 10), obs.texts()
+        assert wait_until(lambda: obs.has_text("v0: person p1 found"), 10), obs.texts()
         assert wait_until(lambda: obs.has_text("INSPECT -> RESUME"), 30), obs.texts()
         # a candidate the inspection never verifies: listed at the end, never found
         obs.bus.publish("persons", ConfirmedPersonMsg(
             person_id="r1", world_pos=[10.0, 30.0, 0.0], n_detections=3, n_frames=2,
             score=0.72), vehicle="v0")
-        assert wait_until(lambda: obs.has_text("candidate person r1 by v0"), 10), obs.texts()
+        assert wait_until(lambda: obs.has_text("v0: candidate person r1"), 10), obs.texts()
         # The ground station's hold: to the autopilot (leaves OFFBOARD) and to the planner.
         obs.bus.publish("autopilot/command", AutopilotCommandMsg(
             command="hold", command_id="gs-hold", issued_by="test"), vehicle="v0")
@@ -78,7 +76,7 @@ def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path
         assert wait_until(lambda: obs.has_text("autopilot left OFFBOARD"), 10), obs.texts()
         res = obs.answer(obs.send("resume"))
         assert res is not None and res.accepted, obs.texts()
-        assert obs.wait_state("v0", "DONE", 90), (obs.texts(), procs[0].log())
+        assert obs.wait_state("v0", "DONE", 90), (obs.texts(), logs(procs))
         assert wait_until(lambda: obs.has_text("mission 'm1' complete"), 10), obs.texts()
         done = next(t for t in obs.texts() if "mission 'm1' complete" in t)
         assert "1 person(s) found" in done and "1 candidate(s) not verified" in done, done
@@ -96,7 +94,7 @@ def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path
     assert all(s in it for s in order), " ".join(moves)  # transitions in this order
     assert seen[-1] == "DONE" and "SEARCH" in seen and "HOLD" in seen, seen
     assert any("arm refused" in t and "retrying" in t for t in texts), texts
-    assert any("person p1 found by v0" in t for t in texts), texts
+    assert any("v0: person p1 found" in t for t in texts), texts
     assert any("inspected from" in t for t in texts), texts
     assert any("INSPECT -> RESUME" in t for t in texts), texts
     assert any("landed and disarmed" in t for t in texts), texts
@@ -104,6 +102,7 @@ def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path
     assert final.lanes_done == final.lanes_total == 4
     assert final.persons_found == 1
     assert final.coverage >= 0.95, final
+    assert obs.fleet_coverage() >= 0.95
     plan = obs.plans["v0"][0]
     assert plan.lanes == 4 and len(plan.path) > 8 and plan.altitude_m == 15.0
     # PX4 order: setpoints stream before OFFBOARD is asked for; arm after; land at the end.
@@ -131,12 +130,14 @@ def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path
 def test_commands_refused_with_reasons(router, tmp_path):
     # No vehicle here: keep PREFLIGHT from timing out while the commands are sent.
     cfg = run_config(router, **{"planner.preflight_timeout_s": 1e5})
-    planner = Proc(cfg, PLANNER, "v0", tmp_path)
+    procs = planner(cfg, ["v0"], tmp_path)
     obs = Observer(cfg)
     health = []
-    obs.bus.subscribe("sar/fleet/health/planner", ServiceHealthMsg, lambda k, m: health.append(m))
+    obs.bus.subscribe("sar/fleet/health/coordinator", ServiceHealthMsg,
+                      lambda k, m: health.append(m))
     try:
-        assert wait_until(lambda: obs.last_status("v0") is not None, 20), planner.log()
+        assert wait_until(lambda: obs.last_status("v0") is not None and obs.fleet, 20), \
+            logs(procs)
         # Garbage on the command key is dropped by the bus layer (counted), never answered.
         obs.bus.session.put("sar/fleet/mission/command", b"\x93not a command")
 
@@ -190,6 +191,7 @@ def test_commands_refused_with_reasons(router, tmp_path):
         assert wait_until(lambda: any(h.drops.get("sar/fleet/mission/command") for h in health),
                           5), health[-1:] if health else "no health"
     finally:
-        planner.stop()
+        for p in procs:
+            p.stop()
         obs.close()
-    assert planner.p.returncode == 0, planner.log()
+    assert all(p.p.returncode == 0 for p in procs), logs(procs)

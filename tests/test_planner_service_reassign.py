@@ -12,10 +12,10 @@ import pytest
 from services.common.flight import VehicleState
 from services.shared.planning.config import PlannerConfig
 from services.planner.coverage import CoverageGrid
-from services.planner.fleet import reassign_lanes
+from services.shared.planning.fleet import reassign_lanes
 from services.planner.mission import MissionInputs, MissionManager, State
 from services.shared.planning.patterns import NoFlyRouter
-from services.planner.mission_plans import parse_mission, plan_vehicles
+from services.shared.planning.mission_plans import parse_mission, plan_vehicles
 from services.shared.planning.trajectory import attitude_from_reference
 
 DT = 0.1

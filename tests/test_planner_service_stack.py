@@ -11,7 +11,7 @@ import pytest
 
 from conftest import bus_config, free_port, free_udp_port, wait_until
 from sar_app.launcher import SERVICES, Launcher
-from test_planner_service_support import SMALL_AREA, Observer
+from support.planner_procs import SMALL_AREA, Observer
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
@@ -26,7 +26,7 @@ def test_mission_through_sim_gateway_controller(tmp_path):
                             "mavlink_gateway.autopilot_port": free_udp_port(),
                             "mavlink_gateway.gcs_port": free_udp_port(),
                             "mavlink_gateway.gcs_bind_port": free_udp_port()})
-    svcs = [s for s in SERVICES if s.name in ("sim", "mavlink_gateway", "controller", "planner")]
+    svcs = [s for s in SERVICES if s.name in ("sim", "mavlink_gateway", "controller", "executor", "coordinator")]
     launcher = Launcher(cfg, services=svcs, log_dir=tmp_path, console=lambda s: None)
     launcher.start()
     stop = threading.Event()
@@ -34,7 +34,7 @@ def test_mission_through_sim_gateway_controller(tmp_path):
     th.start()
     obs = Observer(cfg)
     try:
-        assert wait_until(lambda: obs.last_status("v0") is not None, 60)
+        assert wait_until(lambda: obs.last_status("v0") is not None and obs.fleet, 60)
         ans = obs.answer(obs.send("start", area=SMALL_AREA, crs_enu=True), 30)
         assert ans is not None and ans.accepted, obs.texts()
         assert wait_until(lambda: obs.has_text("mission 'm1' complete"), 300, 0.2), obs.texts()
@@ -48,4 +48,4 @@ def test_mission_through_sim_gateway_controller(tmp_path):
     assert final.state == "DONE" and final.lanes_done == final.lanes_total == 4, final
     assert final.coverage >= 0.95, final
     assert obs.has_text("v0: landed and disarmed")
-    assert obs.has_text("offboard (planner): ACCEPTED") and obs.has_text("arm (planner): ACCEPTED")
+    assert obs.has_text("offboard (executor): ACCEPTED") and obs.has_text("arm (executor): ACCEPTED")

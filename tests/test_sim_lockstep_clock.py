@@ -154,30 +154,30 @@ def test_camera_renders_every_shot_before_time_moves_on():
 
 def test_periodic_member_is_due_at_its_next_tick_and_pending_commands_hold_time():
     g = _gates()
-    g.ack("planner", 1.00, period_s=0.02, t_now=1.00)
+    g.ack("executor", 1.00, period_s=0.02, t_now=1.00)
     assert g.blocker(1.01) is None and g.due_at(1.02) and not g.due_at(1.01)
-    assert g.blocker(1.02) == "planner"                 # the clock reached its tick: wait
-    g.ack("planner", 1.02, period_s=0.02, pending=1, t_now=1.02)
-    assert g.blocker(1.02) == "planner"                 # its command is not answered yet
-    g.ack("planner", 1.02, period_s=0.02, pending=0, t_now=1.02)
+    assert g.blocker(1.02) == "executor"                 # the clock reached its tick: wait
+    g.ack("executor", 1.02, period_s=0.02, pending=1, t_now=1.02)
+    assert g.blocker(1.02) == "executor"                 # its command is not answered yet
+    g.ack("executor", 1.02, period_s=0.02, pending=0, t_now=1.02)
     assert g.blocker(1.02) is None
     # a stalled planner is left out until its ticks catch up with the clock
-    g.stall("planner", 1.04, 10.0)
+    g.stall("executor", 1.04, 10.0)
     assert g.blocker(1.04) is None
-    g.ack("planner", 1.04, period_s=0.02, t_now=3.00)
-    assert g.members["planner"].stalled
-    g.ack("planner", 2.98, period_s=0.02, t_now=3.00)
-    assert not g.members["planner"].stalled
+    g.ack("executor", 1.04, period_s=0.02, t_now=3.00)
+    assert g.members["executor"].stalled
+    g.ack("executor", 2.98, period_s=0.02, t_now=3.00)
+    assert not g.members["executor"].stalled
 
 
 def test_a_member_holding_time_on_purpose_is_never_a_stall():
     """The planner holds time at first_mission_at_s until the first mission is started."""
     g = _gates()
-    g.ack("planner", 2.00, period_s=0.02, t_now=2.00, holding=True)
-    assert g.blocker(2.00) == "planner" and g.stall_limit("planner") == math.inf
-    g.ack("planner", 2.00, period_s=0.02, t_now=2.00, holding=False)   # the mission came
-    assert g.blocker(2.00) is None and g.stall_limit("planner") == g.stall_s["planner"]
-    assert g.blocker(2.02) == "planner"                 # and its ticks pace time again
+    g.ack("executor", 2.00, period_s=0.02, t_now=2.00, holding=True)
+    assert g.blocker(2.00) == "executor" and g.stall_limit("executor") == math.inf
+    g.ack("executor", 2.00, period_s=0.02, t_now=2.00, holding=False)   # the mission came
+    assert g.blocker(2.00) is None and g.stall_limit("executor") == g.stall_s["executor"]
+    assert g.blocker(2.02) == "executor"                 # and its ticks pace time again
 
 
 def test_owner_waits_for_every_other_sim_to_finish_the_tick():

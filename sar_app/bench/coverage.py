@@ -25,7 +25,7 @@ def bench_areas():
 
 def bench_coverage(cfg) -> dict:
     from services.planner.coverage import trajectory_coverage
-    from services.planner.fleet import partition_area
+    from services.shared.planning.fleet import partition_area
     from services.shared.planning.plan import build_plan
     out = {"areas": {}, "fleet": {}}
     for name, (area, home) in bench_areas().items():

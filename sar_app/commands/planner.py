@@ -44,7 +44,7 @@ def _mission_spec(path: str):
 def cmd_plan(args) -> int:
     from services.shared.planning.areas import SearchArea
     from services.planner.coverage import trajectory_coverage
-    from services.planner.fleet import partition_area
+    from services.shared.planning.fleet import partition_area
     from services.shared.planning.plan import build_plan
     cfg = _cfg(args)
     spec = _mission_spec(args.area)

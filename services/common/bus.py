@@ -63,6 +63,9 @@ def zenoh_config(bus: BusConfig, mode: str | None = None, listen: list[str] | No
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(bus.shared_memory)))
     conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
                       json.dumps(int(bus.drop_wait_us)))
+    # durable topics (AdvancedPublisher / AdvancedSubscriber) need every sample timestamped
+    conf.insert_json5("timestamping/enabled", json.dumps({"router": True, "peer": True,
+                                                          "client": True}))
     if mode == "client":
         # Bounded first connect: a wrong password or certificate shows up only as a timeout,
         # which must end in an error. A session that did open still reconnects to a restarted
@@ -126,10 +129,22 @@ class _Counters:
         return rx, tx
 
 
+# durable topics: how often a publisher says how far it got, so that a subscriber notices a
+# sample it missed (a link that was down) and asks the publisher's cache for it
+HEARTBEAT_S = 1.0
+
+
 class TypedPublisher(Generic[M]):
-    def __init__(self, bus: "Bus", key: str, msg_type: type[M], qos: tp.QoS):
+    def __init__(self, bus: "Bus", key: str, msg_type: type[M], qos: tp.QoS, cache: int = 0):
         self.key, self.msg_type, self._bus = key, msg_type, bus
-        self._pub = bus.session.declare_publisher(key, **qos_kwargs(qos))
+        if cache > 0:
+            import zenoh.ext as zx
+            self._pub = zx.declare_advanced_publisher(
+                bus.session, key, cache=zx.CacheConfig(max_samples=cache),
+                sample_miss_detection=zx.MissDetectionConfig(heartbeat=HEARTBEAT_S),
+                publisher_detection=True, **qos_kwargs(qos))
+        else:
+            self._pub = bus.session.declare_publisher(key, **qos_kwargs(qos))
         self._seq = itertools.count(1)  # next() is atomic in CPython: no lock needed
         self._tx = bus.counters.tx
 
@@ -215,16 +230,17 @@ class Bus:
                   msg_type: type[M] | None = None, qos: tp.QoS | None = None) -> TypedPublisher:
         """Publisher for a catalog topic (key and QoS from services.common.topics), or for an
         explicit key with an explicit type (benches, tests)."""
+        cache = 0
         if key is None:
             t = tp.TOPICS[topic]
             key = t.key(vehicle or self.vehicle) if t.scope != tp.FLEET else t.key()
-            msg_type, qos = t.msg, t.qos
+            msg_type, qos, cache = t.msg, t.qos, t.cache
         else:
             if msg_type is None:
                 raise ValueError("an explicit key needs msg_type")
             qos = qos or tp.qos_for_key(key)
         if key not in self._pubs:
-            self._pubs[key] = TypedPublisher(self, key, msg_type, qos)
+            self._pubs[key] = TypedPublisher(self, key, msg_type, qos, cache)
         return self._pubs[key]
 
     def publish(self, topic: str, msg: Message, vehicle: str | None = None) -> None:
@@ -232,10 +248,13 @@ class Bus:
         pub.put(msg, stamp=msg.stamp if msg.stamp else self.clock.now())
 
     # -------------------------------------------------------------- subscribe
-    def subscribe(self, key: str, msg_type: type[M], callback: Callable[[str, M], None]):
+    def subscribe(self, key: str, msg_type: type[M], callback: Callable[[str, M], None],
+                  durable: bool = False):
         """Decode every sample on `key` (wildcards allowed) as msg_type and call
         callback(concrete_key, msg) on zenoh's thread. Malformed payloads are dropped and
-        counted; an exception in the callback is logged, never propagated into zenoh."""
+        counted; an exception in the callback is logged, never propagated into zenoh.
+        durable: an AdvancedSubscriber (the publishers' cached history on joining, and the
+        samples a lost link missed, recovered once it is back; each sample once)."""
         counters = self.counters
         rx = counters.rx
         decode = msg_type.decode
@@ -255,7 +274,14 @@ class Bus:
             except Exception:  # a service bug must not kill the zenoh callback thread
                 log.exception("callback for %s failed", k)
 
-        sub = self.session.declare_subscriber(key, on_sample)
+        if durable:
+            import zenoh.ext as zx
+            sub = zx.declare_advanced_subscriber(
+                self.session, key, on_sample,
+                history=zx.HistoryConfig(detect_late_publishers=True),
+                recovery=zx.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+        else:
+            sub = self.session.declare_subscriber(key, on_sample)
         self._subs.append(sub)
         return sub
 
@@ -263,7 +289,7 @@ class Bus:
                         vehicle: str | None = None):
         t = tp.TOPICS[topic]
         key = t.key() if t.scope == tp.FLEET else (t.key(vehicle) if vehicle else t.wildcard())
-        return self.subscribe(key, t.msg, callback)
+        return self.subscribe(key, t.msg, callback, durable=t.cache > 0)
 
     def latest(self, topic: str, vehicle: str | None = None) -> Latest:
         holder: Latest = Latest(self.clock)

@@ -14,6 +14,9 @@ issue #2584 shows BLOCK and DROP traffic on the same priority stalling each othe
   DATA_LOW         camera frames                   DROP           (stale frames are worthless,
                                                                    and never queue ahead of control)
   BACKGROUND       health                          DROP
+Durable topics (`cache` > 0: persons, events, plans) survive a lost ground link and reach a
+ground station that joins late: zenoh.ext's AdvancedPublisher cache with the subscribers'
+history and sample recovery.
 docs/ARCHITECTURE.md's topic table is generated from TOPICS (`sar topics --markdown`) and a
 test keeps the two equal.
 """
@@ -89,6 +92,10 @@ class Topic:
     subscribers: str
     rate: str
     frame: str
+    # > 0: durable across link outages and late joiners: an AdvancedPublisher keeps the last
+    # `cache` samples, subscribers take the history on joining and recover missed samples
+    # (zenoh.ext; services/common/bus.py). 0: plain best-effort / reliable pub/sub.
+    cache: int = 0
 
     def key(self, vehicle: str | None = None) -> str:
         if self.scope == FLEET:
@@ -103,31 +110,38 @@ class Topic:
 
 TOPICS: dict[str, Topic] = {t.name: t for t in [
     Topic("state", m.VehicleStateMsg, STATE, "vehicle", "sim | mavlink_gateway",
-          "controller, planner, detector, ground_station", "100 Hz", "ENU / FLU"),
+          "controller, executor, coordinator, detector, ground_station", "100 Hz", "ENU / FLU"),
     Topic("setpoint/attitude", m.AttitudeSetpointMsg, CONTROL, "vehicle", "controller",
           "mavlink_gateway | sim", "100 Hz", "ENU / FLU"),
-    Topic("reference", m.ReferenceMsg, STATE, "vehicle", "planner", "controller", "50 Hz", "ENU"),
+    Topic("reference", m.ReferenceMsg, STATE, "vehicle", "executor", "controller", "50 Hz", "ENU"),
     Topic("camera/frame", m.CameraFrameMsg, BULK, "vehicle", "sim",
           "detector, ground_station (mosaic)", "by distance (10 Hz max)",
           "optical (x right, y down, z fwd) -> ENU"),
     Topic("detections", m.DetectionBatchMsg, RESULT, "vehicle", "detector",
           "ground_station", "per frame", "image px; ENU"),
     Topic("persons", m.ConfirmedPersonMsg, PERSON, "vehicle", "detector",
-          "planner, ground_station", "on confirmation", "ENU + WGS-84"),
-    Topic("mission/status", m.MissionStatusMsg, STATUS, "vehicle", "planner", "ground_station",
-          "2 Hz", "-"),
-    Topic("mission/plan", m.MissionPlanMsg, RESULT, "vehicle", "planner", "ground_station",
-          "on change", "ENU"),
+          "executor, coordinator, ground_station", "on confirmation", "ENU + WGS-84",
+          cache=1000),
+    Topic("mission/status", m.MissionStatusMsg, STATUS, "vehicle", "executor",
+          "coordinator, ground_station", "2 Hz", "-"),
+    Topic("mission/plan", m.MissionPlanMsg, RESULT, "vehicle", "executor", "ground_station",
+          "on change", "ENU", cache=4),
     Topic("mission/command", m.MissionCommandMsg, COMMAND, "fleet", "ground_station",
-          "planner, mavlink_gateway", "on demand", "-"),
+          "coordinator, mavlink_gateway", "on demand", "-"),
+    Topic("mission/fleet", m.FleetStatusMsg, STATUS, "fleet", "coordinator",
+          "executors (the ground link's heartbeat), ground_station", "1 Hz wall", "-"),
+    Topic("executor/command", m.MissionCommandMsg, COMMAND, "vehicle", "coordinator",
+          "executor", "on demand, resent 1 Hz until acked", "-"),
+    Topic("executor/ack", m.CommandAckMsg, COMMAND, "vehicle", "executor", "coordinator",
+          "per order (again for a resent one)", "-"),
     Topic("events", m.EventMsg, COMMAND, "fleet", "every service", "ground_station",
-          "on demand", "-"),
-    Topic("autopilot/command", m.AutopilotCommandMsg, COMMAND, "vehicle", "planner, ground_station",
+          "on demand", "-", cache=1000),
+    Topic("autopilot/command", m.AutopilotCommandMsg, COMMAND, "vehicle", "executor, ground_station",
           "mavlink_gateway", "on demand", "-"),
     Topic("autopilot/ack", m.CommandAckMsg, COMMAND, "vehicle", "mavlink_gateway",
-          "planner, ground_station", "on demand", "-"),
+          "executor, ground_station", "on demand", "-"),
     Topic("autopilot/status", m.AutopilotStatusMsg, STATUS, "vehicle", "mavlink_gateway | sim",
-          "planner, ground_station", "2 Hz", "WGS-84 home"),
+          "executor, ground_station", "2 Hz", "WGS-84 home"),
     # Simulator ground truth, for metrics and scoring only: no controller, planner or detector
     # may subscribe to these (they would see what a real vehicle cannot).
     Topic("truth", m.VehicleStateMsg, STATUS, "vehicle", "sim", "benches, demo scoring (never "
@@ -140,7 +154,7 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
     # ground station, would hold every tick back).
     Topic("clock", m.ClockMsg, CONTROL, "fleet", "sim", "every service",
           "50 Hz sim and when a member is due (the sim of sim.lockstep.owner)", "-"),
-    Topic("lockstep/ack", m.LockstepAckMsg, LOCKSTEP, "vehicle", "detector, planner, sim",
+    Topic("lockstep/ack", m.LockstepAckMsg, LOCKSTEP, "vehicle", "detector, executor, sim",
           "sim (clock owner: its vehicle's and the other sims')",
           "per frame / tick, 1 Hz wall idle", "-"),
 ]}
@@ -181,10 +195,11 @@ def markdown_table() -> str:
             "|---|---|---|---|---|---|---|"]
     for t in TOPICS.values():
         key = t.wildcard().replace("/*/", "/<vehicle>/")
+        qos = t.qos.describe() + (f" + cache {t.cache}" if t.cache else "")
         rows.append(f"| `{key}` | {t.msg.TYPE} | {t.publisher} | {t.subscribers} | {t.rate} | "
-                    f"{t.qos.describe()} | {t.frame} |")
+                    f"{qos} | {t.frame} |")
     rows.append(f"| `sar/<vehicle>/health/<service>` | ServiceHealth | bus layer of every service"
                 f" | sar status, ground_station | 1 Hz | {HEALTH.describe()} | - |")
     rows.append("| `sar/<vehicle>/alive/<service>` | liveliness token | every service | "
-                "sar status, launcher, planner | lease 1 s | - | - |")
+                "sar status, launcher, executor | lease 1 s | - | - |")
     return "\n".join(rows)

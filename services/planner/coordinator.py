@@ -36,8 +36,8 @@ from services.common.messages import (CommandAckMsg, ConfirmedPersonMsg, FleetSt
 from services.planner.actions import Actions, EventOut, OrderOut
 from services.planner.coverage import CoverageGrid
 from services.planner.executor import plan_digest
-from services.planner.fleet import hand_out_lanes, join_paths, remaining_lanes
-from services.planner.mission_plans import (ParsedMission, geodetic_offset, parse_mission,
+from services.shared.planning.fleet import hand_out_lanes, join_paths, remaining_lanes
+from services.shared.planning.mission_plans import (ParsedMission, geodetic_offset, parse_mission,
                                               plan_vehicles)
 from services.shared.planning.areas import GeoPoint
 from services.shared.planning.camera import Camera

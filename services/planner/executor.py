@@ -41,9 +41,9 @@ from services.planner.actions import (Actions, AutopilotRequest, EventOut, NO_VI
                                       PlanOut, ReferenceOut, TickInputs, VehicleView)
 from services.planner.autopilot import ArmSequence, LandSequence, Request, new_command_id
 from services.planner.coverage import CoverageGrid
-from services.planner.fleet import join_paths
+from services.shared.planning.fleet import join_paths
 from services.planner.mission import COMMANDS, GROUND, MissionInputs, MissionManager, State
-from services.planner.mission_plans import (ParsedMission, geodetic_offset, parse_mission,
+from services.shared.planning.mission_plans import (ParsedMission, geodetic_offset, parse_mission,
                                               plan_vehicles)
 from services.shared.planning.areas import GeoPoint
 from services.shared.planning.camera import Camera

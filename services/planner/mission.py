@@ -266,7 +266,7 @@ class MissionManager:
 
     def _landing_handed_over(self, tau: float, vehicle: VehicleState) -> bool:
         """LAND -> DONE: down to the hand-over height in the final descent (the autopilot's
-        AUTO.LAND then lands and disarms: supervisor's LandSequence), or the descent's reference
+        AUTO.LAND then lands and disarms: the executor's LandSequence), or the descent's reference
         ended with the vehicle held above it for land_settle_s. False: keep descending."""
         traj, cfg = self.traj, self.cfg
         z = float(vehicle.pos[2])

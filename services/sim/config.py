@@ -158,7 +158,7 @@ class LockstepConfig(BaseModel):
     # token); a live one that has not answered for this long is left out.
     controller_stall_s: float = Field(10.0, gt=0.0, description="wall s without the answer")
     detector_stall_s: float = Field(30.0, gt=0.0, description="wall s without a frame done")
-    planner_stall_s: float = Field(10.0, gt=0.0, description="wall s without its tick")
+    executor_stall_s: float = Field(10.0, gt=0.0, description="wall s without its tick")
     sim_stall_s: float = Field(10.0, gt=0.0, description="owner: wall s without a vehicle's tick")
     # A controller whose setpoint answers a state at most this old (sim s) joins the lockstep
     # (from then on every state waits for its answer).

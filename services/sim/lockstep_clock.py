@@ -8,7 +8,7 @@ Each sim process (one per vehicle) holds its vehicle's next control tick back un
   then (no reference yet, stream stopped on purpose) the sim does not wait for it;
 - camera: every triggered frame has been rendered, and at most `max_frames_in_flight` frames
   are triggered but not yet finished by the vehicle's detector (its LockstepAck frame_id);
-- planner: it has ticked for every time it is due at (LockstepAck stamp + period_s).
+- executor: it has ticked for every time it is due at (LockstepAck stamp + period_s).
 The clock owner (`owner` vehicle's sim) also waits for every other live sim to have finished the
 current tick (their LockstepAck "sim"), then publishes the next time on `clock`.
 
@@ -60,7 +60,7 @@ class LockstepGates:
     max_frames_in_flight: int = 2
     controller_join_s: float = 0.1
     stall_s: dict = field(default_factory=lambda: {"controller": 10.0, "detector": 30.0,
-                                                    "planner": 10.0, "sim": 10.0,
+                                                    "executor": 10.0, "sim": 10.0,
                                                     "camera": 30.0})
     # controller, through the link: sim times of the newest state sent / answered
     state_t: float = -math.inf
@@ -81,7 +81,7 @@ class LockstepGates:
     # soon as time gets there)
     tick_s: float = 0.0
     frame_times: dict = field(default_factory=dict)   # frame number -> capture sim time
-    members: dict = field(default_factory=dict)    # name -> Member ("detector", "planner", "sim/v1")
+    members: dict = field(default_factory=dict)    # name -> Member ("detector", "executor", "sim/v1")
     waited_s: collections.Counter = field(default_factory=collections.Counter)
     stalls: list = field(default_factory=list)
     joins: list = field(default_factory=list)      # (t, who) rejoined after a stall / first time
@@ -92,7 +92,7 @@ class LockstepGates:
                    controller_join_s=lc.controller_join_s,
                    detection_latency_s=lc.detection_latency_s,
                    stall_s={"controller": lc.controller_stall_s, "detector": lc.detector_stall_s,
-                            "planner": lc.planner_stall_s, "sim": lc.sim_stall_s,
+                            "executor": lc.executor_stall_s, "sim": lc.sim_stall_s,
                             "camera": lc.detector_stall_s})
 
     # -------------------------------------------------------------- events

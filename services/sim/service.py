@@ -482,7 +482,7 @@ class _LockstepWiring:
         bus.subscribe_topic("lockstep/ack", self._on_ack, None if owner else ctx.vehicle)
         self.ack_pub = bus.publisher("lockstep/ack")
         self.clock_pub = bus.publisher("clock") if owner else None
-        watch = [tp.alive_key(ctx.vehicle, "detector"), tp.alive_key(tp.FLEET, "planner"),
+        watch = [tp.alive_key(ctx.vehicle, "detector"), tp.alive_key(ctx.vehicle, "executor"),
                  *(tp.alive_key(ctx.vehicle, s) for s in CHAIN_SERVICES)]
         if owner:
             watch.append("sar/*/alive/sim")

@@ -28,7 +28,7 @@ class LockstepReference(threading.Thread):
             if not clock.wait_until(t - 1e-9, self.stop_ev, 0.05):
                 continue
             self.pub.put(ReferenceMsg(pos=self.pos, mode=self.mode), stamp=t)
-            self.ack.put(LockstepAckMsg(service="planner", period_s=TICK_S), stamp=t)
+            self.ack.put(LockstepAckMsg(service="executor", period_s=TICK_S), stamp=t)
             self.ticks += 1
             k = max(k + 1, math.ceil(clock.now() / TICK_S - 1e-6))
 

@@ -1,5 +1,6 @@
-"""Support for the planner service tests (no tests in here): processes (planner, point-mass
-vehicles) on a real router, and an observer that records events, statuses and plans."""
+"""Support for the planner service tests: processes (the coordinator, one executor per vehicle,
+point-mass vehicles) on a real router, and an observer that records events, statuses and
+plans."""
 from __future__ import annotations
 
 import collections
@@ -15,9 +16,10 @@ from pathlib import Path
 from conftest import REPO, bus_config, wait_until
 from services.common.bus import Bus
 from services.common.messages import MissionCommandMsg
-import pytest
 
-pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+COORDINATOR = "services.planner.service_coordinator"
+EXECUTOR = "services.planner.service_executor"
+VEHICLE = "tests.support.service_pointmass"
 
 SPEED = 10.0
 SMALL_AREA = {"type": "Polygon",
@@ -35,6 +37,10 @@ def run_config(router, vehicles: int = 1, **sets):
 class Proc:
     def __init__(self, cfg, module: str, vehicle: str, log_dir: Path, *args: str):
         env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
+        if module == EXECUTOR:   # its saved flight in the test's own folder
+            svc = cfg.planner.service.model_copy(update={"state_dir": str(log_dir / "executor")})
+            cfg = cfg.model_copy(update={"planner": cfg.planner.model_copy(
+                update={"service": svc})})
         env["SAR_CONFIG_JSON"] = cfg.model_dump_json()
         env["PYTHONUNBUFFERED"] = "1"
         self.log_path = log_dir / f"{module.rsplit('.', 1)[-1]}-{vehicle}.log"
@@ -61,6 +67,16 @@ class Proc:
         return self.log_path.read_text(errors="replace")
 
 
+def planner(cfg, vehicles, log_dir: Path) -> list[Proc]:
+    """The planner of a fleet: its coordinator and one executor per vehicle."""
+    return [Proc(cfg, COORDINATOR, "fleet", log_dir),
+            *(Proc(cfg, EXECUTOR, v, log_dir) for v in vehicles)]
+
+
+def logs(procs) -> str:
+    return "\n".join(f"--- {p.log_path.name}\n{p.log()[-3000:]}" for p in procs)
+
+
 class Observer:
     """The test's own bus client: sends mission commands, records what the planner says."""
 
@@ -70,7 +86,9 @@ class Observer:
         self.events: list = []
         self.status: dict[str, list] = collections.defaultdict(list)
         self.plans: dict[str, list] = collections.defaultdict(list)
+        self.fleet: list = []
         self.bus.subscribe_topic("events", self._on_event)
+        self.bus.subscribe_topic("mission/fleet", lambda k, m: self.fleet.append(m))
         self.bus.subscribe_topic("mission/status", self._on_status)
         self.bus.subscribe_topic("mission/plan", self._on_plan)
 
@@ -133,6 +151,11 @@ class Observer:
     def wait_state(self, vehicle: str, state: str, timeout: float) -> bool:
         return wait_until(lambda: (s := self.last_status(vehicle)) is not None
                           and s.state == state, timeout, 0.05)
+
+    def fleet_coverage(self) -> float:
+        """The coordinator's fleet coverage (its newest FleetStatus)."""
+        with self.lock:
+            return self.fleet[-1].coverage if self.fleet else 0.0
 
     def close(self):
         self.bus.close()

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import pymap3d
 
-from services.planner.fleet import partition_area
+from services.shared.planning.fleet import partition_area
 from services.shared.planning.areas import GeoPoint, SearchArea
 from services.shared.planning.config import PlannerConfig
 from services.shared.planning.mission_spec import MissionSpec, parse_mission_spec
