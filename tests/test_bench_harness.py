@@ -122,12 +122,15 @@ def _record(bench="toy", date="2026-12-24T08:00:00Z", **fig):
 
 def test_report_renders_every_figure_of_every_record(tmp_path):
     (tmp_path / "toy-1.json").write_text(json.dumps(_record()))
-    (tmp_path / "toy-2.json").write_text(json.dumps(_record(date="2026-12-25T08:00:00Z", z=3)))
+    (tmp_path / "toy-2.json").write_text(json.dumps(_record(date="2026-12-25T08:00:00Z", z=3.14159)))
     (tmp_path / "intro.md").write_text("Hand-written intro.\n")
     page = report.render_dir(tmp_path)
     assert page.startswith("# Measured\n") and "Hand-written intro." in page
-    assert "| toy [ms] | 1.0 | `sar bench toy` | 2026-12-24 |" in page
+    # the headline shows each bench's newest record only
+    assert "| toy [ms] | 1.0 | `sar bench toy` | 2026-12-25 |" in page
+    assert "| toy [ms] | 1.0 | `sar bench toy` | 2026-12-24 |" not in page
     assert "| a.b | 1 |" in page and "| a.c | [1, 2] |" in page and "| rows.0.k | 1 |" in page
+    assert "| z | 3.142 |" in page      # floats to 4 significant digits
     assert page.index("2026-12-25T08") < page.index("2026-12-24T08")   # newest first
     assert "- seeds: 0, 1" in page and "--set x.y=1" in page
     assert page == report.render_dir(tmp_path)   # deterministic

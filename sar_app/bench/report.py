@@ -6,7 +6,8 @@
 A record is what any `sar bench NAME` writes to runs/bench/ (sar_app/bench/harness.py);
 committing one is copying it to docs/results/ and running `sar bench report`. The page lists a
 headline table (each record's headline figures), then one section per bench, newest record
-first: the command, date, commit, machine, seeds, duration, note and every figure. Nothing on
+first: the command, date, commit, machine, seeds, duration, note and every figure (floats to 4
+significant digits; the records keep them whole). Nothing on
 the page is typed by hand except docs/results/intro.md, printed verbatim at the top.
 """
 from __future__ import annotations
@@ -54,8 +55,19 @@ def flatten(value, prefix: str = "") -> list[tuple[str, object]]:
     return [(prefix, value)]
 
 
+def rounded(value):
+    """Floats to 4 significant digits for the page (the record keeps them whole)."""
+    if isinstance(value, float):
+        return float(f"{value:.4g}")
+    if isinstance(value, list):
+        return [rounded(v) for v in value]
+    if isinstance(value, dict):
+        return {k: rounded(v) for k, v in value.items()}
+    return value
+
+
 def cell(value) -> str:
-    text = json.dumps(value) if not isinstance(value, str) else value
+    text = json.dumps(rounded(value)) if not isinstance(value, str) else value
     text = text.replace("|", "\\|").replace("\n", " ")
     if len(text) > MAX_CELL:
         text = text[:MAX_CELL] + f" ... ({len(text)} characters)"
@@ -85,9 +97,12 @@ def render(records: list[dict], intro: str = "") -> str:
     lines += ["Every figure below comes from a result record under docs/results/, written by "
               "the command beside it (sar_app/bench/harness.py: figures, machine, commit, "
               "seeds, config, date, duration).", ""]
-    heads = [(r, label, v) for r in records for label, v in (r.get("headline") or {}).items()]
+    newest = {r["bench"]: r for r in records}    # sorted by date: the last one of each bench
+    heads = [(r, label, v) for r in newest.values()
+             for label, v in (r.get("headline") or {}).items()]
     if heads:
-        lines += ["## Headline", "", "| figure | value | command | date |", "|---|---|---|---|"]
+        lines += ["## Headline", "", "Each bench's newest record.", "",
+                  "| figure | value | command | date |", "|---|---|---|---|"]
         for r, label, v in heads:
             lines.append(f"| {cell(label)} | {cell(v)} | `{cell(r['command'])}` | "
                          f"{r['date'][:10]} |")
