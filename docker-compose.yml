@@ -187,17 +187,32 @@ services:
       start_period: 60s  # model load
       test: ["CMD", "sar", "health-check", "detector", "--vehicle", "v0"]
 
-  # ------------------------------------------------------------------ fleet level
-  planner:
+  executor:
+    # the vehicle's own mission (the search flies on board: a lost ground link changes nothing
+    # here); its flight saved on the run volume for a restart in the air
     <<: *sar-service
-    command: ["python", "-m", "sar_app.service", "services.planner.service", "--vehicle", "fleet"]
+    command: ["python", "-m", "sar_app.service", "services.planner.service_executor", "--vehicle", "v0"]
     environment:
       <<: *sar-env
-    labels: {sar.service: planner, sar.vehicle: fleet}
-    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/planner:/app/deploy/identities/planner:ro]
+      SAR_VEHICLE: v0
+      SAR_PLANNER__SERVICE__STATE_DIR: /data/run/executor
+    labels: {sar.service: executor, sar.vehicle: v0}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/executor.v0:/app/deploy/identities/executor.v0:ro]
     healthcheck:
       <<: *hc-timing
-      test: ["CMD", "sar", "health-check", "planner"]
+      test: ["CMD", "sar", "health-check", "executor", "--vehicle", "v0"]
+
+  # ------------------------------------------------------------------ fleet level
+  coordinator:
+    <<: *sar-service
+    command: ["python", "-m", "sar_app.service", "services.planner.service_coordinator", "--vehicle", "fleet"]
+    environment:
+      <<: *sar-env
+    labels: {sar.service: coordinator, sar.vehicle: fleet}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/coordinator:/app/deploy/identities/coordinator:ro]
+    healthcheck:
+      <<: *hc-timing
+      test: ["CMD", "sar", "health-check", "coordinator"]
 
   ground-station:
     <<: *sar-service
@@ -227,8 +242,8 @@ services:
       test: ["CMD", "sar", "health-check", "ground_station"]
 
   # ------------------------------------------------------------------ fleet profile: v1, v2
-  # (with SAR_VEHICLES=3 so the planner partitions the area over v0..v2; each vehicle has its
-  # own sim, gateway, controller and detector)
+  # (with SAR_VEHICLES=3 so the coordinator partitions the area over v0..v2; each vehicle has
+  # its own sim, gateway, controller, detector and executor)
   sim-v1:
     <<: *sar-service
     profiles: [fleet]
@@ -267,6 +282,15 @@ services:
     volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/detector.v1:/app/deploy/identities/detector.v1:ro]
     healthcheck: {<<: *hc-timing, start_period: 60s, test: ["CMD", "sar", "health-check", "detector", "--vehicle", "v1"]}
 
+  executor-v1:
+    <<: *sar-service
+    profiles: [fleet]
+    command: ["python", "-m", "sar_app.service", "services.planner.service_executor", "--vehicle", "v1"]
+    environment: {<<: *sar-env, SAR_VEHICLE: v1, SAR_PLANNER__SERVICE__STATE_DIR: /data/run/executor}
+    labels: {sar.service: executor, sar.vehicle: v1}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/executor.v1:/app/deploy/identities/executor.v1:ro]
+    healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "executor", "--vehicle", "v1"]}
+
   sim-v2:
     <<: *sar-service
     profiles: [fleet]
@@ -304,6 +328,15 @@ services:
     labels: {sar.service: detector, sar.vehicle: v2}
     volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/detector.v2:/app/deploy/identities/detector.v2:ro]
     healthcheck: {<<: *hc-timing, start_period: 60s, test: ["CMD", "sar", "health-check", "detector", "--vehicle", "v2"]}
+
+  executor-v2:
+    <<: *sar-service
+    profiles: [fleet]
+    command: ["python", "-m", "sar_app.service", "services.planner.service_executor", "--vehicle", "v2"]
+    environment: {<<: *sar-env, SAR_VEHICLE: v2, SAR_PLANNER__SERVICE__STATE_DIR: /data/run/executor}
+    labels: {sar.service: executor, sar.vehicle: v2}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/executor.v2:/app/deploy/identities/executor.v2:ro]
+    healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "executor", "--vehicle", "v2"]}
 
 volumes:
   sar-logs:

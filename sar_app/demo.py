@@ -1,7 +1,7 @@
 """`sar demo` (what `make run` runs) and `sar bench mission`.
 
 The demo starts the whole stack as processes (router, sim, mavlink_gateway, controller, detector,
-planner, ground_station: the paper's chain, through MAVLink), creates the default mission through
+executor, coordinator, ground_station: the paper's chain, through MAVLink), creates the default mission through
 the ground station's HTTP API (a 200 x 150 m area; the sim's seeded world hides persons and
 distractors in it), starts it, shows progress, and when every vehicle is DONE writes a mission
 report (HTML + PNGs) and exits 0 only if every person was found within `match_radius_m`.
@@ -13,7 +13,6 @@ from __future__ import annotations
 import html
 import json
 import math
-import statistics
 import sys
 import threading
 import time
@@ -63,6 +62,7 @@ def demo_speed(vehicles: int) -> float:
 class MissionRecord:
     """Everything the demo heard on the bus, for progress and the report."""
     status: dict[str, m.MissionStatusMsg] = field(default_factory=dict)
+    fleet: m.FleetStatusMsg | None = None      # the coordinator's newest picture
     states_seen: dict[str, set] = field(default_factory=dict)
     truth: dict[str, list[tuple[float, float, float, float]]] = field(default_factory=dict)
     reference: dict[str, list[tuple[float, float, float, float, str]]] = field(default_factory=dict)
@@ -91,6 +91,7 @@ class MissionMonitor:
         self._last_truth: dict[str, float] = {}
         b = self.bus
         b.subscribe_topic("mission/status", self._on_status)
+        b.subscribe_topic("mission/fleet", self._on_fleet)
         b.subscribe_topic("persons", self._on_person)
         b.subscribe_topic("truth", self._on_truth)
         b.subscribe_topic("reference", self._on_reference)
@@ -117,7 +118,12 @@ class MissionMonitor:
                 self.rec.search_started[v] = s.stamp
             if s.state == "DONE" and v not in self.rec.done_at:
                 self.rec.done_at[v] = s.stamp
-            self.rec.coverage_t.append((s.stamp, s.coverage))
+
+    def _on_fleet(self, key, f: m.FleetStatusMsg):
+        with self.lock:
+            self.rec.fleet = f
+            if f.mission_id:
+                self.rec.coverage_t.append((f.stamp, f.coverage))
 
     def _on_person(self, key, p: m.ConfirmedPersonMsg):
         with self.lock:
@@ -357,7 +363,7 @@ def _progress_line(rec: MissionRecord, vehicles: list[str], t0: float) -> str:
         bar = "#" * int(20 * n / total) + "-" * (20 - int(20 * n / total))
         parts.append(f"{v} {s.state:8} [{bar}] {n}/{s.lanes_total} lanes {100 * s.coverage:5.1f}%")
     return (f"sim {_sim_time(rec):6.0f}s wall {time.monotonic() - t0:5.0f}s | " + " | ".join(parts)
-            # the planner's count: verified persons, each once (not every report heard)
+            # the executors' count: verified persons, each once (not every report heard)
             + f" | persons found: {sum(s.persons_found for s in rec.status.values())}")
 
 
@@ -450,7 +456,7 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
             raise RuntimeError(f"mission creation refused: {r.status_code} {r.text[:300]}")
         body = r.json()
         mission_id = body.get("id") or body.get("mission_id")
-        # the planner waits in PREFLIGHT for its vehicles' autopilots and services
+        # each executor waits in PREFLIGHT for its vehicle's autopilot and services
         r = httpx.post(f"{base}/api/v1/missions/{mission_id}/start", headers=headers, timeout=30)
         if r.status_code >= 300:
             raise RuntimeError(f"mission start refused: {r.status_code} {r.text[:300]}")
@@ -488,7 +494,9 @@ def run_mission(cfg: SarConfig, out_dir: Path, timeout_s: float, quiet: bool = F
         "vehicles": cfg.run.vehicles, "seed": cfg.run.seed, "speed": cfg.run.speed,
         "timed_out": timed_out,
         "states": {v: s.state for v, s in rec.status.items()},
-        "coverage_pct": round(100 * statistics.mean([s.coverage for s in final]), 1) if final else 0.0,
+        # the fleet's (the coordinator adds every vehicle's imaged cells up)
+        "coverage_pct": round(100 * (rec.fleet.coverage if rec.fleet and rec.fleet.mission_id
+                                     else max((s.coverage for s in final), default=0.0)), 1),
         # from the first SEARCH to the last vehicle DONE (else the last status heard)
         "mission_time_s": round(max(rec.done_at.values(), default=max(
             (s.stamp for s in final), default=0.0))

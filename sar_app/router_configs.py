@@ -81,34 +81,52 @@ def acl_rules(default_permission: str = "deny", vehicles: list[str] | None = Non
     if by not in ("usernames", "cert_common_names"):
         raise ValueError(f"acl subjects by usernames or cert_common_names, not {by!r}")
     vehicles = vehicles if vehicles is not None else tp.vehicle_ids(COMPOSE_VEHICLES)
+    # zenoh.ext's durable topics (topics.py `cache`) keep their own state under verbatim @adv
+    # chunks of the topic's key, which sar/** does not match: the publisher's liveliness token,
+    # cache queryable and heartbeat under <key>/@adv/pub/**, a subscriber's token under
+    # <key>/@adv/sub/**
+    adv = "sar/**/@adv/**"
     rules = [
         {"id": "observe", "permission": "allow", "flows": ["ingress"], "messages": OBSERVE,
-         "key_exprs": ["sar/**"]},
+         "key_exprs": ["sar/**", adv]},
         # what the router hands on to a session: deliveries, queries to its queryables,
         # replies to its queries, liveliness declarations it watches
         {"id": "deliver", "permission": "allow", "flows": ["egress"],
          "messages": ["put", "delete", "query", "reply", "declare_subscriber",
                       "declare_queryable", "liveliness_token", "liveliness_query",
                       "declare_liveliness_subscriber"],
-         "key_exprs": ["sar/**"]},
+         "key_exprs": ["sar/**", adv]},
+        {"id": "watched", "permission": "allow", "flows": ["ingress"],
+         "messages": ["liveliness_token"], "key_exprs": ["sar/**/@adv/sub/**"]},
     ]
     subjects = [{"id": OPERATOR_USER, by: [OPERATOR_USER]}]
-    policies = [{"id": "operator-observes", "rules": ["observe", "deliver"],
+    policies = [{"id": "operator-observes", "rules": ["observe", "deliver", "watched"],
                  "subjects": [OPERATOR_USER]}]
+    durable = {t.key() if t.scope == tp.FLEET else t.wildcard()
+               for t in tp.TOPICS.values() if t.cache}
     for ident, svc, vehicle in identities(vehicles):
         keys = own_keys(svc, vehicle)
+        adv_keys = [f"{k}/@adv/pub/**" for k in keys if _durable(k, durable)]
         rules.append({"id": f"say-{ident}", "permission": "allow", "flows": ["ingress"],
                       "messages": ["put", "delete", "declare_queryable", "reply"],
-                      "key_exprs": keys})
+                      "key_exprs": keys + adv_keys})
         rules.append({"id": f"alive-{ident}", "permission": "allow", "flows": ["ingress"],
                       "messages": ["liveliness_token"],
-                      "key_exprs": [tp.alive_key(vehicle, svc)]})
+                      "key_exprs": [tp.alive_key(vehicle, svc), *adv_keys]})
         subjects.append({"id": ident, by: [ident]})
         policies.append({"id": f"{ident}-policy",
-                         "rules": ["observe", "deliver", f"say-{ident}", f"alive-{ident}"],
+                         "rules": ["observe", "deliver", "watched", f"say-{ident}",
+                                   f"alive-{ident}"],
                          "subjects": [ident]})
     return {"enabled": True, "default_permission": default_permission, "rules": rules,
             "subjects": subjects, "policies": policies}
+
+
+def _durable(key: str, durable: set[str]) -> bool:
+    """Whether an own key (sar/v0/persons, sar/*/persons, sar/fleet/events) is a durable
+    topic's (its wildcard form in `durable`)."""
+    parts = key.split("/")
+    return key in durable or (len(parts) > 2 and "/".join(["sar", "*", *parts[2:]]) in durable)
 
 
 def acl_for(sec, vehicles: list[str] | None = None) -> dict | None:

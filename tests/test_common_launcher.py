@@ -282,7 +282,8 @@ def test_detector_instances_per_vehicle_or_shared_pool(tmp_path):
     spec = {s.name: s for s in SERVICES}
     lau = Launcher(cfg, log_dir=tmp_path)
     assert lau.instances(spec["detector"]) == [(f"v{i}", []) for i in range(5)]
-    assert lau.instances(spec["planner"]) == [("fleet", [])]
+    assert lau.instances(spec["coordinator"]) == [("fleet", [])]
+    assert lau.instances(spec["executor"]) == [(f"v{i}", []) for i in range(5)]
     cfg.detector.pool_workers = 2
     lau = Launcher(cfg, log_dir=tmp_path)
     assert lau.instances(spec["detector"]) == [("pool0", ["--serve", "v0,v2,v4"]),

@@ -176,7 +176,8 @@ def test_compose_profiles_specifics():
     off = model("px4", MAVLINK_SIGNING_KEY_FILE="")["services"]["mavlink-gateway-px4"]
     assert off["environment"]["SAR_MAVLINK_GATEWAY__SIGNING_KEY_FILE"] == ""
     fleet = model("sim,fleet", SAR_VEHICLES="3")["services"]
-    assert fleet["planner"]["environment"]["SAR_RUN__VEHICLES"] == "3"
+    assert fleet["coordinator"]["environment"]["SAR_RUN__VEHICLES"] == "3"
+    assert fleet["executor-v2"]["environment"]["SAR_VEHICLE"] == "v2"
 
 
 @pytest.mark.parametrize("profile", PROFILES)
@@ -233,5 +234,5 @@ def test_entrypoint_shares_the_run_epoch(tmp_path):
     m = model("sim")
     cmd = m["services"]["run-epoch"]["command"]
     assert "/data/run/epoch" in " ".join(cmd)
-    for name in ("sim", "planner"):
+    for name in ("sim", "executor", "coordinator"):
         assert any(v["target"] == "/data/run" for v in m["services"][name]["volumes"])

@@ -38,13 +38,13 @@ def test_health_check_sees_live_service_only(router, cfg):
 
 
 def test_health_check_fleet_service_and_errors(router, cfg):
-    with Bus(cfg, "planner", "fleet", health=False):
+    with Bus(cfg, "coordinator", "fleet", health=False):
         time.sleep(0.2)
-        assert health_check(router.endpoint, "planner").returncode == 0
+        assert health_check(router.endpoint, "coordinator").returncode == 0
     bad = health_check(router.endpoint, "no_such_service")
     assert bad.returncode == 2 and "unknown service" in bad.stderr
     ep = f"tcp/127.0.0.1:{free_port()}"  # nothing listens
-    down = health_check(ep, "planner")
+    down = health_check(ep, "coordinator")
     assert down.returncode == 3
     err = json.loads(down.stdout)["error"]
     assert "authentication failed or router unreachable" in err and ep in err

@@ -26,7 +26,7 @@ import pytest
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
-SERVICES = ("sim", "detector", "planner", "ground_station")
+SERVICES = ("sim", "detector", "executor", "coordinator", "ground_station")
 OP = {"Authorization": "Bearer dev-operator"}
 ALT_M = 15.0
 

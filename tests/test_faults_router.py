@@ -2,8 +2,8 @@
 the gateway's setpoint stream stops (controller silent), so the autopilot's offboard-loss
 failsafe takes the vehicle (seen in the gateway's log, which does not need the bus); the
 launcher restarts the router on the same endpoint, every client session reconnects by itself,
-and the search goes on to the end: the planner does not count a vehicle lost over its own bus
-outage (services/planner/service.py _watch_bus), it recovers from the failsafe as after a
+and the search goes on to the end: the executor does not count its vehicle lost over its own bus
+outage (services/planner/service_executor.py _watch_bus), it recovers from the failsafe as after a
 controller restart, and the vehicle ends landed and disarmed with every lane flown."""
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def test_router_killed_mid_search_vehicle_safe_services_reconnect(tmp_path):
     # the members that cannot answer without the bus: the controller, then the planner.
     # The failsafe's hold (20 s sim, ~7 s wall at x3) outlasts the outage: the search resumes.
     cfg = chain_config(speed=3.0, **{"sim.lockstep.controller_stall_s": 0.5,
-                                     "sim.lockstep.planner_stall_s": 1.0,
+                                     "sim.lockstep.executor_stall_s": 1.0,
                                      "sim.failsafe.hold_s": 20.0})
     cfg.launcher.restart_backoff_s = [3.0]
     with Chain(cfg, tmp_path) as ch:
@@ -56,6 +56,6 @@ def test_router_killed_mid_search_vehicle_safe_services_reconnect(tmp_path):
     # stretch of lane the failsafe held over is not flown again, 4-10 % of this small area)
     assert final.coverage >= 0.85, final
     # the planner's log too: an event sent while the bus was down never reached the test
-    log = (ch.launcher.log_dir / "planner-fleet.log").read_text()
-    assert "v0 lost" not in log and "v0 lost" not in " ".join(rec.texts()), log
+    log = (ch.launcher.log_dir / "executor-v0.log").read_text()
+    assert "v0: lost" not in log and "v0: lost" not in " ".join(rec.texts()), log
     assert "bus link back" in log, log

@@ -93,13 +93,13 @@ def test_sar_certs_command(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == sorted(
         ["ca.pem", "ca-key.pem", "router.pem", "router-key.pem", "client.pem", "client-key.pem"])
     users = security.read_credentials(cred)
-    assert {"detector.v0", "detector.v1", "sim.v1", "planner", "ground_station",
+    assert {"detector.v0", "detector.v1", "sim.v1", "coordinator", "ground_station",
             "operator"} <= set(users)
     assert "detector.v2" not in users and "detector" not in users
     assert len(set(users.values())) == len(users)  # every identity has its own password
     # one bundle per identity: its own certificate (CN = identity), the CA, its own login
     ca = x509.load_pem_x509_certificate((out / "ca.pem").read_bytes())
-    for ident in ("detector.v0", "sim.v1", "planner", "operator"):
+    for ident in ("detector.v0", "sim.v1", "coordinator", "operator"):
         d = ids / ident
         assert sorted(p.name for p in d.iterdir()) == [
             "ca.pem", "client-key.pem", "client.pem", "credentials.txt"]
@@ -181,7 +181,7 @@ def test_userpass_refuses_client_without_credentials(creds, tmp_path):
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = open_router(sec_config(ep, "userpass", credentials=path))
     try:
-        ok = Bus(sec_config(ep, "userpass", credentials=path), "planner", health=False)
+        ok = Bus(sec_config(ep, "userpass", credentials=path), "coordinator", health=False)
         ok.close()
         # no credentials at all: a session without the profile
         plain = load_config(overrides=[f'bus.connect=["{ep}"]',
@@ -193,7 +193,7 @@ def test_userpass_refuses_client_without_credentials(creds, tmp_path):
         assert ep in str(err.value)
         assert time.monotonic() - t0 < TIMEOUT_MS / 1000 + 3  # ends, does not retry forever
         # a wrong password
-        wrong = sec_config(ep, "userpass", credentials=path, user="planner", password="nope")
+        wrong = sec_config(ep, "userpass", credentials=path, user="coordinator", password="nope")
         with pytest.raises(ConnectionError, match="authentication failed"):
             open_session(wrong.bus, mode="client")
         # a user the dictionary does not know is caught before connecting
@@ -267,7 +267,7 @@ def refused_attacks(cfg) -> None:
     buses = []
     try:
         detector = Bus(cfg, "detector", "v0")
-        planner = Bus(cfg, "planner", "fleet")
+        planner = Bus(cfg, "coordinator", "fleet")
         gs = Bus(cfg, "ground_station", "fleet")
         buses += [detector, planner, gs]
         got: dict[str, list] = {"detections": [], "commands": []}
@@ -371,15 +371,28 @@ def test_acl_rules_follow_the_catalog():
     acl = router_configs.acl_rules()
     rules = {r["id"]: r for r in acl["rules"]}
     assert "sar/fleet/mission/command" in rules["say-ground_station"]["key_exprs"]
-    assert "sar/*/autopilot/command" in rules["say-planner"]["key_exprs"]
+    assert "sar/v1/autopilot/command" in rules["say-executor.v1"]["key_exprs"]
+    assert "sar/v1/reference" in rules["say-executor.v1"]["key_exprs"]
     assert "sar/v1/detections" in rules["say-detector.v1"]["key_exprs"]
-    for svc in ("sim", "mavlink_gateway", "controller", "detector"):
+    # the ground is in no vehicle's control path: neither the coordinator nor the ground
+    # station may put a reference; the coordinator orders executors, nothing faster
+    for ground in ("coordinator", "ground_station"):
+        keys = rules[f"say-{ground}"]["key_exprs"]
+        assert not any(k.endswith("/reference") or "setpoint" in k for k in keys), keys
+    assert "sar/*/executor/command" in rules["say-coordinator"]["key_exprs"]
+    for svc in ("sim", "mavlink_gateway", "controller", "detector", "executor"):
         for v in ("v0", "v1", "v2"):
             keys = rules[f"say-{svc}.{v}"]["key_exprs"]
-            assert not any("mission/command" in k or "autopilot/command" in k for k in keys)
+            assert not any("mission/command" in k for k in keys)
+            if svc != "executor":
+                assert not any("autopilot/command" in k for k in keys)
             # its own vehicle only: no wildcard, no other vehicle
             assert all(k.startswith((f"sar/{v}/", "sar/fleet/")) for k in keys), keys
-            assert rules[f"alive-{svc}.{v}"]["key_exprs"] == [f"sar/{v}/alive/{svc}"]
+            alive = rules[f"alive-{svc}.{v}"]["key_exprs"]
+            # its token, and its durable publishers' (zenoh.ext) under its own keys
+            assert alive[0] == f"sar/{v}/alive/{svc}", alive
+            assert all(k.endswith("/@adv/pub/**") and k.startswith((f"sar/{v}/", "sar/fleet/"))
+                       for k in alive[1:]), alive
     assert acl["default_permission"] == "deny"
     by_cn = router_configs.acl_for(security.SecurityConfig(profile="mtls-acl"))
     assert {"id": "detector.v0", "cert_common_names": ["detector.v0"]} in by_cn["subjects"]
@@ -422,7 +435,7 @@ def test_userpass_over_tls(certs, creds):
     cfg = sec_config(ep, "userpass", certs, path, tls=True)
     router = open_router(cfg)
     try:
-        a = Bus(cfg, "planner", health=False, liveliness=False)
+        a = Bus(cfg, "coordinator", health=False, liveliness=False)
         b = Bus(cfg, "ground_station", health=False, liveliness=False)
         assert pubsub_works(a.session, b.session)
         a.close()

@@ -33,7 +33,7 @@ def test_sim_and_controller_fly_under_acl(tmp_path):
     cfg = launcher.cfg  # with the run's epoch
     planner = operator = intruder = None
     try:
-        planner = Bus(cfg, "planner", "fleet", liveliness=False, health=False)
+        planner = Bus(cfg, "executor", "v0", liveliness=False, health=False)
         intruder = Bus(cfg, "detector", "v0", liveliness=False, health=False)
         for b in (planner, intruder):    # references stamped in the sim's (lockstep) time
             b.clock.attach(b)

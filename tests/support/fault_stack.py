@@ -1,5 +1,5 @@
 """Support for the fault-injection tests (no tests in here): the real flight chain (sim with
-its MAVLink endpoint, gateway, controller, planner) under the launcher on its own ports, and a
+its MAVLink endpoint, gateway, controller, executor, coordinator) under the launcher on its own ports, and a
 recorder of what the stack says on the bus (events, mission status, autopilot status)."""
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from conftest import bus_config, free_port, free_udp_port, wait_until  # noqa: E402
 from sar_app.launcher import SERVICES, Launcher  # noqa: E402
-from test_planner_service_support import SMALL_AREA, Observer  # noqa: E402
+from support.planner_procs import SMALL_AREA, Observer  # noqa: E402
 
-CHAIN = ("sim", "mavlink_gateway", "controller", "planner")
+CHAIN = ("sim", "mavlink_gateway", "controller", "executor", "coordinator")
 
 
 def chain_config(endpoint: str | None = None, speed: float = 3.0, **sets):
@@ -85,14 +85,15 @@ class Chain:
             self.rec.close()
 
     def pid(self, name: str, vehicle: str = "v0") -> int:
-        return self.launcher.child(name, vehicle if name != "planner" else "fleet").proc.pid
+        return self.launcher.child(name, vehicle if name != "coordinator" else "fleet").proc.pid
 
     def signal(self, name: str, sig: int, vehicle: str = "v0") -> None:
         os.kill(self.pid(name, vehicle), sig)
 
     def start_mission(self, area=SMALL_AREA, timeout: float = 60.0) -> None:
         rec = self.rec
-        assert wait_until(lambda: rec.last_status("v0") is not None, timeout), self.console
+        assert wait_until(lambda: rec.last_status("v0") is not None and rec.fleet, timeout), \
+            self.console
         # Started at once, before the gateway has read MPC_THR_HOVER: its OFFBOARD waits for
         # that read now (it used to refuse at once, and on a loaded machine the planner's
         # OFFBOARD retries ran out first), and the planner's preflight waits for the vehicle.
