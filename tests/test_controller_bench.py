@@ -11,8 +11,6 @@ from services.controller.metrics import rdp, tracking_metrics
 from services.controller.trajectories import (FigureEight, autopilot_trajectories,
                                                bench_trajectory)
 
-pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
-
 
 def test_bench_trajectory_shape_and_smoothness():
     tr = bench_trajectory()

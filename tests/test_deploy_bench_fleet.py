@@ -5,8 +5,6 @@ import pytest
 
 from sar_app.cli import main
 
-pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
-
 
 @pytest.mark.parametrize("argv", [["--n", "0"], ["--n", "1,x"], ["--n", "1", "--window", "0"]])
 def test_bench_fleet_rejects_bad_arguments(argv, capsys):
@@ -14,6 +12,7 @@ def test_bench_fleet_rejects_bad_arguments(argv, capsys):
     assert "sar: error:" in capsys.readouterr().err
 
 
+@pytest.mark.processes   # starts OS processes (tests/conftest.py checks)
 @pytest.mark.slow
 def test_bench_fleet_one_vehicle_flies_in_real_time():
     from sar_app.bench.fleet import run_fleet

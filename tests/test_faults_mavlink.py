@@ -13,7 +13,6 @@ from support.fault_relay import UdpRelay
 from support.fault_stack import Chain, chain_config
 import pytest
 
-pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 SPEED = 2.0
 
@@ -32,6 +31,7 @@ def _first_time(pred, timeout: float, step: float = 0.01) -> float | None:
     return None
 
 
+@pytest.mark.processes   # starts OS processes (tests/conftest.py checks)
 def test_mavlink_loss_delay_flagged_and_failsafe_at_threshold(tmp_path):
     gw_port = free_udp_port()
     # COM_OF_LOSS_T 2 s sim (PX4's default is 1 s): 1 s wall at x2. With 1 s (0.5 s wall, the

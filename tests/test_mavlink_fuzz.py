@@ -15,9 +15,7 @@ from sar_app.bench.mavlink import fuzz_frames, fuzz_udp
 from services.shared.mavlink.link import FrameStats, mavlink, new_parser, parse_datagram
 from services.sim.px4_runner import EndpointRunner
 
-from test_mavlink_link import link_cfg, make_gateway
-
-pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+from support.mavlink_rig import link_cfg, make_gateway
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -89,6 +87,7 @@ def test_heartbeat_interval_cannot_be_switched_off():
         runner.stop()
 
 
+@pytest.mark.processes   # starts OS processes (tests/conftest.py checks)
 @pytest.mark.slow
 def test_fuzz_100k_frames_cli():
     out = subprocess.run([sys.executable, "-m", "sar_app.cli", "mavlink", "fuzz",
@@ -99,6 +98,7 @@ def test_fuzz_100k_frames_cli():
     assert res["endpoint"]["bad_frames"] > 30000 and res["gateway"]["bad_frames"] > 30000
 
 
+@pytest.mark.processes   # starts OS processes (tests/conftest.py checks)
 def test_service_chain_over_zenoh():
     """The gateway SERVICE (own process) between the sim endpoint and a controller on Zenoh:
     states go out as VehicleState, setpoints come back as SET_ATTITUDE_TARGET (the bench's

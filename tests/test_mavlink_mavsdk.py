@@ -40,7 +40,6 @@ from mavsdk import System  # noqa: E402
 from mavsdk.action import ActionError  # noqa: E402
 from mavsdk.offboard import OffboardError, PositionNedYaw  # noqa: E402
 
-pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 STARTUP_S = 60.0          # wall seconds for the sim / mavsdk_server to come up (loaded 2-core box)
 FLIGHT_S = 60.0           # the whole MAVSDK session, connect to disarmed
@@ -210,6 +209,7 @@ async def _flight(grpc_port: int) -> dict:
             pass
 
 
+@pytest.mark.processes   # starts OS processes (tests/conftest.py checks)
 def test_mavsdk_connects_arms_flies_offboard_and_lands(router, tmp_path):
     ports = {f"mavlink_gateway.{k}": free_udp_port()
              for k in ("gateway_port", "autopilot_port", "gcs_port", "gcs_bind_port")}

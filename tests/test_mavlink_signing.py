@@ -23,8 +23,6 @@ from services.shared.mavlink.link import (FrameStats, load_signing_key_file, mav
                                            write_signing_key_file)
 from services.sim.px4_runner import EndpointRunner
 
-pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
-
 
 def link_cfg(*sets):
     ports = [free_udp_port() for _ in range(4)]
@@ -74,6 +72,7 @@ def test_key_file_must_be_private_and_well_formed(tmp_path):
         link_cfg('mavlink_gateway.signing_key="x"', f'mavlink_gateway.signing_key_file="{raw}"')
 
 
+@pytest.mark.processes   # starts OS processes (tests/conftest.py checks)
 def test_setup_signing_provisions_the_autopilot_and_refuses_takeovers(tmp_path):
     store = tmp_path / "sd" / "mavlink-signing.key"
     cfg = link_cfg(f'sim.px4.signing_key_store="{store}"')

@@ -17,7 +17,6 @@ from services.planner.coverage import trajectory_coverage
 from services.shared.planning.fleet import partition_area, reassign_lanes
 from services.shared.planning.plan import build_plan
 
-pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
 CFG = PlannerConfig()
 AREAS = bench_areas()
@@ -110,6 +109,7 @@ def test_sar_plan_command(tmp_path, capsys):
     assert rc == 2 and "not found" in capsys.readouterr().err
 
 
+@pytest.mark.processes   # starts OS processes (tests/conftest.py checks)
 @pytest.mark.slow
 def test_sar_bench_coverage_json_shape(capsys, tmp_path):
     assert main(["bench", "coverage", "--json", "--record-dir", str(tmp_path)]) == 0

@@ -20,6 +20,21 @@ def test_digest_changes_with_any_kernel_module(tmp_path):
 
 
 def test_cache_dir_is_under_the_digest():
+    assert jit._cache_dir().name == jit.kernel_sources_digest()
+    assert jit._cache_dir().parent.name == "numba"
     if jit.JIT:
         import numba
         assert Path(numba.config.CACHE_DIR).name == jit.kernel_sources_digest()
+
+
+def test_njit_compiles_with_numba_and_passes_the_function_through_without():
+    def twice(x):
+        return 2.0 * x
+
+    compiled = jit.njit(twice)
+    assert compiled(1.5) == 3.0
+    if jit.JIT:
+        assert compiled is not twice and hasattr(compiled, "signatures")
+        assert compiled.signatures          # compiled for the float it was called with
+    else:
+        assert compiled is twice

@@ -201,7 +201,9 @@ def git_commit(repo: Path = REPO) -> dict:
 
 def machine() -> dict:
     """What the figures were measured on."""
-    cpu = platform.processor() or ""
+    # os.uname, not platform.uname: the latter runs `uname -p` in a child process
+    un = os.uname()
+    cpu = un.machine   # the model name from /proc/cpuinfo where there is one
     mem_gib = None
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -218,7 +220,7 @@ def machine() -> dict:
         usable = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         usable = os.cpu_count()
-    return {"os": platform.platform(terse=True), "python": platform.python_version(),
+    return {"os": f"{un.sysname}-{un.release}-{un.machine}", "python": platform.python_version(),
             "cpu": cpu, "cpus": os.cpu_count(), "cpus_usable": usable, "memory_gib": mem_gib,
             "load_1m": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None}
 
