@@ -29,7 +29,9 @@ import numpy as np
 from sar_app.bench.harness import register
 from sar_app.launcher import free_port
 
-LEAD_S = 12.0  # wall seconds between launch and sim time 0 (imports, numba loading: ~7 s loaded)
+# wall seconds between launch and sim time 0: the services' imports and numba's cache loading,
+# slower on a loaded machine (the bench fails, saying so, when they take longer)
+LEAD_S = 12.0
 
 
 def in_process_rmse(cfg, law: str, scenario: str, seed: int, duration_s: float) -> np.ndarray:

@@ -42,10 +42,10 @@ class SfthosmcGains(BaseModel):
     # with the same shape: for e'' = -l1 sig(e)^a1 - l2 sig(e')^a2 and the reaching law,
     # e(t/kappa) solves the loop with l1/kappa^2, l2 kappa^(alpha-2), k1 kappa^-1.5, k2 kappa^-3,
     # k3/kappa. Default 2, not the paper's 1: with the printed gains (time_scale = 1, still
-    # selectable: `--set controller.sfthosmc.time_scale=1`) the loop limit-cycles in hover at
-    # about +-0.3 m behind PX4's default attitude loop (MC_ROLL_P 6.5, ~0.15 s lag, unmodelled
-    # by the law). Chosen on the outdoor seeds 100-104, which Table 1 does not report (README,
-    # "what is tuned on what"; see services/controller/sfthosmc.py).
+    # selectable: `--set controller.sfthosmc.time_scale=1`) the loop limit-cycles in hover
+    # behind PX4's default attitude loop (MC_ROLL_P 6.5, a lag the law does not model).
+    # Chosen on the outdoor seeds 100-104, which Table 1 does not report (README, "what is
+    # tuned on what"; see services/controller/sfthosmc.py).
     time_scale: float = Field(2.0, gt=0.0, le=10.0)
     # eq. 15's d_hat: the nominal airframe's drag at the reference velocity (sfthosmc.py)
     drag_feedforward: bool = True

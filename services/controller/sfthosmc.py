@@ -21,12 +21,12 @@ eq. 11 over one step with sign(s) held, so |w| <= k2/k3 at every sample. Anti-wi
 w are held on the axes the physical limiter cut, on the horizontal axes while taking off, and
 everywhere while `set_integration_enabled(False)` (mode changes, landed).
 
-Finding (measured on services.sim, f450_jetson, PX4 default inner loop): with the printed gains
-(time_scale 1) the loop limit-cycles in hover at about +-0.3 m, 0.9 Hz, the command swinging
-+-9 m/s^2 into the tilt limit: the fractional powers give unbounded gain near zero error and
-PX4's attitude loop (MC_ROLL_P 6.5, about 0.15 s) is an unmodelled lag (a point mass with a
-0.02 s attitude lag converges to 0.3 mm with the same gains). `time_scale` (config) slows the
-whole loop homogeneously, keeping its shape; 2 brings the hover cycle to +-1.6 cm.
+Why `time_scale` (config): with the printed gains (time_scale 1) the loop limit-cycles in hover
+on the simulator (f450_jetson behind the PX4-like inner loop), the command swinging into the tilt
+limit: the fractional powers give unbounded gain near zero error and PX4's attitude loop
+(MC_ROLL_P 6.5) is a lag the law does not model; on a point mass with a short attitude lag the
+same gains converge. time_scale slows the whole loop homogeneously, keeping its shape; the
+default 2 and how it was chosen are in the README ("what is tuned on what").
 """
 from __future__ import annotations
 
