@@ -116,7 +116,7 @@ def _record(bench="toy", date="2026-12-24T08:00:00Z", **fig):
             "machine": {"cpu": "CPU", "cpus": 2, "cpus_usable": 2, "memory_gib": 24,
                         "python": "3.11", "load_1m": 0.5},
             "seeds": [0, 1], "config": {"file": None, "set": ["x.y=1"], "sha256": "0" * 16},
-            "args": {}, "note": "n", "headline": {"toy [ms]": 1.0},
+            "args": {}, "note": "n", "headline": {"toy [ms]": 1.0, "not made": None},
             "figures": fig or {"a": {"b": 1, "c": [1, 2]}, "rows": [{"k": 1}]}}
 
 
@@ -129,6 +129,7 @@ def test_report_renders_every_figure_of_every_record(tmp_path):
     # the headline shows each bench's newest record only
     assert "| toy [ms] | 1.0 | `sar bench toy` | 2026-12-25 |" in page
     assert "| toy [ms] | 1.0 | `sar bench toy` | 2026-12-24 |" not in page
+    assert "not made" not in page
     assert "| a.b | 1 |" in page and "| a.c | [1, 2] |" in page and "| rows.0.k | 1 |" in page
     assert "| z | 3.142 |" in page      # floats to 4 significant digits
     assert page.index("2026-12-25T08") < page.index("2026-12-24T08")   # newest first

@@ -194,9 +194,9 @@ def add_commands(sub, bench) -> None:
     p = register(bench, "fleet", run_fleet_bench,
                  help="N vehicles (sim + gateway + controller each): real-time factor, control "
                       "rate, bus messages/s, CPU per vehicle",
-                 headline={"fleet of 4 on this machine: slowest real-time factor": "fleet.4.rtf",
-                           "fleet of 4: CPU per vehicle [% of a core]":
-                           "fleet.4.cpu_pct_per_vehicle"})
+                 headline={"fleet of 2 on this machine: slowest real-time factor": "fleet.2.rtf",
+                           "fleet of 2: control rate, worst vehicle [Hz]": "fleet.2.control_hz_min",
+                           "fleet of 4: slowest real-time factor": "fleet.4.rtf"})
     p.add_argument("--n", dest="vehicles_list", default="1,2,4,8",
                    help="vehicle counts to run, comma-separated (default %(default)s)")
     p.add_argument("--window", type=float, default=10.0, help="measurement window, wall s")

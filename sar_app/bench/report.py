@@ -98,8 +98,8 @@ def render(records: list[dict], intro: str = "") -> str:
               "the command beside it (sar_app/bench/harness.py: figures, machine, commit, "
               "seeds, config, date, duration).", ""]
     newest = {r["bench"]: r for r in records}    # sorted by date: the last one of each bench
-    heads = [(r, label, v) for r in newest.values()
-             for label, v in (r.get("headline") or {}).items()]
+    heads = [(r, label, v) for r in newest.values()   # a figure that run did not make: left out
+             for label, v in (r.get("headline") or {}).items() if v is not None]
     if heads:
         lines += ["## Headline", "", "Each bench's newest record.", "",
                   "| figure | value | command | date |", "|---|---|---|---|"]
