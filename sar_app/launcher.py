@@ -56,6 +56,18 @@ SERVICES: list[ServiceSpec] = [
     ServiceSpec("ground_station", "ground_station.service", False),
 ]
 ROUTER = ServiceSpec("router", "sar_app.router", False)
+# A deployment's hosts (docs/DEPLOYMENT.md, "Field topology"): "all" on one machine (the
+# default: `sar up`, `make run`), else one host per vehicle (its per-vehicle services and its
+# own router, linked to the ground's) and one ground host (the fleet-level services).
+ROLES = ("all", "vehicle", "ground")
+
+
+def role_services(specs: list[ServiceSpec], role: str) -> list[ServiceSpec]:
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {', '.join(ROLES)}, not {role!r}")
+    if role == "all":
+        return list(specs)
+    return [s for s in specs if s.per_vehicle == (role == "vehicle")]
 
 
 def stack_services(cfg: SarConfig, only: list[str] | None = None) -> list[ServiceSpec]:
@@ -198,7 +210,10 @@ class Child:
 class Launcher:
     def __init__(self, cfg: SarConfig, services: list[ServiceSpec] | None = None,
                  log_dir: str | Path | None = None, console: Callable[[str], None] | None = None,
-                 with_router: bool = True, extra_args: dict[str, list[str]] | None = None):
+                 with_router: bool = True, extra_args: dict[str, list[str]] | None = None,
+                 vehicles: list[str] | None = None, router_connect: list[str] | None = None):
+        """vehicles: the per-vehicle services' vehicles (default: the run's v0..vN-1; a vehicle
+        host: its own); router_connect: routers this host's router links to (the ground's)."""
         if not cfg.run.epoch:
             cfg = cfg.model_copy(deep=True)
             cfg.run.epoch = time.time()
@@ -211,6 +226,10 @@ class Launcher:
         self.console = console or (lambda s: print(s, flush=True))
         self.with_router = with_router
         self.extra_args = extra_args or {}
+        self.vehicles = vehicles or tp.vehicle_ids(cfg.run.vehicles)
+        for v in self.vehicles:
+            tp.check_vehicle_id(v)
+        self.router_connect = list(router_connect or [])
         self.children: list[Child] = []
         self._lock = threading.Lock()
         self._stopping = False
@@ -264,7 +283,8 @@ class Launcher:
             if port_in_use(host, port):
                 raise RuntimeError(f"router endpoint {host}:{port} is already in use (another "
                                    f"`sar up`?): stop it or set bus.router_listen")
-            router = Child(ROUTER, tp.FLEET, self.log_dir / "router.log")
+            router = Child(ROUTER, tp.FLEET, self.log_dir / "router.log",
+                           extra_args=[a for ep in self.router_connect for a in ("--connect", ep)])
             self.children.append(router)
             self._spawn(router)
             if not wait_port(host, port, 15.0):
@@ -282,7 +302,7 @@ class Launcher:
         """(vehicle id, extra arguments) of each process of a service: one per vehicle, one for
         a fleet-level service, or the detector's shared pool (detector.pool_workers > 0:
         worker k is `poolk --serve` the vehicles i with i % K == k)."""
-        vehicles = tp.vehicle_ids(self.cfg.run.vehicles)
+        vehicles = self.vehicles
         if not spec.per_vehicle:
             return [(tp.FLEET, [])]
         k_workers = self.cfg.detector.pool_workers if spec.name == "detector" else 0

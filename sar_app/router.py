@@ -1,7 +1,10 @@
 """The run's Zenoh router: a zenoh-python session in router mode on bus.router_listen.
 
-Services connect to it as clients by explicit endpoint. In a container deployment the
-eclipse/zenoh zenohd image plays this role instead (see docker-compose.yml).
+Services connect to it as clients by explicit endpoint. In a field deployment each host has
+its own (`sar up --role vehicle|ground`): a vehicle's router also connects to the ground's
+(`--connect`), retrying for as long as it runs, so either may start first and either may
+restart; the services of a host never leave their own router. In a container deployment the
+eclipse/zenoh zenohd image can play this role instead (see docker-compose.yml).
 """
 from __future__ import annotations
 
@@ -20,6 +23,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="sar router")
     p.add_argument("--vehicle", default="fleet", help=argparse.SUPPRESS)
     p.add_argument("--listen", action="append", help="endpoint to listen on (repeatable)")
+    p.add_argument("--connect", action="append", default=[],
+                   help="another router to link to, e.g. the ground's (repeatable)")
     add_common_run_args(p)
     args = p.parse_args(argv)
     log = setup_logging("router", "fleet")
@@ -30,8 +35,10 @@ def main(argv: list[str] | None = None) -> int:
     from services.common.topics import vehicle_ids
     from sar_app.router_configs import COMPOSE_VEHICLES, acl_for
     acl = acl_for(cfg.bus.security, vehicle_ids(max(cfg.run.vehicles, COMPOSE_VEHICLES)))
-    session = open_session(cfg.bus, mode="router", listen=listen, connect=[], access_control=acl)
-    log.info("zenoh router %s listening on %s", session.zid(), ", ".join(listen))
+    session = open_session(cfg.bus, mode="router", listen=listen, connect=args.connect,
+                           access_control=acl)
+    log.info("zenoh router %s listening on %s%s", session.zid(), ", ".join(listen),
+             f", linked to {', '.join(args.connect)}" if args.connect else "")
     stop.wait()
     session.close()
     log.info("router stopped")

@@ -33,20 +33,47 @@ def _wait_for_signal() -> threading.Event:
 
 
 # ------------------------------------------------------------------------------------ up
-def cmd_up(args) -> int:
-    from sar_app.launcher import Launcher, stack_services
+def up_launcher(args):
+    """The Launcher `sar up` runs for its arguments (role, vehicle, ground). Raises ValueError
+    naming a bad combination."""
+    from services.common import topics as tp
+    from sar_app.launcher import Launcher, role_services, stack_services
     if args.autopilot:
         # fly a real PX4 (SITL or hardware): the gateway talks to it, the sim only renders the
         # camera from the gateway's state
         args.set = list(args.set or []) + [f'mavlink_gateway.connection="{args.autopilot}"',
                                            'sim.link="camera_only"', 'run.clock="wall"']
     cfg = config_from_args(args)
+    role = args.role
+    if role == "vehicle" and not (args.vehicle and args.ground):
+        raise ValueError("--role vehicle needs --vehicle ID and --ground ENDPOINT (the ground "
+                         "host's router, e.g. tcp/192.168.1.10:7447)")
+    if role != "vehicle" and (args.vehicle or args.ground):
+        raise ValueError("--vehicle and --ground are for --role vehicle")
+    if role != "all" and cfg.run.clock == "lockstep":
+        # one clock owner cannot pace hosts across a lossy radio link: hosts keep wall time,
+        # as a real vehicle does
+        raise ValueError("a vehicle or ground host runs on the wall clock: add "
+                         "--set run.clock=\"wall\" (lockstep is for one machine)")
     only = [x for x in (args.only or "").split(",") if x]
-    launcher = Launcher(cfg, services=stack_services(cfg, only or None))
+    services = role_services(stack_services(cfg, only or None), role)
+    vehicles = [tp.check_vehicle_id(args.vehicle)] if role == "vehicle" else None
+    return cfg, Launcher(cfg, services=services, vehicles=vehicles,
+                         router_connect=[args.ground] if args.ground else None)
+
+
+def cmd_up(args) -> int:
+    try:
+        cfg, launcher = up_launcher(args)
+    except ValueError as exc:
+        print(f"sar up: {exc}", file=sys.stderr)
+        return 2
     stop = _wait_for_signal()
     names = ", ".join(s.name for s in launcher.services) or "none yet"
-    print(f"sar up: {cfg.run.vehicles} vehicle(s), speed x{cfg.run.speed:g}, seed {cfg.run.seed};"
-          f" services: {names}", flush=True)
+    where = {"all": "", "ground": " (ground host)",
+             "vehicle": f" (vehicle host {args.vehicle}, ground {args.ground})"}[args.role]
+    print(f"sar up{where}: {cfg.run.vehicles} vehicle(s), speed x{cfg.run.speed:g}, seed "
+          f"{cfg.run.seed}; services: {names}", flush=True)
     try:
         launcher.start()
     except RuntimeError as exc:
@@ -242,6 +269,13 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--only", help="comma-separated services to start (default: all)")
     p.add_argument("--autopilot", metavar="CONNECTION",
                    help="pymavlink connection of a real PX4, e.g. udpin:0.0.0.0:14540")
+    p.add_argument("--role", choices=("all", "vehicle", "ground"), default="all",
+                   help="this host's part: all (one machine, the default), vehicle (one "
+                   "vehicle's services and its own router, linked to the ground's) or ground "
+                   "(coordinator, ground station and the router the vehicles link to)")
+    p.add_argument("--vehicle", help="--role vehicle: this host's vehicle id (v0, ...)")
+    p.add_argument("--ground", metavar="ENDPOINT",
+                   help="--role vehicle: the ground router, e.g. tcp/192.168.1.10:7447")
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("router", help="run a zenoh router (what `sar up` starts first)")

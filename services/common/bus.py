@@ -66,6 +66,14 @@ def zenoh_config(bus: BusConfig, mode: str | None = None, listen: list[str] | No
     # durable topics (AdvancedPublisher / AdvancedSubscriber) need every sample timestamped
     conf.insert_json5("timestamping/enabled", json.dumps({"router": True, "peer": True,
                                                           "client": True}))
+    if mode == "router" and connect:
+        # a router linked to another (a vehicle's to the ground's): never give up on it, and
+        # reconnect after a lost link, whichever side went away
+        conf.insert_json5("connect/timeout_ms", json.dumps(-1))
+        conf.insert_json5("connect/exit_on_failure", json.dumps(False))
+        conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 500,
+                                                       "period_max_ms": 2000,
+                                                       "period_increase_factor": 2}))
     if mode == "client":
         # Bounded first connect: a wrong password or certificate shows up only as a timeout,
         # which must end in an error. A session that did open still reconnects to a restarted

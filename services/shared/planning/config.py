@@ -139,7 +139,7 @@ class PlannerServiceSettings(BaseModel):
         "search and come home at its end, return home, or hold; a mission's lost_link overrides")
     lost_link_after_s: float = Field(10.0, ge=0, description="[wall s] the link lost this long "
                                      "before lost_link_action (PX4 COM_DL_LOSS_T)")
-    link_lost_after_wall_s: float = Field(3.0, gt=0, description="coordinator: no status from a "
+    link_lost_after_wall_s: float = Field(2.0, gt=0, description="coordinator: no status from a "
                                           "vehicle this long [wall s]: its link is lost")
     silent_vehicle: Literal["wait", "reassign"] = Field(
         "wait", description="coordinator, a vehicle's link lost: wait for it (it flies its own "
