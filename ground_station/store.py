@@ -202,16 +202,17 @@ class Store:
     @staticmethod
     def _mission_row(r) -> dict:
         return {"id": r[0], "created": r[1], "created_by": r[2], "name": r[3],
-                "definition": json.loads(r[4]), "summary": json.loads(r[5]), "state": r[6]}
+                "definition": json.loads(r[4]), "summary": json.loads(r[5]), "state": r[6],
+                "started": r[7]}
 
     def get_mission(self, mission_id: str) -> dict | None:
-        rows = self._read("SELECT id, created, created_by, name, definition, summary, state "
-                          "FROM missions WHERE id=?", (mission_id,))
+        rows = self._read("SELECT id, created, created_by, name, definition, summary, state, "
+                          "started FROM missions WHERE id=?", (mission_id,))
         return self._mission_row(rows[0]) if rows else None
 
     def list_missions(self) -> list[dict]:
-        rows = self._read("SELECT id, created, created_by, name, definition, summary, state "
-                          "FROM missions ORDER BY created")
+        rows = self._read("SELECT id, created, created_by, name, definition, summary, state, "
+                          "started FROM missions ORDER BY created")
         return [self._mission_row(r) for r in rows]
 
     # ------------------------------------------------------------------ detections

@@ -208,7 +208,8 @@ def test_answers_carry_every_stored_field(client, station):
     vanish from the answer)."""
     from ground_station.store import DETECTION_COLS, EVENT_COLS
     mid = client.post("/api/v1/missions", json={"name": "box", "area": BOX}, headers=OP).json()
-    assert set(mid) == {"id", "created", "created_by", "name", "definition", "summary", "state"}
+    assert set(mid) == {"id", "created", "created_by", "name", "definition", "summary", "state",
+                        "started"}
     station.store.add_detections([("v0", 7, 1.5, 2.5, "person", 0.8, "[1, 2, 3, 4]", 1.0, 2.0,
                                    0.0, "[0.1, 0, 0, 0.1]", None)])
     det, = client.get("/api/v1/detections", headers=VIEW).json()

@@ -20,6 +20,9 @@ class MissionRecord(BaseModel):
                                     "altitude_m, length_m, duration_s, energy_wh, ...")
     state: str = Field(description="created | loaded | started | paused | aborted | complete "
                        "(every vehicle flying it down and disarmed, or lost)")
+    started: float | None = Field(None, description="wall time [unix s] it was last loaded or "
+                                  "started: what arrives belongs to the mission started last "
+                                  "(else to the one created last)")
 
 
 class MissionValidation(BaseModel):

@@ -15,6 +15,10 @@ const S = window.gsState = {
   detIds: new Set(), persons: {}, plans: {}, preview: null, missions: [], home: null,
   view: { fitted: false, auto: true }, ws: null, wsOpen: false, alerted: new Set(),
   stateMsgs: 0, lastCommand: null, signin: null, basemaps: null,
+  mission: "",          // the selected mission: the map, lists and banner are its
+  foreign: new Set(),   // persons reported live that belong to another mission
+  unknownMissions: new Set(),   // mission ids on the stream the list did not have
+  hiddenLive: 0,        // live detections of another mission, not shown
 };
 const $ = (id) => document.getElementById(id);
 
@@ -90,6 +94,7 @@ function vehicle(v) {
     S.tracks[v] = S.tracks[v] || []; S.footprints[v] = S.footprints[v] || [];
     const opt = document.createElement("option"); opt.value = v; opt.textContent = v;
     $("target").appendChild(opt);
+    if (window.renderPlanVehicles) renderPlanVehicles();
   }
   return S.vehicles[v];
 }
@@ -111,12 +116,21 @@ function onMessage(msg) {
       if (msg.mosaic) onMosaic(msg.mosaic);
       for (const [v, l] of Object.entries(msg.vehicles)) vehicle(v).link = l;
       setDb(msg.db); renderLinks(); break;
-    case "mission_status": vehicle(msg.vehicle).mission = msg; break;
+    case "mission_status":
+      vehicle(msg.vehicle).mission = msg;
+      if (msg.mission_id && !S.missions.some((m) => m.id === msg.mission_id) && !S.unknownMissions.has(msg.mission_id)) {
+        S.unknownMissions.add(msg.mission_id); refreshMissions();   // once per id
+      }
+      break;
+    case "mission": refreshMissions(); break;
     case "plan": S.plans[msg.vehicle] = msg; break;
-    case "track": pushTrack(msg.vehicle, msg.pos); break;
-    case "detection": addDetection(msg, true); break;
+    case "track": if (isLive()) pushTrack(msg.vehicle, msg.pos); break;
+    case "detection":
+      if (isLive()) addDetection(msg, true);
+      else { S.hiddenLive++; renderScope(); }
+      break;
     case "review": updateDetection(msg); break;
-    case "person": onPerson(msg); break;
+    case "person": onLivePerson(msg); break;
     case "person_review": onPersonReview(msg); break;
     case "event": addEvent(msg); break;
   }
@@ -126,6 +140,7 @@ function onMessage(msg) {
 function onState(t) {
   const o = vehicle(t.vehicle);
   o.state = t; S.stateMsgs++;
+  if (!isLive()) return;    // the track and swept area belong to the running mission
   pushTrack(t.vehicle, t.pos);
   if (t.footprint) {
     const fps = S.footprints[t.vehicle], last = fps[fps.length - 1];
@@ -243,6 +258,20 @@ function onPerson(p) {
   }
   renderPersons();
 }
+// A person on the stream: the selected mission's (asked of the store once per new person: the
+// stream does not say, and a detector re-sends the finds of earlier missions) or hidden.
+async function onLivePerson(p) {
+  const key = p.vehicle + "/" + p.person_id;
+  if (S.persons[key] || !S.mission) { onPerson(p); return; }   // no mission yet: all is shown
+  if (!isLive() || S.foreign.has(key)) return;
+  const mid = S.mission;
+  try {
+    const mine = await api("GET", "/persons?mission=" + encodeURIComponent(mid));
+    if (mid !== S.mission) return;
+    if (mine.some((q) => q.vehicle + "/" + q.person_id === key)) onPerson(p);
+    else { S.foreign.add(key); renderScope(); }
+  } catch (e) { status("persons: " + e.message, true); }
+}
 function onPersonReview(r) {
   const p = S.persons[r.vehicle + "/" + r.person_id];
   if (p) { p.review = r.review; p.reviewed_by = r.reviewed_by; renderPersons(); }
@@ -290,7 +319,10 @@ function targetNames() {
 function confirmAction(what) {
   const names = targetNames();
   const who = $("target").value ? names.join(", ") : `the WHOLE FLEET (${names.join(", ") || "no vehicle seen"})`;
-  $("confirm-text").textContent = `${what.toUpperCase()} ${who}?`;
+  return confirmText(`${what.toUpperCase()} ${who}?`);
+}
+function confirmText(text) {
+  $("confirm-text").textContent = text;
   const dlg = $("confirm");
   return new Promise((resolve) => {
     $("confirm-yes").onclick = () => { dlg.close(); resolve(true); };
@@ -316,59 +348,92 @@ async function autopilot(command) {
     S.lastCommand = r; status(`${command} sent to ${r.targets.join(", ")} (${r.command_id})`);
   } catch (e) { status(command + " failed: " + e.message, true); }
 }
-async function missionSpec() {
-  const spec = { name: $("m-name").value || "search", altitude_m: +$("m-alt").value,
-    side_overlap: +$("m-overlap").value, speed_mps: +$("m-speed").value };
-  const f = $("m-file").files[0];
-  const text = f ? await f.text() : $("m-geojson").value;
-  if (!text.trim()) throw new Error("give an area: a GeoJSON/.plan file or pasted GeoJSON");
-  let data;
-  try { data = JSON.parse(text); } catch (e) { throw new Error("area is not JSON: " + e.message); }
-  return { spec, data };
-}
-async function validateMission() {
-  try {
-    const { spec, data } = await missionSpec();
-    if (data.fileType === "Plan") { status("a .plan is checked when created"); return; }
-    const r = await api("POST", "/missions/validate", { ...spec, area: data });
-    S.preview = r.preview; S.view.fitted = false; showSummary(r.preview.summary);
-  } catch (e) { status("invalid: " + e.message, true); }
-}
-async function createMission() {
-  try {
-    const { spec, data } = await missionSpec();
-    let m;
-    if (data.fileType === "Plan") {
-      const q = new URLSearchParams({ name: spec.name, side_overlap: spec.side_overlap, speed_mps: spec.speed_mps });
-      m = await api("POST", "/missions/upload?" + q, JSON.stringify(data), true);
-    } else m = await api("POST", "/missions", { ...spec, area: data });
-    status("mission " + m.id + " created");
-    await loadMissions(m.id);
-  } catch (e) { status("create failed: " + e.message, true); }
-}
 function showSummary(s) {
   $("mission-info").textContent = s ? `${s.lanes} lanes, ${fmt(s.area_m2, 0)} m², spacing ${fmt(s.spacing_m)} m, ` +
     `GSD ${fmt(s.gsd_cm, 2)} cm/px, flight ${fmt(s.flight_time_s / 60)} min, energy ${fmt(s.energy_wh)} Wh` : "";
+}
+// What arrives belongs to the mission loaded or started last, else to the one created last
+// (the store's rule, ground_station/store.py CURRENT_MISSION).
+function currentMission() {
+  let best = null;
+  for (const m of S.missions) if (m.started && (!best || m.started > best.started)) best = m;
+  return best ? best.id : (S.missions.length ? S.missions[S.missions.length - 1].id : "");
+}
+const isLive = () => !S.mission || S.mission === currentMission();
+// the page opens on the running mission, else the latest one
+function defaultMission() {
+  const running = S.missions.filter((m) => ["loaded", "started", "paused"].includes(m.state));
+  if (running.length) return running.reduce((a, b) => ((b.started || 0) >= (a.started || 0) ? b : a)).id;
+  return S.missions.length ? S.missions[S.missions.length - 1].id : "";
+}
+function renderMissionOptions() {
+  $("mission").innerHTML = S.missions.map((m) => `<option value="${esc(m.id)}">${esc(m.name)} (${esc(m.id)}, ${esc(m.state)})</option>`).join("");
+  if (S.mission) $("mission").value = S.mission;
 }
 async function loadMissions(select) {
   try {
     mark("missions_start");
     S.missions = await api("GET", "/missions");
-    $("mission").innerHTML = S.missions.map((m) => `<option value="${esc(m.id)}">${esc(m.name)} (${esc(m.id)}, ${esc(m.state)})</option>`).join("");
-    const id = select || (S.missions.length ? S.missions[S.missions.length - 1].id : "");
-    if (id) { $("mission").value = id; await loadPreview(id); }
+    renderMissionOptions();
+    const id = select || (S.missions.some((m) => m.id === S.mission) ? S.mission : defaultMission());
+    if (id && id !== S.mission) await selectMission(id, false);
+    else if (id) await loadPreview(id);
+    renderScope();
     mark("missions_done");
   } catch (e) { status("missions: " + e.message, true); }
+}
+let refreshing = null;
+function refreshMissions() {
+  if (!refreshing) refreshing = api("GET", "/missions").then((ms) => { S.missions = ms; renderMissionOptions(); renderScope(); })
+    .catch(() => {}).finally(() => { refreshing = null; });
+}
+// Another mission chosen: the map, the lists and the banner show its data only.
+async function selectMission(id, reloadList) {
+  if (reloadList) { S.missions = await api("GET", "/missions"); renderMissionOptions(); }
+  S.mission = id; $("mission").value = id;
+  clearPicture();
+  await Promise.all([loadPreview(id), S.historyLoaded ? loadHistory() : null]);
+  renderScope();
+}
+function clearPicture() {
+  S.detections = []; S.detIds.clear(); S.persons = {}; S.alerted = new Set(); S.foreign = new Set();
+  S.hiddenLive = 0;
+  for (const v of Object.keys(S.tracks)) { S.tracks[v] = []; S.footprints[v] = []; }
+  $("detections").innerHTML = ""; $("det-count").textContent = "";
+  $("alert").classList.add("hidden");
+  if (map) {
+    L_.detections.clearLayers(); detMarkers.clear(); L_.tracks.clearLayers(); L_.covered.clearLayers();
+    L_.persons.clearLayers();
+    for (const o of [trackLines, personMarkers]) for (const k of Object.keys(o)) delete o[k];
+    coveredDrawn = {};
+    if (S.mosaicLayer) { L_.basemap.removeLayer(S.mosaicLayer); S.mosaicLayer = null; S.mosaicMission = null; }
+  }
+  renderPersons();
+}
+function renderScope() {
+  const m = S.missions.find((x) => x.id === S.mission);
+  if (!m) { $("mission-scope").textContent = ""; return; }
+  const others = S.otherPersons || 0;
+  $("mission-scope").textContent = `map and lists: mission ${m.name} (${m.id}, ${m.state})` +
+    (isLive() ? ", live" : `; not the running one: live data of ${currentMission() || "no mission"} hidden`) +
+    (others ? ` · ${others} person(s) of other missions hidden` : "") +
+    (S.hiddenLive ? ` · ${S.hiddenLive} live detection(s) of another mission hidden` : "");
 }
 async function loadPreview(id) {
   try { S.preview = await api("GET", "/missions/" + id + "/preview"); showSummary(S.preview.summary); }
   catch (e) { status("preview: " + e.message, true); }
 }
+let eventsLoaded = false;
 async function loadHistory() {
   try {
+    const mid = S.mission, q = mid ? "mission=" + encodeURIComponent(mid) : "";
     // one round trip's time for all of it: the requests run side by side
-    const [dets, evs, persons, tr] = await Promise.all([api("GET", "/detections?limit=1000"),
-      api("GET", "/events?limit=100"), api("GET", "/persons"), api("GET", "/tracks?limit=20000")]);
+    const [dets, evs, persons, tr, all] = await Promise.all([api("GET", "/detections?limit=1000&" + q),
+      eventsLoaded ? [] : api("GET", "/events?limit=100"), api("GET", "/persons?" + q),
+      api("GET", "/tracks?limit=20000&" + q), mid ? api("GET", "/persons") : []]);
+    if (mid !== S.mission) return;      // another mission was chosen meanwhile
+    eventsLoaded = true;
+    S.otherPersons = mid ? all.length - persons.length : 0;
     mark("history_fetched");
     const listed = dets.length - 200;   // the list shows the newest 200; the map all of them
     dets.reverse().forEach((d, i) => addDetection(d, false, i >= listed));
@@ -381,6 +446,7 @@ async function loadHistory() {
       $("alert").classList.remove("hidden");
     }
     for (const [v, pts] of Object.entries(tr)) { vehicle(v); S.tracks[v] = pts.map((p) => [p[1], p[2]]).concat(S.tracks[v] || []); }
+    renderScope();
   } catch (e) { status("history: " + e.message, true); }
 }
 
@@ -450,6 +516,8 @@ function addBasemaps(b) {
 // the live mosaic: one layer for the newest mission's; redrawn when new tiles were written
 function onMosaic(m) {
   if (!map) return;
+  // another stored mission's mosaic is not this one's picture
+  if (m.mission_id !== S.mission && S.missions.some((x) => x.id === m.mission_id)) return;
   if (!S.mosaicLayer || S.mosaicMission !== m.mission_id) {
     if (S.mosaicLayer) L_.basemap.removeLayer(S.mosaicLayer);
     S.mosaicMission = m.mission_id; S.mosaicVersion = m.version;
@@ -495,6 +563,7 @@ function fit() {
   for (const p of Object.values(S.persons)) pts.push(p.world_pos);
   if (!pts.length) return;
   const b = L.latLngBounds(lls(pts));
+  if (window.gsPlan && gsPlan.area) b.extend(gsPlan.area.getBounds());
   if (!b.isValid()) return;
   map.fitBounds(b.pad(0.15), { animate: false, maxZoom: 21 });
   S.view.fitted = true;
@@ -606,9 +675,7 @@ function bind() {
   };
   for (const a of ["start", "pause", "resume", "abort"]) $("btn-" + a).onclick = () => missionAction(a);
   for (const c of ["hold", "rtl", "land"]) $("btn-" + c).onclick = () => autopilot(c);
-  $("btn-validate").onclick = validateMission;
-  $("btn-create").onclick = createMission;
-  $("mission").onchange = () => loadPreview($("mission").value);
+  $("mission").onchange = () => selectMission($("mission").value, false);
   $("btn-alert-ack").onclick = () => $("alert").classList.add("hidden");
 }
 // load stages in ms since navigation start (sar bench gs-page prints them)
@@ -621,7 +688,8 @@ async function start() {
   if (!S.role) { if (!S.signin) await signinHint(); return; }
   mark("signed_in");
   if (b && b.home) setHome(b.home);   // draw at once, before the stream's snapshot
-  await Promise.all([loadHistory(), loadMissions()]);
+  await loadMissions();   // the history shown is the selected mission's
+  await loadHistory();
   mark("history");
   S.historyLoaded = true;
   redraw();
@@ -630,5 +698,4 @@ async function start() {
   if (b) addBasemaps(b);
   connect();
 }
-initToken(); bind(); initMap();
-start();
+function boot() { initToken(); bind(); initMap(); planInit(); start(); }

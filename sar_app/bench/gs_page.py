@@ -6,6 +6,13 @@ frames along the lanes), serves it with a real ground-station process, and loads
 headless Chromium `--loads` times. Per load: `drawn_ms`, navigation start to the first map
 frame with the whole history drawn (window.gsState.drawnAt), and `mosaic_ms`, to the mosaic
 layer's first complete tile load. Prints medians (the machine is shared: medians, not means).
+
+Then planning on the map (issue 35), as a coordinator does it: from a blank page (an operator,
+the run's home known, no drawing), the 200 x 150 m search area's corners clicked, the preview
+read, started through the confirmation dialog; `plan_actions` counts the clicks and key
+presses (target <= 12). A corner is then dragged `--drags` times: `preview_after_drag_ms`,
+from the end of the drag to the new preview drawn (the page's own timing, gsPlan.timings),
+against `planning_ms`, the planner's code alone in the same answers (target: preview <= 200 ms).
 """
 from __future__ import annotations
 
@@ -66,6 +73,77 @@ def seed(db_path: Path, n_detections: int, minutes: float) -> dict:
     return counts
 
 
+PLAN_CORNERS = [(-90.0, -60.0), (110.0, -60.0), (110.0, 90.0), (-90.0, 90.0)]   # 200 x 150 m
+
+
+def plan_on_the_map(drv, url: str, drags: int) -> dict:
+    """Draw, preview and start a 200 x 150 m search in the page, counting clicks and keys; then
+    drag a corner `drags` times and read the preview's latency after each."""
+    import httpx
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+    js = drv.execute_script
+    drv.get("about:blank")
+    drv.get(url + "/#token=dev-operator")
+
+    def wait(cond: str, timeout: float = 60.0, *args):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            got = js("return " + cond, *args)
+            if got:
+                return got
+            time.sleep(0.02)
+        raise RuntimeError(f"the page never had {cond}")
+    wait("window.gsState && gsState.role === 'operator' && gsState.home !== null && "
+         "gsState.historyLoaded")
+    el = drv.find_element(By.ID, "map")
+    w, h = js("const r = arguments[0].getBoundingClientRect(); return [r.width, r.height]", el)
+    actions = 0
+
+    def at(px):
+        return ActionChains(drv).move_to_element_with_offset(el, px[0] - w / 2, px[1] - h / 2)
+    drv.find_element(By.ID, "btn-draw-area").click()
+    actions += 1
+    pts = [js("const p = gsMap.latLngToContainerPoint(gsEnuToLatLon(arguments[0], arguments[1]));"
+              " return [Math.round(p.x), Math.round(p.y)]", e, n) for e, n in PLAN_CORNERS]
+    for px in pts + [pts[0]]:
+        at(px).click().perform()
+        actions += 1
+    wait("gsPlan.last !== null && !gsPlan.busy")
+    summary = js("return gsPlan.last.summary")
+    drv.find_element(By.ID, "btn-plan-start").click()
+    actions += 1
+    wait("document.getElementById('confirm').open", 10)
+    drv.find_element(By.ID, "confirm-yes").click()
+    actions += 1
+    wait("gsState.mission !== '' && !document.getElementById('confirm').open", 30)
+    missions = httpx.get(url + "/api/v1/missions",
+                         headers={"Authorization": "Bearer dev-viewer"}).json()
+    started = bool(missions) and missions[-1]["state"] == "started"
+    # the drags: a new drawing from the stored mission's shape, a corner moved back and forth
+    js("gsPlanLoad(arguments[0])", missions[-1]["definition"]["area"])
+    wait("gsPlan.last !== null && !gsPlan.busy && !gsPlan.pending")
+    for i in range(drags):
+        corner = js("const p = gsMap.latLngToContainerPoint(gsPlan.area.getLatLngs()[0][2]);"
+                    " return [Math.round(p.x), Math.round(p.y)]")
+        n = js("return gsPlan.timings.length")
+        d = 24 if i % 2 == 0 else -24
+        ch = at(corner).click_and_hold()
+        for _ in range(4):
+            ch.move_by_offset(d // 4, -d // 4)
+        ch.release().perform()
+        wait("gsPlan.timings.length > arguments[0] && !gsPlan.busy && !gsPlan.pending", 60, n)
+    t = [x for x in js("return gsPlan.timings") if x["why"] == "drag"]
+    lat = [x["ms"] for x in t]
+    plan_ms = [x["planning_ms"] for x in t]
+    return {"plan_actions": actions, "plan_actions_target": 12, "plan_started": started,
+            "plan_vehicles": summary["vehicles"], "plan_lanes": summary["lanes"],
+            "preview_after_drag_ms": lat,
+            "preview_after_drag_ms_median": statistics.median(lat) if lat else None,
+            "planning_ms_median": statistics.median(plan_ms) if plan_ms else None,
+            "preview_target_ms": 200.0}
+
+
 def run(args) -> dict:
     import httpx
     from selenium import webdriver
@@ -78,7 +156,7 @@ def run(args) -> dict:
     base = load_config(env={}, overrides=[
         'run.clock="wall"', 'bus.mode="peer"', "bus.connect=[]", "bus.listen=[]",
         f"ground_station.home_lat={HOME[0]}", f"ground_station.home_lon={HOME[1]}",
-        f"ground_station.home_alt={HOME[2]}"])
+        f"ground_station.home_alt={HOME[2]}", f"run.vehicles={args.plan_vehicles}"])
     cfg = gs_config(base, tmp / "gs.sqlite3")
     gs = GroundStationProcess(cfg, log_path=tmp / "gs.log").start()
     opts = webdriver.ChromeOptions()
@@ -113,15 +191,19 @@ def run(args) -> dict:
             loads.append({"drawn_ms": round(got[0], 1),
                           "mosaic_ms": round(got[1], 1) if got[1] else None,
                           "detections_drawn": got[2], "stages_ms": got[3]})
+        plan = plan_on_the_map(drv, gs.url, args.drags) if args.drags >= 0 else {}
     finally:
         drv.quit()
         gs.stop()
     drawn = [x["drawn_ms"] for x in loads]
     mosaic = [x["mosaic_ms"] for x in loads if x["mosaic_ms"] is not None]
+    ok = statistics.median(drawn) < 1000.0
+    if plan:
+        ok = ok and plan["plan_started"] and plan["plan_actions"] <= 12
     return {"data": counts, "loads": loads,
             "drawn_ms_median": statistics.median(drawn),
             "mosaic_ms_median": statistics.median(mosaic) if mosaic else None,
-            "target_ms": 1000.0, "ok": statistics.median(drawn) < 1000.0}
+            "target_ms": 1000.0, **plan, "ok": ok}
 
 
 def cmd(args) -> int:
@@ -132,6 +214,13 @@ def cmd(args) -> int:
         print(f"data: {res['data']}")
         print(f"page drawn (median of {len(res['loads'])}): {res['drawn_ms_median']:.0f} ms; "
               f"mosaic tiles loaded: {res['mosaic_ms_median']} ms; target < 1000 ms")
+        if "plan_actions" in res:
+            print(f"plan on the map: 200 x 150 m drawn, previewed and started in "
+                  f"{res['plan_actions']} clicks and key presses (target <= 12; started: "
+                  f"{res['plan_started']}, {res['plan_lanes']} lanes for "
+                  f"{', '.join(res['plan_vehicles'])}); preview after a corner drag: median "
+                  f"{res['preview_after_drag_ms_median']} ms of {len(res['preview_after_drag_ms'])}"
+                  f" (the planner's code alone: {res['planning_ms_median']} ms; target <= 200 ms)")
     return 0 if res["ok"] else 1
 
 
@@ -141,6 +230,10 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--detections", type=int, default=1200)
     p.add_argument("--minutes", type=float, default=20.0)
     p.add_argument("--loads", type=int, default=5)
+    p.add_argument("--drags", type=int, default=7, help="corner drags timed in the planning "
+                   "part (-1: skip planning on the map)")
+    p.add_argument("--plan-vehicles", type=int, default=1, help="vehicles of the run the "
+                   "preview plans for (none is connected: the run's)")
     p.add_argument("--chromium", default="/usr/bin/chromium")
     p.add_argument("--chromedriver", default="/usr/bin/chromedriver")
     p.add_argument("--json", action="store_true")
