@@ -51,7 +51,6 @@ def _frames(n=5):
 
 def test_service_detects_confirms_and_counts_bad_frames(cfg):
     cfg = cfg.model_copy(deep=True)
-    cfg.detector.republish_period_s = 1.0
     cfg.detector.home_lat, cfg.detector.home_lon = 47.4, 8.5
     frames = _frames()
     proc = _start(cfg)
@@ -88,10 +87,12 @@ def test_service_detects_confirms_and_counts_bad_frames(cfg):
             assert min(np.hypot(p.world_pos[0] - x, p.world_pos[1] - y)
                        for x, y in ((10, 10), (13, 8))) < 1.5
             assert abs(p.lat - 47.4) < 0.01 and p.n_frames >= 2
-            # the periodic republish: the same person arrives again without new frames
-            n = len(persons)
-            assert wait_until(lambda: len(persons) > n and persons[-1].person_id in
-                              {q.person_id for q in persons[:n]}, 5)
+            # a late joiner (a ground station restarted from empty) gets it from the
+            # publisher's cache: nothing is sent again for it
+            late: list = []
+            with Bus(cfg, "late", "v0", liveliness=False, health=False) as b2:
+                b2.subscribe_topic("persons", lambda k, m: late.append(m), "v0")
+                assert wait_until(lambda: any(q.person_id == p.person_id for q in late), 10)
 
             def counted():
                 info = health[-1].info if health else {}

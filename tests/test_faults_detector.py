@@ -1,9 +1,9 @@
 """Kill the detector (real processes under the launcher: router, sim rendering the camera, the
-detector, the planner with a mission loaded, the ground station): the launcher restarts it, the
+detector, the executor and coordinator with a mission loaded, the ground station): the launcher restarts it, the
 restarted detector processes frames again and re-confirms the person under a new id (its state
 is in memory only, see services/detector/service.py), and no confirmed person is lost where it
-matters: the planner still has it, once (it merges persons by position, so the re-confirmation
-is not a second person), and the ground station still lists it.
+matters: the vehicle's executor still has it, once (it merges persons by position, so the
+re-confirmation is not a second person), and the ground station still lists it.
 
 Small and fast: the sim's camera renders from the `state` this test publishes (sim.link
 camera_only: no physics, no gateway, no controller), a 40 x 40 m world with one lying person,
@@ -38,8 +38,7 @@ def _config(tmp_path):
         "sim.world.size_m": "[40.0, 40.0]", "sim.world.origin_m": "[-20.0, -20.0]",
         "sim.world.scatter_area_m": "[-4.0, -4.0, 4.0, 4.0]", "sim.world.n_persons": 1,
         "sim.world.person_pose_weights": "[0.0, 0.0, 1.0]", "sim.world.n_distractors": 0,
-        "sim.world.trees_per_ha": 0.0, "sim.world.n_paths": 0,
-        "detector.republish_period_s": 1.0})
+        "sim.world.trees_per_ha": 0.0, "sim.world.n_paths": 0})
     return gs_config(cfg, tmp_path / "gs.sqlite3")
 
 
@@ -94,15 +93,15 @@ def test_detector_sigkill_restarted_and_no_confirmed_person_lost(tmp_path):
         hover = Hover(rec.bus, rec.bus.clock, (px, py))
         hover.start()
         try:
-            # the planner has a mission loaded, so it keeps the persons reported for it
+            # the executor has a mission loaded, so it keeps the persons reported for it
             ans = rec.answer(rec.send("load", area=SMALL_AREA, crs_enu=True), 30)
             assert ans is not None and ans.accepted, rec.texts()
-            # the first detector confirms the person (the planner announces it: it has it)
+            # the first detector confirms the person (the executor announces it: it has it)
             near = lambda p: math.dist(p.world_pos[:2], (px, py)) < 2.0  # noqa: E731
             assert wait_until(lambda: any(near(p) for _, p in persons), 90, 0.1), \
                 ([p for _, p in persons], truth, ch.console)
             first = next(p for _, p in persons if near(p))
-            assert wait_until(lambda: rec.has_text(f"person {first.person_id} found by v0"),
+            assert wait_until(lambda: rec.has_text(f"v0: person {first.person_id} found"),
                               10, 0.1), rec.texts()
             assert wait_until(lambda: first.person_id in _gs_person_ids(gs_url), 30, 0.2)
 
@@ -125,13 +124,13 @@ def test_detector_sigkill_restarted_and_no_confirmed_person_lost(tmp_path):
             assert wait_until(lambda: again() is not None, 60, 0.2), \
                 ([p for _, p in persons], ch.console)
             p2 = again()
-            # the planner has had it for a while (republished every second): give its tick
-            # (50 Hz) time to have drained it before looking for a (wrong) second report
-            assert wait_until(lambda: sum(p.person_id == p2.person_id for _, p in persons) >= 3,
-                              30, 0.2), [p.person_id for _, p in persons]
+            # the executor takes a report at its next tick (50 Hz) and says what it holds in
+            # its 2 Hz status: one stamped after the re-confirmation has seen it
+            assert wait_until(lambda: (s := rec.last_status("v0")) is not None
+                              and s.stamp > p2.stamp + 0.6, 30, 0.2), rec.last_status("v0")
 
-            # nothing lost: the planner still has the person, once (merged by position)...
-            found = [t for t in rec.texts() if "found by v0" in t]
+            # nothing lost: the executor still has the person, once (merged by position)...
+            found = [t for t in rec.texts() if t.startswith("v0: person") and " found " in t]
             assert any(f"person {first.person_id} found" in t for t in found), found
             assert not any(f"person {p2.person_id} found" in t for t in found), found
             assert wait_until(lambda: (s := rec.last_status("v0")) is not None

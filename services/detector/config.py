@@ -144,8 +144,6 @@ class DetectorConfig(BaseModel):
                                                        "max_frames_in_flight)")
     min_altitude_m: float = Field(2.0, gt=0.0, description="frames taken lower than this "
                                                            "(take-off, landing) are skipped")
-    republish_period_s: float = Field(5.0, gt=0.0, description="confirmed persons are sent "
-                                      "again this often (wall s) so late joiners get them")
     crop_max_px: int = Field(128, ge=16, le=1024, description="longest side of the JPEG crop")
     crop_jpeg_quality: int = Field(80, ge=10, le=100)
     home_lat: float | None = Field(None, description="WGS-84 of the ENU origin, deg; unset: "

@@ -218,7 +218,7 @@ class FramePipeline:
         return new
 
     def all_persons(self, home=None) -> list[ConfirmedPersonMsg]:
-        """Every confirmed person (for the periodic republish), lat/lon filled once home is
+        """Every confirmed person, lat/lon filled once home is
         known."""
         out = []
         for m in self.persons.values():

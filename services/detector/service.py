@@ -13,9 +13,10 @@
   quaternion), bad intrinsics or a wrong size is dropped and counted per reason
   (`frames_rejected` in the health info), never fatal;
 - publishes `detections` (one DetectionBatch per processed frame, crops included) and
-  `persons` (a ConfirmedPerson whenever a person is confirmed or updated), and every
-  `detector.republish_period_s` all confirmed persons again, so late joiners and restarted
-  consumers get them. State is in memory only: a restarted detector starts with no persons and
+  `persons` (a ConfirmedPerson whenever a person is confirmed or updated) on the catalog's
+  durable topic: a late joiner (a ground station restarted from empty) and the ground after a
+  lost link get them from the publisher's cache (zenoh.ext, services/common/bus.py), nothing is
+  sent twice. State is in memory only: a restarted detector starts with no persons and
   re-confirms them from new frames under new ids (see pipeline.py: consumers merge by position);
 - lat/lon of persons from `detector.home_lat/home_lon`, else from autopilot/status' home;
 - lowers its own priority by `detector.nice` at start (flight control first, see config.py);
@@ -160,10 +161,6 @@ class _VehicleLane:
                              stamp=ctx.clock.now() if stamp is None else stamp)
             self.ack_wall = time.monotonic()
 
-    def republish(self, ctx: ServiceContext) -> None:
-        for p in self.pipeline.all_persons(_home(ctx.cfg.detector, self.status)):
-            self.pub_person.put(p, stamp=p.stamp)
-
     def info(self, now: float) -> dict:
         if now - self.t_window >= 2.0:
             self.fps = self.n_window / (now - self.t_window)
@@ -206,7 +203,6 @@ def run(ctx: ServiceContext) -> None:
     ctx.log.info("weights %s: %s; tiles for %.0f px persons; serving %s", cfg.weights,
                  model.spec.source or "?", cfg.target_person_px,
                  ", ".join(lane.vehicle for lane in lanes))
-    last_republish = time.monotonic()
     for lane in lanes:
         lane.ack(ctx)   # here: the sim's lockstep waits for this detector's frames from now on
 
@@ -227,10 +223,6 @@ def run(ctx: ServiceContext) -> None:
         for lane in lanes:
             if now - lane.ack_wall >= 0.2:   # re-sent while idle: a lost ack costs 0.2 s
                 lane.ack(ctx)
-        if now - last_republish >= cfg.republish_period_s:
-            last_republish = now
-            for lane in lanes:
-                lane.republish(ctx)
         if len(lanes) == 1 and lanes[0].vehicle == ctx.vehicle:
             ctx.bus.info.update(lanes[0].info(now), weights=cfg.weights)
         else:
