@@ -61,6 +61,9 @@ class VehicleLive:
     health: dict = field(default_factory=dict)   # service -> (ServiceHealthMsg, rx)
     last_track: tuple | None = None              # (stamp, x, y)
     last_ack: dict | None = None
+    # the ground link as the coordinator sees it (FleetStatus): {"link": "up" | "lost" |
+    # "never heard", "silent_s", "since" (unix s, while lost)}
+    ground_link: dict | None = None
 
 
 class StreamClient:
@@ -171,6 +174,7 @@ class GroundStation:
         b.subscribe_topic("autopilot/status", self._on_autopilot)
         b.subscribe_topic("mission/status", self._on_mission_status)
         b.subscribe_topic("mission/plan", self._on_plan)
+        b.subscribe_topic("mission/fleet", self._on_fleet)
         b.subscribe_topic("detections", lambda k, msg: self._enqueue(("det", k, msg)))
         b.subscribe_topic("persons", lambda k, msg: self._enqueue(("person", k, msg)))
         b.subscribe_topic("events", lambda k, msg: self._enqueue(("event", k, msg)))
@@ -254,6 +258,19 @@ class GroundStation:
                             **self.mission_status_dict(msg)})
             # with no mission (IDLE, mission_id ""): the watch may send the last start again
             self._enqueue(("mission_status", key, msg))
+
+    def _on_fleet(self, key, msg: m.FleetStatusMsg) -> None:
+        """The coordinator's picture: each vehicle's ground link (lost since, back), told to
+        the page when it changes."""
+        for v, info in (msg.vehicles or {}).items():
+            live = self._vehicle(f"sar/{v}/x")
+            if live is None or not isinstance(info, dict):
+                continue
+            was = (live.ground_link or {}).get("link")
+            live.ground_link = {"link": str(info.get("link", "")),
+                                "silent_s": info.get("silent_s"), "since": info.get("since")}
+            if was != live.ground_link["link"]:
+                self.broadcast({"type": "ground_link", "vehicle": v, **live.ground_link})
 
     def _on_plan(self, key, msg: m.MissionPlanMsg) -> None:
         live = self._vehicle(key)
@@ -590,7 +607,8 @@ class GroundStation:
             "battery_frac": ap.battery_frac if ap else None,
             "latency_ms": ap.latency_ms if ap else None,
             "setpoint_hz": ap.setpoint_hz if ap else None,
-            "services": services, "last_ack": live.last_ack})
+            "services": services, "last_ack": live.last_ack,
+            "ground_link": live.ground_link})
 
     def vehicle_view(self, live: VehicleLive) -> dict:
         return plain({"vehicle": live.vehicle, "telemetry": self.telemetry(live),

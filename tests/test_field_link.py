@@ -129,6 +129,11 @@ def test_vehicle_flies_on_through_a_ground_link_outage_and_nothing_found_is_lost
         def fleet():
             return gp.ask(op="fleet") or {}
 
+        def gs_link():
+            r = gp.ask(op="http", method="GET", path="/api/v1/vehicles/v0")
+            return ((r.get("body") or {}).get("link") or {}).get("ground_link", {}).get("link") \
+                if r.get("status") == 200 else None
+
         # the ground station up, the vehicle's status heard across the link
         assert wait_until(lambda: gp.ask(op="http", method="GET",
                                          path="/api/v1/health").get("status") == 200, 120), logs()
@@ -148,9 +153,8 @@ def test_vehicle_flies_on_through_a_ground_link_outage_and_nothing_found_is_lost
         before = link.tx_bytes()
         link.set_up(False)
         t_cut = time.monotonic()
-        # the ground sees it within 3 s (no status for link_lost_after_wall_s)
-        assert wait_until(lambda: fleet().get("vehicles", {}).get("v0", {}).get("link")
-                          == "lost", 10), fleet()
+        # the ground station shows it (the coordinator: no status for link_lost_after_wall_s)
+        assert wait_until(lambda: gs_link() == "lost", 10), fleet()
         t_lost_seen = time.monotonic() - t_cut
         vp.ask(op="person", person_id="p2", world_pos=[50.0, 30.0, 0.0])
         vp.ask(op="person", person_id="p3", world_pos=[55.0, 5.0, 0.0])
@@ -160,8 +164,7 @@ def test_vehicle_flies_on_through_a_ground_link_outage_and_nothing_found_is_lost
         link.set_up(True)
         # ---- back: the hold is carried out, the finds and events arrive, the mission ends
         assert wait_until(lambda: status().get("state") == "HOLD", 30), (status(), logs())
-        assert wait_until(lambda: fleet().get("vehicles", {}).get("v0", {}).get("link")
-                          == "up", 30), fleet()
+        assert wait_until(lambda: gs_link() == "up", 30), fleet()
         gp.ask(op="send", command="resume")
         assert wait_until(lambda: status().get("finished") and status().get("state") == "DONE",
                           400), (status(), logs())

@@ -73,8 +73,9 @@ class TrajectoryLimits(BaseModel):
 
 
 class PlannerServiceSettings(BaseModel):
-    """The planner service (services/planner/service.py): rates, readiness, autopilot
-    sequencing, vehicle-loss detection. Times are sim seconds unless they say wall."""
+    """The planner's services (services/planner/service_executor.py on board,
+    service_coordinator.py on the ground): rates, readiness, autopilot sequencing, vehicle
+    loss, the field link. Times are sim seconds unless they say wall."""
     model_config = ConfigDict(extra="forbid")
     tick_hz: float = Field(50.0, gt=0, description="mission manager ticks and reference "
                            "samples per sim second, per vehicle")
