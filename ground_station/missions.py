@@ -16,7 +16,7 @@ from xml.sax.saxutils import escape
 import numpy as np
 
 from ground_station.json_safe import plain
-from services.planner.mission_plans import geodetic_offset, parse_mission, plan_vehicles
+from services.shared.planning.mission_plans import geodetic_offset, parse_mission, plan_vehicles
 from services.shared.planning.areas import GeoPoint, SearchArea
 from services.shared.planning.camera import Camera
 from services.shared.planning.config import PlannerConfig
@@ -61,7 +61,7 @@ def plan_preview(spec: MissionSpec, base: PlannerConfig, vehicles: list[str],
                  positions: dict[str, tuple[float, float]] | None = None,
                  geofence_m: float | None = None) -> dict:
     """What the planner would fly, without flying it: the planner's own parse_mission and
-    plan_vehicles (services/planner/mission_plans.py) on the mission as it would be sent, for
+    plan_vehicles (services/shared/planning/mission_plans.py) on the mission as it would be sent, for
     `vehicles` standing at `positions` (world ENU around `world_home`, the planner's frame).
     Answers the plan per vehicle, its cost against the battery and the warnings a coordinator
     must see: the area crossing a no-fly zone, lanes beyond the geofence (horizontal distance
@@ -140,6 +140,7 @@ def _vehicle_plan(v: str, p: MissionPlan) -> dict:
     m = p.energy
     return {"vehicle": v, "altitude_m": p.altitude_m, "lanes": p.search.lane_count,
             "spacing_m": round(p.spacing_m, 2), "gsd_cm": round(p.gsd_cm, 3),
+            "grid_angle_deg": p.search.grid_angle_deg,
             "search": p.search.waypoints.tolist(), "route": p.points.tolist(),
             "home_xy": p.home_xy.tolist(),
             "flight_time_s": round(p.trajectory.duration, 1),

@@ -101,9 +101,11 @@ class Coordinator:
 
     def preview_after(self, seq):
         """Wait for a preview newer than request seq; its answer."""
-        assert wait_until(lambda: self.js("return gsPlan.shownSeq > arguments[0] && "
-                                          "!gsPlan.busy && !gsPlan.pending", seq), 30, 0.05), \
-            self.js("return [gsPlan.error, gsPlan.seq, gsPlan.shownSeq]")
+        if not wait_until(lambda: self.js("return gsPlan.shownSeq > arguments[0] && "
+                                          "!gsPlan.busy && !gsPlan.pending", seq), 30, 0.05):
+            keep_screenshot(self.b, "ground_station_plan_failed.png")
+            raise AssertionError(self.js("return [gsPlan.error, gsPlan.seq, gsPlan.shownSeq, "
+                                         "!!gsPlan.area, gsPlan.drawing]"))
         return self.js("return gsPlan.last")
 
     def seq(self):
@@ -151,8 +153,11 @@ def test_draw_drag_preview_start_and_the_planner_gets_the_polygon(browser, tmp_p
         dropped_px = c.map_drag(pts[2], 40, -32)
         dragged = c.preview_after(seq1)
         t = c.js("return gsPlan.timings.filter((x) => x.why === 'drag')")
-        assert t, c.js("return gsPlan.timings")
-        print(f"preview after the drag: {t[-1]['ms']} ms (planning {t[-1]['planning_ms']} ms)")
+        assert t and not t[-1].get("provisional"), c.js("return gsPlan.timings")
+        first_shown = t[0]
+        print(f"after the drag: a preview in {first_shown['ms']} ms"
+              f"{' (provisional, the last lane angle)' if first_shown.get('provisional') else ''},"
+              f" the plan as flown in {t[-1]['ms']} ms (its planning {t[-1]['planning_ms']} ms)")
         assert dragged["summary"]["area_m2"] > first["summary"]["area_m2"]
         want_px = pts[:2] + [dropped_px] + pts[3:]
         assert np.abs(np.array(drawn_px()) - np.array(want_px)).max() <= 1.0, drawn_px()

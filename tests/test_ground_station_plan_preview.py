@@ -1,6 +1,6 @@
 """Planning on the map, in-process (TestClient on the real app, store and an in-process zenoh
 peer session): the plan-without-starting endpoint answers what the planner's own code
-(services/planner/mission_plans.py) plans, per vehicle, with its warnings; bad input is a 422
+(services/shared/planning/mission_plans.py) plans, per vehicle, with its warnings; bad input is a 422
 naming the problem; a drawing imports from GeoJSON, .plan and KML and exports as .plan; the
 mission record keeps the drawing; and the page's picture is per mission (the API's mission
 filter on persons, detections and tracks)."""
@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from ground_station.api import create_app
 from ground_station.store import Store
 from services.common.messages import ConfirmedPersonMsg
-from services.planner.mission_plans import parse_mission, plan_vehicles
+from services.shared.planning.mission_plans import parse_mission, plan_vehicles
 from services.shared.planning.areas import GeoPoint
 from test_ground_station_routes import OP, VIEW, make_station
 

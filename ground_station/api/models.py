@@ -52,6 +52,8 @@ class VehiclePlan(BaseModel):
     lanes: int
     spacing_m: float
     gsd_cm: float
+    grid_angle_deg: float | None = Field(description="the lanes' direction (deg from east; "
+                                         "None: the pattern has none)")
     search: list[list[float]] = Field(description="search path waypoints, ENU [m] around home")
     route: list[list[float]] = Field(description="the whole route [x, y, z]: take-off, transit, "
                                      "search, return, landing")
@@ -66,7 +68,7 @@ class VehiclePlan(BaseModel):
 
 
 class PlanPreview(BaseModel):
-    """A plan computed by the planner's own code (services/planner/mission_plans.py) and not
+    """A plan computed by the planner's own code (services/shared/planning/mission_plans.py) and not
     started: what the page's live preview draws."""
     frame: Literal["enu"]
     home: dict[str, float] = Field(description="the ENU origin: lat, lon, alt")

@@ -58,7 +58,10 @@ const hint = (t) => { $("plan-hint").textContent = t; };
 function drawTool(kind) {
   S.view.auto = false; S.view.fitted = true;   // the map stays where the coordinator draws
   map.pm.disableDraw();
-  if (!P.area && !P.noFly.length && S.home && map.getZoom() > 18)
+  // a first shape: a search-sized view around home (the map may still show the world, or
+  // one vehicle up close)
+  const z = map.getZoom();
+  if (!P.area && !P.noFly.length && S.home && (z > 18 || z < 12))
     map.setView([S.home.lat, S.home.lon], 18, { animate: false });
   P.drawing = kind;
   if (kind === "home") {
@@ -159,6 +162,8 @@ function renderPlanVehicles() {
 // ------------------------------------------------------------------ preview
 function schedulePreview(why) {
   P.changedAt = performance.now(); P.why = why;
+  if (P.last) P.lastAngle = P.last.vehicles.length ? P.last.vehicles[0].grid_angle_deg : null;
+  P.last = null;     // what is shown is no longer the drawing's plan: start waits for it
   clearTimeout(previewTimer);
   // typing a number: wait for the next key; a shape change: at once
   previewTimer = setTimeout(runPreview, why === "settings" ? 250 : 0);
@@ -169,7 +174,22 @@ async function runPreview() {
   P.busy = true;
   const seq = ++P.seq, t0 = P.changedAt, why = P.why;
   try {
-    const r = await api("POST", "/missions/plan" + fenceQuery(), planSpec());
+    const spec = planSpec();
+    // A shape changed with the lanes' angle on auto: the planner's search for the best angle
+    // is most of its time. First the plan with the angle it chose last (provisional, shown at
+    // once), then the plan as it will be flown.
+    if (why !== "settings" && spec.grid_angle_deg === null && P.lastAngle !== null &&
+        P.lastAngle !== undefined && spec.pattern === "parallel") {
+      try {
+        const q = await api("POST", "/missions/plan" + fenceQuery(), { ...spec, grid_angle_deg: P.lastAngle });
+        if (!P.pending) {
+          showPlan(q, true);
+          P.timings.push({ why, ms: Math.round(performance.now() - t0), planning_ms: q.planning_ms, provisional: true });
+        }
+      } catch (e) { /* the plan as flown says what is wrong */ }
+    }
+    if (P.pending) return;
+    const r = await api("POST", "/missions/plan" + fenceQuery(), spec);
     if (!P.pending) {
       P.last = r; P.error = ""; showPlan(r);
       P.shownSeq = seq;
@@ -188,8 +208,9 @@ function enuAt(home, p) {
   const r = radii(home.lat), alt = home.alt || 0;
   return [home.lat + p[1] / (r.M + alt) / DEG, home.lon + p[0] / ((r.N + alt) * Math.cos(home.lat * DEG)) / DEG];
 }
-function showPlan(r) {
+function showPlan(r, provisional) {
   $("plan-summary").classList.remove("bad");
+  $("plan-summary").classList.toggle("provisional", !!provisional);
   if (planLayer) planLayer.clearLayers();
   const warn = $("plan-warnings");
   if (!r) { if (!P.error) $("plan-summary").textContent = ""; warn.innerHTML = ""; $("plan-out").innerHTML = ""; return; }
@@ -201,7 +222,7 @@ function showPlan(r) {
   });
   for (const s of r.left_over) planLayer.addLayer(L.polyline(at(s), { color: "#9e9e9e", weight: 2, opacity: 0.8, dashArray: "2 4", interactive: false }));
   const s = r.summary;
-  $("plan-summary").textContent = `${s.lanes} lanes, ${fmt(s.searched_m2, 0)} m² searched of ${fmt(s.area_m2, 0)} m², ` +
+  $("plan-summary").textContent = (provisional ? "(provisional: lanes at the last angle, the best one follows) " : "") + `${s.lanes} lanes, ${fmt(s.searched_m2, 0)} m² searched of ${fmt(s.area_m2, 0)} m², ` +
     `spacing ${fmt(s.spacing_m)} m, GSD ${fmt(s.gsd_cm, 2)} cm/px at ${fmt(s.altitude_m, 0)} m: a person ${fmt(s.person_px[0], 0)}-${fmt(s.person_px[1], 0)} px; ` +
     `flight ${fmt(s.flight_time_s / 60)} min, energy ${fmt(s.energy_wh)} of ${fmt(s.budget_wh)} Wh (reserve ${fmt(s.reserve_wh)} Wh kept)`;
   $("plan-out").innerHTML = r.vehicles.map((v) => `<li data-vehicle="${esc(v.vehicle)}" class="${v.fits ? "" : "warning"}">` +
@@ -212,7 +233,10 @@ function showPlan(r) {
 
 // ------------------------------------------------------------------ start, import, export
 async function startPlan() {
-  if (!P.last) { status(P.error ? "cannot start: " + P.error : "draw the area first", true); return; }
+  if (!P.last) {
+    status(P.error ? "cannot start: " + P.error : P.area ? "wait for the preview" : "draw the area first", true);
+    return;
+  }
   let spec;
   try { spec = planSpec(); } catch (e) { status(e.message, true); return; }
   const s = P.last.summary, names = P.last.vehicles.map((v) => v.vehicle);

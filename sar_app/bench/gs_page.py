@@ -11,8 +11,11 @@ Then planning on the map (issue 35), as a coordinator does it: from a blank page
 the run's home known, no drawing), the 200 x 150 m search area's corners clicked, the preview
 read, started through the confirmation dialog; `plan_actions` counts the clicks and key
 presses (target <= 12). A corner is then dragged `--drags` times: `preview_after_drag_ms`,
-from the end of the drag to the new preview drawn (the page's own timing, gsPlan.timings),
-against `planning_ms`, the planner's code alone in the same answers (target: preview <= 200 ms).
+from the end of the drag to the first new preview drawn (the page's own timing,
+gsPlan.timings: provisional, the lanes at the angle the planner chose last), and
+`exact_after_drag_ms` to the plan as it will be flown (the planner's search for the best lane
+angle included), against `planning_ms`, the planner's code alone in those answers (target:
+a preview <= 200 ms).
 """
 from __future__ import annotations
 
@@ -133,13 +136,19 @@ def plan_on_the_map(drv, url: str, drags: int) -> dict:
             ch.move_by_offset(d // 4, -d // 4)
         ch.release().perform()
         wait("gsPlan.timings.length > arguments[0] && !gsPlan.busy && !gsPlan.pending", 60, n)
+    # per drag: the first preview shown (provisional: the lanes at the last angle, while the
+    # planner searches the best one) and the plan as flown
     t = [x for x in js("return gsPlan.timings") if x["why"] == "drag"]
-    lat = [x["ms"] for x in t]
-    plan_ms = [x["planning_ms"] for x in t]
+    final = [x for x in t if not x.get("provisional")]
+    lat = [x["ms"] for x in t if x.get("provisional")] or [x["ms"] for x in final]
+    exact = [x["ms"] for x in final]
+    plan_ms = [x["planning_ms"] for x in final]
     return {"plan_actions": actions, "plan_actions_target": 12, "plan_started": started,
             "plan_vehicles": summary["vehicles"], "plan_lanes": summary["lanes"],
             "preview_after_drag_ms": lat,
             "preview_after_drag_ms_median": statistics.median(lat) if lat else None,
+            "exact_after_drag_ms": exact,
+            "exact_after_drag_ms_median": statistics.median(exact) if exact else None,
             "planning_ms_median": statistics.median(plan_ms) if plan_ms else None,
             "preview_target_ms": 200.0}
 
@@ -218,9 +227,11 @@ def cmd(args) -> int:
             print(f"plan on the map: 200 x 150 m drawn, previewed and started in "
                   f"{res['plan_actions']} clicks and key presses (target <= 12; started: "
                   f"{res['plan_started']}, {res['plan_lanes']} lanes for "
-                  f"{', '.join(res['plan_vehicles'])}); preview after a corner drag: median "
-                  f"{res['preview_after_drag_ms_median']} ms of {len(res['preview_after_drag_ms'])}"
-                  f" (the planner's code alone: {res['planning_ms_median']} ms; target <= 200 ms)")
+                  f"{', '.join(res['plan_vehicles'])}); after a corner drag (median of "
+                  f"{len(res['exact_after_drag_ms'])}): a preview in "
+                  f"{res['preview_after_drag_ms_median']} ms (target <= 200 ms), the plan as "
+                  f"flown in {res['exact_after_drag_ms_median']} ms (the planner's code: "
+                  f"{res['planning_ms_median']} ms of it)")
     return 0 if res["ok"] else 1
 
 
