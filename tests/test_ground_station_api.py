@@ -225,7 +225,7 @@ def test_mission_with_planner_settings_reaches_the_planner(stack):
     assert msg.args["grid_angle_deg"] == 30 and msg.args["continue_after_find"] is False
     assert msg.args["camera"]["focal_length_mm"] == 3.2 and msg.args["mission_id"] == mis["id"]
     # what the planner rebuilds from it
-    from services.planner.mission_plans import parse_mission
+    from services.shared.planning.mission_plans import parse_mission
     parsed = parse_mission(msg.args, PlannerConfig())
     assert parsed.cfg.grid_angle_deg == 30 and parsed.cfg.inspect_altitude_m == 10
     assert parsed.cfg.camera.focal_length_mm == 3.2
