@@ -159,3 +159,17 @@ def test_docs_measured_md_is_what_the_committed_records_render():
     """Regenerate and compare: a figure on the page that no record holds, or a record that the
     page does not show, fails here (run `sar bench report`)."""
     assert report.MEASURED_MD.read_text() == report.render_dir(report.RESULTS_DIR)
+
+
+@pytest.mark.processes   # the record's commit comes from `git`
+def test_a_migrated_bench_through_the_cli_writes_its_record(tmp_path, capsys):
+    assert main(["bench", "control-rate", "--json", "--record-dir", str(tmp_path)]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record["bench"] == "control-rate" and record["command"] == "sar bench control-rate"
+    assert set(record["figures"]) == {"sfthosmc", "pid", "smc"}
+    assert record["figures"]["sfthosmc"]["update_us"] > 0
+    assert record["headline"]["SFTHOSMC law update [us]"] == \
+        record["figures"]["sfthosmc"]["update_us"]
+    files = list(tmp_path.iterdir())
+    assert len(files) == 1 and files[0].name.startswith("control-rate-")
+    assert json.loads(files[0].read_text()) == record
