@@ -24,6 +24,8 @@ x-sar-env: &sar-env
   SAR_RUN__SPEED: ${SAR_SPEED:-1.0}
   # lockstep: the sim owns the clock (sar/fleet/clock); wall: an external autopilot's real time
   SAR_RUN__CLOCK: ${SAR_CLOCK:-lockstep}
+  # full: the ground hears every topic at its rate; field: thinned by each vehicle's downlink
+  SAR_RUN__GROUND_LINK: ${SAR_GROUND_LINK:-full}
   SAR_RUN__SEED: ${SAR_SEED:-0}
   SAR_RUN__LOG_DIR: /data/logs
   SAR_LOG_LEVEL: ${SAR_LOG_LEVEL:-INFO}
@@ -202,6 +204,17 @@ services:
       <<: *hc-timing
       test: ["CMD", "sar", "health-check", "executor", "--vehicle", "v0"]
 
+  downlink:
+    # what crosses a radio link to the ground, thinned (used with SAR_GROUND_LINK=field)
+    <<: *sar-service
+    command: ["python", "-m", "sar_app.service", "services.downlink.service", "--vehicle", "v0"]
+    environment: {<<: *sar-env, SAR_VEHICLE: v0}
+    labels: {sar.service: downlink, sar.vehicle: v0}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/downlink.v0:/app/deploy/identities/downlink.v0:ro]
+    healthcheck:
+      <<: *hc-timing
+      test: ["CMD", "sar", "health-check", "downlink", "--vehicle", "v0"]
+
   # ------------------------------------------------------------------ fleet level
   coordinator:
     <<: *sar-service
@@ -291,6 +304,15 @@ services:
     volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/executor.v1:/app/deploy/identities/executor.v1:ro]
     healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "executor", "--vehicle", "v1"]}
 
+  downlink-v1:
+    <<: *sar-service
+    profiles: [fleet]
+    command: ["python", "-m", "sar_app.service", "services.downlink.service", "--vehicle", "v1"]
+    environment: {<<: *sar-env, SAR_VEHICLE: v1}
+    labels: {sar.service: downlink, sar.vehicle: v1}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/downlink.v1:/app/deploy/identities/downlink.v1:ro]
+    healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "downlink", "--vehicle", "v1"]}
+
   sim-v2:
     <<: *sar-service
     profiles: [fleet]
@@ -337,6 +359,15 @@ services:
     labels: {sar.service: executor, sar.vehicle: v2}
     volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/executor.v2:/app/deploy/identities/executor.v2:ro]
     healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "executor", "--vehicle", "v2"]}
+
+  downlink-v2:
+    <<: *sar-service
+    profiles: [fleet]
+    command: ["python", "-m", "sar_app.service", "services.downlink.service", "--vehicle", "v2"]
+    environment: {<<: *sar-env, SAR_VEHICLE: v2}
+    labels: {sar.service: downlink, sar.vehicle: v2}
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ./deploy/identities/downlink.v2:/app/deploy/identities/downlink.v2:ro]
+    healthcheck: {<<: *hc-timing, test: ["CMD", "sar", "health-check", "downlink", "--vehicle", "v2"]}
 
 volumes:
   sar-logs:

@@ -170,7 +170,9 @@ class GroundStation:
     # ------------------------------------------------------------------ bus in
     def _subscribe(self) -> None:
         b = self.bus
-        b.subscribe_topic("state", self._on_state)
+        # over a radio link the vehicles' downlink sends thinned copies (run.ground_link)
+        field = self.cfg.run.ground_link == "field"
+        b.subscribe_topic("downlink/state" if field else "state", self._on_state)
         b.subscribe_topic("autopilot/status", self._on_autopilot)
         b.subscribe_topic("mission/status", self._on_mission_status)
         b.subscribe_topic("mission/plan", self._on_plan)
@@ -181,7 +183,7 @@ class GroundStation:
         b.subscribe_topic("autopilot/ack", lambda k, msg: self._enqueue(("ack", k, msg)))
         b.subscribe(tp.HEALTH_WILDCARD, m.ServiceHealthMsg, self._on_health)
         if self.mosaic is not None:
-            b.subscribe_topic("camera/frame", self._on_frame)
+            b.subscribe_topic("downlink/frame" if field else "camera/frame", self._on_frame)
 
     # ------------------------------------------------------------------ mosaic
     def _on_frame(self, key: str, msg: m.CameraFrameMsg) -> None:

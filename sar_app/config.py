@@ -15,6 +15,7 @@ from ground_station.config import GroundStationConfig
 from services.common.config import BusConfig, RunConfig, load_model
 from services.controller.config import ControllerConfig
 from services.detector.config import DetectorConfig
+from services.downlink.config import DownlinkConfig
 from services.mavlink_gateway.config import GatewayConfig
 from services.shared.planning.config import PlannerConfig
 from services.sim.config import SimConfig
@@ -43,6 +44,7 @@ class SarConfig(BaseModel):
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
     mavlink_gateway: GatewayConfig = Field(default_factory=GatewayConfig)
+    downlink: DownlinkConfig = Field(default_factory=DownlinkConfig)
     ground_station: GroundStationConfig = Field(default_factory=GroundStationConfig)
 
     @model_validator(mode="after")

@@ -52,6 +52,7 @@ SERVICES: list[ServiceSpec] = [
     ServiceSpec("controller", "services.controller.service", True),
     ServiceSpec("detector", "services.detector.service", True),
     ServiceSpec("executor", "services.planner.service_executor", True),
+    ServiceSpec("downlink", "services.downlink.service", True),
     ServiceSpec("coordinator", "services.planner.service_coordinator", False),
     ServiceSpec("ground_station", "ground_station.service", False),
 ]

@@ -109,7 +109,7 @@ def test_vehicle_flies_on_through_a_ground_link_outage_and_nothing_found_is_lost
         procs.append(_up(hosts, hosts.vehicles["v0"], vcfg, tmp_path / "up-vehicle.log",
                          "--role", "vehicle", "--vehicle", "v0", "--ground",
                          f"tcp/{link.ground_ip}:{PORT}",
-                         "--only", "sim,mavlink_gateway,controller,executor"))
+                         "--only", "sim,mavlink_gateway,controller,executor,downlink"))
         procs.append(_up(hosts, hosts.ground, gcfg, tmp_path / "up-ground.log",
                          "--role", "ground"))
         gp = Probe(hosts, hosts.ground, ["ground"], gcfg, tmp_path / "probe-ground.log")

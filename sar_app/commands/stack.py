@@ -43,8 +43,11 @@ def up_launcher(args):
         # camera from the gateway's state
         args.set = list(args.set or []) + [f'mavlink_gateway.connection="{args.autopilot}"',
                                            'sim.link="camera_only"', 'run.clock="wall"']
-    cfg = config_from_args(args)
     role = args.role
+    if role != "all" and not any(x.startswith("run.ground_link") for x in args.set or []):
+        # hosts of their own talk over a radio link: the ground takes the thinned downlink
+        args.set = list(args.set or []) + ['run.ground_link="field"']
+    cfg = config_from_args(args)
     if role == "vehicle" and not (args.vehicle and args.ground):
         raise ValueError("--role vehicle needs --vehicle ID and --ground ENDPOINT (the ground "
                          "host's router, e.g. tcp/192.168.1.10:7447)")

@@ -73,6 +73,10 @@ class RunConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     vehicles: int = Field(1, ge=1, le=32)
     clock: Literal["lockstep", "wall"] = "lockstep"
+    # what the ground hears of each vehicle: "full" (one machine, or a wired link: every topic
+    # at its rate) or "field" (a radio link: telemetry and mosaic frames from the vehicle's
+    # downlink service, thinned; docs/DEPLOYMENT.md "Field topology")
+    ground_link: Literal["full", "field"] = "full"
     speed: float = Field(1.0, ge=0.0, le=100.0,
                          description="sim s per wall s (lockstep: at most; 0 = no ceiling)")
     seed: int = 0

@@ -117,6 +117,13 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
     Topic("camera/frame", m.CameraFrameMsg, BULK, "vehicle", "sim",
           "detector, ground_station (mosaic)", "by distance (10 Hz max)",
           "optical (x right, y down, z fwd) -> ENU"),
+    # the ground's copies over a radio link (run.ground_link = "field"), thinned on board
+    Topic("downlink/state", m.VehicleStateMsg, STATUS, "vehicle", "downlink",
+          "ground_station, coordinator (field link)", "downlink.state_hz (5 Hz wall)",
+          "ENU / FLU"),
+    Topic("downlink/frame", m.CameraFrameMsg, BULK, "vehicle", "downlink",
+          "ground_station (mosaic, field link)", "downlink.frame_hz (0.5 Hz wall)",
+          "optical -> ENU"),
     Topic("detections", m.DetectionBatchMsg, RESULT, "vehicle", "detector",
           "ground_station", "per frame", "image px; ENU"),
     Topic("persons", m.ConfirmedPersonMsg, PERSON, "vehicle", "detector",

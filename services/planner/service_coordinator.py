@@ -3,8 +3,9 @@ FleetCoordinator (services/planner/coordinator.py).
 
     in:  sar/fleet/mission/command (the ground station, the CLI), sar/*/mission/status and
          sar/*/executor/ack (the executors, over the ground link), sar/*/persons (durable: the
-         finds made during an outage arrive once it is back), sar/*/state (where each vehicle
-         stands, for planning), the vehicles' liveliness (which are up)
+         finds made during an outage arrive once it is back), sar/*/state or, over a radio
+         link, sar/*/downlink/state (where each vehicle stands, for planning), the vehicles'
+         liveliness (which are up)
     out: sar/<v>/executor/command (orders, resent once a wall second until acknowledged),
          sar/fleet/mission/fleet (FleetStatus, 1 Hz wall: the picture, and the executors'
          heartbeat of the ground link), events (source "coordinator")
@@ -55,7 +56,9 @@ class CoordinatorService:
         b.subscribe_topic("mission/status", lambda k, m: self.inbox.put(("status", _v(k), m)))
         b.subscribe_topic("executor/ack", lambda k, m: self.inbox.put(("ack", _v(k), m)))
         b.subscribe_topic("persons", lambda k, m: self.inbox.put(("person", _v(k), m)))
-        b.subscribe_topic("state", self._on_state)
+        # where each vehicle stands, for planning: over a radio link its downlink's copy
+        b.subscribe_topic("downlink/state" if ctx.cfg.run.ground_link == "field" else "state",
+                          self._on_state)
         self._live_sub = b.session.liveliness().declare_subscriber(
             tp.ALIVE_WILDCARD, self._on_alive, history=True)
 
