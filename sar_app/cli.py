@@ -37,6 +37,7 @@ COMMAND_MODULES = [
     "sar_app.bench.gs_page",            # gs-page
     "sar_app.bench.fleet",
     "sar_app.bench.mission",
+    "sar_app.bench.link",
 ]
 
 

@@ -307,3 +307,35 @@ def test_process_cpu_seconds_tells_a_busy_child_from_a_sleeping_one():
             p.kill()
             p.wait()
     assert process_cpu_s(busy.pid) is None    # gone: nothing to read
+
+
+def test_sar_up_roles_split_the_services_between_vehicle_and_ground_hosts(tmp_path):
+    import argparse
+    from sar_app.commands.stack import add_commands, up_launcher
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    add_commands(sub, sub.add_parser("bench").add_subparsers())
+
+    def up(*argv):
+        return up_launcher(parser.parse_args(["up", *argv, "--set",
+                                              f'run.log_dir="{tmp_path}"']))
+    wall = ["--set", 'run.clock="wall"', "--vehicles", "3"]
+    cfg, lau = up("--role", "vehicle", "--vehicle", "v2", "--ground", "tcp/10.0.0.1:7447", *wall)
+    names = {s.name for s in lau.services}
+    assert names == {"sim", "mavlink_gateway", "controller", "detector", "executor", "downlink"}
+    assert lau.vehicles == ["v2"] and lau.router_connect == ["tcp/10.0.0.1:7447"]
+    assert all(lau.instances(s) == [("v2", [])] for s in lau.services)
+    assert cfg.run.ground_link == "field"          # a radio link by default
+    cfg, lau = up("--role", "ground", *wall)
+    assert {s.name for s in lau.services} == {"coordinator", "ground_station"}
+    assert lau.router_connect == [] and cfg.run.ground_link == "field"
+    cfg, lau = up(*wall)                           # one machine: everything, full link
+    assert {s.name for s in lau.services} >= {"executor", "coordinator", "ground_station"}
+    assert cfg.run.ground_link == "full"
+    for bad, why in ((["--role", "vehicle", *wall], "needs --vehicle"),
+                     (["--role", "ground"], "wall clock"),
+                     (["--vehicle", "v0", *wall], "for --role vehicle"),
+                     (["--role", "vehicle", "--vehicle", "V0", "--ground", "tcp/x:1", *wall],
+                      "bad vehicle id")):
+        with pytest.raises(ValueError, match=why):
+            up(*bad)

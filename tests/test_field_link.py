@@ -12,14 +12,13 @@ the ground station reports the link lost and back; a command sent during the out
 out after it; the mission completes."""
 from __future__ import annotations
 
-import json
 import time
 
 import pytest
 
 from conftest import wait_until
 from sar_app.config import load_config
-from support import netns
+from sar_app.bench import netns
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
 
@@ -30,49 +29,6 @@ AREA = {"type": "Polygon", "frame": "enu",
 # than what is left of the search after its first lane (~25 s wall at x2)
 OUTAGE_S = 15.0
 PORT = 7447
-
-
-class Probe:
-    """tests/support/field_probe.py inside a namespace: one JSON request, one JSON answer."""
-
-    def __init__(self, hosts, ns: str, args: list[str], cfg_json: str, log):
-        self.p = hosts.popen(ns, ["-m", "tests.support.field_probe", *args], log,
-                             {"SAR_CONFIG_JSON": cfg_json})
-        self.log = log
-        self.out = open(log, "rb")
-
-    def ask(self, **req):
-        self.p.stdin.write((json.dumps(req) + "\n").encode())
-        self.p.stdin.flush()
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            line = self.out.readline()
-            if not line:
-                time.sleep(0.05)
-                continue
-            try:
-                return json.loads(line)
-            except ValueError:
-                continue          # a log line of the probe's
-        raise TimeoutError(f"no answer to {req}")
-
-    def wait_ready(self, timeout: float = 60.0) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            line = self.out.readline()
-            if line and b'"ready"' in line:
-                return
-            if not line:
-                time.sleep(0.1)
-        raise TimeoutError(f"probe not ready: {self.log.read_text()[-2000:]}")
-
-    def close(self) -> None:
-        if self.p.poll() is None:
-            self.p.stdin.close()
-            try:
-                self.p.wait(10)
-            except Exception:
-                self.p.kill()
 
 
 def host_config(tmp_path, role: str, epoch: float) -> str:
@@ -112,8 +68,8 @@ def test_vehicle_flies_on_through_a_ground_link_outage_and_nothing_found_is_lost
                          "--only", "sim,mavlink_gateway,controller,executor,downlink"))
         procs.append(_up(hosts, hosts.ground, gcfg, tmp_path / "up-ground.log",
                          "--role", "ground"))
-        gp = Probe(hosts, hosts.ground, ["ground"], gcfg, tmp_path / "probe-ground.log")
-        vp = Probe(hosts, hosts.vehicles["v0"], ["vehicle", "v0"], vcfg,
+        gp = netns.Probe(hosts, hosts.ground, ["ground"], gcfg, tmp_path / "probe-ground.log")
+        vp = netns.Probe(hosts, hosts.vehicles["v0"], ["vehicle", "v0"], vcfg,
                    tmp_path / "probe-vehicle.log")
         probes += [gp, vp]
         gp.wait_ready()

@@ -1,13 +1,15 @@
-"""Test hosts as Linux network namespaces: each namespace is one host (its own loopback, its own
+"""Hosts of a field deployment as Linux network namespaces (tests, `sar bench link`): each namespace is one host (its own loopback, its own
 router and services), joined to the ground host by a veth link the test creates, rate-limits
 (tc tbf: this kernel has no netem), cuts (ip link set down) and removes. Root only; every
 address lives on the test's own veth links (10.77.<n>.0/24 inside its namespaces)."""
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -120,11 +122,57 @@ class Hosts:
 
     def close(self) -> None:
         for ns in [*self.vehicles.values(), self.ground]:
-            # whatever still runs inside (a process the caller failed to stop) is killed
-            pids = sh("ip", "netns", "pids", ns, check=False).stdout.split()
-            for pid in pids:
-                try:
-                    os.kill(int(pid), 9)
-                except (ProcessLookupError, ValueError):
-                    pass
+            stop_in(ns)      # whatever still runs inside (a process the caller did not stop)
             sh("ip", "netns", "del", ns, check=False)
+
+
+def stop_in(ns: str) -> None:
+    """SIGKILL every process of namespace `ns` (a host losing its power)."""
+    for pid in sh("ip", "netns", "pids", ns, check=False).stdout.split():
+        try:
+            os.kill(int(pid), 9)
+        except (ProcessLookupError, ValueError):
+            pass
+
+
+class Probe:
+    """sar_app/bench/field_probe.py inside a namespace: one JSON request, one JSON answer."""
+
+    def __init__(self, hosts, ns: str, args: list[str], cfg_json: str, log):
+        self.p = hosts.popen(ns, ["-m", "sar_app.bench.field_probe", *args], log,
+                             {"SAR_CONFIG_JSON": cfg_json})
+        self.log = log
+        self.out = open(log, "rb")
+
+    def ask(self, **req):
+        self.p.stdin.write((json.dumps(req) + "\n").encode())
+        self.p.stdin.flush()
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = self.out.readline()
+            if not line:
+                time.sleep(0.05)
+                continue
+            try:
+                return json.loads(line)
+            except ValueError:
+                continue          # a log line of the probe's
+        raise TimeoutError(f"no answer to {req}")
+
+    def wait_ready(self, timeout: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            line = self.out.readline()
+            if line and b'"ready"' in line:
+                return
+            if not line:
+                time.sleep(0.1)
+        raise TimeoutError(f"probe not ready: {self.log.read_text()[-2000:]}")
+
+    def close(self) -> None:
+        if self.p.poll() is None:
+            self.p.stdin.close()
+            try:
+                self.p.wait(10)
+            except Exception:
+                self.p.kill()

@@ -1,8 +1,8 @@
-"""A test's hands inside one of its network-namespace hosts (tests/support/netns.py), driven by
-JSON lines on stdin, answering JSON lines on stdout:
+"""A test's or bench's hands inside one of its network-namespace hosts (sar_app/bench/netns.py),
+driven by JSON lines on stdin, answering JSON lines on stdout:
 
-    python -m tests.support.field_probe ground   # beside the ground station: HTTP, bus commands
-    python -m tests.support.field_probe vehicle v0   # on a vehicle host: a detector's output
+    python -m sar_app.bench.field_probe ground   # beside the ground station: HTTP, bus commands
+    python -m sar_app.bench.field_probe vehicle v0   # on a vehicle host: a detector's output
 
     {"op": "http", "method": "GET", "path": "/api/v1/events"}      -> {"status", "body"}
     {"op": "send", "command": "hold", "args": {}}                  -> {"command_id"}

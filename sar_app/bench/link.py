@@ -1,0 +1,287 @@
+"""`sar bench link`: a search over the field topology, the ground link cut mid-search, against
+the same seed without the cut.
+
+Each vehicle is a host of its own (a Linux network namespace, sar_app/bench/netns.py) with the
+whole vehicle stack (sim with its camera and PX4-like autopilot, MAVLink gateway, SFTHOSMC
+controller, detector, executor, downlink) on its own router; the ground host runs the
+coordinator and the ground station. Each vehicle's veth link to the ground is rate-limited
+(tc tbf, --rate) and, in the outage run, cut (ip link set down) for --outage s once every
+vehicle searches, or (--ground-restart) the whole ground host is killed for --outage s and
+started again with an empty store. Wall clock at --speed (hosts run on the wall clock).
+
+Figures per run: persons found on board (the executors' events), persons at the ground
+station (fraction of those found, delay after the link returned, duplicates), coverage, mission
+time, bytes/s per vehicle on the link (the vehicle end's veth counters), ground telemetry
+staleness (the ground station's state age, sampled at 1 Hz while the link is up), and what the
+control path noticed (gateway "controller silent", autopilot failsafes).
+"""
+from __future__ import annotations
+
+import statistics
+import time
+from pathlib import Path
+
+from sar_app.bench.harness import comma_ints, progress, register
+
+PORT = 7447
+
+
+def _host_config(base, out: Path, role: str, epoch: float, args) -> str:
+    cfg = base.model_copy(deep=True)
+    cfg.run.clock, cfg.run.epoch = "wall", epoch
+    cfg.run.speed = cfg.run.speed if cfg.run.speed > 0 else 1.0
+    cfg.run.ground_link = args.ground_link
+    cfg.run.log_dir = str(out / role)
+    cfg.bus.connect = [f"tcp/127.0.0.1:{PORT}"]
+    cfg.bus.router_listen = [f"tcp/{'0.0.0.0' if role == 'ground' else '127.0.0.1'}:{PORT}"]
+    cfg.planner.preflight_timeout_s = 600.0
+    cfg.planner.service.state_dir = str(out / role / "executor")
+    gs = cfg.ground_station
+    cfg.ground_station = gs.model_copy(update={"db_path": str(out / f"gs-{role}.sqlite3")})
+    return cfg.model_dump_json()
+
+
+def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
+    from sar_app.bench import netns
+    from services.common import topics as tp
+    out.mkdir(parents=True, exist_ok=True)
+    base = cfg.model_copy(deep=True)
+    base.run.seed = seed
+    epoch = time.time()
+    vehicles = tp.vehicle_ids(cfg.run.vehicles)
+    hosts = netns.Hosts()
+    procs, probes, ups = {}, [], {}
+    w, h = args.area
+    area = {"type": "Polygon", "frame": "enu",
+            "coordinates": [[[0, 0], [w, 0], [w, h], [0, h], [0, 0]]]}
+    fig: dict = {"seed": seed, "outage_s": args.outage if outage else 0.0}
+    try:
+        links = {v: hosts.add_vehicle(v) for v in vehicles}
+        for lk in links.values():
+            lk.rate_limit(args.rate)
+        gcfg = _host_config(base, out, "ground", epoch, args)
+        for v, lk in links.items():
+            vcfg = _host_config(base, out, f"vehicle-{v}", epoch, args)
+            (out / f"vehicle-{v}").mkdir(exist_ok=True)
+            procs[v] = hosts.popen(hosts.vehicles[v], [
+                "-m", "sar_app.cli", "up", "--role", "vehicle", "--vehicle", v, "--ground",
+                f"tcp/{lk.ground_ip}:{PORT}"], out / f"up-{v}.log", {"SAR_CONFIG_JSON": vcfg})
+        (out / "ground").mkdir(exist_ok=True)
+
+        def start_ground(tag: str):
+            procs["ground"] = hosts.popen(hosts.ground, ["-m", "sar_app.cli", "up", "--role",
+                                                         "ground"], out / f"up-ground{tag}.log",
+                                          {"SAR_CONFIG_JSON": gcfg})
+            gp = netns.Probe(hosts, hosts.ground, ["ground"], gcfg, out / f"probe{tag}.log")
+            probes.append(gp)
+            gp.wait_ready(120)
+            return gp
+        gp = start_ground("")
+
+        def status():
+            return gp.ask(op="status") or {}
+
+        def vehicles_api():
+            r = gp.ask(op="http", method="GET", path="/api/v1/vehicles")
+            return r.get("body") or [] if r.get("status") == 200 else []
+
+        deadline = time.monotonic() + 300
+        while len(status()) < len(vehicles) and time.monotonic() < deadline:
+            time.sleep(1)
+        if len(status()) < len(vehicles):
+            raise RuntimeError(f"the vehicles' statuses never reached the ground (logs in {out})")
+        r = gp.ask(op="http", method="POST", path="/api/v1/missions",
+                   json={"name": f"link-seed{seed}", "area": area, "altitude_m": 15.0,
+                         "vehicles": vehicles})
+        if r.get("status", 500) >= 300:
+            raise RuntimeError(f"mission refused: {r}")
+        mission_id = r["body"]["id"]
+        gp.ask(op="http", method="POST", path=f"/api/v1/missions/{mission_id}/start")
+        t_start = time.monotonic()
+        tx0 = {v: lk.tx_bytes() for v, lk in links.items()}
+        staleness: list[float] = []
+        cut_at = back_at = None
+        cut_unix = back_unix = None
+        while True:
+            time.sleep(1.0)
+            st = status()
+            now = time.monotonic()
+            if cut_at is None or back_at is not None:
+                for item in vehicles_api():
+                    age = (item.get("telemetry") or {}).get("age_s")
+                    if age is not None:
+                        staleness.append(float(age))
+            if outage and cut_at is None and all(
+                    (st.get(v) or {}).get("state") == "SEARCH"
+                    and (st.get(v) or {}).get("lanes_done", 0) >= 1 for v in vehicles):
+                cut_at, cut_unix = now, time.time()
+                if args.ground_restart:
+                    say(f"seed {seed}: ground host killed for {args.outage:g} s")
+                    for p in probes:
+                        p.close()
+                    netns.stop_in(hosts.ground)
+                else:
+                    say(f"seed {seed}: ground link cut for {args.outage:g} s")
+                    for lk in links.values():
+                        lk.set_up(False)
+            if cut_at is not None and back_at is None and now - cut_at >= args.outage:
+                back_at, back_unix = now, time.time()
+                if args.ground_restart:
+                    gp = start_ground("-restarted")
+                else:
+                    for lk in links.values():
+                        lk.set_up(True)
+                say(f"seed {seed}: ground back")
+            finished = all((st.get(v) or {}).get("finished") for v in vehicles) and len(st) \
+                >= len(vehicles)
+            if finished and (not outage or back_at is not None):
+                break
+            if now - t_start > args.timeout:
+                raise RuntimeError(f"seed {seed}: the mission did not end in {args.timeout:g} s "
+                                   f"(logs in {out})")
+        t_end = time.monotonic()
+        # what reached the ground: give the durable topics' recovery its time
+        persons_gs: list = []
+        limit = time.monotonic() + 60
+        while time.monotonic() < limit:
+            persons_gs = gp.ask(op="http", method="GET", path="/api/v1/persons").get("body") \
+                or []
+            if len(persons_gs) >= _count_found(out):
+                break
+            time.sleep(1.0)
+        events = gp.ask(op="http", method="GET", path="/api/v1/events?limit=5000").get("body") \
+            or []
+        fleet = gp.ask(op="fleet") or {}
+        dur = t_end - t_start
+        fig.update({
+            "mission_wall_s": round(dur, 1),
+            "coverage": round(float(fleet.get("coverage", 0.0)), 4),
+            "bytes_per_s_per_vehicle": {v: round((lk.tx_bytes() - tx0[v]) / dur)
+                                        for v, lk in links.items()},
+            "telemetry_staleness_s": _spread(staleness),
+        })
+    finally:
+        for p in probes:
+            p.close()
+        for p in procs.values():
+            if p.poll() is None:
+                p.terminate()
+        for p in procs.values():
+            try:
+                p.wait(20)
+            except Exception:
+                p.kill()
+        hosts.close()
+    found = _found_on_board(out)
+    gs_ids = [f"{p['vehicle']}/{p['person_id']}" for p in persons_gs]
+    at_gs = [k for k in found if k in gs_ids or any(k in (p.get("merged") or []) for p in
+                                                    persons_gs)]
+    found_walls = {e["text"].split(" found at ")[0]: e["wall"] for e in events
+                   if " found at " in e.get("text", "") and e.get("source") == "executor"}
+    # a find made while the ground was away: stored once the link was back, this long after
+    delays = [w - back_unix for w in found_walls.values() if cut_unix and w >= cut_unix]
+    fig.update({
+        "persons_found": sorted(found),
+        "persons_at_ground": len(at_gs), "persons_at_ground_frac":
+            round(len(at_gs) / len(found), 3) if found else 1.0,
+        "ground_duplicates": len(gs_ids) - len(set(gs_ids)),
+        "found_events_at_ground": len(found_walls),
+        "delivery_after_return_s": _spread(delays),
+        "controller_silent": _count(out, "mavlink_gateway", "controller silent"),
+        "failsafes": _count(out, "sim", "Failsafe"),
+        "link_lost_reported": any("ground link lost" in e.get("text", "") for e in events),
+        "link_back_reported": any("ground link back" in e.get("text", "") for e in events),
+    })
+    return fig
+
+
+def _logs(out: Path, service: str) -> list[str]:
+    return [p.read_text(errors="replace") for p in out.rglob(f"{service}-v*.log")]
+
+
+def _count(out: Path, service: str, text: str) -> int:
+    return sum(t.count(text) for t in _logs(out, service))
+
+
+def _found_on_board(out: Path) -> list[str]:
+    """vehicle/person_id of every person an executor reported found."""
+    found = []
+    for p in out.rglob("executor-v*.log"):
+        v = p.name.split("-")[1].split(".")[0]
+        for line in p.read_text(errors="replace").splitlines():
+            if f"{v}: person " in line and " found at " in line:
+                pid = line.split(f"{v}: person ", 1)[1].split()[0]
+                found.append(f"{v}/{pid}")
+    return sorted(set(found))
+
+
+def _count_found(out: Path) -> int:
+    return len(_found_on_board(out))
+
+
+def _spread(xs: list[float]) -> dict:
+    if not xs:
+        return {"median": None, "p99": None, "n": 0}
+    s = sorted(xs)
+    return {"median": round(statistics.median(s), 2),
+            "p99": round(s[min(len(s) - 1, int(0.99 * len(s)))], 2), "n": len(s)}
+
+
+def run_link(args, cfg) -> dict:
+    from sar_app.bench import netns
+    why = netns.unavailable()
+    if why:
+        raise RuntimeError(f"cannot make the test hosts: {why}")
+    if args.outage <= 0:
+        raise ValueError("--outage must be > 0 s")
+    say = progress(args)
+    root = Path(args.out or f"runs/bench-link-{time.strftime('%Y%m%d-%H%M%S')}")
+    runs = []
+    for seed in args.seeds_list:
+        base = fly(args, cfg, seed, False, root / f"seed{seed}-baseline", say)
+        cut = fly(args, cfg, seed, True, root / f"seed{seed}-outage", say)
+        same = base["persons_found"] == cut["persons_found"]
+        runs.append({"seed": seed, "baseline": base, "outage": cut,
+                     "same_persons": same})
+        say(f"seed {seed}: baseline {len(base['persons_found'])} found, outage "
+            f"{len(cut['persons_found'])} found ({'same' if same else 'different'}); at the "
+            f"ground {cut['persons_at_ground']}/{len(cut['persons_found'])}")
+    return {"vehicles": cfg.run.vehicles, "outage_s": args.outage, "rate": args.rate,
+            "ground_restart": args.ground_restart, "ground_link": args.ground_link,
+            "area_m": list(args.area), "speed": cfg.run.speed or 1.0, "logs": str(root),
+            "runs": runs}
+
+
+def format_link(fig: dict) -> str:
+    what = "ground host restarted" if fig["ground_restart"] else "link cut"
+    lines = [f"{fig['vehicles']} vehicle(s), {what} {fig['outage_s']:g} s, {fig['rate']}, "
+             f"ground link {fig['ground_link']}"]
+    for r in fig["runs"]:
+        b, c = r["baseline"], r["outage"]
+        lines.append(
+            f"seed {r['seed']}: found {len(b['persons_found'])} / {len(c['persons_found'])} "
+            f"(same: {r['same_persons']}); at the ground {c['persons_at_ground']} "
+            f"(dup {c['ground_duplicates']}); silent {c['controller_silent']}, failsafes "
+            f"{c['failsafes']}; B/s per vehicle {c['bytes_per_s_per_vehicle']}; telemetry age "
+            f"median {c['telemetry_staleness_s']['median']} s")
+    return "\n".join(lines)
+
+
+def add_commands(sub, bench) -> None:
+    p = register(bench, "link", run_link, text=format_link,
+                 help="a search over the field topology with the ground link cut mid-search, "
+                 "against the same seed without the cut",
+                 seeds=lambda args, cfg: list(args.seeds_list),
+                 headline={"persons at the ground after the outage, seed 1":
+                           "runs.0.outage.persons_at_ground_frac"})
+    p.add_argument("--outage", type=float, default=60.0, help="link cut [wall s]")
+    p.add_argument("--rate", default="1mbit", help="tc tbf rate per vehicle link")
+    p.add_argument("--seeds", dest="seeds_list", type=comma_ints, default=[1],
+                   help="comma-separated seeds")
+    p.add_argument("--area", type=lambda s: tuple(float(x) for x in s.split(",")),
+                   default=(60.0, 40.0), help="W,H of the search area [m]")
+    p.add_argument("--ground-link", choices=("field", "full"), default="field")
+    p.add_argument("--ground-restart", action="store_true",
+                   help="kill the whole ground host for --outage s instead of cutting links")
+    p.add_argument("--timeout", type=float, default=1800.0, help="per run [wall s]")
+    p.add_argument("--out", default="", help="where the runs' logs go")
