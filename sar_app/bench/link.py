@@ -86,7 +86,8 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
             return r.get("body") or [] if r.get("status") == 200 else []
 
         deadline = time.monotonic() + 300
-        while len(status()) < len(vehicles) and time.monotonic() < deadline:
+        while time.monotonic() < deadline and (len(status()) < len(vehicles) or gp.ask(
+                op="http", method="GET", path="/api/v1/health").get("status") != 200):
             time.sleep(1)
         if len(status()) < len(vehicles):
             raise RuntimeError(f"the vehicles' statuses never reached the ground (logs in {out})")
