@@ -504,6 +504,25 @@ class GroundStation:
         return {"command_id": cid, "command": command, "vehicle": vehicle,
                 "mission_id": mission_id, "event_id": ev["id"]}
 
+    def command_state(self, command_id: str) -> dict | None:
+        """Where one of the operator's commands stands: `pending` (sent, no answer yet: the
+        coordinator resends its orders until each vehicle's executor acknowledges them),
+        `done`, `refused` or `expired` (an order no vehicle answered in time), from the answer
+        the coordinator stored under its id; None for an id this station never sent."""
+        events = self.store.events_of_command(command_id)
+        sent = next((e for e in events if e["source"] == "ground_station"), None)
+        if sent is None:
+            return None
+        answer = next((e for e in events if e["source"] == "coordinator"), None)
+        if answer is None:
+            state = "pending"
+        elif answer["accepted"]:
+            state = "done"
+        else:
+            state = "expired" if "expired:" in answer["text"] else "refused"
+        return {"command_id": command_id, "state": state, "sent": sent,
+                "answer": answer}
+
     def review_person(self, who: str, vehicle: str, person_id: str, verdict: str,
                       note: str = "") -> dict | None:
         """The operator's verdict on a person: stored and audited first, then shown and sent to

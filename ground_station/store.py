@@ -436,6 +436,13 @@ class Store:
                + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY id DESC LIMIT ?")
         return [self._event_row(r) for r in self._read(sql, (*args, limit))]
 
+    def events_of_command(self, command_id: str, limit: int = 50) -> list[dict]:
+        """The events carrying one command's id, oldest first: the operator's command (audit)
+        and its answers."""
+        sql = (f"SELECT {', '.join(EVENT_COLS)} FROM events WHERE command_id = ? "
+               "ORDER BY id LIMIT ?")
+        return [self._event_row(r) for r in self._read(sql, (command_id, limit))]
+
     # ------------------------------------------------------------------ tracks
     def add_track_points(self, rows: list[tuple]) -> None:
         """rows: (vehicle, stamp, x, y, z)."""

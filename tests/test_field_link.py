@@ -114,14 +114,25 @@ def test_vehicle_flies_on_through_a_ground_link_outage_and_nothing_found_is_lost
         t_lost_seen = time.monotonic() - t_cut
         vp.ask(op="person", person_id="p2", world_pos=[50.0, 30.0, 0.0])
         vp.ask(op="person", person_id="p3", world_pos=[55.0, 5.0, 0.0])
-        hold = gp.ask(op="send", command="hold")["command_id"]
+        # the operator's hold through the ground station: pending while the link is down
+        r = gp.ask(op="http", method="POST", path=f"/api/v1/missions/{mission_id}/pause")
+        assert r["status"] < 300, r
+        hold = r["body"]["command_id"]
+
+        def hold_state():
+            return (gp.ask(op="http", method="GET", path=f"/api/v1/commands/{hold}")
+                    .get("body") or {}).get("state")
+        assert hold_state() == "pending"
         time.sleep(max(0.0, OUTAGE_S - (time.monotonic() - t_cut)))   # the outage's length
         during = status()
+        assert hold_state() == "pending"
         link.set_up(True)
         # ---- back: the hold is carried out, the finds and events arrive, the mission ends
         assert wait_until(lambda: status().get("state") == "HOLD", 30), (status(), logs())
         assert wait_until(lambda: gs_link() == "up", 30), fleet()
-        gp.ask(op="send", command="resume")
+        assert wait_until(lambda: hold_state() == "done", 30), hold_state()
+        r = gp.ask(op="http", method="POST", path=f"/api/v1/missions/{mission_id}/resume")
+        assert r["status"] < 300, r
         assert wait_until(lambda: status().get("finished") and status().get("state") == "DONE",
                           400), (status(), logs())
         assert wait_until(lambda: fleet().get("state") == "COMPLETE", 30), fleet()

@@ -92,7 +92,9 @@ class AreaImport(BaseModel):
 
 
 class MissionCommandAnswer(BaseModel):
-    """The command went on the bus; the planner's answer comes as an event with command_id."""
+    """The command went on the bus; the coordinator's answer comes as an event with command_id
+    once every vehicle's executor acknowledged it (GET /commands/{command_id}: pending, done,
+    refused, expired)."""
     command_id: str
     command: str
     vehicle: str

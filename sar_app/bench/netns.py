@@ -144,15 +144,25 @@ class Probe:
         self.log = log
         self.out = open(log, "rb")
 
+    def _line(self, deadline: float) -> bytes | None:
+        """The next whole line the probe wrote (the file grows while it is read: a line read
+        before its end was written is completed, not taken half)."""
+        buf = b""
+        while time.monotonic() < deadline:
+            chunk = self.out.readline()
+            if not chunk:
+                time.sleep(0.02)
+                continue
+            buf += chunk
+            if buf.endswith(b"\n"):
+                return buf
+        return None
+
     def ask(self, **req):
         self.p.stdin.write((json.dumps(req) + "\n").encode())
         self.p.stdin.flush()
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            line = self.out.readline()
-            if not line:
-                time.sleep(0.05)
-                continue
+        while (line := self._line(deadline)) is not None:
             try:
                 return json.loads(line)
             except ValueError:
@@ -161,12 +171,9 @@ class Probe:
 
     def wait_ready(self, timeout: float = 60.0) -> None:
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            line = self.out.readline()
-            if line and b'"ready"' in line:
+        while (line := self._line(deadline)) is not None:
+            if b'"ready"' in line:
                 return
-            if not line:
-                time.sleep(0.1)
         raise TimeoutError(f"probe not ready: {self.log.read_text()[-2000:]}")
 
     def close(self) -> None:
