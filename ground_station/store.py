@@ -120,6 +120,11 @@ class Store:
             for table, name, decl in MISSION_MIGRATIONS:
                 if name not in {r[1] for r in db.execute(f"PRAGMA table_info({table})")}:
                     db.execute(f"ALTER TABLE {table} ADD COLUMN {name} {decl}")
+                    if table in ("persons", "detections"):
+                        # an older database: a row is the mission's created last before it
+                        db.execute(f"UPDATE {table} SET mission_id = (SELECT id FROM missions "
+                                   f"WHERE created <= {table}.received ORDER BY created DESC "
+                                   "LIMIT 1)")
             db.execute("CREATE INDEX IF NOT EXISTS detections_mission ON detections(mission_id)")
             db.execute("CREATE INDEX IF NOT EXISTS tracks_mission ON tracks(mission_id, id)")
         except (sqlite3.Error, OSError) as exc:

@@ -274,3 +274,30 @@ def test_api_mission_filter(client, station):
     assert r.status_code == 404 and "no mission 'm-nope'" in r.text
     r = get("/detections?mission=a%20b")
     assert r.status_code == 422 and "mission" in r.json()["message"]
+
+
+def test_database_from_before_missions_files_its_rows_by_time(tmp_path):
+    import sqlite3
+    path = str(tmp_path / "old.sqlite3")
+    db = sqlite3.connect(path)
+    db.executescript(
+        "CREATE TABLE missions (id TEXT PRIMARY KEY, created REAL NOT NULL, created_by TEXT NOT "
+        "NULL, name TEXT NOT NULL, definition TEXT NOT NULL, summary TEXT NOT NULL, state TEXT "
+        "NOT NULL DEFAULT 'created');"
+        "CREATE TABLE detections (id INTEGER PRIMARY KEY AUTOINCREMENT, vehicle TEXT NOT NULL, "
+        "frame_id INTEGER NOT NULL, stamp REAL NOT NULL, received REAL NOT NULL, label TEXT NOT "
+        "NULL, score REAL NOT NULL, box TEXT NOT NULL, x REAL NOT NULL, y REAL NOT NULL, z REAL "
+        "NOT NULL, cov TEXT NOT NULL, crop BLOB, review TEXT NOT NULL DEFAULT 'unreviewed', "
+        "reviewed_by TEXT, reviewed_at REAL, note TEXT);"
+        "INSERT INTO missions VALUES ('m-1', 100.0, 'op', 'one', '{}', '{}', 'complete');"
+        "INSERT INTO missions VALUES ('m-2', 200.0, 'op', 'two', '{}', '{}', 'started');")
+    for received in (50.0, 150.0, 250.0):
+        db.execute("INSERT INTO detections (vehicle, frame_id, stamp, received, label, score, box,"
+                   " x, y, z, cov) VALUES ('v0', 1, 0, ?, 'person', 0.5, '[]', 0, 0, 0, '[]')",
+                   (received,))
+    db.commit()
+    db.close()
+    st = Store(path)
+    assert [d["mission_id"] for d in st.list_detections()] == ["m-2", "m-1", None]
+    assert st.list_missions()[1]["started"] is None
+    st.close()

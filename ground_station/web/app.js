@@ -138,8 +138,9 @@ function onMessage(msg) {
 }
 
 function onState(t) {
-  const o = vehicle(t.vehicle);
+  const o = vehicle(t.vehicle), first = !o.state;
   o.state = t; S.stateMsgs++;
+  if (first && window.renderPlanVehicles) renderPlanVehicles();
   if (!isLive()) return;    // the track and swept area belong to the running mission
   pushTrack(t.vehicle, t.pos);
   if (t.footprint) {
@@ -558,7 +559,7 @@ function fit() {
   if (!map || !S.home) return;
   const pts = [];
   if (S.preview) pts.push(...S.preview.area);
-  for (const p of Object.values(S.plans)) pts.push(...(p.area || []));
+  for (const p of Object.values(S.plans)) if (planShown(p)) pts.push(...(p.area || []));
   for (const v of S.order) { const t = S.vehicles[v].state; if (t) pts.push(t.pos); }
   for (const p of Object.values(S.persons)) pts.push(p.world_pos);
   if (!pts.length) return;
@@ -577,14 +578,17 @@ function areaLayers(area, noFly, lanes, into) {
     opacity: 0.55, dashArray: "6 4", interactive: false }));
 }
 // what the static layers (area, no-fly zones, lanes) are drawn from: redrawn when it changes
-const staticState = () => JSON.stringify([S.home, S.preview && S.preview.summary, Object.keys(S.plans).map((v) => [v, (S.plans[v].path || []).length])]);
+const staticState = () => JSON.stringify([S.home, S.mission, S.preview && S.preview.summary, Object.keys(S.plans).map((v) => [v, (S.plans[v].path || []).length])]);
+// a vehicle's plan on the stream is drawn with the selected mission's picture only
+const planShown = (p) => p.mission_id === S.mission ||
+  (isLive() && !S.missions.some((m) => m.id === p.mission_id));
 let staticKey = "";
 function rebuildStatic() {
   if (!map || !S.home) return;
   staticKey = staticState();
   L_.area.clearLayers();
   if (S.preview) areaLayers(S.preview.area, [...(S.preview.no_fly || []), ...(S.preview.holes || [])], S.preview.search, L_.area);
-  for (const p of Object.values(S.plans)) areaLayers(p.area, p.no_fly, p.path, L_.area);
+  for (const p of Object.values(S.plans)) if (planShown(p)) areaLayers(p.area, p.no_fly, p.path, L_.area);
 }
 const detMarkers = new Map();
 function detColor(d) { return d.review === "rejected" ? "#777777" : d.review === "confirmed" ? "#3fdc7a" : "#ffa726"; }

@@ -140,8 +140,11 @@ function drawingGeoJSON() {
                geometry: { type: "Point", coordinates: [h[1], h[0], h[2]] } });
   return { type: "FeatureCollection", name: $("m-name").value || "search", features: feats };
 }
+// a vehicle is in the plan once it sends telemetry (one only in an old track is not), unless
+// the coordinator unticked it; none: the ground station takes the run's
+const inPlan = (v) => P.vehicles[v] !== undefined ? P.vehicles[v] : !!(S.vehicles[v] && S.vehicles[v].state);
 function planVehicles() {
-  return S.order.filter((v) => P.vehicles[v] !== false);
+  return S.order.filter(inPlan);
 }
 function planSpec() {
   return { name: $("m-name").value || "search", area: drawingGeoJSON(), altitude_m: num("m-alt"),
@@ -152,10 +155,11 @@ function planSpec() {
 const fenceQuery = () => (num("m-fence") ? "?geofence_m=" + num("m-fence") : "");
 function renderPlanVehicles() {
   const box = $("plan-vehicles");
-  const have = new Set([...box.querySelectorAll("input")].map((i) => i.value));
-  if (S.order.every((v) => have.has(v)) && have.size === S.order.length) return;
+  const now = S.order.map((v) => v + (inPlan(v) ? "+" : "-")).join(" ");
+  if (box.dataset.shown === now) return;
+  box.dataset.shown = now;
   box.innerHTML = "vehicles: " + (S.order.map((v) => `<label class="inline"><input type="checkbox" ` +
-    `value="${esc(v)}" ${P.vehicles[v] === false ? "" : "checked"}> ${esc(v)}</label>`).join(" ") || "none seen yet");
+    `value="${esc(v)}" ${inPlan(v) ? "checked" : ""}> ${esc(v)}</label>`).join(" ") || "none seen yet");
   for (const i of box.querySelectorAll("input")) i.onchange = () => { P.vehicles[i.value] = i.checked; schedulePreview("vehicles"); };
 }
 

@@ -27,6 +27,7 @@ from pathlib import Path
 
 HOME = (47.397742, 8.545594, 488.0)
 AREA = [[0, 0], [120, 0], [120, 80], [0, 80], [0, 0]]
+MISSION_ID = "m-bench"
 
 
 def seed(db_path: Path, n_detections: int, minutes: float) -> dict:
@@ -42,6 +43,13 @@ def seed(db_path: Path, n_detections: int, minutes: float) -> dict:
     from services.shared.world import generate_world
     rng = np.random.default_rng(0)
     store = Store(str(db_path))
+    # the mission first: what follows is filed under it (the page shows the selected mission's)
+    store.add_mission(MISSION_ID, "bench", "bench", {"name": "bench", "area": {
+        "type": "FeatureCollection", "frame": "enu", "features": [{
+            "type": "Feature", "properties": {"role": "search_area"},
+            "geometry": {"type": "Polygon", "coordinates": [AREA]}}]}},
+        {"home": dict(zip(("lat", "lon", "alt"), HOME))})
+    store.set_mission_state(MISSION_ID, "started")
     crop = cv2.imencode(".jpg", rng.integers(0, 255, (48, 48, 3), dtype=np.uint8))[1].tobytes()
     rows = []
     for i in range(n_detections):
@@ -60,7 +68,7 @@ def seed(db_path: Path, n_detections: int, minutes: float) -> dict:
     world = generate_world(WorldConfig(seed=1, origin_m=(-10.0, -10.0), size_m=(140.0, 100.0),
                                        n_persons=3, n_distractors=6))
     cam = BodyCamera(CameraConfig(), world)
-    mos = Mosaic(store, "bench", GeoPoint(*HOME), max_zoom=23)
+    mos = Mosaic(store, MISSION_ID, GeoPoint(*HOME), max_zoom=23)
     frames = 0
     for lane_y in range(5, 80, 10):
         for x in range(5, 120, 5):
@@ -96,7 +104,9 @@ def plan_on_the_map(drv, url: str, drags: int) -> dict:
             if got:
                 return got
             time.sleep(0.02)
-        raise RuntimeError(f"the page never had {cond}")
+        raise RuntimeError(f"the page never had {cond}: " + json.dumps(js(
+            "return window.gsPlan ? [gsPlan.error, gsPlan.seq, gsPlan.shownSeq, !!gsPlan.area, "
+            "document.getElementById('status').textContent] : null")))
     wait("window.gsState && gsState.role === 'operator' && gsState.home !== null && "
          "gsState.historyLoaded")
     el = drv.find_element(By.ID, "map")
@@ -114,12 +124,13 @@ def plan_on_the_map(drv, url: str, drags: int) -> dict:
         actions += 1
     wait("gsPlan.last !== null && !gsPlan.busy")
     summary = js("return gsPlan.last.summary")
+    before = js("return gsState.mission")
     drv.find_element(By.ID, "btn-plan-start").click()
     actions += 1
     wait("document.getElementById('confirm').open", 10)
     drv.find_element(By.ID, "confirm-yes").click()
     actions += 1
-    wait("gsState.mission !== '' && !document.getElementById('confirm').open", 30)
+    wait("gsState.mission !== arguments[0] && gsPlan.area === null", 30, before)
     missions = httpx.get(url + "/api/v1/missions",
                          headers={"Authorization": "Bearer dev-viewer"}).json()
     started = bool(missions) and missions[-1]["state"] == "started"
@@ -154,7 +165,6 @@ def plan_on_the_map(drv, url: str, drags: int) -> dict:
 
 
 def run(args) -> dict:
-    import httpx
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
@@ -177,12 +187,6 @@ def run(args) -> dict:
     drv = webdriver.Chrome(service=Service(args.chromedriver), options=opts)
     loads = []
     try:
-        r = httpx.post(gs.url + "/api/v1/missions", json={"name": "bench", "area": {
-            "type": "FeatureCollection", "frame": "enu", "features": [{
-                "type": "Feature", "properties": {"role": "search_area"},
-                "geometry": {"type": "Polygon", "coordinates": [AREA]}}]}},
-            headers={"Authorization": "Bearer dev-operator"})
-        r.raise_for_status()
         for _ in range(args.loads):
             drv.get("about:blank")
             drv.get(gs.url + "/#token=dev-viewer")
