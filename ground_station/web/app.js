@@ -123,6 +123,13 @@ function onMessage(msg) {
       }
       break;
     case "mission": refreshMissions(); break;
+    case "ground_link": {
+      const o = vehicle(msg.vehicle);
+      o.link = { ...(o.link || {}), ground_link: { link: msg.link, since: msg.since, silent_s: msg.silent_s } };
+      if (msg.link === "up" && o.groundLost) o.groundBack = Date.now() / 1000;
+      o.groundLost = msg.link === "lost";
+      renderLinks(); break;
+    }
     case "plan": S.plans[msg.vehicle] = msg; break;
     case "track": if (isLive()) pushTrack(msg.vehicle, msg.pos); break;
     case "detection":
@@ -197,12 +204,16 @@ function renderVehicles() {
     const mis = mi ? ` &middot; ${esc(mi.state)} lanes ${mi.lanes_done}/${mi.lanes_total} cov ${fmt(mi.coverage * 100, 0)}%` : "";
     const link = l ? `link <span class="tag-${linkClass(l)}">${linkClass(l)}</span> ${fmt(l.state_age_s * 1000, 0)} ms` +
       (l.failsafe ? ` failsafe ${esc(l.failsafe)}` : "") : "no link data";
+    const gl = l && l.ground_link;
+    const ground = !gl ? "" : gl.link === "lost"
+      ? ` &middot; <span class="tag-bad" id="vehicle-${esc(v)}-ground">ground link lost since ${new Date(gl.since * 1000).toLocaleTimeString()}</span>`
+      : ` &middot; <span id="vehicle-${esc(v)}-ground">ground link ${esc(gl.link)}${o.groundBack ? " (back " + new Date(o.groundBack * 1000).toLocaleTimeString() + ")" : ""}</span>`;
     const ack = l && l.last_ack ? ` &middot; last ack: ${esc(l.last_ack.command)} ` +
       `${l.last_ack.accepted ? "accepted" : "REFUSED " + esc(l.last_ack.result || "")}` : "";
     return `<li id="vehicle-${esc(v)}" data-x="${t ? t.pos[0] : ""}" data-y="${t ? t.pos[1] : ""}">` +
       `<span class="dot" style="background:${o.color}"></span><b>${esc(v)}</b> ${pos} ${spd}` +
       `<div class="small">${l ? esc(l.mode || "") : ""}${bat}${mis}</div>` +
-      `<div class="small" id="vehicle-${esc(v)}-link">${link}${ack}</div></li>`;
+      `<div class="small" id="vehicle-${esc(v)}-link">${link}${ground}${ack}</div></li>`;
   }).join("");
 }
 
