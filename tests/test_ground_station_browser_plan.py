@@ -375,6 +375,21 @@ def test_the_picture_follows_the_selected_mission(browser, tmp_path):  # noqa: F
         assert "not the running one" in scope.text
         assert browser.find_element(c.By.ID, f"person-v0-{p1['person_id']}")
         keep_screenshot(browser, "ground_station_per_mission.png")
+        # the coordinator's ground link of a vehicle: lost since, then back
+        from services.common.messages import FleetStatusMsg
+        coord = Bus(st.cfg, "coordinator", liveliness=False, health=False)
+        try:
+            lost_at = time.time() - 4.0
+            ground = lambda: c.js("const e = document.getElementById('vehicle-v0-ground');"  # noqa
+                                  " return e ? e.textContent : ''")
+            assert wait_until(lambda: coord.publish("mission/fleet", FleetStatusMsg(vehicles={
+                "v0": {"state": "SEARCH", "link": "lost", "silent_s": 4.0, "since": lost_at}}))
+                or "ground link lost since" in ground(), 10, 0.5), ground()
+            assert wait_until(lambda: coord.publish("mission/fleet", FleetStatusMsg(vehicles={
+                "v0": {"state": "SEARCH", "link": "up", "silent_s": 0.1, "since": 0.0}}))
+                or "ground link up (back" in ground(), 10, 0.5), ground()
+        finally:
+            coord.close()
         assert not page_errors(browser, ignore="/mosaic/")
     finally:
         det.close()
