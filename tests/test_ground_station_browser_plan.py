@@ -338,7 +338,7 @@ def test_the_picture_follows_the_selected_mission(browser, tmp_path):  # noqa: F
         open_page(browser, st.gs.url, "dev-operator")
         assert wait_until(lambda: c.js("return gsState.mission") == b["id"], 10)
         scope = browser.find_element(c.By.ID, "mission-scope")
-        assert wait_until(lambda: "1 person(s) of other missions hidden" in scope.text, 10), \
+        assert wait_until(lambda: "1 person(s) found outside this mission hidden" in scope.text, 10), \
             scope.text
         assert c.js("return Object.keys(gsState.persons).length") == 0
         assert "hidden" in browser.find_element(c.By.ID, "alert").get_attribute("class")

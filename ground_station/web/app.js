@@ -428,7 +428,7 @@ function renderScope() {
   const others = S.otherPersons || 0;
   $("mission-scope").textContent = `map and lists: mission ${m.name} (${m.id}, ${m.state})` +
     (isLive() ? ", live" : `; not the running one: live data of ${currentMission() || "no mission"} hidden`) +
-    (others ? ` · ${others} person(s) of other missions hidden` : "") +
+    (others ? ` · ${others} person(s) found outside this mission hidden` : "") +
     (S.hiddenLive ? ` · ${S.hiddenLive} live detection(s) of another mission hidden` : "");
 }
 async function loadPreview(id) {
