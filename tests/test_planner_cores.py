@@ -331,6 +331,8 @@ def test_a_ground_link_outage_mid_search_changes_nothing_on_board():
     assert f.command("resume").accepted
     assert f.run_until(lambda: f.complete, 600), f.texts()
     assert f.execs["v0"].status(f.t).lanes_done == 4
+    # the cells imaged while the statuses were lost reach the ground with a later status
+    assert f.coord.fleet_status(f.t, f.t).coverage >= 0.95
 
 
 def test_an_order_the_vehicle_never_hears_expires():

@@ -9,6 +9,7 @@ driven by JSON lines on stdin, answering JSON lines on stdout:
     {"op": "person", "person_id": "p1", "world_pos": [x, y, 0], "verified": true} -> {"ok"}
     {"op": "fleet"}                      -> the coordinator's newest FleetStatus, as a dict
     {"op": "status"}                     -> each vehicle's newest MissionStatus (ground side)
+    {"op": "health"}                     -> every service's newest health info, "v0/detector": {}
 
 Persons go out as the detector publishes them (the catalog's durable `persons` topic): the
 probe stays up across an outage, its publisher cache with it, as a detector process does.
@@ -25,14 +26,15 @@ import httpx
 
 from sar_app.config import load_config
 from services.common.bus import Bus
-from services.common.messages import ConfirmedPersonMsg, MissionCommandMsg
+from services.common import topics as tp
+from services.common.messages import ConfirmedPersonMsg, MissionCommandMsg, ServiceHealthMsg
 
 
 def main() -> int:
     role = sys.argv[1]
     cfg = load_config(env=None)
     lock = threading.Lock()
-    latest: dict = {"fleet": None, "status": {}}
+    latest: dict = {"fleet": None, "status": {}, "health": {}}
     deadline = time.monotonic() + 60.0
     while True:   # the host's router may still be starting
         try:
@@ -52,8 +54,12 @@ def main() -> int:
         def on_status(k, m):
             with lock:
                 latest["status"][k.split("/")[1]] = m
+        def on_health(k, m):
+            with lock:
+                latest["health"][f"{m.vehicle}/{m.service}"] = m.info
         bus.subscribe_topic("mission/fleet", on_fleet)
         bus.subscribe_topic("mission/status", on_status)
+        bus.subscribe(tp.HEALTH_WILDCARD, ServiceHealthMsg, on_health)
     gs = f"http://127.0.0.1:{cfg.ground_station.port}"
     headers = {"Authorization": "Bearer dev-operator"}
     print(json.dumps({"ready": True}), flush=True)
@@ -84,6 +90,9 @@ def main() -> int:
                                               "coverage": f.coverage, "vehicles": f.vehicles,
                                               "persons_found": f.persons_found,
                                               "orders_pending": f.orders_pending}
+            elif op == "health":
+                with lock:
+                    out = json.loads(json.dumps(latest["health"], default=str))
             elif op == "status":
                 with lock:
                     out = {v: {"state": s.state, "lanes_done": s.lanes_done,

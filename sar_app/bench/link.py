@@ -45,7 +45,15 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
     from sar_app.bench import netns
     from services.common import topics as tp
     out.mkdir(parents=True, exist_ok=True)
+    from sar_app.demo import DEMO_DEFAULTS, area_world_sets
+    from sar_app.config import load_config
+    # the demo's world fitted to the area: its persons and distractors inside it
+    # (the user's --set after them: theirs win)
+    over = load_config(overrides=[*DEMO_DEFAULTS, *area_world_sets(*args.area),
+                                  *(args.set or [])], env={})
     base = cfg.model_copy(deep=True)
+    base.sim = base.sim.model_copy(update={"world": over.sim.world.model_copy(
+        update={"seed": seed})})
     base.run.seed = seed
     epoch = time.time()
     vehicles = tp.vehicle_ids(cfg.run.vehicles)
@@ -153,6 +161,7 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
         events = gp.ask(op="http", method="GET", path="/api/v1/events?limit=5000").get("body") \
             or []
         fleet = gp.ask(op="fleet") or {}
+        health = gp.ask(op="health") or {}
         dur = t_end - t_start
         fig.update({
             "mission_wall_s": round(dur, 1),
@@ -160,6 +169,10 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
             "bytes_per_s_per_vehicle": {v: round((lk.tx_bytes() - tx0[v]) / dur)
                                         for v, lk in links.items()},
             "telemetry_staleness_s": _spread(staleness),
+            # what each detector did (its last health report that reached the ground)
+            "detector": {v: {k: (health.get(f"{v}/detector") or {}).get(k)
+                             for k in ("frames_processed", "frames_dropped", "fps")}
+                         for v in vehicles},
         })
     finally:
         for p in probes:

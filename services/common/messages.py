@@ -350,7 +350,7 @@ class MissionStatusMsg(Message):
     persons_found: int = 0
     detail: str = ""
     lanes_flown: list[int] = field(default_factory=list)   # lane ids flown
-    covered_cells: bytes = b""   # CoverageGrid.packed() of its shots; b"" = unchanged
+    covered_cells: bytes = b""   # CoverageGrid.packed() of its shots, every few s; b"" = not now
     handover: dict = field(default_factory=dict)   # the search it gave up (SearchPath.to_dict)
     handover_seq: int = 0        # +1 each time it gives lanes up
     finished: bool = False       # its part of the mission is over (landed, aborted, lost)

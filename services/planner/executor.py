@@ -55,7 +55,9 @@ ALIASES = {"hold": "pause", "load": "assign"}
 # States in which a vehicle can take over another's lanes.
 TAKERS = {State.TAKEOFF, State.TRANSIT, State.SEARCH, State.RESUME, State.INSPECT, State.HOLD}
 ANSWERS_KEPT = 512        # order ids remembered for idempotency
-CELLS_EVERY_S = 2.0       # sim s between two reports of the covered cells
+# sim s between two reports of the covered cells: sent whether or not they changed, so that
+# cells whose status was lost on the ground link (an outage) reach the ground with a later one
+CELLS_EVERY_S = 4.0
 
 
 @dataclass
@@ -840,8 +842,8 @@ class VehicleExecutor:
         if f.dropped and not f.lost:
             detail = (detail + "; " if detail else "") + "lanes handed over"
         cells = b""
-        if f.coverage.poses != self._cells_poses and (t - self._cells_t >= CELLS_EVERY_S
-                                                      or f.finished):
+        if t - self._cells_t >= CELLS_EVERY_S or f.coverage.poses != self._cells_poses \
+                and f.finished:
             cells, self._cells_t, self._cells_poses = f.coverage.packed(), t, f.coverage.poses
         return MissionStatusMsg(
             stamp=t, mission_id=f.mission_id, state=self.display_state(),
