@@ -15,6 +15,9 @@ from services.common.service import ServiceContext
 
 
 NAME = "ground_station"
+# its own section, and the planning library's settings ([planner], services/shared/planning):
+# the plan preview plans with the planner's own parse and settings, the map draws its camera
+CONFIG_SECTIONS = ("ground_station", "planner")
 FLEET_LEVEL = True   # one process for the whole fleet
 
 def listening_socket(gs_cfg) -> socket.socket:

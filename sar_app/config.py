@@ -12,7 +12,8 @@ import os
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ground_station.config import GroundStationConfig
-from services.common.config import BusConfig, RunConfig, load_model
+from services.common.config import (BusConfig, MavlinkLinkFacts, RunConfig, SharedFacts,
+                                    load_model)
 from services.controller.config import ControllerConfig
 from services.detector.config import DetectorConfig
 from services.downlink.config import DownlinkConfig
@@ -21,7 +22,7 @@ from services.shared.planning.config import PlannerConfig
 from services.sim.config import SimConfig
 
 __all__ = ["BusConfig", "LauncherConfig", "RunConfig", "SarConfig", "config_to_json",
-           "load_config"]
+           "load_config", "shared_facts"]
 
 
 class LauncherConfig(BaseModel):
@@ -59,6 +60,26 @@ class SarConfig(BaseModel):
                              f"({self.sim.lockstep.max_frames_in_flight}): frames in flight "
                              "must fit the detector's queue")
         return self
+
+    @property
+    def shared(self) -> SharedFacts:
+        """The facts several services need (services.common.config.SharedFacts)."""
+        return shared_facts(self)
+
+
+def shared_facts(cfg: SarConfig) -> SharedFacts:
+    """SharedFacts copied from the sections that own them."""
+    sim, g = cfg.sim, cfg.mavlink_gateway
+    return SharedFacts(
+        home_lat=sim.px4.home_lat, home_lon=sim.px4.home_lon, home_alt_m=sim.px4.home_alt_m,
+        control_hz=sim.control_hz, detection_latency_s=sim.lockstep.detection_latency_s,
+        reference_hz=cfg.planner.service.tick_hz,
+        airframe=sim.airframe, thr_min=sim.thr_min, tilt_max_deg=sim.tilt_max_deg,
+        mavlink=MavlinkLinkFacts(host=g.host, gateway_port=g.gateway_port,
+                                 autopilot_port=g.autopilot_port, gcs_port=g.gcs_port,
+                                 gcs_bind_port=g.gcs_bind_port, system_id=g.system_id,
+                                 signing_key=g.signing_key, signing_key_file=g.signing_key_file,
+                                 rates=g.rates.as_dict()))
 
 
 def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None,

@@ -4,8 +4,9 @@
 
 The launcher, docker-compose.yml and `sar service NAME` start services this way. It imports the
 service module (which defines NAME, run(ctx), optionally add_args(parser) and FLEET_LEVEL),
-composes the run's config (SAR_CONFIG_JSON, --config, --set) and hands both to
-services.common.service.serve: the service modules themselves know nothing of the composition.
+composes the run's config (SAR_CONFIG_JSON, --config, --set) and hands the service its view of
+it (services.common.config.ServiceConfig: run, bus, the shared facts and its own sections) and
+the module to services.common.service.serve: the service modules know nothing of the composition.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import sys
 
 from sar_app.cli import add_common_run_args, config_from_args
 from services.common import topics as tp
+from services.common.config import ServiceConfig
 from services.common.service import serve, setup_logging
 
 
@@ -37,7 +39,17 @@ def service_main(module_name: str, argv: list[str] | None = None) -> int:
     except ValueError as exc:
         log.error("%s", exc)
         return 2
-    return serve(name, vehicle, cfg, module.run, log, rest, args)
+    view = ServiceConfig.of(cfg, config_sections(module, cfg))
+    return serve(name, vehicle, view, module.run, log, rest, args)
+
+
+def config_sections(module, cfg) -> tuple[str, ...]:
+    """The config sections a service module reads: its CONFIG_SECTIONS, else the section
+    named as the service (if there is one), else none (run, bus and shared only)."""
+    sections = getattr(module, "CONFIG_SECTIONS", None)
+    if sections is None:
+        sections = (module.NAME,) if module.NAME in type(cfg).model_fields else ()
+    return tuple(sections)
 
 
 def main(argv: list[str] | None = None) -> int:

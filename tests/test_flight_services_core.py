@@ -22,7 +22,7 @@ CFG = SarConfig()
 
 
 def _core(law="sfthosmc"):
-    return ControlCore(law, vehicle_limits(CFG), CFG.controller)
+    return ControlCore(law, vehicle_limits(CFG.shared), CFG.controller)
 
 
 def _state(z=5.0, armed=True, landed=False, stamp=1.0):
@@ -77,7 +77,7 @@ def test_core_idle_keeps_vehicle_on_ground_and_stays_silent_in_the_air():
     core = _core("pid")
     d = core.tick(_state(z=0.0, landed=True), 0.0, _ref("idle"), 0.0)
     assert d.setpoint is not None
-    assert d.setpoint.thrust_n == pytest.approx(vehicle_limits(CFG).thrust_min_n)
+    assert d.setpoint.thrust_n == pytest.approx(vehicle_limits(CFG.shared).thrust_min_n)
     assert d.setpoint.q_d == pytest.approx([1.0, 0.0, 0.0, 0.0])
     assert core.tick(_state(z=5.0, landed=False), 0.0, _ref("idle"), 0.0).setpoint is None
 

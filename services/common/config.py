@@ -93,6 +93,71 @@ class RunConfig(BaseModel):
         return self
 
 
+class MavlinkLinkFacts(BaseModel):
+    """The onboard MAVLink link both of its ends agree on: the gateway, whose section
+    ([mavlink_gateway]) sets it, and the sim's PX4-like endpoint at the other end."""
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    host: str
+    gateway_port: int
+    autopilot_port: int
+    gcs_port: int
+    gcs_bind_port: int
+    system_id: int
+    signing_key: str
+    signing_key_file: str
+    # telemetry rates [Hz] by message name: what the gateway asks for, the endpoint's defaults
+    rates: dict[str, float]
+
+
+class SharedFacts(BaseModel):
+    """The few facts of a run that more than one service needs, copied by the application
+    (sar_app.config.shared_facts) from the section that owns each, so that no service reads
+    another service's section. No defaults: the owner's section sets each."""
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    # the world ENU frame's origin: the autopilot's home ([sim.px4] home_lat / lon / alt_m)
+    home_lat: float
+    home_lon: float
+    home_alt_m: float
+    # sim timing: the lockstep tick ([sim] control_hz), how long a frame may take from the
+    # camera to a detection in lockstep ([sim.lockstep] detection_latency_s), the planner's
+    # reference rate ([planner.service] tick_hz)
+    control_hz: float
+    detection_latency_s: float
+    reference_hz: float
+    # the vehicle flown ([sim] airframe, thr_min, tilt_max_deg)
+    airframe: str
+    thr_min: float
+    tilt_max_deg: float
+    mavlink: MavlinkLinkFacts
+
+
+class ServiceConfig:
+    """What one service process sees of the run's config: `run`, `bus`, `shared` (SharedFacts)
+    and its own sections, each under its section name (`cfg.planner`). Reading any other
+    section raises AttributeError; tests/test_config_sections.py checks the source as well."""
+
+    def __init__(self, run: RunConfig, bus: BusConfig, shared: SharedFacts,
+                 sections: dict[str, BaseModel]):
+        self.run, self.bus, self.shared = run, bus, shared
+        self._sections = dict(sections)
+
+    @classmethod
+    def of(cls, cfg: Any, sections: tuple[str, ...]) -> "ServiceConfig":
+        """The view of the composed config `cfg` (run, bus, shared and the named sections)."""
+        return cls(cfg.run, cfg.bus, cfg.shared, {name: getattr(cfg, name) for name in sections})
+
+    @property
+    def sections(self) -> tuple[str, ...]:
+        return tuple(self._sections)
+
+    def __getattr__(self, name: str) -> Any:
+        sections = self.__dict__.get("_sections", {})
+        if name in sections:
+            return sections[name]
+        raise AttributeError(f"config section {name!r} is not this service's: it reads "
+                             f"{', '.join(sorted(sections)) or 'no section'}, run, bus and shared")
+
+
 ENV_PREFIX = "SAR_"
 _RESERVED_ENV = {"SAR_CONFIG", "SAR_CONFIG_JSON", "SAR_VEHICLE", "SAR_SERVICE"}
 

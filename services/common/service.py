@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from services.common.bus import Bus
+from services.common.config import ServiceConfig
 from services.common.clock import Clock, make_clock
 
 
@@ -24,7 +25,7 @@ from services.common.clock import Clock, make_clock
 class ServiceContext:
     name: str
     vehicle: str
-    cfg: Any           # the run's whole config (sar_app.config.SarConfig)
+    cfg: ServiceConfig   # run, bus, shared facts and this service's own sections
     bus: Bus
     clock: Clock
     stopping: threading.Event
@@ -73,7 +74,7 @@ def stop_on_signals(stopping: threading.Event, log: logging.Logger | None = None
     threading.Thread(target=watch, name="signals", daemon=True).start()
 
 
-def serve(name: str, vehicle: str, cfg: Any, run: Callable[[ServiceContext], None],
+def serve(name: str, vehicle: str, cfg: ServiceConfig, run: Callable[[ServiceContext], None],
           log: logging.Logger, argv: list[str], args: Any = None) -> int:
     """Run one service until SIGTERM / SIGINT: clock, bus (liveliness, health), then `run`."""
     stopping = threading.Event()

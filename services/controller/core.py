@@ -148,7 +148,8 @@ class ControlCore:
         return Decision(msg, ref.mode, reset, time.perf_counter() - t0)
 
 
-def vehicle_limits(cfg):
-    """The NOMINAL airframe's limits (the controller does not know the true mass)."""
+def vehicle_limits(facts):
+    """The NOMINAL airframe's limits (the controller does not know the true mass), from the
+    run's shared facts (services.common.config.SharedFacts: airframe, thr_min, tilt_max_deg)."""
     from services.shared.airframes import get_airframe
-    return get_airframe(cfg.sim.airframe).limits(cfg.sim.thr_min, cfg.sim.tilt_max_deg)
+    return get_airframe(facts.airframe).limits(facts.thr_min, facts.tilt_max_deg)

@@ -68,7 +68,7 @@ class ControllerLoop:
         self.ref_late = False   # a reference wait ran out (see REF_WAIT_WALL_S)
         self.waiting: tuple | None = None   # (state, wall) held for its reference
         self.lockstep = bool(ctx.clock.lockstep)
-        self.ref_period = 1.0 / ctx.cfg.planner.service.tick_hz
+        self.ref_period = 1.0 / ctx.cfg.shared.reference_hz
         ctx.bus.subscribe_topic("reference", self.on_reference, ctx.vehicle)
         self.pub = ctx.bus.publisher("setpoint/attitude")
         self.last_tick = -math.inf
@@ -214,7 +214,7 @@ class ControllerLoop:
 def run(ctx: ServiceContext) -> None:
     cfg = ctx.cfg
     law_name = getattr(ctx.args, "law", None) or cfg.controller.law
-    core = ControlCore(law_name, vehicle_limits(cfg), cfg.controller)
+    core = ControlCore(law_name, vehicle_limits(cfg.shared), cfg.controller)
     sync = cfg.controller.sync_to_state
     loop = ControllerLoop(ctx, core, sync)
     clock = ctx.clock

@@ -122,7 +122,7 @@ class _VehicleLane:
         cfg = ctx.cfg.detector
         self.vehicle = vehicle
         self.frames = ctx.bus.queue("camera/frame", cfg.queue_len, vehicle, notify=ready)
-        self.states = StateHistory(tick_s=1.0 / ctx.cfg.sim.control_hz if ctx.clock.lockstep
+        self.states = StateHistory(tick_s=1.0 / ctx.cfg.shared.control_hz if ctx.clock.lockstep
                                    else None)
         ctx.bus.subscribe_topic("state", self.states.put, vehicle)
         self.status = ctx.bus.latest("autopilot/status", vehicle)

@@ -32,7 +32,7 @@ def run(ctx: ServiceContext) -> None:
     cfg = ctx.cfg
     from services.shared.airframes import get_airframe
     index = vehicle_index(ctx.vehicle)
-    home = cfg.sim.px4
+    facts = cfg.shared
     bus = ctx.bus
     state_pub = bus.publisher("state")
     status_pub = bus.publisher("autopilot/status")
@@ -45,8 +45,8 @@ def run(ctx: ServiceContext) -> None:
                                command_id=command_id, accepted=accepted), stamp=ctx.clock.now())
 
     gw = Gateway(cfg.mavlink_gateway, index, clock=ctx.clock,
-                 mass_kg=get_airframe(cfg.sim.airframe).mass_kg,
-                 origin=(home.home_lat, home.home_lon, home.home_alt_m),
+                 mass_kg=get_airframe(facts.airframe).mass_kg,
+                 origin=(facts.home_lat, facts.home_lon, facts.home_alt_m),
                  on_state=lambda m: state_pub.put(m),
                  on_status=lambda m: status_pub.put(m), on_event=on_event)
     gw.start()

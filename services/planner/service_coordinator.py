@@ -30,6 +30,7 @@ from services.planner.coordinator import FleetCoordinator
 from services.shared.planning.areas import GeoPoint
 
 NAME = "coordinator"
+CONFIG_SECTIONS = ("planner",)
 FLEET_LEVEL = True   # one process for the whole fleet
 TICK_WALL_S = 0.1
 FLEET_STATUS_WALL_S = 1.0
@@ -43,9 +44,9 @@ class CoordinatorService:
         self.cfg = ctx.cfg.planner
         self.log = ctx.log
         self.run_vehicles = tp.vehicle_ids(ctx.cfg.run.vehicles)
-        px4 = ctx.cfg.sim.px4
-        self.core = FleetCoordinator(self.cfg, GeoPoint(px4.home_lat, px4.home_lon,
-                                                        px4.home_alt_m),
+        facts = ctx.cfg.shared
+        self.core = FleetCoordinator(self.cfg, GeoPoint(facts.home_lat, facts.home_lon,
+                                                        facts.home_alt_m),
                                      self.run_vehicles, log=self.log)
         self.lock = threading.Lock()
         self.positions: dict[str, np.ndarray] = {}

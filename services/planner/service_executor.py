@@ -16,7 +16,7 @@ In lockstep it reports each tick on `lockstep/ack` (service "executor") and hold
 clock for an unanswered autopilot command, and time stands at first_mission_at_s until its
 first mission is started (FirstMissionHold).
 
-Frames: everything on the bus is in the run's world ENU frame, origin [sim.px4] home.
+Frames: everything on the bus is in the run's world ENU frame, origin [sim.px4] home (ctx.cfg.shared).
 """
 from __future__ import annotations
 
@@ -41,6 +41,7 @@ from services.planner.executor import BusLinkWatch, VehicleExecutor
 from services.shared.planning.areas import GeoPoint
 
 NAME = "executor"
+CONFIG_SECTIONS = ("planner",)
 
 # lockstep: how long (wall s) time stands for one unanswered autopilot command at most
 PENDING_HOLD_WALL_S = 3.0
@@ -64,18 +65,18 @@ class ExecutorService:
         self.s = self.cfg.service
         self.log = ctx.log
         self.vehicle = ctx.vehicle
-        px4 = ctx.cfg.sim.px4
-        self.world_origin = GeoPoint(px4.home_lat, px4.home_lon, px4.home_alt_m)
+        facts = ctx.cfg.shared
+        self.world_origin = GeoPoint(facts.home_lat, facts.home_lon, facts.home_alt_m)
         self.lock = threading.Lock()
         self.state_cv = threading.Condition(self.lock)
         self.state: tuple[VehicleStateMsg, float] | None = None
         self.state_history: collections.deque = collections.deque(maxlen=8)
         self.state_late = False
         self.lockstep = bool(ctx.clock.lockstep)
-        self.sim_dt = 1.0 / ctx.cfg.sim.control_hz
+        self.sim_dt = 1.0 / facts.control_hz
         self._t_tick = math.inf
         self.held_persons: list[tuple[float, ConfirmedPersonMsg]] = []
-        self.latency_s = ctx.cfg.sim.lockstep.detection_latency_s
+        self.latency_s = facts.detection_latency_s
         self.pending_cmds: dict[str, float] = {}
         self.pending_changed = threading.Event()
         self.status = None

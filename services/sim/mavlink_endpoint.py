@@ -119,7 +119,7 @@ class SimMavlinkEndpoint:
                  record_setpoints: bool = False, wall_clock: bool | None = None):
         if not isinstance(vehicle_index, int) or vehicle_index < 0:
             raise ValueError(f"vehicle_index must be an int >= 0, got {vehicle_index!r}")
-        g = cfg.mavlink_gateway
+        g = cfg.shared.mavlink   # the link's addresses and key, as the gateway's section sets them
         self.cfg, self.quad, self.index = cfg, quad, vehicle_index
         self.sysid = g.system_id + vehicle_index
         # between ticks sim time moves on at run.speed on a wall clock; in lockstep it stands
@@ -146,7 +146,7 @@ class SimMavlinkEndpoint:
                 self.close()
                 raise
         # telemetry intervals [sim s] (0 / inf = off), from [mavlink_gateway.rates]
-        rates = g.rates.as_dict()
+        rates = g.rates
         self.default_interval = {n: (1.0 / rates[n] if rates.get(n, 0) > 0 else math.inf)
                                  for n in TELEMETRY}
         self.default_interval["HEARTBEAT"] = 1.0
