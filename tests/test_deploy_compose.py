@@ -236,3 +236,55 @@ def test_entrypoint_shares_the_run_epoch(tmp_path):
     assert "/data/run/epoch" in " ".join(cmd)
     for name in ("sim", "executor", "coordinator"):
         assert any(v["target"] == "/data/run" for v in m["services"][name]["volumes"])
+
+
+FIELD_FILES = {"vehicle": REPO / "deploy" / "compose" / "vehicle.yml",
+               "ground": REPO / "deploy" / "compose" / "ground.yml"}
+
+
+def field_model(role: str, profiles: str | None = None, **env) -> dict:
+    e = {k: v for k, v in os.environ.items()
+         if not k.startswith(("COMPOSE_", "SAR_", "DOCKER_", "GS_", "PX4_", "ZENOH_"))}
+    if profiles is not None:
+        e["COMPOSE_PROFILES"] = profiles
+    e.update(env)
+    r = subprocess.run([str(compose_binary()), "--project-directory", str(REPO), "-f",
+                        str(FIELD_FILES[role]), "config", "--format", "json"],
+                       capture_output=True, text=True, env=e, timeout=60)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+def test_field_compose_files_split_the_services_by_host():
+    """The vehicle file holds one vehicle's per-vehicle services and a router linked to the
+    ground's; the ground file the fleet-level ones: together, the launcher's SERVICES."""
+    veh = field_model("vehicle", "sim", SAR_VEHICLE_ID="v1",
+                      GROUND_ROUTER="tcp/192.168.1.10:7447")["services"]
+    gnd = field_model("ground")["services"]
+    labels = lambda svcs: {s["command"][3] for n, s in svcs.items()  # noqa: E731
+                           if n != "zenoh" and s.get("command", [""])[0] == "python"}
+    modules = {s.module: s for s in SERVICES}
+    assert {modules[m].name for m in labels(veh)} == {s.name for s in SERVICES if s.per_vehicle}
+    assert {modules[m].name for m in labels(gnd)} == {s.name for s in SERVICES
+                                                      if not s.per_vehicle}
+    assert "tcp/192.168.1.10:7447" in veh["zenoh"]["command"]
+    for name, svc in veh.items():
+        if name == "zenoh":
+            continue
+        assert svc["command"][-1] == "v1", (name, svc["command"])
+        env = svc["environment"]
+        cfg = load_config(env={k: v for k, v in env.items() if k.startswith("SAR_")})
+        assert cfg.run.clock == "wall" and cfg.run.ground_link == "field"
+        mine = [v["source"] for v in svc.get("volumes", []) if "identities" in v["source"]]
+        assert all(src.endswith(".v1") for src in mine), (name, mine)
+    for svc in gnd.values():
+        if "environment" in svc:
+            cfg = load_config(env={k: v for k, v in svc["environment"].items()
+                                   if k.startswith("SAR_")})
+            assert cfg.run.ground_link == "field"
+    # the vehicle file names the ground router or refuses to start
+    e = {k: v for k, v in os.environ.items() if not k.startswith(("COMPOSE_", "SAR_", "GROUND"))}
+    r = subprocess.run([str(compose_binary()), "--project-directory", str(REPO), "-f",
+                        str(FIELD_FILES["vehicle"]), "config", "-q"], capture_output=True,
+                       text=True, env=e, timeout=60)
+    assert r.returncode != 0 and "ground host's router" in r.stderr
