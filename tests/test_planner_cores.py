@@ -428,3 +428,24 @@ def test_executor_orders_are_idempotent_and_bad_ones_refused():
     other = ex.order(MissionCommandMsg(command="take_lanes", command_id="o3", mission_id="m",
                                        args={"search": {"waypoints": [[0, 0]]}}), 0.2)
     assert not other.acks[0].msg.accepted and "bad search path" in other.acks[0].msg.result
+
+
+def test_first_mission_hold_stands_time_until_the_first_mission_then_never_again():
+    from services.planner.service_executor import FirstMissionHold
+    h = FirstMissionHold(1.0)
+    h.tick(0.0)
+    assert not h.takes_commands(standing=False) and not h.takes_commands(standing=True)
+    assert not h.ticked(0.98)                     # before the hold time: orders wait
+    h.tick(1.0)
+    assert not h.takes_commands(standing=False)   # not at the tick itself: while standing
+    assert h.ticked(1.0) and h.holding and not h.ticked(1.0)
+    assert h.takes_commands(standing=True)
+    assert not h.release(False) and h.holding     # assigned, not started: still holds
+    assert h.release(True) and not h.holding and h.done
+    assert h.takes_commands(standing=False) and not h.ticked(5.0)
+    late = FirstMissionHold(1.0)                  # an executor restarted mid-run never holds
+    late.tick(300.0)
+    assert late.takes_commands(standing=False) and not late.ticked(300.0) and not late.holding
+    off = FirstMissionHold(0.0)
+    off.tick(0.0)
+    assert off.takes_commands(standing=False) and not off.ticked(0.0)
