@@ -218,6 +218,19 @@ def test_draw_drag_preview_start_and_the_planner_gets_the_polygon(browser, tmp_p
         assert np.abs(np.array(ring[:-1])[:, ::-1] - np.array(want)).max() < 1e-9
         assert rec["summary"]["geofence_m"] == 500 and rec["state"] == "started"
         assert wait_until(lambda: c.js("return gsState.mission") == mid, 10)
+        assert c.js("return gsPlan.area") is None        # the drawing became the mission
+        # the stored mission copied back into the drawing: the same corners and settings
+        assert wait_until(lambda: c.js("return !!gsState.preview && gsState.preview.summary"
+                                       ".altitude_m === 20"), 10)
+        seq = c.seq()
+        c.click("btn-edit-copy")
+        copy = c.preview_after(seq)
+        back = c.js("return gsPlan.area.getLatLngs()[0].map((p) => [p.lat, p.lng])")
+        for (la, lo), (lb, lob) in zip(back, want):
+            e, nn, _ = pymap3d.geodetic2enu(la, lo, 0, lb, lob, 0)
+            assert np.hypot(e, nn) < 0.1
+        assert copy["summary"]["altitude_m"] == 20 and copy["summary"]["lanes"] == \
+            higher["summary"]["lanes"]
         keep_screenshot(browser, "ground_station_plan.png")
         assert not page_errors(browser, ignore="/mosaic/")
     finally:

@@ -40,6 +40,7 @@ function planInit() {
   $("btn-undo").onclick = undo;
   $("btn-clear").onclick = () => { restore(null); changed("clear"); };
   $("btn-plan-start").onclick = startPlan;
+  $("btn-edit-copy").onclick = editCopy;
   $("btn-export-geojson").onclick = exportGeoJSON;
   $("btn-export-plan").onclick = exportPlan;
   $("m-file").onchange = importFile;
@@ -302,3 +303,22 @@ function loadDrawing(gj) {
   changed("import");
 }
 window.gsPlanLoad = loadDrawing;
+
+// the selected stored mission into the drawing: its shapes (from its preview, ENU around its
+// home) and its settings
+function editCopy() {
+  const m = S.missions.find((x) => x.id === S.mission), pv = S.preview;
+  if (!m || !pv || !pv.summary || !pv.summary.home) { status("choose a mission with a geodetic home first", true); return; }
+  const h = pv.summary.home, ring = (pts) => pts.map((p) => { const q = enuAt(h, p); return [q[1], q[0]]; });
+  const feats = [{ type: "Feature", properties: { role: "search_area" }, geometry: { type: "Polygon", coordinates: [ring(pv.area)] } }];
+  for (const z of [...(pv.no_fly || []), ...(pv.holes || [])])
+    feats.push({ type: "Feature", properties: { role: "no_fly" }, geometry: { type: "Polygon", coordinates: [ring(z)] } });
+  feats.push({ type: "Feature", properties: { role: "home" }, geometry: { type: "Point", coordinates: [h.lon, h.lat, h.alt || 0] } });
+  const d = m.definition || {}, set = (id, v) => { if (v !== undefined && v !== null) $(id).value = v; };
+  $("m-name").value = (m.name + " copy").slice(0, 80);
+  set("m-alt", d.altitude_m); set("m-overlap", d.side_overlap); set("m-speed", d.speed_mps);
+  set("m-pattern", d.pattern); $("m-angle").value = d.grid_angle_deg ?? "";
+  if (m.summary && m.summary.geofence_m) $("m-fence").value = m.summary.geofence_m;
+  loadDrawing({ type: "FeatureCollection", features: feats });
+  status(`mission ${m.id} copied into the drawing`);
+}
