@@ -17,6 +17,7 @@ control path noticed (gateway "controller silent", autopilot failsafes).
 """
 from __future__ import annotations
 
+import json
 import statistics
 import time
 from pathlib import Path
@@ -109,6 +110,8 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
         t_start = time.monotonic()
         tx0 = {v: lk.tx_bytes() for v, lk in links.items()}
         staleness: list[float] = []
+        stream: dict[str, list] = {"setpoint_hz": [], "max_gap_ms": []}   # the gateways'
+        seen_health: dict[str, float] = {}
         cut_at = back_at = None
         cut_unix = back_unix = None
         while True:
@@ -120,6 +123,16 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
                     age = (item.get("telemetry") or {}).get("age_s")
                     if age is not None:
                         staleness.append(float(age))
+                health = gp.ask(op="health") or {}
+                for v in vehicles:
+                    gw = health.get(f"{v}/mavlink_gateway") or {}
+                    key = json.dumps(gw, sort_keys=True)
+                    # each health report once (1 Hz), and only while it streams setpoints
+                    if gw.get("streaming") and seen_health.get(v) != key:
+                        seen_health[v] = key
+                        for k in stream:
+                            if isinstance(gw.get(k), (int, float)):
+                                stream[k].append(float(gw[k]))
             if outage and cut_at is None and all(
                     (st.get(v) or {}).get("state") == "SEARCH"
                     and (st.get(v) or {}).get("lanes_done", 0) >= 1 for v in vehicles):
@@ -169,6 +182,10 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
             "bytes_per_s_per_vehicle": {v: round((lk.tx_bytes() - tx0[v]) / dur)
                                         for v, lk in links.items()},
             "telemetry_staleness_s": _spread(staleness),
+            # the control path: each gateway's setpoint rate and largest gap per health window
+            # (while the link was up to tell it)
+            "setpoint_hz": _spread(stream["setpoint_hz"]),
+            "setpoint_max_gap_ms": _spread(stream["max_gap_ms"]),
             # what each detector did (its last health report that reached the ground)
             "detector": {v: {k: (health.get(f"{v}/detector") or {}).get(k)
                              for k in ("frames_processed", "frames_dropped", "fps")}
