@@ -10,7 +10,8 @@ import pytest
 from services.common.camera_trigger import CameraTrigger
 from services.common.clock import LockstepClock, WallClock, make_clock
 from sar_app.config import load_config
-from services.sim.lockstep_clock import CeilingPacer, LockstepGates
+from services.sim.lockstep_clock import (CLOCK_REPEAT_S, RESEND_STATE_S, CeilingPacer,
+                                         LockstepGates, TickWait)
 
 
 # ------------------------------------------------------------------------------ clocks
@@ -99,6 +100,43 @@ def test_a_slow_live_controller_is_waited_for_but_one_gone_from_the_bus_is_not()
     g.state_sent(3.0)
     g.answered(3.0)
     assert g.controller_in_sync and g.joins[-1] == (3.0, "controller")
+
+def test_tick_wait_resends_the_state_then_gives_a_stalled_controller_up():
+    g = _gates(stall_s={"controller": 1.0})
+    g.state_sent(0.0)
+    g.answered(0.0)
+    g.state_sent(0.01)
+    w = TickWait(g, 0.01, now=100.0, owner=False)
+    first = w.step("controller", 100.0)
+    assert first.stall is None and not first.resend_state and not first.publish_clock
+    assert not w.step("controller", 100.0 + RESEND_STATE_S / 2).resend_state
+    assert w.step("controller", 100.0 + RESEND_STATE_S * 1.5).resend_state      # asked again
+    assert not w.step("controller", 100.0 + RESEND_STATE_S * 1.6).resend_state  # not at once
+    assert not w.step("controller", 100.5).publish_clock       # a follower tells no time
+    gave_up = w.step("controller", 101.2)
+    assert gave_up.stall is not None and gave_up.stall.who == "controller"
+    assert gave_up.stall.waited_s == pytest.approx(1.2) and not g.controller_in_sync
+    assert g.waited_s["controller"] == pytest.approx(1.2) and g.blocker(0.01) is None
+    w.done(101.3)
+    assert g.waited_s["controller"] == pytest.approx(1.2)      # counted once
+
+
+def test_tick_wait_counts_each_blocker_and_the_owner_repeats_the_clock():
+    g = _gates()
+    w = TickWait(g, 2.0, now=10.0, owner=True)
+    assert not w.step("executor", 10.0).publish_clock
+    assert w.step("executor", 10.0 + CLOCK_REPEAT_S * 1.5).publish_clock
+    assert not w.step("camera", 10.3).resend_state              # only the controller's state
+    w.done(10.8)
+    assert g.waited_s["executor"] == pytest.approx(0.3)
+    assert g.waited_s["camera"] == pytest.approx(0.5)
+    assert not g.stalls
+    # a member holding time on purpose is never given up on
+    g.ack("executor", 1.99, 0.01, holding=True, t_now=2.0)
+    w = TickWait(g, 2.0, now=20.0, owner=False)
+    assert w.step("executor", 20.0).stall is None
+    assert w.step("executor", 1e6).stall is None
+
 
 def test_controller_leaves_without_a_stall_while_the_autopilot_flies_an_auto_mode():
     """The planner's hand-over to AUTO.LAND: the controller may stop answering, nobody waits."""
@@ -234,7 +272,7 @@ def test_interval_trigger_keeps_its_schedule():
 def test_a_fixed_interval_camera_refuses_the_missions_trigger_commands():
     """sim.camera.trigger = "interval" is PX4's TRIG_MODE 2 (always on): the baseline camera the
     distance trigger is measured against keeps its rate whatever the planner asks."""
-    from services.sim.service import camera_trigger_command
+    from services.sim.bus_messages import camera_trigger_command
     cfg = load_config(env={}, overrides=['sim.camera.trigger="interval"', "sim.camera.rate_hz=10"])
     trig = CameraTrigger.from_config(cfg.sim.camera)
     assert trig.fixed and trig.mode == "interval"

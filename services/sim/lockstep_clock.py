@@ -18,7 +18,9 @@ on a real vehicle, instead of freezing the run. Membership of bus members comes 
 and liveliness tokens (gone = not waited for).
 
 `LockstepGates` is the pure part (no Zenoh, no sockets): fed with events, asked who blocks.
-`CeilingPacer` keeps the run at most `speed` times real time.
+`TickWait` is the stall policy of one tick's wait on them (times given): how long each blocker
+held the tick, when one is given up on, when the state is sent again, when the owner repeats the
+clock. `CeilingPacer` keeps the run at most `speed` times real time.
 """
 from __future__ import annotations
 
@@ -255,6 +257,62 @@ class LockstepGates:
                 "frames_triggered": self.frame_triggered + 1,
                 "members": sorted(n for n, m in self.members.items()
                                   if m.alive and not m.stalled)}
+
+
+# A lockstep answer normally comes within a few ms; after this long (wall) the state is sent again
+RESEND_STATE_S = 0.05
+# While a tick stands the owner repeats the time this often (wall s): a late joiner learns it,
+# and a lost clock message is sent again.
+CLOCK_REPEAT_S = 0.1
+
+
+@dataclass
+class WaitStep:
+    """What the sim does at one step of a tick's wait."""
+    stall: Stall | None = None     # the blocker given up on (then the wait goes on at once)
+    publish_clock: bool = False
+    resend_state: bool = False
+
+
+class TickWait:
+    """The wait of the tick at sim time `t` on `gates`, step by step (wall times given):
+    each blocker's wait is added to gates.waited_s; one that held the tick past its
+    gates.stall_limit is stalled (left out until it catches up); a controller that has not
+    answered for RESEND_STATE_S has the state sent again. Call under the gates' lock."""
+
+    def __init__(self, gates: LockstepGates, t: float, now: float, owner: bool):
+        self.gates, self.t, self.owner = gates, t, owner
+        self.since: float | None = None
+        self.who: str | None = None
+        self.last_clock = self.last_resend = now
+
+    def step(self, who: str, now: float) -> WaitStep:
+        """`who` blocks the tick at wall time `now`."""
+        gates = self.gates
+        if who != self.who:
+            self._account(now)
+            self.since, self.who = now, who
+        waited = now - self.since
+        if waited > gates.stall_limit(who):
+            stall = gates.stall(who, self.t, waited)
+            gates.waited_s[who] += waited
+            self.since, self.who = None, None
+            return WaitStep(stall=stall)
+        out = WaitStep()
+        if self.owner and now - self.last_clock > CLOCK_REPEAT_S:
+            out.publish_clock, self.last_clock = True, now
+        if who == "controller" and now - max(self.since, self.last_resend) > RESEND_STATE_S:
+            out.resend_state, self.last_resend = True, now
+        return out
+
+    def done(self, now: float) -> None:
+        """Nobody blocks any more (or the sim stops): the last blocker's wait is counted."""
+        self._account(now)
+        self.since, self.who = None, None
+
+    def _account(self, now: float) -> None:
+        if self.who is not None and self.since is not None:
+            self.gates.waited_s[self.who] += now - self.since
 
 
 class CeilingPacer:
