@@ -10,7 +10,8 @@ import pytest
 
 from services.common.messages import CommandAckMsg, ConfirmedPersonMsg, MissionCommandMsg
 from services.planner.actions import TickInputs
-from services.planner.executor import BusLinkWatch, VehicleExecutor
+from services.planner.executor import VehicleExecutor
+from services.planner.flight import BusLinkWatch
 from tests.support.planner_fleet import AREA, DT, ORIGIN, WIDE, Fleet
 
 
@@ -361,7 +362,7 @@ def test_the_lost_link_policy_acts_after_its_time(action, state):
     # (the adapter declares the link lost after ground_link_timeout_wall_s without a heartbeat;
     # here the cut is seen at once)
     assert f.t - t_cut >= 4.0 - 2 * DT
-    assert f.has(f"ground link lost for") and f.has(f": {action} (")
+    assert f.has("ground link lost for") and f.has(f": {action} (")
 
 
 def test_a_silent_vehicle_is_waited_for_by_default_and_its_lanes_reassigned_if_asked():

@@ -40,7 +40,8 @@ def test_mission_flies_preflight_to_done_with_person_inspection(router, tmp_path
     ap_cmds = Recorder(obs, "autopilot/command", "v0")
     states = Recorder(obs, "state", "v0")
     try:
-        assert wait_until(lambda: obs.last_status("v0") is not None and states.snapshot(), 30), \
+        assert wait_until(lambda: obs.last_status("v0") is not None and states.snapshot()
+                          and obs.fleet, 30), \
             logs(procs)
         cid = obs.send("start", area=SMALL_AREA, crs_enu=True, altitude_m=15.0)
         ans = obs.answer(cid)

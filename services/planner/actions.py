@@ -13,10 +13,30 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from services.common.messages import (AutopilotStatusMsg, CommandAckMsg, ConfirmedPersonMsg,
                                       MissionCommandMsg, MissionPlanMsg, ReferenceMsg,
                                       VehicleStateMsg)
 from services.planner.autopilot import Request
+
+
+# ---------------------------------------------------------------------------------- persons
+@dataclass
+class ReportedPerson:
+    """A person a detector confirmed, as the executor (its own vehicle's) and the coordinator
+    (the fleet's, merged by same_person_radius_m) keep it."""
+    xy: np.ndarray            # ENU, mission frame
+    person_id: str
+    verified: bool
+    best_score: float = 0.0
+    verdict: str = "unreviewed"   # the operator's: confirmed | rejected | unreviewed
+    vehicle: str = ""             # who reported it first
+
+    @property
+    def found(self) -> bool:
+        """Verified by inspection or confirmed by the operator, and not rejected by them."""
+        return self.verdict == "confirmed" or (self.verified and self.verdict != "rejected")
 
 
 # ---------------------------------------------------------------------------------- inputs

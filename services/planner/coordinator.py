@@ -33,9 +33,9 @@ import numpy as np
 from services.common import topics as tp
 from services.common.messages import (CommandAckMsg, ConfirmedPersonMsg, FleetStatusMsg,
                                       MissionCommandMsg, MissionStatusMsg)
-from services.planner.actions import Actions, EventOut, OrderOut
+from services.planner.actions import Actions, EventOut, OrderOut, ReportedPerson
 from services.planner.coverage import CoverageGrid
-from services.planner.executor import plan_digest
+from services.planner.flight import plan_digest
 from services.shared.planning.fleet import hand_out_lanes, join_paths, remaining_lanes
 from services.shared.planning.mission_plans import (ParsedMission, geodetic_offset, parse_mission,
                                               plan_vehicles)
@@ -86,19 +86,6 @@ class VehicleLink:
 
 
 @dataclass
-class FleetPerson:
-    xy: np.ndarray         # mission frame
-    vehicle: str
-    person_id: str
-    verified: bool
-    verdict: str = "unreviewed"
-
-    @property
-    def found(self) -> bool:
-        return self.verdict == "confirmed" or (self.verified and self.verdict != "rejected")
-
-
-@dataclass
 class FleetMission:
     mission_id: str
     spec: ParsedMission
@@ -112,7 +99,7 @@ class FleetMission:
     started: bool = False
     complete: bool = False
     fleet_recalled: bool = False
-    persons: list[FleetPerson] = field(default_factory=list)
+    persons: list[ReportedPerson] = field(default_factory=list)
 
 
 class FleetCoordinator:
@@ -397,7 +384,8 @@ class FleetCoordinator:
         r = m.spec.cfg.same_person_radius_m
         known = next((q for q in m.persons if np.linalg.norm(xy - q.xy) <= r), None)
         if known is None:
-            m.persons.append(FleetPerson(xy, v, p.person_id, bool(p.verified)))
+            m.persons.append(ReportedPerson(xy, p.person_id, bool(p.verified), float(p.score),
+                                            vehicle=v))
         elif p.verified:
             known.verified = True
 

@@ -37,7 +37,8 @@ from services.common.messages import (AutopilotCommandMsg, CommandAckMsg, Confir
 from services.common.service import ServiceContext
 from services.planner.actions import (Actions, AutopilotRequest, EventOut, OrderAck, PlanOut,
                                       ReferenceOut, TickInputs, VehicleView)
-from services.planner.executor import BusLinkWatch, VehicleExecutor
+from services.planner.executor import VehicleExecutor
+from services.planner.flight import BusLinkWatch
 from services.shared.planning.areas import GeoPoint
 
 NAME = "executor"
