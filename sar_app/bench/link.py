@@ -17,6 +17,7 @@ control path noticed (gateway "controller silent", autopilot failsafes).
 """
 from __future__ import annotations
 
+import argparse
 import json
 import statistics
 import time
@@ -50,7 +51,7 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
     from sar_app.config import load_config
     # the demo's world fitted to the area: its persons and distractors inside it
     # (the user's --set after them: theirs win)
-    over = load_config(overrides=[*DEMO_DEFAULTS, *area_world_sets(*args.area),
+    over = load_config(overrides=[*DEMO_DEFAULTS, *area_world_sets(*area_m(args)),
                                   *(args.set or [])], env={})
     base = cfg.model_copy(deep=True)
     base.sim = base.sim.model_copy(update={"world": over.sim.world.model_copy(
@@ -60,7 +61,7 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
     vehicles = tp.vehicle_ids(cfg.run.vehicles)
     hosts = netns.Hosts()
     procs, probes, ups = {}, [], {}
-    w, h = args.area
+    w, h = area_m(args)
     area = {"type": "Polygon", "frame": "enu",
             "coordinates": [[[0, 0], [w, 0], [w, h], [0, h], [0, 0]]]}
     fig: dict = {"seed": seed, "outage_s": args.outage if outage else 0.0}
@@ -279,7 +280,7 @@ def run_link(args, cfg) -> dict:
             f"ground {cut['persons_at_ground']}/{len(cut['persons_found'])}")
     return {"vehicles": cfg.run.vehicles, "outage_s": args.outage, "rate": args.rate,
             "ground_restart": args.ground_restart, "ground_link": args.ground_link,
-            "area_m": list(args.area), "speed": cfg.run.speed or 1.0, "logs": str(root),
+            "area_m": list(area_m(args)), "speed": cfg.run.speed or 1.0, "logs": str(root),
             "runs": runs}
 
 
@@ -298,6 +299,22 @@ def format_link(fig: dict) -> str:
     return "\n".join(lines)
 
 
+def _area(text: str) -> str:
+    """W,H in metres, kept as typed (the record's command line repeats it)."""
+    try:
+        w, h = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--area is W,H in metres, not {text!r}") from None
+    if not (w > 0 and h > 0):
+        raise argparse.ArgumentTypeError("--area needs a positive width and height")
+    return text
+
+
+def area_m(args) -> tuple[float, float]:
+    w, h = (float(x) for x in args.area.split(","))
+    return w, h
+
+
 def add_commands(sub, bench) -> None:
     p = register(bench, "link", run_link, text=format_link,
                  help="a search over the field topology with the ground link cut mid-search, "
@@ -309,8 +326,7 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--rate", default="1mbit", help="tc tbf rate per vehicle link")
     p.add_argument("--seeds", dest="seeds_list", type=comma_ints, default=[1],
                    help="comma-separated seeds")
-    p.add_argument("--area", type=lambda s: tuple(float(x) for x in s.split(",")),
-                   default=(60.0, 40.0), help="W,H of the search area [m]")
+    p.add_argument("--area", type=_area, default="60,40", help="W,H of the search area [m]")
     p.add_argument("--ground-link", choices=("field", "full"), default="field")
     p.add_argument("--ground-restart", action="store_true",
                    help="kill the whole ground host for --outage s instead of cutting links")
