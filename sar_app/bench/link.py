@@ -70,6 +70,9 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
         for lk in links.values():
             lk.rate_limit(args.rate)
         gcfg = _host_config(base, out, "ground", epoch, args)
+        # a restarted ground host starts from an empty store (what it shows came back from
+        # the vehicles' caches, not from its own disk)
+        gcfg_empty = _host_config(base, out, "ground-restarted", epoch, args)
         for v, lk in links.items():
             vcfg = _host_config(base, out, f"vehicle-{v}", epoch, args)
             (out / f"vehicle-{v}").mkdir(exist_ok=True)
@@ -79,10 +82,13 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
         (out / "ground").mkdir(exist_ok=True)
 
         def start_ground(tag: str):
+            c = gcfg_empty if tag else gcfg
+            if tag:
+                (out / "ground-restarted").mkdir(exist_ok=True)
             procs["ground"] = hosts.popen(hosts.ground, ["-m", "sar_app.cli", "up", "--role",
                                                          "ground"], out / f"up-ground{tag}.log",
-                                          {"SAR_CONFIG_JSON": gcfg})
-            gp = netns.Probe(hosts, hosts.ground, ["ground"], gcfg, out / f"probe{tag}.log")
+                                          {"SAR_CONFIG_JSON": c})
+            gp = netns.Probe(hosts, hosts.ground, ["ground"], c, out / f"probe{tag}.log")
             probes.append(gp)
             gp.wait_ready(120)
             return gp
