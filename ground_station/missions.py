@@ -61,7 +61,8 @@ def plan_preview(spec: MissionSpec, base: PlannerConfig, vehicles: list[str],
                  positions: dict[str, tuple[float, float]] | None = None,
                  geofence_m: float | None = None) -> dict:
     """What the planner would fly, without flying it: the planner's own parse_mission and
-    plan_vehicles (services/shared/planning/mission_plans.py) on the mission as it would be sent, for
+    plan_vehicles (services/shared/planning/mission_plans.py) on the mission as it would be
+    sent, for
     `vehicles` standing at `positions` (world ENU around `world_home`, the planner's frame).
     Answers the plan per vehicle, its cost against the battery and the warnings a coordinator
     must see: the area crossing a no-fly zone, lanes beyond the geofence (horizontal distance

@@ -3,9 +3,11 @@ by selenium), against a real ground station process, a router and a fake vehicle
 clicks a 200 x 150 m search area's corners, drags one, changes the altitude, reads the live
 preview, starts it through the confirmation dialog and checks that the planner's command
 carries the page's polygon (every vertex within 0.1 m; the page's vertices within a pixel of
-where they were clicked or dropped) and that the planner's own code flies lanes inside it. A drawing crossing a no-fly zone shows the
-warning; a viewer sees the drawing and its preview but its start is refused. And the page's
-picture is per mission: the map, lists and PERSON FOUND banner follow the selected mission.
+where they were clicked or dropped) and that the planner's own code flies lanes inside it. A
+drawing crossing a no-fly zone shows the warning; vertices are added, removed and undone; a
+KML file fills the same shapes; a viewer sees the drawing and its preview but its start is
+refused. And the page's picture is per mission: the map, lists and PERSON FOUND banner follow
+the selected mission, and a vehicle's ground link shows lost since / back.
 
 Every click and key press of the coordinator is counted (the drawn-previewed-started flow's
 count and the preview's time after a vertex drag are also reported by `sar bench gs-page`)."""
@@ -34,6 +36,7 @@ OP = {"Authorization": "Bearer dev-operator"}
 VIEW = {"Authorization": "Bearer dev-viewer"}
 # the area's corners, ENU metres around the vehicles' home: 200 x 150 m
 CORNERS = [(-90.0, -60.0), (110.0, -60.0), (110.0, 90.0), (-90.0, 90.0)]
+SIZE = "const r = arguments[0].getBoundingClientRect(); return [r.width, r.height]"
 
 
 class Stack:
@@ -70,7 +73,7 @@ class Coordinator:
     def map_click(self, px):
         from selenium.webdriver.common.action_chains import ActionChains
         el = self.b.find_element(self.By.ID, "map")
-        w, h = self.js("const r = arguments[0].getBoundingClientRect(); return [r.width, r.height]", el)
+        w, h = self.js(SIZE, el)
         ActionChains(self.b).move_to_element_with_offset(el, px[0] - w / 2, px[1] - h / 2) \
             .click().perform()
         self.actions += 1
@@ -78,7 +81,7 @@ class Coordinator:
     def map_drag(self, px, dx, dy):
         from selenium.webdriver.common.action_chains import ActionChains
         el = self.b.find_element(self.By.ID, "map")
-        w, h = self.js("const r = arguments[0].getBoundingClientRect(); return [r.width, r.height]", el)
+        w, h = self.js(SIZE, el)
         ch = ActionChains(self.b).move_to_element_with_offset(el, px[0] - w / 2, px[1] - h / 2)
         ch.click_and_hold()
         for _ in range(4):
@@ -262,7 +265,8 @@ def test_no_fly_warning_import_and_a_viewers_start_refused(browser, tmp_path):  
         assert c.js("return gsPlan.noFly.length") == 0
         # a KML file fills the same editable shapes (area, no-fly zone, home)
         home = c.js("return gsState.home")
-        ll = lambda e, n: pymap3d.enu2geodetic(e, n, 0, home["lat"], home["lon"], home["alt"])  # noqa
+        ll = lambda e, n: pymap3d.enu2geodetic(  # noqa: E731
+            e, n, 0, home["lat"], home["lon"], home["alt"])
         ring = lambda pts: " ".join(f"{ll(*p)[1]:.8f},{ll(*p)[0]:.8f}" for p in pts)  # noqa
         kml = tmp_path / "slope.kml"
         kml.write_text(
@@ -270,7 +274,8 @@ def test_no_fly_warning_import_and_a_viewers_start_refused(browser, tmp_path):  
             f"<Placemark><name>slope</name><Polygon><outerBoundaryIs><LinearRing><coordinates>"
             f"{ring([(0, 0), (120, 0), (120, 80), (0, 80), (0, 0)])}</coordinates></LinearRing>"
             "</outerBoundaryIs></Polygon></Placemark><Placemark><name>no-fly hut</name><Polygon>"
-            f"<outerBoundaryIs><LinearRing><coordinates>{ring([(50, 30), (70, 30), (70, 50), (50, 50), (50, 30)])}"
+            "<outerBoundaryIs><LinearRing><coordinates>"
+            f"{ring([(50, 30), (70, 30), (70, 50), (50, 50), (50, 30)])}"
             "</coordinates></LinearRing></outerBoundaryIs></Polygon></Placemark></Document></kml>")
         seq = c.seq()
         browser.find_element(c.By.ID, "m-file").send_keys(str(kml))
@@ -290,7 +295,7 @@ def test_no_fly_warning_import_and_a_viewers_start_refused(browser, tmp_path):  
         seq = c.seq()
         from selenium.webdriver.common.action_chains import ActionChains
         el = browser.find_element(c.By.ID, "map")
-        w, h = c.js("const r = arguments[0].getBoundingClientRect(); return [r.width, r.height]", el)
+        w, h = c.js(SIZE, el)
         ActionChains(browser).move_to_element_with_offset(
             el, round(four[2][0]) - w / 2, round(four[2][1]) - h / 2).context_click().perform()
         c.actions += 1
@@ -341,17 +346,20 @@ def test_the_picture_follows_the_selected_mission(browser, tmp_path):  # noqa: F
     det = Bus(st.cfg, "detector", "v0", liveliness=False, health=False)
     try:
         a = httpx.post(api + "/missions", json={"name": "first", "area": box}, headers=OP).json()
-        assert httpx.post(api + f"/missions/{a['id']}/start", json={}, headers=OP).status_code == 200
+        r = httpx.post(api + f"/missions/{a['id']}/start", json={}, headers=OP)
+        assert r.status_code == 200
         # the fake vehicle's find (p1, its third detection) is the first mission's
         assert wait_until(lambda: httpx.get(api + f"/persons?mission={a['id']}",
                                             headers=VIEW).json(), 20)
         b = httpx.post(api + "/missions", json={"name": "second", "area": box}, headers=OP).json()
-        assert httpx.post(api + f"/missions/{b['id']}/start", json={}, headers=OP).status_code == 200
+        r = httpx.post(api + f"/missions/{b['id']}/start", json={}, headers=OP)
+        assert r.status_code == 200
         p1 = httpx.get(api + f"/persons?mission={a['id']}", headers=VIEW).json()[0]
         open_page(browser, st.gs.url, "dev-operator")
         assert wait_until(lambda: c.js("return gsState.mission") == b["id"], 10)
         scope = browser.find_element(c.By.ID, "mission-scope")
-        assert wait_until(lambda: "1 person(s) found outside this mission hidden" in scope.text, 10), \
+        assert wait_until(lambda: "1 person(s) found outside this mission hidden"
+                          in scope.text, 10), \
             scope.text
         assert c.js("return Object.keys(gsState.persons).length") == 0
         assert "hidden" in browser.find_element(c.By.ID, "alert").get_attribute("class")
@@ -376,7 +384,8 @@ def test_the_picture_follows_the_selected_mission(browser, tmp_path):  # noqa: F
             person_id="p9", world_pos=[80.0, 50.0, 0.0], n_detections=4, n_frames=3, score=0.9,
             verified=True), vehicle="v0")
         assert wait_until(lambda: "hidden" not in browser.find_element(
-            c.By.ID, "alert").get_attribute("class"), 10), "no banner for the running mission's find"
+            c.By.ID, "alert").get_attribute("class"), 10), \
+            "no banner for the running mission's find"
         assert "p9" in browser.find_element(c.By.ID, "alert").text
         assert c.js("return Object.keys(gsState.persons)") == ["v0/p9"]
         # choose the first mission: its person and detections, not the second's

@@ -1,6 +1,7 @@
 """Planning on the map, in-process (TestClient on the real app, store and an in-process zenoh
 peer session): the plan-without-starting endpoint answers what the planner's own code
-(services/shared/planning/mission_plans.py) plans, per vehicle, with its warnings; bad input is a 422
+(services/shared/planning/mission_plans.py) plans, per vehicle, with its warnings; bad input
+is a 422
 naming the problem; a drawing imports from GeoJSON, .plan and KML and exports as .plan; the
 mission record keeps the drawing; and the page's picture is per mission (the API's mission
 filter on persons, detections and tracks)."""
@@ -10,14 +11,11 @@ import json
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
-
-from ground_station.api import create_app
 from ground_station.store import Store
 from services.common.messages import ConfirmedPersonMsg
 from services.shared.planning.mission_plans import parse_mission, plan_vehicles
 from services.shared.planning.areas import GeoPoint
-from test_ground_station_routes import OP, VIEW, make_station
+from test_ground_station_routes import OP, VIEW, client, station  # noqa: F401 (fixtures)
 
 HOME = (47.397742, 8.545594, 488.0)
 
@@ -33,21 +31,6 @@ def drawing(*features):
 
 def spec(*features, **kw):
     return {"name": "drawn", "area": drawing(*features), "home": list(HOME), **kw}
-
-
-@pytest.fixture
-def station(tmp_path):
-    st = make_station(tmp_path / "gs.sqlite3")
-    yield st
-    st.close()
-    st.bus.close()
-    st.bus.session.close()
-
-
-@pytest.fixture
-def client(station):
-    with TestClient(create_app(station)) as c:
-        yield c
 
 
 def test_plan_without_starting_is_the_planners_plan(client, station):
@@ -240,7 +223,8 @@ def test_store_files_what_arrives_under_the_current_mission(tmp_path):
     assert st.count("persons") == 3
     assert [d["vehicle"] for d in st.list_detections(mission_id="m-b")] == ["v1"]
     assert [d["mission_id"] for d in st.list_detections()] == ["m-b", "m-a"]
-    assert list(st.tracks(mission_id="m-a")) == ["v0"] and list(st.tracks(mission_id="m-b")) == ["v1"]
+    assert list(st.tracks(mission_id="m-a")) == ["v0"]
+    assert list(st.tracks(mission_id="m-b")) == ["v1"]
     assert set(st.tracks()) == {"v0", "v1"}
     st.close()
     # reopened: the same current mission (it is in the database, not in memory)

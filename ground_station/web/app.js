@@ -470,10 +470,13 @@ function radii(lat) {
   const s = Math.sin(lat * DEG), w = Math.sqrt(1 - WGS84_E2 * s * s);
   return { N: WGS84_A / w, M: WGS84_A * (1 - WGS84_E2) / (w * w * w) };
 }
+// ENU [x, y] around `home` (any home: a plan preview's is its drawing's) -> [lat, lon]
+function enuAt(home, p) {
+  const r = radii(home.lat), alt = home.alt || 0;
+  return [home.lat + p[1] / (r.M + alt) / DEG, home.lon + p[0] / ((r.N + alt) * Math.cos(home.lat * DEG)) / DEG];
+}
 function enuToLatLon(x, y) {
-  const h = S.home; if (!h) return null;
-  const r = radii(h.lat), alt = h.alt || 0;
-  return [h.lat + y / (r.M + alt) / DEG, h.lon + x / ((r.N + alt) * Math.cos(h.lat * DEG)) / DEG];
+  return S.home ? enuAt(S.home, [x, y]) : null;
 }
 function latLonToEnu(lat, lon) {
   const h = S.home; if (!h) return null;

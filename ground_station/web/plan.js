@@ -209,10 +209,6 @@ async function runPreview() {
     if (P.pending) { P.pending = false; runPreview(); }
   }
 }
-function enuAt(home, p) {
-  const r = radii(home.lat), alt = home.alt || 0;
-  return [home.lat + p[1] / (r.M + alt) / DEG, home.lon + p[0] / ((r.N + alt) * Math.cos(home.lat * DEG)) / DEG];
-}
 function showPlan(r, provisional) {
   $("plan-summary").classList.remove("bad");
   $("plan-summary").classList.toggle("provisional", !!provisional);
