@@ -94,6 +94,7 @@ class ExecutorService:
         self._bus_checked = -math.inf
         self._info_wall = -math.inf
         self._saved_wall = -math.inf
+        self._saved_lanes = 0
         self._dirty = False
         root = Path(self.s.state_dir or "runs/executor")
         self.state_file = root / f"{self.vehicle}.json"
@@ -237,8 +238,13 @@ class ExecutorService:
 
     # ------------------------------------------------------------------ saved flight
     def save(self, wall: float, force: bool = False) -> None:
+        f = self.core.flight
+        lanes = len(f.mm.lanes_done) if f is not None else 0
+        if lanes != self._saved_lanes:   # a lane flown: saved at once, not flown again after
+            self._dirty = True           # a restart
         if not force and not self._dirty and wall - self._saved_wall < SAVE_EVERY_WALL_S:
             return
+        self._saved_lanes = lanes
         snap = self.core.snapshot()
         self._saved_wall, self._dirty = wall, False
         try:
@@ -260,9 +266,10 @@ class ExecutorService:
         except (OSError, ValueError) as exc:
             self.log.warning("saved flight %s unreadable (%s): ignored", self.state_file, exc)
             return
+        # the vehicle's state and its autopilot's mode decide whether it still flies this
         deadline = time.monotonic() + RESTORE_WAIT_WALL_S
-        while self.state is None and time.monotonic() < deadline and \
-                not self.ctx.stopping.wait(0.05):
+        while (self.state is None or self.status is None) and time.monotonic() < deadline \
+                and not self.ctx.stopping.wait(0.05):
             pass
         t = self.ctx.clock.now()
         self._t_tick = t + self.sim_dt if self.lockstep else math.inf

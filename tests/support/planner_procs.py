@@ -35,7 +35,7 @@ def run_config(router, vehicles: int = 1, **sets):
 
 
 class Proc:
-    def __init__(self, cfg, module: str, vehicle: str, log_dir: Path, *args: str):
+    def __init__(self, cfg, module: str, vehicle: str, log_dir: Path, *args: str, tag: str = ""):
         env = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
         if module == EXECUTOR:   # its saved flight in the test's own folder
             svc = cfg.planner.service.model_copy(update={"state_dir": str(log_dir / "executor")})
@@ -43,7 +43,7 @@ class Proc:
                 update={"service": svc})})
         env["SAR_CONFIG_JSON"] = cfg.model_dump_json()
         env["PYTHONUNBUFFERED"] = "1"
-        self.log_path = log_dir / f"{module.rsplit('.', 1)[-1]}-{vehicle}.log"
+        self.log_path = log_dir / f"{module.rsplit('.', 1)[-1]}-{vehicle}{tag}.log"
         self.logf = open(self.log_path, "wb")
         self.p = subprocess.Popen([sys.executable, "-m", "sar_app.service", module, "--vehicle", vehicle, *args],
                                   cwd=REPO, env=env, stdout=self.logf, stderr=subprocess.STDOUT)
