@@ -123,7 +123,8 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
         cut_unix = back_unix = None
         while True:
             time.sleep(1.0)
-            st = status()
+            ground_down = args.ground_restart and cut_at is not None and back_at is None
+            st = {} if ground_down else status()      # nobody on the ground to ask
             now = time.monotonic()
             if cut_at is None or back_at is not None:
                 for item in vehicles_api():
