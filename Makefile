@@ -12,13 +12,13 @@ PIP_TOOLS := pip-tools==7.7.0
 
 venv: $(STAMP)
 
-# The ground station page's browser libraries (Leaflet), from npm by ground_station/web's
+# The ground station page's browser libraries (Leaflet, Geoman), from npm by ground_station/web's
 # package-lock.json, served from ground_station/web/node_modules: nothing comes from a CDN.
 WEB := ground_station/web
 WEB_STAMP := $(WEB)/node_modules/.installed
 web: $(WEB_STAMP)
 $(WEB_STAMP): $(WEB)/package.json $(WEB)/package-lock.json
-	@command -v npm >/dev/null || { echo "npm not found: the ground station's map library (Leaflet) is installed with npm (Debian: apt-get install npm)"; exit 1; }
+	@command -v npm >/dev/null || { echo "npm not found: the ground station's map libraries (Leaflet, Geoman) are installed with npm (Debian: apt-get install npm)"; exit 1; }
 	npm ci --prefix $(WEB) --ignore-scripts --no-audit --no-fund --loglevel=error
 	touch $@
 
