@@ -132,7 +132,7 @@ def test_finite_time_convergence_on_the_simulator():
     inner loop (nominal profile). time_scale 2: the paper's gains, homogeneously slowed to fit
     PX4's default attitude loop (with the printed gains hover limit-cycles at about +-0.3 m)."""
     from services.shared.airframes import f450_jetson
-    from services.sim.lockstep import simulate
+    from services.sim.closed_loop import simulate
     from services.sim.quadrotor import Quadrotor
     quad = Quadrotor(f450_jetson(), seed=0, disturbances="nominal")
     target = np.array([0.0, 0.0, 10.0])

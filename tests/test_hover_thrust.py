@@ -55,7 +55,7 @@ def test_pid_replica_learns_the_outdoor_mass_in_flight():
     from services.controller.laws import make_law
     from services.controller.trajectories import bench_trajectory
     from services.shared.airframes import f450_jetson
-    from services.sim.lockstep import simulate
+    from services.sim.closed_loop import simulate
     from services.sim.quadrotor import Quadrotor
     ref = bench_trajectory()
     quad = Quadrotor(f450_jetson(), seed=0, disturbances="outdoor")

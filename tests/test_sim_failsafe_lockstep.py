@@ -7,7 +7,7 @@ import pytest
 from services.common.flight import Reference
 from sar_app.bench.sim import bench_sim, figure_eight_reference
 from services.sim.failsafe import FailsafeMode, HoldLandLaw, SetpointLossFailsafe
-from services.sim.lockstep import FlightLog, simulate
+from services.sim.closed_loop import FlightLog, simulate
 from services.sim.quadrotor import Quadrotor
 
 

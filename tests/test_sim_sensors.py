@@ -7,7 +7,7 @@ import pytest
 from services.common.flight import GRAVITY, AttitudeThrust, Reference
 from services.sim.config import DisturbanceProfile, SensorNoiseConfig
 from services.sim.failsafe import HoldLandLaw
-from services.sim.lockstep import simulate
+from services.sim.closed_loop import simulate
 from services.sim.quadrotor import Quadrotor
 from services.sim.sensors import SensorSuite
 

@@ -60,7 +60,7 @@ def _make_law(name: str, limits, cfg):
 def bench_sim(duration_s: float = 60.0, law_name: str = "sfthosmc", profile: str = "nominal",
               airframe: str | None = None, cfg=None, seed: int = 0) -> dict:
     from services.sim.config import SimConfig
-    from services.sim.lockstep import simulate
+    from services.sim.closed_loop import simulate
     from services.sim.quadrotor import Quadrotor
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"--duration must be > 0, got {duration_s}")

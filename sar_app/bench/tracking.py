@@ -31,7 +31,7 @@ AIRFRAMES = ("f450_jetson", "px4_sih_quadx")
 def sim_available() -> bool:
     try:
         return all(importlib.util.find_spec(m) is not None for m in
-                   ("services.sim.quadrotor", "services.sim.lockstep", "services.shared.airframes"))
+                   ("services.sim.quadrotor", "services.sim.closed_loop", "services.shared.airframes"))
     except ModuleNotFoundError:
         return False
 
@@ -59,7 +59,7 @@ def fly_one(law_name: str, scenario: str, seed: int, airframe: str, cfg: Control
             reference, duration_s: float) -> dict[str, np.ndarray]:
     if sim_available():
         from services.shared import airframes as af_mod
-        from services.sim.lockstep import simulate
+        from services.sim.closed_loop import simulate
         from services.sim.quadrotor import Quadrotor
         af = getattr(af_mod, airframe)()
         quad = Quadrotor(af, seed=seed, disturbances=scenario)
@@ -152,7 +152,7 @@ def run_trajectory_bench(trajectories=None, laws: tuple[str, ...] = ("sfthosmc",
     from services.controller.trajectories import autopilot_trajectories
     from services.controller.metrics import segment_rmse
     from services.shared import airframes as af_mod
-    from services.sim.lockstep import simulate
+    from services.sim.closed_loop import simulate
     from services.sim.quadrotor import Quadrotor
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; choose one of {', '.join(SCENARIOS)}")

@@ -9,7 +9,7 @@ Two kinds, chosen by `run.clock`:
   of a run. For a real autopilot (PX4 SITL without lockstep, hardware), where nobody can hold
   time back and the stack has to keep up (it reports frame drops and setpoint gaps).
 - `LockstepClock` ("lockstep", the default with the simulator): sim time is what the clock
-  owner (the sim, services/sim/lockstep_clock.py) last published on `sar/fleet/clock`. Time stands
+  owner (the sim, services/sim/lockstep_gates.py) last published on `sar/fleet/clock`. Time stands
   still until the owner advances it, and the owner advances a control tick only when the
   controller has answered the last state, the detector has finished its frames and the planner
   has ticked (each with a stall timeout). `run.speed` is then a ceiling, not a rate.

@@ -49,9 +49,9 @@ class BusConfig(BaseModel):
     shared_memory: bool = False
     drop_log_interval_s: float = 1.0
     # A DROP publication waits this long for a full transmit queue before it is dropped
-    # (zenoh's default is 1 ms). On a loaded 2-core machine zenoh's transmit thread can miss
-    # 1 ms; a dropped state or setpoint costs far more than the wait (a lockstep tick waits
-    # for it), and a dead link is still noticed by the lease.
+    # (zenoh's default is 1 ms). On a loaded machine zenoh's transmit thread can miss 1 ms; a
+    # dropped state or setpoint costs far more than the wait (a lockstep tick waits for it),
+    # and a dead link is still noticed by the lease.
     drop_wait_us: int = Field(20000, ge=0, le=1_000_000)
     health_period_s: float = 1.0
     # A client's first connect gives up after this long (a refused login looks like a timeout

@@ -445,7 +445,7 @@ class ClockMsg(Message):
 
 @message("LockstepAck")
 class LockstepAckMsg(Message):
-    """A lockstep member's progress (services/sim/lockstep_clock.py): stamp = the sim time through
+    """A lockstep member's progress (services/sim/lockstep_gates.py): stamp = the sim time through
     which it has done its work; its next work is due at stamp + period_s (0: frame-driven only).
     frame_id: the newest camera frame it has finished (-1: none). Re-sent every 0.2 s (wall)
     while nothing changes, so a lost one costs a fraction of a second, never a stall."""

@@ -128,7 +128,7 @@ class _VehicleLane:
         self.status = ctx.bus.latest("autopilot/status", vehicle)
         self.pub_det = ctx.bus.publisher("detections", vehicle)
         self.pub_person = ctx.bus.publisher("persons", vehicle)
-        # lockstep (services/sim/lockstep_clock.py): the sim holds its next tick while too
+        # lockstep (services/sim/lockstep_gates.py): the sim holds its next tick while too
         # many of its frames wait here; this tells it which frame is done
         self.pub_ack = ctx.bus.publisher("lockstep/ack", vehicle) if ctx.clock.lockstep else None
         self.frame_done = -1

@@ -125,7 +125,7 @@ class CameraRenderer:
         self._world_to_det = world.world_to_detail()
         # The detail texture is periodic; a tiled copy wide enough for a whole footprint (up to
         # ~32 m, beyond which the detail has faded out) keeps warp coordinates in range, where
-        # OpenCV's warp is ~5x faster than its BORDER_WRAP path.
+        # OpenCV's warp takes its fast path instead of the BORDER_WRAP one.
         period = world.detail.shape[0]
         reps = 1 + int(math.ceil(32.0 / (period * world.cfg.detail_resolution_m)))
         self._detail_period = period
@@ -220,7 +220,7 @@ class CameraRenderer:
             d = self._detail_period
             shift = -np.floor(cu.min(axis=0) / d) * d  # footprint starts in the first period
             m = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1.0]]) @ m
-            # Nearest is fine for texel <= pixel noise (the optics blur follows) and 2.5x faster.
+            # Nearest is enough for texel <= pixel noise (the optics blur follows), and cheaper.
             det = cv2.warpPerspective(self._detail_tiled, m, (w, h),
                                       flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                                       borderMode=cv2.BORDER_WRAP)

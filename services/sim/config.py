@@ -139,7 +139,7 @@ class FailsafeConfig(BaseModel):
 
 
 class LockstepConfig(BaseModel):
-    """The clock owner's side of lockstep time (run.clock = "lockstep", services/sim/lockstep_clock.py).
+    """The clock owner's side of lockstep time (run.clock = "lockstep", services/sim/lockstep_gates.py).
     A member that holds a tick back longer than its stall time is reported and left out of
     the lockstep until it catches up again (a dead or stopped service must not freeze the run;
     the fault tests' failsafes still fire). Stall times are wall seconds."""

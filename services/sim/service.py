@@ -30,7 +30,7 @@ the physics' time with the run's), else at once.
 
 Modules: service_world.py (world and camera), service_links.py (the two links),
 service_loops.py (the wall loop, what a tick publishes), service_lockstep.py (the lockstep loop
-and its bus wiring; the gates and their stall policy are pure, in lockstep_clock.py),
+and its bus wiring; the gates and their stall policy are pure, in lockstep_gates.py),
 bus_messages.py (the messages, pure); this module picks the mode and starts the physics.
 """
 from __future__ import annotations

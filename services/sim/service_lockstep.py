@@ -1,5 +1,5 @@
 """The sim's lockstep loop (run.clock = "lockstep"): time moves a tick only when the gates open
-(services/sim/lockstep_clock.py: LockstepGates, TickWait's stall policy, CeilingPacer).
+(services/sim/lockstep_gates.py: LockstepGates, TickWait's stall policy, CeilingPacer).
 LockstepWiring is the bus side of the gates: acks and liveliness in, this sim's own ack and
 (the owner's) clock out."""
 from __future__ import annotations
@@ -10,7 +10,7 @@ import time
 from services.common import topics as tp
 from services.common.messages import ClockMsg, EventMsg, LockstepAckMsg
 from services.common.service import ServiceContext
-from services.sim.lockstep_clock import CeilingPacer, LockstepGates, TickWait
+from services.sim.lockstep_gates import CeilingPacer, LockstepGates, TickWait
 from services.sim.service_loops import TickOutputs
 
 
@@ -91,7 +91,7 @@ class LockstepWiring:
 
 
 def loop_lockstep(ctx, wc, quad, link, trigger, dt) -> None:
-    """Lockstep: time moves a tick only when the gates open (services/sim/lockstep_clock.py).
+    """Lockstep: time moves a tick only when the gates open (services/sim/lockstep_gates.py).
     The owner paces the run to at most run.speed and publishes the clock; every other sim
     follows the clock and reports each tick it finished."""
     sim = ctx.cfg.sim

@@ -194,7 +194,7 @@ class CameraWorker:
     offer(snapshot) at each trigger. Wall clock: taken if the worker is idle, else the shot is
     skipped (counted): a slow machine loses frames, never lags. Lockstep (`lossless`): every
     shot is queued and rendered in order (the lockstep gates bound the queue: see
-    services.sim.lockstep_clock); offer returns the shot's frame number, None when not taken."""
+    services.sim.lockstep_gates); offer returns the shot's frame number, None when not taken."""
 
     def __init__(self, publish: Callable, camera=None, lossless: bool = False):
         self.camera = camera

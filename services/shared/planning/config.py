@@ -117,10 +117,10 @@ class PlannerServiceSettings(BaseModel):
                                       "[wall s]: the command counts as refused")
     command_retry_s: float = Field(1.0, ge=0, description="wait before resending a refused "
                                    "offboard / arm / disarm")
-    # At x3 a 1 s sim wait is 0.33 s of wall time: on a loaded machine the five OFFBOARD tries
-    # were spent in 1.3 s while the setpoint stream was still starting, and the mission never
-    # took off (seen in `sar demo --speed 3` beside other jobs). Retries also wait this long in
-    # wall time, so the attempts span seconds whatever the speed factor.
+    # A sim-time wait shrinks in wall time at a high speed factor (x3: a 1 s wait is 0.33 s):
+    # on a loaded machine every OFFBOARD try could then be spent before the setpoint stream has
+    # started. Retries also wait this long in wall time, so the attempts span seconds whatever
+    # the speed factor.
     command_retry_min_wall_s: float = Field(2.0, ge=0, description="also wait at least this "
                                             "long [wall s] before resending")
     max_command_attempts: int = Field(5, ge=1)

@@ -1,5 +1,5 @@
 """Lockstep time without processes: the clocks (services/common/clock.py), the sim's gates and
-ceiling pacer (services/sim/lockstep_clock.py) and the camera trigger."""
+ceiling pacer (services/sim/lockstep_gates.py) and the camera trigger."""
 from __future__ import annotations
 
 import math
@@ -10,7 +10,7 @@ import pytest
 from services.common.camera_trigger import CameraTrigger
 from services.common.clock import LockstepClock, WallClock, make_clock
 from sar_app.config import load_config
-from services.sim.lockstep_clock import (CLOCK_REPEAT_S, RESEND_STATE_S, CeilingPacer,
+from services.sim.lockstep_gates import (CLOCK_REPEAT_S, RESEND_STATE_S, CeilingPacer,
                                          LockstepGates, TickWait)
 
 

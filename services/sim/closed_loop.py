@@ -1,4 +1,5 @@
-"""Lockstep flight: a position law and the simulator in one process, as fast as the CPU goes.
+"""Closed-loop flight in one process: a position law and the simulator, as fast as the CPU goes
+(benches and tests of the control laws; the services' flight is the sim service).
 
     log = simulate(quad, law, reference, duration_s, control_hz=100)
 
