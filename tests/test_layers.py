@@ -20,11 +20,11 @@ ROOTS = ("sar_app", "services", "ground_station")
 LINT_IMPORTS = Path(sys.executable).with_name("lint-imports")
 
 # The modules that hold a zenoh session or speak zenoh's types: the bus and what runs a service
-# on it, each deployable's bus adapter (`service.py`, `service_*.py`), the ground station's
-# bus-facing core and its HTTP app (ground_station/api/). Everything else in services/ and
-# ground_station/ is a pure library: importable and testable without zenoh.
-BUS_ADAPTERS = {"services.common.bus", "services.common.recording", "services.common.service",
-                "ground_station.station"}
+# on it, each deployable's bus adapter (`service.py`, `service_*.py`) and the ground station's
+# HTTP app (ground_station/api/). Everything else in services/ and ground_station/ is a pure
+# library, importable and testable without zenoh (the ground station's core, station.py, too:
+# it speaks to a bus port, ground_station/bus_port.py).
+BUS_ADAPTERS = {"services.common.bus", "services.common.recording", "services.common.service"}
 
 
 def is_bus_adapter(module: str) -> bool:
