@@ -213,6 +213,16 @@ def test_draw_drag_preview_start_and_the_planner_gets_the_polygon(browser, tmp_p
         for a, b in lanes:
             assert grown.contains(LineString([a, b]))
             assert area.polygon.contains(Point((a + b) / 2))
+        # the status line follows the command: pending until the coordinator's answer (every
+        # vehicle's executor acknowledged), then done
+        line = lambda: browser.find_element(c.By.ID, "status").text  # noqa: E731
+        assert wait_until(lambda: "start pending" in line(), 10), line()
+        from services.common.messages import EventMsg
+        st.obs.publish("events", EventMsg(level="info", source="coordinator",
+                                          text="start: v0: preflight checks",
+                                          command_id=cmd.command_id, accepted=True))
+        assert wait_until(lambda: "start done: start: v0: preflight checks" in line(), 10), \
+            line()
         # the record keeps the drawing and the settings
         mid = cmd.mission_id or cmd.args["mission_id"]
         rec = httpx.get(st.gs.url + f"/api/v1/missions/{mid}", headers=VIEW).json()

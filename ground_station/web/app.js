@@ -344,6 +344,21 @@ function confirmText(text) {
   });
 }
 const NEEDS_CONFIRM = new Set(["rtl", "land", "abort"]);
+// A command goes to the coordinator, which orders each vehicle's executor and answers once every
+// one acknowledged (resending meanwhile: a vehicle out of radio range gets it when back), or the
+// order expired: the status line follows it there (GET /commands/{id}).
+async function followCommand(label, cid) {
+  for (let i = 0; i < 300; i++) {
+    await new Promise((res) => setTimeout(res, 1000));
+    let st;
+    try { st = await api("GET", "/commands/" + cid); } catch (e) { return; }
+    if (S.lastCommand?.command_id !== cid) return;          // a newer command took the line
+    if (st.state === "pending") { status(`${label} pending: not yet acknowledged by every vehicle`); continue; }
+    const text = st.answer ? st.answer.text : "";
+    status(`${label} ${st.state}: ${text}`, st.state !== "done");
+    return;
+  }
+}
 async function missionAction(action) {
   const mid = $("mission").value;
   if (!mid) { status("create or choose a mission first", true); return; }
@@ -351,6 +366,7 @@ async function missionAction(action) {
   try {
     const r = await api("POST", `/missions/${mid}/${action}`, { vehicle: $("target").value });
     S.lastCommand = r; status(`${action} sent (${r.command_id})`);
+    followCommand(action, r.command_id);
   } catch (e) { status(action + " failed: " + e.message, true); }
 }
 async function autopilot(command) {
@@ -358,6 +374,7 @@ async function autopilot(command) {
   try {
     const r = await api("POST", "/commands", { command, vehicle: $("target").value });
     S.lastCommand = r; status(`${command} sent to ${r.targets.join(", ")} (${r.command_id})`);
+    followCommand(command, r.command_id);
   } catch (e) { status(command + " failed: " + e.message, true); }
 }
 function showSummary(s) {

@@ -251,6 +251,7 @@ async function startPlan() {
     status(`mission ${m.id} started (${r.command_id})`);
     restore(null); P.states = []; P.last = null; showPlan(null);
     await selectMission(m.id, true);
+    followCommand("start", r.command_id);
   } catch (e) { status("start failed: " + e.message, true); }
 }
 function download(name, text, type) {

@@ -251,7 +251,7 @@ class ExecutorService:
             if snap is None:
                 return
             self.state_file.parent.mkdir(parents=True, exist_ok=True)
-            tmp = self.state_file.with_suffix(".tmp")
+            tmp = self.state_file.with_suffix(f".{os.getpid()}.tmp")   # its own, then renamed
             tmp.write_text(json.dumps(snap))
             os.replace(tmp, self.state_file)
         except OSError as exc:
