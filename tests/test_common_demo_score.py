@@ -5,7 +5,8 @@ is a duplicate."""
 import pytest
 
 from services.common import messages as m
-from sar_app.demo import MissionRecord, score
+from sar_app.demo_record import MissionRecord
+from sar_app.demo_scoring import score
 
 
 def _p(pid, x, y, score_, verified, first_seen=10.0):
