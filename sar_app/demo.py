@@ -8,7 +8,7 @@ report (HTML + PNGs) and exits 0 only if every person was found within `match_ra
 
 Scoring uses the sim's ground truth (`world/truth`, `truth`), which no service may see.
 
-Modules: demo_record.py (what the demo hears: the record, its monitor, the time limit),
+Modules: demo_monitor.py (what the demo hears: the record, its monitor, the time limit),
 demo_scoring.py (the score and the summary), demo_report.py (the HTML report); this one holds
 the demo's config, the run and the CLI.
 """
@@ -20,7 +20,7 @@ from pathlib import Path
 
 from sar_app.cli import add_common_run_args, config_from_args
 from sar_app.config import SarConfig
-from sar_app.demo_record import (MissionMonitor, MissionTimeLimit, finished, progress_line,
+from sar_app.demo_monitor import (MissionMonitor, MissionTimeLimit, finished, progress_line,
                                  sim_time)
 from sar_app.demo_report import write_report
 from sar_app.demo_scoring import MATCH_RADIUS_M, mission_summary
@@ -212,7 +212,7 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--realtime", action="store_true", help="fly at x1 and count the ticks behind it (default: --speed 4, a ceiling)")
     p.add_argument("--timeout", type=float, default=600.0,
                    help="wall-clock limit [s]; in lockstep the sim time that buys at the speed "
-                   "ceiling, and a sim clock stalled 120 s (sar_app/demo_record.py MissionTimeLimit)")
+                   "ceiling, and a sim clock stalled 120 s (sar_app/demo_monitor.py MissionTimeLimit)")
     p.add_argument("--out", help="report folder (default runs/demo-seed<S>-v<N>)")
     p.add_argument("--area", help="search area W,H in metres (default 200,150; the world is "
                                   "fitted around it)")

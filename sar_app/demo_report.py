@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
-from sar_app.demo_record import MissionRecord
+from sar_app.demo_monitor import MissionObservations
 from sar_app.demo_scoring import MATCH_RADIUS_M
 
 
-def write_report(rec: MissionRecord, summary: dict, out_dir: Path) -> Path:
+def write_report(rec: MissionObservations, summary: dict, out_dir: Path) -> Path:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

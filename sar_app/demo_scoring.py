@@ -6,12 +6,12 @@ import math
 
 import numpy as np
 
-from sar_app.demo_record import MissionRecord
+from sar_app.demo_monitor import MissionObservations
 
 MATCH_RADIUS_M = 3.0
 
 
-def score(rec: MissionRecord, radius_m: float = MATCH_RADIUS_M) -> dict:
+def score(rec: MissionObservations, radius_m: float = MATCH_RADIUS_M) -> dict:
     """Match confirmed persons to ground truth (greedy nearest, one-to-one, within radius)."""
     truth = [tuple(p[:2]) for p in (rec.world.persons if rec.world else [])]
     # what the stack reports as found: verified persons (a candidate the inspection did not
@@ -55,7 +55,7 @@ def score(rec: MissionRecord, radius_m: float = MATCH_RADIUS_M) -> dict:
             "geo_err_m": [round(d, 2) for _, _, d in matches]}
 
 
-def tracking_rmse(rec: MissionRecord) -> list[float] | None:
+def tracking_rmse(rec: MissionObservations) -> list[float] | None:
     """Per-axis RMSE of the true position against the reference while tracking (all vehicles)."""
     errs = []
     for v, tr in rec.truth.items():
@@ -75,7 +75,7 @@ def tracking_rmse(rec: MissionRecord) -> list[float] | None:
     return [round(float(x), 3) for x in np.sqrt((e ** 2).mean(axis=0))]
 
 
-def mission_summary(rec: MissionRecord, cfg, timed_out: bool, wall_s: float, logs: str,
+def mission_summary(rec: MissionObservations, cfg, timed_out: bool, wall_s: float, logs: str,
                     cpu_s: dict) -> dict:
     """The demo's summary of a flown mission: the score against the ground truth, the run
     (vehicles, seed, speed, wall time, CPU), coverage, mission time, the detector's and the

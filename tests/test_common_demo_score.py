@@ -5,7 +5,7 @@ is a duplicate."""
 import pytest
 
 from services.common import messages as m
-from sar_app.demo_record import MissionRecord
+from sar_app.demo_monitor import MissionObservations
 from sar_app.demo_scoring import score
 
 
@@ -15,7 +15,7 @@ def _p(pid, x, y, score_, verified, first_seen=10.0):
 
 
 def test_score_counts_verified_reports_only():
-    rec = MissionRecord()
+    rec = MissionObservations()
     rec.world = m.WorldTruthMsg(persons=[[10.0, 10.0, 0.0, 0.0], [50.0, 50.0, 0.0, 0.0],
                                          [90.0, 90.0, 0.0, 0.0]])
     rec.search_started = {"v0": 5.0}

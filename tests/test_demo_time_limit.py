@@ -1,6 +1,6 @@
 """sar demo's mission time limit: wall time with the wall clock, sim time in lockstep."""
 from sar_app.config import load_config
-from sar_app.demo_record import MissionTimeLimit
+from sar_app.demo_monitor import MissionTimeLimit
 
 
 def _cfg(clock, speed):

@@ -166,8 +166,8 @@ def test_openapi_has_routers_schemas_and_responses(client):
             "schema"]
     assert answers("/api/v1/missions", "post", "201")["$ref"].endswith("/MissionRecord")
     assert answers("/api/v1/missions", "get")["items"]["$ref"].endswith("/MissionRecord")
-    assert answers("/api/v1/events", "get")["items"]["$ref"].endswith("/Event")
-    assert answers("/api/v1/detections", "get")["items"]["$ref"].endswith("/Detection")
+    assert answers("/api/v1/events", "get")["items"]["$ref"].endswith("/EventRecord")
+    assert answers("/api/v1/detections", "get")["items"]["$ref"].endswith("/DetectionRecord")
     assert answers("/api/v1/commands", "post")["$ref"].endswith("/AutopilotCommandAnswer")
     health = spec["paths"]["/api/v1/health"]["get"]["responses"]["200"]
     assert health["content"]["application/json"]["schema"]["$ref"].endswith("/Health")

@@ -109,7 +109,7 @@ class AutopilotCommandAnswer(BaseModel):
     event_id: int | None
 
 
-class Detection(BaseModel):
+class DetectionRecord(BaseModel):
     id: int
     vehicle: str
     frame_id: int
@@ -128,7 +128,7 @@ class Detection(BaseModel):
     mission_id: str | None = Field(None, description="the mission it was detected in")
 
 
-class Person(BaseModel):
+class PersonRecord(BaseModel):
     person_id: str
     vehicle: str
     world_pos: list[float | None]
@@ -151,7 +151,7 @@ class Person(BaseModel):
                                    "found before any mission)")
 
 
-class Event(BaseModel):
+class EventRecord(BaseModel):
     id: int
     wall: float
     stamp: float

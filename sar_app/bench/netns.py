@@ -39,7 +39,7 @@ def sh(*args: str, check: bool = True) -> subprocess.CompletedProcess:
 
 
 @dataclass
-class Link:
+class VethLink:
     """A veth pair between the ground namespace and a vehicle's."""
     n: int
     ground_dev: str
@@ -82,20 +82,20 @@ class Hosts:
     tag: str = field(default_factory=lambda: f"{os.getpid() % 100000}")
     ground: str = ""
     vehicles: dict[str, str] = field(default_factory=dict)
-    links: dict[str, Link] = field(default_factory=dict)
+    links: dict[str, VethLink] = field(default_factory=dict)
 
     def __post_init__(self):
         self.ground = f"sarg{self.tag}"
         sh("ip", "netns", "add", self.ground)
         sh("ip", "-n", self.ground, "link", "set", "lo", "up")
 
-    def add_vehicle(self, vehicle: str) -> Link:
+    def add_vehicle(self, vehicle: str) -> VethLink:
         n = len(self.vehicles) + 1
         ns = f"sar{vehicle}{self.tag}"
         sh("ip", "netns", "add", ns)
         self.vehicles[vehicle] = ns
         sh("ip", "-n", ns, "link", "set", "lo", "up")
-        link = Link(n, f"g{vehicle}{self.tag}"[:15], f"v{vehicle}{self.tag}"[:15], self.ground, ns)
+        link = VethLink(n, f"g{vehicle}{self.tag}"[:15], f"v{vehicle}{self.tag}"[:15], self.ground, ns)
         sh("ip", "link", "add", link.ground_dev, "netns", self.ground, "type", "veth", "peer",
            "name", link.vehicle_dev, "netns", ns)
         sh("ip", "-n", self.ground, "addr", "add", f"{link.ground_ip}/24", "dev", link.ground_dev)

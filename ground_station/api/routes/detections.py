@@ -23,7 +23,7 @@ def mission_filter(mission: str | None = Query(
     return mission
 
 
-@router.get("/detections", response_model=list[models.Detection])
+@router.get("/detections", response_model=list[models.DetectionRecord])
 def detections(vehicle: str | None = Query(None, pattern=VEHICLE_PATTERN),
                min_score: float | None = Query(None, ge=0, le=1),
                review: Literal["unreviewed", "confirmed", "rejected"] | None = None,
@@ -40,7 +40,7 @@ def detections(vehicle: str | None = Query(None, pattern=VEHICLE_PATTERN),
                                          after_id, limit, offset, mission)
 
 
-@router.get("/detections/{det_id}", response_model=models.Detection)
+@router.get("/detections/{det_id}", response_model=models.DetectionRecord)
 def detection(det_id: int = PathParam(ge=0, le=2**62),
               station: GroundStation = Depends(get_station), p: Principal = Depends(principal)):
     d = station.store.get_detection(det_id)
@@ -59,7 +59,7 @@ def detection_crop(det_id: int = PathParam(ge=0, le=2**62),
     return Response(crop, media_type="image/jpeg")
 
 
-@router.post("/detections/{det_id}/review", response_model=models.Detection)
+@router.post("/detections/{det_id}/review", response_model=models.DetectionRecord)
 def review_detection(review: Review, det_id: int = PathParam(ge=0, le=2**62),
                      station: GroundStation = Depends(get_station),
                      p: Principal = Depends(operator)):
@@ -86,7 +86,7 @@ def persons_latlon(station: GroundStation, mission: str | None = None) -> list[d
     return out
 
 
-@router.get("/persons", response_model=list[models.Person])
+@router.get("/persons", response_model=list[models.PersonRecord])
 def persons(mission: str | None = Depends(mission_filter),
             station: GroundStation = Depends(get_station), p: Principal = Depends(principal)):
     """Confirmed persons (from the detectors' cross-frame confirmation), each once (reports
@@ -94,7 +94,7 @@ def persons(mission: str | None = Depends(mission_filter),
     return persons_latlon(station, mission)
 
 
-@router.post("/persons/{vehicle}/{person_id}/review", response_model=models.Person)
+@router.post("/persons/{vehicle}/{person_id}/review", response_model=models.PersonRecord)
 def review_person(review: Review, person_id: str = PathParam(max_length=64),
                   vehicle: str = PathParam(pattern=VEHICLE_PATTERN),
                   station: GroundStation = Depends(get_station),

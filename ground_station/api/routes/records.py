@@ -16,7 +16,7 @@ from ground_station.station import GroundStation
 router = APIRouter()
 
 
-@router.get("/events", tags=["events"], response_model=list[models.Event])
+@router.get("/events", tags=["events"], response_model=list[models.EventRecord])
 def events(after_id: int | None = Query(None, ge=0, le=2**62),
            level: Literal["debug", "info", "warning", "error", "alert"] | None = None,
            actor: str | None = Query(None, max_length=64),

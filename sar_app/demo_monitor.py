@@ -1,4 +1,4 @@
-"""What the demo hears on the bus during a mission (MissionRecord) and the monitor that records it
+"""What the demo hears on the bus during a mission (MissionObservations) and the monitor that records it
 (MissionMonitor: its own bus session, outside the stack; thread-safe through `lock`), with the
 pure readings of a record the demo's loop makes: sim time, the progress line, whether a
 vehicle's mission is over, and when the mission is given up (MissionTimeLimit).
@@ -17,7 +17,7 @@ from services.common import topics as tp
 
 
 @dataclass
-class MissionRecord:
+class MissionObservations:
     """Everything the demo heard on the bus, for progress and the report."""
     status: dict[str, m.MissionStatusMsg] = field(default_factory=dict)
     fleet: m.FleetStatusMsg | None = None      # the coordinator's newest picture
@@ -44,7 +44,7 @@ class MissionMonitor:
     def __init__(self, cfg: SarConfig):
         from services.common.bus import Bus
         self.bus = Bus(cfg, "demo", tp.FLEET, liveliness=False, health=False)
-        self.rec = MissionRecord()
+        self.rec = MissionObservations()
         self.lock = threading.Lock()
         self._last_truth: dict[str, float] = {}
         b = self.bus
@@ -139,12 +139,12 @@ class MissionMonitor:
         self.bus.close()
 
 
-def sim_time(rec: MissionRecord) -> float:
+def sim_time(rec: MissionObservations) -> float:
     """The newest sim time any vehicle's mission status carried."""
     return max((s.stamp for s in rec.status.values()), default=0.0)
 
 
-def progress_line(rec: MissionRecord, vehicles: list[str], t0: float) -> str:
+def progress_line(rec: MissionObservations, vehicles: list[str], t0: float) -> str:
     parts = []
     for v in vehicles:
         s = rec.status.get(v)
@@ -159,7 +159,7 @@ def progress_line(rec: MissionRecord, vehicles: list[str], t0: float) -> str:
             + f" | persons found: {sum(s.persons_found for s in rec.status.values())}")
 
 
-def finished(rec: MissionRecord, v: str) -> bool:
+def finished(rec: MissionObservations, v: str) -> bool:
     """The vehicle's mission is over: DONE (or aborted), or back to IDLE after it had started
     (a failed preflight: nothing more will happen, so the demo stops instead of waiting out its
     timeout)."""
