@@ -35,7 +35,8 @@ def _host_config(base, out: Path, role: str, epoch: float, args) -> str:
     cfg.run.ground_link = args.ground_link
     cfg.run.log_dir = str(out / role)
     cfg.bus.connect = [f"tcp/127.0.0.1:{PORT}"]
-    cfg.bus.router_listen = [f"tcp/{'0.0.0.0' if role.startswith('ground') else '127.0.0.1'}:{PORT}"]
+    where = "0.0.0.0" if role.startswith("ground") else "127.0.0.1"   # the vehicles link in
+    cfg.bus.router_listen = [f"tcp/{where}:{PORT}"]
     cfg.planner.preflight_timeout_s = 600.0
     cfg.planner.service.state_dir = str(out / role / "executor")
     gs = cfg.ground_station
