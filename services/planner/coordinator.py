@@ -25,7 +25,6 @@ import logging
 import math
 import re
 import time
-from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
 import numpy as np
@@ -34,10 +33,11 @@ from services.common import topics as tp
 from services.common.messages import (CommandAckMsg, ConfirmedPersonMsg, FleetStatusMsg,
                                       MissionCommandMsg, MissionStatusMsg)
 from services.planner.actions import Actions, EventOut, OrderOut, ReportedPerson
+from services.planner.fleet_state import FleetMission, OperatorCommand, PendingOrder, VehicleLink
 from services.planner.coverage import CoverageGrid
 from services.planner.flight import plan_digest
 from services.shared.planning.fleet import hand_out_lanes, join_paths, remaining_lanes
-from services.shared.planning.mission_plans import (ParsedMission, geodetic_offset, parse_mission,
+from services.shared.planning.mission_plans import (geodetic_offset, parse_mission,
                                               plan_vehicles)
 from services.shared.planning.areas import GeoPoint
 from services.shared.planning.camera import Camera
@@ -55,51 +55,6 @@ _DIGEST = re.compile(r"plan ([0-9a-f]{12})")
 
 def default_mission_id() -> str:
     return f"mission-{int(time.time())}"
-
-
-@dataclass
-class PendingOrder:
-    vehicle: str
-    msg: MissionCommandMsg
-    parent: str              # the operator's command_id it answers for ("" for the coordinator's)
-    sent_wall: float
-    expires_wall: float
-    next_wall: float
-
-
-@dataclass
-class OperatorCommand:
-    """One command of the operator's, answered once all its orders are."""
-    name: str
-    command_id: str
-    answers: dict[str, tuple[bool, str] | None]   # vehicle -> (accepted, text); None: pending
-    head: str = ""
-
-
-@dataclass
-class VehicleLink:
-    status: MissionStatusMsg | None = None
-    heard_wall: float | None = None
-    lost_since: float | None = None       # wall: no status since
-    reassigned: bool = False              # its lanes went to others while it was silent
-    handover_seen: int = 0
-
-
-@dataclass
-class FleetMission:
-    mission_id: str
-    spec: ParsedMission
-    args: dict
-    vehicles: list[str]
-    searches: dict[str, SearchPath]       # what each vehicle was given to search (joined)
-    digests: dict[str, str]
-    offset: np.ndarray
-    coverage: CoverageGrid
-    router: NoFlyRouter
-    started: bool = False
-    complete: bool = False
-    fleet_recalled: bool = False
-    persons: list[ReportedPerson] = field(default_factory=list)
 
 
 class FleetCoordinator:
