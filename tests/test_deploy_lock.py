@@ -7,6 +7,7 @@ import tomllib
 from importlib import metadata
 from pathlib import Path
 
+import pytest
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
@@ -66,3 +67,56 @@ def test_installed_closure_is_exactly_the_lock():
             if r.marker is None or any(r.marker.evaluate({"extra": e}) for e in (req.extras or {""})):
                 todo.append((r, req.name))
     assert len(seen) > 40
+
+
+def _closure(reqs: list[Requirement]) -> set[str]:
+    seen: set[str] = set()
+    todo = [(r, {""}) for r in reqs]
+    while todo:
+        req, extras = todo.pop()
+        name = canonicalize_name(req.name)
+        if name in seen:
+            continue
+        seen.add(name)
+        for sub in metadata.distribution(req.name).requires or []:
+            r = Requirement(sub)
+            if r.marker is None or any(r.marker.evaluate({"extra": e})
+                                       for e in (req.extras or {""})):
+                todo.append((r, req.extras))
+    return seen
+
+
+@pytest.mark.processes   # a fresh interpreter: the blocked imports must not be cached
+def test_cli_and_services_import_without_the_dev_dependencies():
+    """The image installs the runtime dependencies only: `sar --help` (which imports every
+    command module) and every service module must import with the distributions that only the
+    dev extra brings made unimportable (as a missing httpx once broke the image's `sar`)."""
+    import json
+    import subprocess
+    import sys
+    proj = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    runtime = _closure([Requirement(r) for r in proj["dependencies"]])
+    everything = _closure(project_requirements())
+    dev_only = everything - runtime
+    assert canonicalize_name("pytest") in dev_only
+    tops = {top for top, dists in metadata.packages_distributions().items()
+            if top.isidentifier() and {canonicalize_name(d) for d in dists} <= dev_only}
+    assert "pytest" in tops and "numpy" not in tops
+    from sar_app.launcher import SERVICES
+    modules = sorted({s.module for s in SERVICES})
+    script = (
+        "import sys, importlib, json\n"
+        f"blocked = set(json.loads({json.dumps(json.dumps(sorted(tops)))}))\n"
+        "class Block:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] in blocked:\n"
+        "            raise ModuleNotFoundError(f'{name} (a dev-only dependency)', name=name)\n"
+        "sys.meta_path.insert(0, Block())\n"
+        f"for m in {modules!r}:\n"
+        "    importlib.import_module(m)\n"
+        "from sar_app.cli import build_parser\n"
+        "build_parser().format_help()\n"
+        "print('imported')\n")
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                       cwd=REPO, timeout=300)
+    assert r.returncode == 0 and "imported" in r.stdout, r.stderr[-3000:]
