@@ -58,6 +58,13 @@ def wait_until(pred, timeout: float = 5.0, step: float = 0.02) -> bool:
 # `pytest -m "not processes"` is the in-process suite and `--durations` shows what they cost.
 # A test that spawns without the marker fails here.
 _SPAWNED = [0]
+# matplotlib builds its font cache on first import on a machine (a fresh CI host), running
+# fc-list: done here, before counting, so that it is charged to no test.
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.font_manager  # noqa: E402,F401
+
 _popen_init = subprocess.Popen.__init__
 
 
