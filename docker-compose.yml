@@ -28,6 +28,8 @@ x-sar-env: &sar-env
   SAR_RUN__GROUND_LINK: ${SAR_GROUND_LINK:-full}
   SAR_RUN__SEED: ${SAR_SEED:-0}
   SAR_RUN__LOG_DIR: /data/logs
+  # each service also writes <service>-<vehicle>.log on the logs volume (the engine keeps stderr)
+  SAR_LOG_FILE_DIR: /data/logs
   SAR_LOG_LEVEL: ${SAR_LOG_LEVEL:-INFO}
 
 x-sar-service: &sar-service
@@ -37,6 +39,11 @@ x-sar-service: &sar-service
     dockerfile: docker/Dockerfile
   restart: unless-stopped
   stop_grace_period: 10s
+  # more of the one config for every service, as SAR_<SECTION>__<FIELD>=value lines (optional;
+  # `sar bench compose` writes the world and mission settings of its run there)
+  env_file:
+    - path: ${SAR_ENV_FILE:-deploy/compose/services.env}
+      required: false
   # each service mounts only its own identity bundle from `sar certs` (below, per service):
   # never the CA key, never another service's certificate or password
   volumes: [sar-logs:/data/logs, sar-run:/data/run]
@@ -58,7 +65,9 @@ x-healthcheck-timing: &hc-timing
 services:
   # ------------------------------------------------------------------ infrastructure
   zenoh:
-    # zenohd, pinned to the 1.10 line that matches the eclipse-zenoh 1.10 Python package
+    # zenohd, pinned to the 1.10 line that matches the eclipse-zenoh 1.10 Python package; where
+    # Docker Hub is out of reach, deploy/compose/router-sar.yml runs the project's own router
+    # (`sar router`) from the sar-stack image instead
     image: eclipse/zenoh:1.10.1
     command: ["-c", "/etc/zenoh/router-${SAR_SECURITY:-none}.json5"]
     restart: unless-stopped
@@ -70,7 +79,7 @@ services:
       - ./deploy/identities/router:/certs:ro
     ports:
       # services on other machines (companion computers) connect here
-      - "${ZENOH_BIND:-127.0.0.1}:7447:7447/tcp"
+      - "${ZENOH_BIND:-127.0.0.1}:${ZENOH_PORT:-7447}:7447/tcp"
     healthcheck:
       # a real query: the router's admin space, through its REST plugin on the container's
       # loopback only (deploy/zenoh/router-*.json5: plugins.rest.http_port)

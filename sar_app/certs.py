@@ -241,12 +241,34 @@ def health_check(cfg, service: str, vehicle: str, timeout_s: float = 2.0) -> dic
             "router": cfg.bus.connect, "elapsed_s": round(time.monotonic() - t0, 3)}
 
 
+def router_check(cfg) -> dict:
+    """The router's healthcheck: a client session opened through bus.connect sees a router."""
+    import time
+    from services.common.bus import open_session
+    t0 = time.monotonic()
+    try:
+        session = open_session(cfg.bus, mode="client")
+    except ConnectionError as exc:
+        return {"service": "router", "alive": False, "error": str(exc)}
+    try:
+        routers = [str(z) for z in session.info.routers_zid()]
+    finally:
+        session.close()
+    return {"service": "router", "alive": bool(routers), "routers": routers,
+            "router": cfg.bus.connect, "elapsed_s": round(time.monotonic() - t0, 3)}
+
+
 def cmd_health_check(args) -> int:
     import json
     import sys
     from services.common import topics as tp
     from sar_app.cli import config_from_args
     from sar_app.launcher import SERVICES
+    if args.service == "router":
+        cfg = config_from_args(args)
+        result = router_check(cfg)
+        print(json.dumps(result))
+        return 0 if result["alive"] else 1
     spec = {s.name: s for s in SERVICES}.get(args.service)
     if spec is None:
         raise ValueError(f"unknown service {args.service!r}: one of "
@@ -294,7 +316,8 @@ def add_commands(sub, bench) -> None:
 
     from sar_app.cli import add_common_run_args
     p = sub.add_parser("health-check", help="exit 0 when SERVICE's liveliness token is "
-                       "visible through the router (docker-compose healthcheck)")
+                       "visible through the router, or (SERVICE router) when a client session "
+                       "reaches the router (docker-compose healthcheck)")
     p.add_argument("service")
     p.add_argument("--vehicle", default=None, help="vehicle id of a per-vehicle service "
                    "(default $SAR_VEHICLE or v0)")

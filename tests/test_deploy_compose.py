@@ -207,7 +207,13 @@ def test_dockerfile_base_and_lock():
     """The image installs from the same lock as `make venv` (as constraints), pip and the build
     backend at their locked versions too."""
     text = (REPO / "docker" / "Dockerfile").read_text()
-    assert re.search(r"^FROM python:3\.11-slim$", text, re.M)
+    # every base image is a build argument, Docker Hub's by default
+    assert re.search(r"^ARG PYTHON_BASE=python:3\.11-slim$", text, re.M)
+    assert re.search(r"^ARG WEB_BASE=node:20-slim$", text, re.M)
+    assert re.findall(r"^FROM (\S+)", text, re.M) == ["${WEB_BASE}", "${PYTHON_BASE}"]
+    # the package-index settings come in as build secrets, never as files in the image
+    assert "COPY pip.conf" not in text and "--mount=type=secret,id=pip_conf" in text
+    assert re.search(r"^USER sar$", text, re.M)
     assert "COPY requirements/lock.txt" in text
     assert re.search(r"pip install [^\n]*-c requirements/lock\.txt \.", text)
     assert "grep -E '^pip==' requirements/lock.txt" in text
@@ -288,3 +294,36 @@ def test_field_compose_files_split_the_services_by_host():
                         str(FIELD_FILES["vehicle"]), "config", "-q"], capture_output=True,
                        text=True, env=e, timeout=60)
     assert r.returncode != 0 and "ground host's router" in r.stderr
+
+
+def test_router_from_the_project_image():
+    """deploy/compose/router-sar.yml: the router is `sar router` from the sar-stack image, its
+    healthcheck a session through it; every service still waits for it to be healthy."""
+    r = subprocess.run([str(compose_binary()), "--project-directory", str(REPO),
+                        "-f", str(REPO / "docker-compose.yml"),
+                        "-f", str(REPO / "deploy" / "compose" / "router-sar.yml"),
+                        "config", "--format", "json"], capture_output=True, text=True,
+                       timeout=60, env={"PATH": os.environ.get("PATH", ""),
+                                        "SAR_IMAGE": "localhost/sar-stack:test"})
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout)
+    z = m["services"]["zenoh"]
+    assert z["image"] == "localhost/sar-stack:test"
+    assert z["command"][:2] == ["sar", "router"]
+    assert z["healthcheck"]["test"] == ["CMD", "sar", "health-check", "router"]
+    assert json.loads(z["environment"]["SAR_BUS__CONNECT"]) == ["tcp/127.0.0.1:7447"]
+    for name, svc in m["services"].items():
+        if (svc.get("labels") or {}).get("sar.service"):
+            assert svc["depends_on"]["zenoh"]["condition"] == "service_healthy", name
+
+
+def test_services_env_file_reaches_every_service(tmp_path):
+    """SAR_ENV_FILE: more of the one config for every service (what `sar bench compose` uses
+    for its world); without it the shipped, comment-only file adds nothing."""
+    extra = tmp_path / "run.env"
+    extra.write_text("SAR_SIM__WORLD__N_PERSONS=3\n")
+    m = model("sim", SAR_ENV_FILE=str(extra))
+    plain = model("sim")
+    for (svc, vehicle), (cname, c) in sar_services(m).items():
+        assert c["environment"]["SAR_SIM__WORLD__N_PERSONS"] == "3", cname
+        assert "SAR_SIM__WORLD__N_PERSONS" not in plain["services"][cname]["environment"]

@@ -48,3 +48,12 @@ def test_health_check_fleet_service_and_errors(router, cfg):
     assert down.returncode == 3
     err = json.loads(down.stdout)["error"]
     assert "authentication failed or router unreachable" in err and ep in err
+
+
+def test_health_check_router(router):
+    """The healthcheck of the project's own router (deploy/compose/router-sar.yml)."""
+    up = health_check(router.endpoint, "router")
+    assert up.returncode == 0, up.stdout + up.stderr
+    assert json.loads(up.stdout)["alive"] is True and json.loads(up.stdout)["routers"]
+    down = health_check(f"tcp/127.0.0.1:{free_port()}", "router")
+    assert down.returncode == 1 and json.loads(down.stdout)["alive"] is False

@@ -39,6 +39,18 @@ def setup_logging(name: str, vehicle: str, level: str | None = None) -> logging.
         level=getattr(logging, level.upper(), logging.INFO), stream=sys.stderr,
         format=f"%(asctime)s %(levelname)s {name}[{vehicle}] %(name)s: %(message)s",
         datefmt="%H:%M:%S")
+    # In a container nothing collects stderr into files (the launcher does that for `sar up`):
+    # SAR_LOG_FILE_DIR (docker-compose.yml) adds <dir>/<service>-<vehicle>.log on the logs volume.
+    log_dir = os.environ.get("SAR_LOG_FILE_DIR")
+    path = os.path.join(log_dir, f"{name}-{vehicle}.log") if log_dir else ""
+    root = logging.getLogger()
+    if path and not any(getattr(h, "baseFilename", None) == os.path.abspath(path)
+                        for h in root.handlers):
+        from logging.handlers import RotatingFileHandler
+        os.makedirs(log_dir, exist_ok=True)
+        handler = RotatingFileHandler(path, maxBytes=20_000_000, backupCount=5)
+        handler.setFormatter(root.handlers[0].formatter if root.handlers else None)
+        root.addHandler(handler)
     return logging.getLogger(f"sar.{name}")
 
 

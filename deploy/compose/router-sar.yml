@@ -1,0 +1,23 @@
+# The router from the project's own image instead of eclipse/zenoh (no registry needed):
+#     docker compose -f docker-compose.yml -f deploy/compose/router-sar.yml up
+# `sar router` is zenoh-python in router mode (sar_app/router.py) with the access-control rules
+# of bus.security.profile; its healthcheck opens a client session through it.
+services:
+  zenoh:
+    image: ${SAR_IMAGE:-sar-stack:latest}
+    command: ["sar", "router", "--listen", "tcp/0.0.0.0:7447"]
+    environment:
+      SAR_BUS__CONNECT: '["tcp/127.0.0.1:7447"]'
+      SAR_BUS__SHARED_MEMORY: "false"
+      SAR_BUS__SECURITY__PROFILE: ${SAR_SECURITY:-none}
+      SAR_RUN__VEHICLES: ${SAR_VEHICLES:-1}
+      SAR_LOG_FILE_DIR: /data/logs
+    volumes:
+      - sar-logs:/data/logs
+      - ./deploy/identities/router:/app/deploy/identities/router:ro
+    healthcheck:
+      test: ["CMD", "sar", "health-check", "router"]
+      interval: 5s
+      timeout: 4s
+      retries: 5
+      start_period: 5s
