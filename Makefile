@@ -8,7 +8,7 @@ SAR := $(VENV)/bin/sar
 LOCK := requirements/lock.txt
 PIP_TOOLS := pip-tools==7.7.0
 
-.PHONY: test-fast run test test-all venv web lock clean
+.PHONY: test-fast run test test-all venv web lock clean compose-smoke
 
 venv: $(STAMP)
 
@@ -66,6 +66,12 @@ test-all: $(STAMP) $(WEB_STAMP)
 # the in-process tests only (no router, service or browser processes): a quick loop while editing
 test-fast: $(STAMP) $(WEB_STAMP)
 	$(VENV)/bin/python -m pytest -q -m "not slow and not processes"
+
+# The compose deployment for real (docs/DEPLOYMENT.md, "Containers, run for real"): base images
+# (made from Debian packages where no registry answers), the image, containers up and healthy, a
+# mission flown through the ground station's HTTPS port, compared with `sar demo`, down again.
+compose-smoke: $(STAMP)
+	$(SAR) bench compose
 
 clean:
 	rm -rf $(VENV) logs runs .pytest_cache

@@ -38,6 +38,7 @@ COMMAND_MODULES = [
     "sar_app.bench.fleet",
     "sar_app.bench.mission",
     "sar_app.bench.link",
+    "sar_app.bench.compose",           # compose (make compose-smoke)
 ]
 
 
@@ -61,18 +62,25 @@ def config_from_args(args: argparse.Namespace):
     return load_config(getattr(args, "config", None), overrides)
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Commands run often and briefly (every container's healthcheck, every few seconds): parsed
+# with their own module only, so they do not import every other command's dependencies.
+LEAN_COMMANDS = {"health-check": "sar_app.certs"}
+
+
+def build_parser(modules: list[str] | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sar", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     bench_parser = sub.add_parser("bench", help="benchmarks that print their figures")
     bench = bench_parser.add_subparsers(dest="bench", required=True)
-    for name in COMMAND_MODULES:
+    for name in modules or COMMAND_MODULES:
         importlib.import_module(name).add_commands(sub, bench)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    lean = LEAN_COMMANDS.get(argv[0]) if argv else None
+    args = build_parser([lean] if lean else None).parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

@@ -309,7 +309,7 @@ def test_router_from_the_project_image():
     m = json.loads(r.stdout)
     z = m["services"]["zenoh"]
     assert z["image"] == "localhost/sar-stack:test"
-    assert z["command"][:2] == ["sar", "router"]
+    assert z["command"][:3] == ["python", "-m", "sar_app.router"]
     assert z["healthcheck"]["test"] == ["CMD", "sar", "health-check", "router"]
     assert json.loads(z["environment"]["SAR_BUS__CONNECT"]) == ["tcp/127.0.0.1:7447"]
     for name, svc in m["services"].items():

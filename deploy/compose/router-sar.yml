@@ -1,11 +1,11 @@
 # The router from the project's own image instead of eclipse/zenoh (no registry needed):
 #     docker compose -f docker-compose.yml -f deploy/compose/router-sar.yml up
-# `sar router` is zenoh-python in router mode (sar_app/router.py) with the access-control rules
+# `sar router` (sar_app.router) is zenoh-python in router mode (sar_app/router.py) with the access-control rules
 # of bus.security.profile; its healthcheck opens a client session through it.
 services:
   zenoh:
     image: ${SAR_IMAGE:-sar-stack:latest}
-    command: ["sar", "router", "--listen", "tcp/0.0.0.0:7447"]
+    command: ["python", "-m", "sar_app.router", "--listen", "tcp/0.0.0.0:7447"]
     environment:
       SAR_BUS__CONNECT: '["tcp/127.0.0.1:7447"]'
       SAR_BUS__SHARED_MEMORY: "false"
