@@ -12,6 +12,7 @@ x-env: &env
   SAR_RUN__CLOCK: wall
   SAR_RUN__GROUND_LINK: field
   SAR_RUN__LOG_DIR: /data/logs
+  SAR_LOG_FILE_DIR: /data/logs   # <service>-<vehicle>.log on the logs volume
   SAR_LOG_LEVEL: ${SAR_LOG_LEVEL:-INFO}
 
 x-service: &service

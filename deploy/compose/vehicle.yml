@@ -18,6 +18,7 @@ x-env: &env
   SAR_RUN__GROUND_LINK: field
   SAR_RUN__SEED: ${SAR_SEED:-0}
   SAR_RUN__LOG_DIR: /data/logs
+  SAR_LOG_FILE_DIR: /data/logs   # <service>-<vehicle>.log on the logs volume
   SAR_LOG_LEVEL: ${SAR_LOG_LEVEL:-INFO}
   SAR_VEHICLE: ${SAR_VEHICLE_ID:-v0}
 
