@@ -77,10 +77,27 @@ def build_parser(modules: list[str] | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+# Commands that hand everything after their own positionals to another program's parser
+# (`sar router --listen ...`, `sar service detector --vehicle v0`): the words before it, and
+# how many positionals of their own they take.
+PASSTHROUGH = {("router",): 0, ("service",): 1, ("gs", "serve"): 0, ("gs", "fake-vehicle"): 0}
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
     lean = LEAN_COMMANDS.get(argv[0]) if argv else None
-    args = build_parser([lean] if lean else None).parse_args(argv)
+    parser = build_parser([lean] if lean else None)
+    for words, n_own in PASSTHROUGH.items():
+        cut = len(words) + n_own
+        if tuple(argv[:len(words)]) == words and len(argv) >= cut:
+            args = parser.parse_args(argv[:cut])
+            args.rest = argv[cut:]
+            return args
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = _parse(argv)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
