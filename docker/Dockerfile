@@ -57,14 +57,18 @@ RUN --mount=type=secret,id=pip_conf --mount=type=secret,id=pip_ca \
  && pip install -q "$(grep -E '^pip==' requirements/lock.txt)" \
                    "$(grep -E '^setuptools==' requirements/lock.txt)"
 
-# dependencies first (cached while only the code changes), then the project itself
-COPY pyproject.toml README.md ./
+# dependencies first (cached while only the code or the docs change: the stub project's
+# README and licence files are empty), then the project itself
+COPY pyproject.toml ./
 RUN --mount=type=secret,id=pip_conf --mount=type=secret,id=pip_ca \
     . /usr/local/lib/sar/pip-env.sh \
  && mkdir -p services ground_station sar_app \
  && touch services/__init__.py ground_station/__init__.py sar_app/__init__.py \
+          README.md LICENSE NOTICE \
  && pip install -q ${TORCH_INDEX:+--extra-index-url "$TORCH_INDEX"} -c requirements/lock.txt . \
- && pip uninstall -q -y sar-stack && rm -rf services ground_station sar_app build
+ && pip uninstall -q -y sar-stack \
+ && rm -rf services ground_station sar_app build README.md LICENSE NOTICE
+COPY README.md LICENSE NOTICE ./
 COPY services ./services
 COPY ground_station ./ground_station
 COPY --from=web /web/node_modules ./ground_station/web/node_modules
