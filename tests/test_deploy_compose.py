@@ -268,14 +268,22 @@ def test_field_compose_files_split_the_services_by_host():
                       GROUND_ROUTER="tcp/192.168.1.10:7447")["services"]
     gnd = field_model("ground")["services"]
     labels = lambda svcs: {s["command"][3] for n, s in svcs.items()  # noqa: E731
-                           if n != "zenoh" and s.get("command", [""])[0] == "python"}
+                           if n not in INFRA and s.get("command", [""])[0] == "python"}
     modules = {s.module: s for s in SERVICES}
     assert {modules[m].name for m in labels(veh)} == {s.name for s in SERVICES if s.per_vehicle}
     assert {modules[m].name for m in labels(gnd)} == {s.name for s in SERVICES
                                                       if not s.per_vehicle}
     assert "tcp/192.168.1.10:7447" in veh["zenoh"]["command"]
+    for svcs in (veh, gnd):
+        # on the wall clock a host's processes share the epoch the one-shot writes
+        for name, svc in svcs.items():
+            if name in INFRA:
+                continue
+            assert svc["depends_on"]["run-epoch"]["condition"] == \
+                "service_completed_successfully", name
+            assert any(v["target"] == "/data/run" for v in svc["volumes"]), name
     for name, svc in veh.items():
-        if name == "zenoh":
+        if name in INFRA:
             continue
         assert svc["command"][-1] == "v1", (name, svc["command"])
         env = svc["environment"]

@@ -19,12 +19,23 @@ x-service: &service
   image: ${SAR_IMAGE:-sar-stack:latest}
   restart: unless-stopped
   stop_grace_period: 10s
-  depends_on: {zenoh: {condition: service_healthy}}
+  # the host's processes share one wall-clock epoch (run-epoch, docker/entrypoint.sh)
+  depends_on: {zenoh: {condition: service_healthy}, run-epoch: {condition: service_completed_successfully}}
   logging: {driver: json-file, options: {max-size: "20m", max-file: "5"}}
 
 x-hc: &hc {interval: 10s, timeout: 8s, retries: 3, start_period: 30s}
 
 services:
+  run-epoch:
+    # one shot at every `up`: the host's shared sim-time epoch, which every container's
+    # entrypoint exports as SAR_RUN__EPOCH (on the wall clock each process would otherwise
+    # count sim time from its own start)
+    image: ${SAR_IMAGE:-sar-stack:latest}
+    restart: "no"
+    command: ["python", "-c", "import time; open('/data/run/epoch', 'w').write(repr(time.time()))"]
+    volumes: [sar-run:/data/run]
+    labels: {sar.role: init}
+
   zenoh:
     image: eclipse/zenoh:1.10.1
     command: ["-c", "/etc/zenoh/router-${SAR_SECURITY:-none}.json5"]
@@ -42,7 +53,7 @@ services:
     <<: *service
     command: ["python", "-m", "sar_app.service", "services.planner.service_coordinator", "--vehicle", "fleet"]
     environment: *env
-    volumes: [sar-logs:/data/logs, ../identities/coordinator:/app/deploy/identities/coordinator:ro]
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, ../identities/coordinator:/app/deploy/identities/coordinator:ro]
     healthcheck: {<<: *hc, test: ["CMD", "sar", "health-check", "coordinator"]}
 
   ground-station:
@@ -56,10 +67,11 @@ services:
       SAR_GROUND_STATION__DEV_TOKENS: "false"
       SAR_GROUND_STATION__HTTPS: ${GS_HTTPS:-auto}
       SAR_GROUND_STATION__TOKENS_FILE: /app/deploy/identities/ground_station/tokens.txt
-    volumes: [sar-logs:/data/logs, sar-gs:/data/gs, ../identities/ground_station:/app/deploy/identities/ground_station:ro]
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, sar-gs:/data/gs, ../identities/ground_station:/app/deploy/identities/ground_station:ro]
     ports: ["${GS_BIND:-127.0.0.1}:${GS_PORT:-8000}:8000/tcp"]
     healthcheck: {<<: *hc, test: ["CMD", "sar", "health-check", "ground_station"]}
 
 volumes:
   sar-logs:
   sar-gs:
+  sar-run:

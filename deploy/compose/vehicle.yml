@@ -26,12 +26,23 @@ x-service: &service
   image: ${SAR_IMAGE:-sar-stack:latest}
   restart: unless-stopped
   stop_grace_period: 10s
-  depends_on: {zenoh: {condition: service_healthy}}
+  # the host's processes share one wall-clock epoch (run-epoch, docker/entrypoint.sh)
+  depends_on: {zenoh: {condition: service_healthy}, run-epoch: {condition: service_completed_successfully}}
   logging: {driver: json-file, options: {max-size: "20m", max-file: "5"}}
 
 x-hc: &hc {interval: 10s, timeout: 8s, retries: 3, start_period: 30s}
 
 services:
+  run-epoch:
+    # one shot at every `up`: the host's shared sim-time epoch, which every container's
+    # entrypoint exports as SAR_RUN__EPOCH (on the wall clock each process would otherwise
+    # count sim time from its own start)
+    image: ${SAR_IMAGE:-sar-stack:latest}
+    restart: "no"
+    command: ["python", "-c", "import time; open('/data/run/epoch', 'w').write(repr(time.time()))"]
+    volumes: [sar-run:/data/run]
+    labels: {sar.role: init}
+
   zenoh:
     image: eclipse/zenoh:1.10.1
     # the link to the ground host's router: retried for as long as it runs
@@ -50,7 +61,7 @@ services:
     profiles: [sim]
     command: ["python", "-m", "sar_app.service", "services.sim.service", "--vehicle", "${SAR_VEHICLE_ID:-v0}"]
     environment: *env
-    volumes: [sar-logs:/data/logs, "../identities/sim.${SAR_VEHICLE_ID:-v0}:/app/deploy/identities/sim.${SAR_VEHICLE_ID:-v0}:ro"]
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, "../identities/sim.${SAR_VEHICLE_ID:-v0}:/app/deploy/identities/sim.${SAR_VEHICLE_ID:-v0}:ro"]
     healthcheck: {<<: *hc, test: ["CMD", "sar", "health-check", "sim", "--vehicle", "${SAR_VEHICLE_ID:-v0}"]}
 
   mavlink-gateway:
@@ -59,7 +70,7 @@ services:
     network_mode: "service:sim"
     command: ["python", "-m", "sar_app.service", "services.mavlink_gateway.service", "--vehicle", "${SAR_VEHICLE_ID:-v0}"]
     environment: *env
-    volumes: [sar-logs:/data/logs, "../identities/mavlink_gateway.${SAR_VEHICLE_ID:-v0}:/app/deploy/identities/mavlink_gateway.${SAR_VEHICLE_ID:-v0}:ro"]
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, "../identities/mavlink_gateway.${SAR_VEHICLE_ID:-v0}:/app/deploy/identities/mavlink_gateway.${SAR_VEHICLE_ID:-v0}:ro"]
     healthcheck: {<<: *hc, test: ["CMD", "sar", "health-check", "mavlink_gateway", "--vehicle", "${SAR_VEHICLE_ID:-v0}"]}
 
   mavlink-gateway-px4:
@@ -68,21 +79,21 @@ services:
     command: ["python", "-m", "sar_app.service", "services.mavlink_gateway.service", "--vehicle", "${SAR_VEHICLE_ID:-v0}"]
     environment: {<<: *env, SAR_MAVLINK_GATEWAY__CONNECTION: "udpin:0.0.0.0:14540"}
     ports: ["14540:14540/udp"]
-    volumes: [sar-logs:/data/logs, "../identities/mavlink_gateway.${SAR_VEHICLE_ID:-v0}:/app/deploy/identities/mavlink_gateway.${SAR_VEHICLE_ID:-v0}:ro"]
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, "../identities/mavlink_gateway.${SAR_VEHICLE_ID:-v0}:/app/deploy/identities/mavlink_gateway.${SAR_VEHICLE_ID:-v0}:ro"]
     healthcheck: {<<: *hc, test: ["CMD", "sar", "health-check", "mavlink_gateway", "--vehicle", "${SAR_VEHICLE_ID:-v0}"]}
 
   controller:
     <<: *service
     command: ["python", "-m", "sar_app.service", "services.controller.service", "--vehicle", "${SAR_VEHICLE_ID:-v0}"]
     environment: *env
-    volumes: [sar-logs:/data/logs, "../identities/controller.${SAR_VEHICLE_ID:-v0}:/app/deploy/identities/controller.${SAR_VEHICLE_ID:-v0}:ro"]
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, "../identities/controller.${SAR_VEHICLE_ID:-v0}:/app/deploy/identities/controller.${SAR_VEHICLE_ID:-v0}:ro"]
     healthcheck: {<<: *hc, test: ["CMD", "sar", "health-check", "controller", "--vehicle", "${SAR_VEHICLE_ID:-v0}"]}
 
   detector:
     <<: *service
     command: ["python", "-m", "sar_app.service", "services.detector.service", "--vehicle", "${SAR_VEHICLE_ID:-v0}"]
     environment: {<<: *env, OMP_NUM_THREADS: "${DETECTOR_THREADS:-2}"}
-    volumes: [sar-logs:/data/logs, "../identities/detector.${SAR_VEHICLE_ID:-v0}:/app/deploy/identities/detector.${SAR_VEHICLE_ID:-v0}:ro"]
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, "../identities/detector.${SAR_VEHICLE_ID:-v0}:/app/deploy/identities/detector.${SAR_VEHICLE_ID:-v0}:ro"]
     healthcheck: {<<: *hc, start_period: 60s, test: ["CMD", "sar", "health-check", "detector", "--vehicle", "${SAR_VEHICLE_ID:-v0}"]}
 
   executor:
@@ -96,7 +107,7 @@ services:
     <<: *service
     command: ["python", "-m", "sar_app.service", "services.downlink.service", "--vehicle", "${SAR_VEHICLE_ID:-v0}"]
     environment: *env
-    volumes: [sar-logs:/data/logs, "../identities/downlink.${SAR_VEHICLE_ID:-v0}:/app/deploy/identities/downlink.${SAR_VEHICLE_ID:-v0}:ro"]
+    volumes: [sar-logs:/data/logs, sar-run:/data/run, "../identities/downlink.${SAR_VEHICLE_ID:-v0}:/app/deploy/identities/downlink.${SAR_VEHICLE_ID:-v0}:ro"]
     healthcheck: {<<: *hc, test: ["CMD", "sar", "health-check", "downlink", "--vehicle", "${SAR_VEHICLE_ID:-v0}"]}
 
 volumes:
