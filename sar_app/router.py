@@ -35,10 +35,11 @@ def main(argv: list[str] | None = None) -> int:
     from services.common.topics import vehicle_ids
     from sar_app.router_configs import COMPOSE_VEHICLES, acl_for
     acl = acl_for(cfg.bus.security, vehicle_ids(max(cfg.run.vehicles, COMPOSE_VEHICLES)))
-    session = open_session(cfg.bus, mode="router", listen=listen, connect=args.connect,
+    connect = [c for c in args.connect if c]   # an empty one (compose's ${VAR:-}): none
+    session = open_session(cfg.bus, mode="router", listen=listen, connect=connect,
                            access_control=acl)
     log.info("zenoh router %s listening on %s%s", session.zid(), ", ".join(listen),
-             f", linked to {', '.join(args.connect)}" if args.connect else "")
+             f", linked to {', '.join(connect)}" if connect else "")
     stop.wait()
     session.close()
     log.info("router stopped")

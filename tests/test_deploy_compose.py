@@ -335,3 +335,30 @@ def test_services_env_file_reaches_every_service(tmp_path):
     for (svc, vehicle), (cname, c) in sar_services(m).items():
         assert c["environment"]["SAR_SIM__WORLD__N_PERSONS"] == "3", cname
         assert "SAR_SIM__WORLD__N_PERSONS" not in plain["services"][cname]["environment"]
+
+
+def test_field_files_with_the_project_router_on_a_shared_network():
+    """`sar bench compose --topology field`: each host's file with router-sar.yml (the vehicle's
+    router linked to the ground's) and radio.yml (both routers on one external network); the
+    paths stay relative to the field files' folder."""
+    def config(role: str, **env) -> dict:
+        e = {"PATH": os.environ.get("PATH", ""), "SAR_IDENTITIES_DIR": "../identities",
+             "SAR_RADIO_NETWORK": "radio-test", **env}
+        files = [FIELD_FILES[role], REPO / "deploy" / "compose" / "router-sar.yml",
+                 REPO / "deploy" / "compose" / "radio.yml"]
+        r = subprocess.run([str(compose_binary()), *[a for f in files for a in ("-f", str(f))],
+                            "config", "--format", "json"], capture_output=True, text=True,
+                           env=e, timeout=60)
+        assert r.returncode == 0, r.stderr
+        return json.loads(r.stdout)
+    veh = config("vehicle", COMPOSE_PROFILES="sim", SAR_VEHICLE_ID="v0",
+                 GROUND_ROUTER="tcp/router-ground:7447", SAR_RADIO_ALIAS="router-v0")
+    gnd = config("ground", SAR_RADIO_ALIAS="router-ground")
+    vz, gz = veh["services"]["zenoh"], gnd["services"]["zenoh"]
+    assert vz["command"][-2:] == ["--connect", "tcp/router-ground:7447"]
+    assert gz["command"][-2:] == ["--connect", ""]     # the ground links to nobody
+    assert gz["networks"]["radio"]["aliases"] == ["router-ground"]
+    radio = veh["networks"]["radio"]
+    assert radio["name"] == "radio-test" and radio["external"] is True
+    ident = [v["source"] for v in vz["volumes"] if v["target"].endswith("identities/router")]
+    assert ident == [str(REPO / "deploy" / "identities" / "router")]

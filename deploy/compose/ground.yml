@@ -19,6 +19,10 @@ x-service: &service
   image: ${SAR_IMAGE:-sar-stack:latest}
   restart: unless-stopped
   stop_grace_period: 10s
+  # more of the one config, as in docker-compose.yml (relative to this file's folder)
+  env_file:
+    - path: ${SAR_ENV_FILE:-services.env}
+      required: false
   # the host's processes share one wall-clock epoch (run-epoch, docker/entrypoint.sh)
   depends_on: {zenoh: {condition: service_healthy}, run-epoch: {condition: service_completed_successfully}}
   logging: {driver: json-file, options: {max-size: "20m", max-file: "5"}}
@@ -42,7 +46,7 @@ services:
     restart: unless-stopped
     volumes: [../zenoh:/etc/zenoh:ro, ../identities/router:/certs:ro]
     # where the vehicles' routers reach it over the radio network
-    ports: ["${ZENOH_BIND:-0.0.0.0}:7447:7447/tcp"]
+    ports: ["${ZENOH_BIND:-0.0.0.0}:${ZENOH_PORT:-7447}:7447/tcp"]
     healthcheck:
       test: ["CMD-SHELL", "wget -q -O - 'http://127.0.0.1:8000/@/*/router' | grep -q zid"]
       interval: 5s

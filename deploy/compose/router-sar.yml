@@ -1,11 +1,15 @@
 # The router from the project's own image instead of eclipse/zenoh (no registry needed):
 #     docker compose -f docker-compose.yml -f deploy/compose/router-sar.yml up
-# `sar router` (sar_app.router) is zenoh-python in router mode (sar_app/router.py) with the access-control rules
-# of bus.security.profile; its healthcheck opens a client session through it.
+#     docker compose -f deploy/compose/vehicle.yml -f deploy/compose/router-sar.yml up   # with
+#         SAR_IDENTITIES_DIR=../identities (paths are relative to the first file's folder)
+# `sar router` (sar_app.router) is zenoh-python in router mode with the access-control rules of
+# bus.security.profile, linked to GROUND_ROUTER where the host has one (a vehicle's, retried for
+# as long as it runs); its healthcheck opens a client session through it.
 services:
   zenoh:
     image: ${SAR_IMAGE:-sar-stack:latest}
-    command: ["python", "-m", "sar_app.router", "--listen", "tcp/0.0.0.0:7447"]
+    command: ["python", "-m", "sar_app.router", "--listen", "tcp/0.0.0.0:7447",
+              "--connect", "${GROUND_ROUTER:-}"]
     environment:
       SAR_BUS__CONNECT: '["tcp/127.0.0.1:7447"]'
       SAR_BUS__SHARED_MEMORY: "false"
@@ -14,7 +18,7 @@ services:
       SAR_LOG_FILE_DIR: /data/logs
     volumes:
       - sar-logs:/data/logs
-      - ./deploy/identities/router:/app/deploy/identities/router:ro
+      - ${SAR_IDENTITIES_DIR:-./deploy/identities}/router:/app/deploy/identities/router:ro
     healthcheck:
       test: ["CMD", "sar", "health-check", "router"]
       interval: 5s

@@ -26,6 +26,10 @@ x-service: &service
   image: ${SAR_IMAGE:-sar-stack:latest}
   restart: unless-stopped
   stop_grace_period: 10s
+  # more of the one config, as in docker-compose.yml (relative to this file's folder)
+  env_file:
+    - path: ${SAR_ENV_FILE:-services.env}
+      required: false
   # the host's processes share one wall-clock epoch (run-epoch, docker/entrypoint.sh)
   depends_on: {zenoh: {condition: service_healthy}, run-epoch: {condition: service_completed_successfully}}
   logging: {driver: json-file, options: {max-size: "20m", max-file: "5"}}

@@ -32,7 +32,8 @@ from pathlib import Path
 
 from sar_app.bench.harness import REPO, register
 
-PROJECT = "sar-smoke"
+PROJECT = "sar-smoke"        # the compose project (-p); the field topology: PROJECT-<host>
+RADIO_NETWORK = "sar-smoke-radio"
 IMAGE = "localhost/sar-stack:latest"
 DEBIAN_BASE = "localhost/sar-base:bookworm"
 DEBIAN_NODE = "localhost/sar-node:bookworm"
@@ -246,11 +247,15 @@ def build_image(engine: Engine, build_args: dict, out: Path) -> None:
 # --------------------------------------------------------------------------- compose
 
 class Compose:
-    def __init__(self, engine: Engine, files: list[str], env: dict):
+    """One compose project: docker-compose.yml's, or one host's of the field topology (its
+    files' paths relative to the first file's folder, as a user runs them)."""
+
+    def __init__(self, engine: Engine, files: list[str], env: dict, project: str = PROJECT):
         self.engine = engine
-        self.base = [*engine.compose_cmd, "--project-directory", str(REPO), "-p", PROJECT]
+        self.project = project
+        self.base = [*engine.compose_cmd, "-p", project]
         for f in files:
-            self.base += ["-f", f]
+            self.base += ["-f", str(REPO / f)]
         self.env = {**engine.env, **env}
 
     def __call__(self, *args: str, **kw) -> subprocess.CompletedProcess:
@@ -278,17 +283,21 @@ class HealthTicker:
     """Runs every running container's healthcheck, for an engine that does not (podman
     without systemd), at the compose files' interval."""
 
-    def __init__(self, engine: Engine):
+    def __init__(self, engine: Engine, projects: list[str]):
         self.engine = engine
+        self.projects = projects
         self.stop = threading.Event()
         self.all_healthy = threading.Event()
         self.thread = threading.Thread(target=self._loop, daemon=True, name="healthchecks")
 
     def _loop(self) -> None:
         while not self.stop.is_set():
-            r = self.engine.run("ps", "--filter", f"label=com.docker.compose.project={PROJECT}",
-                                "--format", "{{.Names}}", check=False, timeout=60)
-            names = [n for n in (r.stdout or "").split() if n]
+            names = []
+            for project in self.projects:
+                r = self.engine.run("ps", "--filter",
+                                    f"label=com.docker.compose.project={project}",
+                                    "--format", "{{.Names}}", check=False, timeout=60)
+                names += [n for n in (r.stdout or "").split() if n]
             threads = [threading.Thread(target=self.engine.run, args=("healthcheck", "run", n),
                                         kwargs={"check": False, "timeout": 30}) for n in names]
             for t in threads:
@@ -298,9 +307,9 @@ class HealthTicker:
             self.stop.wait(HEALTH_INTERVAL_S if self.all_healthy.is_set() else HEALTH_START_S)
 
 
-def restarts(engine: Engine) -> dict[str, int]:
+def restarts(engine: Engine, project: str) -> dict[str, int]:
     """Restart count of each of the project's containers, by compose service."""
-    r = engine.run("ps", "-a", "-q", "--filter", f"label=com.docker.compose.project={PROJECT}",
+    r = engine.run("ps", "-a", "-q", "--filter", f"label=com.docker.compose.project={project}",
                    check=False, timeout=60)
     ids = (r.stdout or "").split()
     if not ids:
@@ -319,14 +328,15 @@ def up_and_wait_healthy(compose: Compose, engine: Engine, timeout_s: float) -> l
     """`compose up -d` (which itself waits for the healthy dependencies) while watching for a
     container that exits or keeps restarting: such a failure is reported at once, with its
     log, rather than after the timeout."""
-    log = open(compose.engine.out / "compose-up.log", "w")
+    log_path = compose.engine.out / f"{compose.project}-up.log"
+    log = open(log_path, "w")
     up = subprocess.Popen([*compose.base, "up", "-d", "--no-build"], env=compose.env, cwd=REPO,
                           stdout=log, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + timeout_s
     try:
         while True:
             time.sleep(2.0)
-            looping = [s for s, n in restarts(engine).items() if n >= 2]
+            looping = [s for s, n in restarts(engine, compose.project).items() if n >= 2]
             if looping:
                 raise _Failed(looping, f"restarting again and again: {', '.join(looping)}")
             ps = compose.ps()
@@ -340,7 +350,7 @@ def up_and_wait_healthy(compose: Compose, engine: Engine, timeout_s: float) -> l
                        and c.get("Health") != "healthy"]
             if up.poll() is not None and up.returncode != 0:
                 raise _Failed(waiting, f"compose up failed (rc {up.returncode}): "
-                              f"{(compose.engine.out / 'compose-up.log').read_text()[-2000:]}")
+                              f"{log_path.read_text()[-2000:]}")
             if ps and not waiting and up.poll() == 0:
                 return ps
             if time.monotonic() > deadline:
@@ -450,11 +460,39 @@ def fly_mission(base_url: str, ca: str, token: str, area: tuple[float, float],
         return persons, mission_s, http.get(f"/api/v1/missions/{mid}").json()
 
 
-def volume_contents(compose: Compose) -> dict:
-    r = compose("exec", "-T", "ground-station", "sh", "-c",
-                "ls -1 /data/gs; echo ---; ls -1 /data/logs", timeout=60, check=False)
+def volume_contents(compose: Compose, service: str) -> dict:
+    """What the service's container sees on the ground station's and the logs volume."""
+    r = compose("exec", "-T", service, "sh", "-c",
+                "ls -1 /data/gs 2>/dev/null; echo ---; ls -1 /data/logs", timeout=60,
+                check=False)
     gs, _, logs = (r.stdout or "").partition("---")
     return {"gs": gs.split(), "logs": logs.split()}
+
+
+def hosts_for(args, engine: Engine, seed: int, out: Path, gs_port: int) -> list[Compose]:
+    """The compose projects to bring up, in order: docker-compose.yml's one (topology single),
+    or the vehicle's and then the ground's (field: either may start first; the vehicle does)."""
+    router = ["deploy/compose/router-sar.yml"] if args.router == "sar" else []
+    common = {"SAR_SEED": str(seed), "SAR_SPEED": str(args.speed_ceiling), "SAR_IMAGE": IMAGE,
+              "SAR_VEHICLES": "1", "SAR_ENV_FILE": str(out / "smoke.env"),
+              "GS_PORT": str(gs_port)}
+    from sar_app.launcher import free_port
+    if args.topology == "single":
+        return [Compose(engine, ["docker-compose.yml", *router],
+                        {**common, "COMPOSE_PROFILES": "sim", "ZENOH_PORT": str(free_port())})]
+    radio = ["deploy/compose/radio.yml"]
+    field = {**common, "SAR_IDENTITIES_DIR": "../identities",
+             "SAR_RADIO_NETWORK": RADIO_NETWORK}
+    vehicle = Compose(engine, ["deploy/compose/vehicle.yml", *router, *radio],
+                      {**field, "COMPOSE_PROFILES": "sim", "SAR_VEHICLE_ID": "v0",
+                       "SAR_RADIO_ALIAS": "router-v0",
+                       "GROUND_ROUTER": "tcp/router-ground:7447"}, f"{PROJECT}-vehicle")
+    # the ground router's published port on loopback only (the vehicles come over the radio
+    # network here)
+    ground = Compose(engine, ["deploy/compose/ground.yml", *router, *radio],
+                     {**field, "SAR_RADIO_ALIAS": "router-ground", "ZENOH_BIND": "127.0.0.1",
+                      "ZENOH_PORT": str(free_port())}, f"{PROJECT}-ground")
+    return [vehicle, ground]
 
 
 # --------------------------------------------------------------------------- the bench
@@ -467,12 +505,14 @@ def run_compose(args, cfg) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     area = demo_area(args)
     seed = int(cfg.run.seed)
-    fig: dict = {"seed": seed, "area_m": list(area), "router": args.router}
+    fig: dict = {"seed": seed, "area_m": list(area), "router": args.router,
+                 "topology": args.topology}
     reference = None if args.no_reference else reference_run(seed, area, out, args.timeout)
     engine = Engine.detect(args.engine, out)
     fig["engine"] = engine.name
     ticker = None
-    compose = None
+    hosts: list[Compose] = []
+    radio = False
     try:
         t0 = time.monotonic()
         build_args = ensure_bases(engine, args.base)
@@ -494,26 +534,28 @@ def run_compose(args, cfg) -> dict:
             # the containers run as the image's user: it must read its own bundle
             sh(["chown", "-R", f"{CONTAINER_UID}", "deploy/identities"])
         (out / "smoke.env").write_text(env_lines(world_settings(seed, area)))
-        gs_port, zenoh_port = free_port(), free_port()
-        files = ["docker-compose.yml"] + (["deploy/compose/router-sar.yml"]
-                                          if args.router == "sar" else [])
-        compose = Compose(engine, files, {
-            "COMPOSE_PROFILES": "sim", "SAR_VEHICLES": "1", "SAR_SEED": str(seed),
-            "SAR_SPEED": str(args.speed_ceiling), "SAR_IMAGE": IMAGE,
-            "GS_PORT": str(gs_port), "ZENOH_PORT": str(zenoh_port),
-            "SAR_ENV_FILE": str(out / "smoke.env")})
-        compose("down", "-v", "--remove-orphans", check=False, timeout=300)
+        gs_port = free_port()
+        hosts = hosts_for(args, engine, seed, out, gs_port)
+        for h in hosts:
+            h("down", "-v", "--remove-orphans", check=False, timeout=300)
+        if args.topology == "field":
+            engine.run("network", "rm", "-f", RADIO_NETWORK, check=False, timeout=60)
+            engine.run("network", "create", RADIO_NETWORK, timeout=60)
+            radio = True
         if not engine.runs_healthchecks():
-            ticker = HealthTicker(engine)
+            ticker = HealthTicker(engine, [h.project for h in hosts])
             ticker.thread.start()
         t0 = time.monotonic()
-        say("compose up")
-        ps = up_and_wait_healthy(compose, engine, args.healthy_timeout)
+        containers = []
+        for h in hosts:
+            say(f"compose up ({h.project})")
+            containers += [f"{h.project}/{c['Service']}"
+                           for c in up_and_wait_healthy(h, engine, args.healthy_timeout)]
         fig["up_to_healthy_s"] = round(time.monotonic() - t0, 1)
         if ticker is not None:
             ticker.all_healthy.set()
-        fig["containers"] = sorted(c["Service"] for c in ps)
-        say(f"{len(ps)} containers healthy in {fig['up_to_healthy_s']} s")
+        fig["containers"] = sorted(containers)
+        say(f"{len(containers)} containers healthy in {fig['up_to_healthy_s']} s")
         persons, mission_s, record = fly_mission(
             f"https://127.0.0.1:{gs_port}", str(REPO / "deploy" / "certs" / "ca.pem"), token,
             area, args.timeout)
@@ -522,36 +564,45 @@ def run_compose(args, cfg) -> dict:
         fig["persons_reported"] = len(persons)
         if reference is not None:
             fig["persons"] = match_persons(reference, persons, MATCH_RADIUS_M)
-        vols = volume_contents(compose)
+        ground, vehicle = hosts[-1], hosts[0]
+        vols = volume_contents(ground, "ground-station")
         fig["volumes"] = vols
         if "ground_station.sqlite3" not in vols["gs"]:
             raise _Failed(["ground-station"], f"no database on the gs volume: {vols['gs']}")
+        logs = set(vols["logs"]) | set(volume_contents(vehicle, "controller")["logs"])
+        fig["volumes"]["logs"] = sorted(logs)
         missing = [s for s in ("controller-v0.log", "detector-v0.log", "executor-v0.log",
-                               "sim-v0.log", "ground_station-fleet.log")
-                   if s not in vols["logs"]]
+                               "sim-v0.log", "ground_station-fleet.log",
+                               "coordinator-fleet.log") if s not in logs]
         if missing:
-            raise _Failed(["ground-station"], f"logs volume lacks {missing}: {vols['logs']}")
-        if reference is not None and not fig["persons"]["same_as_demo"]:
+            raise _Failed(["ground-station"], f"the logs volumes lack {missing}: {sorted(logs)}")
+        # the main deployment must fly the demo's flight; the field one runs on the wall clock
+        # (its flight may differ from the lockstep demo's), so its persons are reported only
+        if reference is not None and args.topology == "single" and \
+                not fig["persons"]["same_as_demo"]:
             raise _Failed(["detector", "executor"], f"persons differ from sar demo: "
                           f"{fig['persons']}")
     except _Failed as exc:
-        if compose is not None:
-            compose.dump_logs(exc.services)
+        for h in hosts:
+            h.dump_logs(exc.services)
         raise RuntimeError(str(exc)) from None
     finally:
         if ticker is not None:
             ticker.stop.set()
-        if compose is not None and not args.keep:
+        if hosts and not args.keep:
             t0 = time.monotonic()
-            compose("down", "-v", "--remove-orphans", "-t", "15", check=False, timeout=300)
+            for h in reversed(hosts):
+                h("down", "-v", "--remove-orphans", "-t", "15", check=False, timeout=300)
             fig["down_s"] = round(time.monotonic() - t0, 1)
+            if radio:
+                engine.run("network", "rm", "-f", RADIO_NETWORK, check=False, timeout=60)
         engine.close()
     return fig
 
 
 def format_compose(f: dict) -> str:
     p = f.get("persons") or {}
-    return (f"{f['engine']}, base {f['base']}: base images {f['base_s']} s, build "
+    return (f"{f['engine']}, {f['topology']} topology, base {f['base']}: base images {f['base_s']} s, build "
             f"{f['build_s']} s, image {f['image_bytes'] / 1e9:.2f} GB; "
             f"{len(f['containers'])} containers healthy {f['up_to_healthy_s']} s after up; "
             f"mission {f['mission_s']} s ({f['mission']['state']}); persons found "
@@ -572,6 +623,10 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--base", choices=["auto", "hub", "debian"], default="auto",
                    help="base images: Docker Hub's, or made from Debian packages (auto: Debian "
                         "when python:3.11-slim cannot be pulled)")
+    p.add_argument("--topology", choices=["single", "field"], default="single",
+                   help="single: docker-compose.yml (one host); field: deploy/compose/"
+                        "vehicle.yml and ground.yml as two hosts' projects, their routers "
+                        "linked over a network of their own (wall clock, thinned downlink)")
     p.add_argument("--router", choices=["sar", "zenohd"], default="sar",
                    help="the router: `sar router` from the project's image "
                         "(deploy/compose/router-sar.yml) or the eclipse/zenoh image")
