@@ -14,7 +14,7 @@ from services.shared.planning.config import PlannerConfig
 from services.planner.coverage import CoverageGrid
 from services.shared.planning.fleet import reassign_lanes
 from services.planner.mission import MissionInputs, MissionManager, State
-from services.shared.planning.patterns import NoFlyRouter
+from services.shared.planning.no_fly import NoFlyRouter
 from services.shared.planning.mission_plans import parse_mission, plan_vehicles
 from services.shared.planning.trajectory import attitude_from_reference
 

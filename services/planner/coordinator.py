@@ -42,8 +42,9 @@ from services.shared.planning.mission_plans import (geodetic_offset, parse_missi
 from services.shared.planning.areas import GeoPoint
 from services.shared.planning.camera import Camera
 from services.shared.planning.config import PlannerConfig
-from services.shared.planning.patterns import NoFlyRouter, SearchPath
+from services.shared.planning.no_fly import NoFlyRouter
 from services.shared.planning.plan import slice_lanes
+from services.shared.planning.search_path import SearchPath
 
 COMMANDS = ("load", "start", "review", "pause", "resume", "abort", "rtl", "land")
 ALIASES = {"hold": "pause"}

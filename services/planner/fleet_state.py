@@ -11,7 +11,8 @@ from services.common.messages import MissionCommandMsg, MissionStatusMsg
 from services.planner.actions import ReportedPerson
 from services.planner.coverage import CoverageGrid
 from services.shared.planning.mission_plans import ParsedMission
-from services.shared.planning.patterns import NoFlyRouter, SearchPath
+from services.shared.planning.no_fly import NoFlyRouter
+from services.shared.planning.search_path import SearchPath
 
 
 @dataclass

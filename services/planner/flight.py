@@ -16,7 +16,7 @@ from services.planner.autopilot import ArmSequence, LandSequence
 from services.planner.coverage import CoverageGrid
 from services.planner.mission import MissionManager, State
 from services.shared.planning.mission_plans import ParsedMission
-from services.shared.planning.patterns import NoFlyRouter
+from services.shared.planning.no_fly import NoFlyRouter
 
 # States in which a vehicle can take over another's lanes.
 TAKERS = {State.TAKEOFF, State.TRANSIT, State.SEARCH, State.RESUME, State.INSPECT, State.HOLD}

@@ -25,8 +25,8 @@ from services.common.camera_trigger import CameraTrigger
 from services.common.flight import Reference, VehicleState
 from services.planner.coverage import CoverageGrid
 from services.shared.planning.energy import BudgetMonitor
-from services.shared.planning.patterns import SearchPath
 from services.shared.planning.plan import MissionPlan, route_legs, search_yaw
+from services.shared.planning.search_path import SearchPath
 from services.shared.planning.trajectory import Leg, Trajectory
 
 

@@ -16,7 +16,8 @@ from services.planner.mission import GROUND, MissionManager, State
 from services.shared.planning.camera import Camera
 from services.shared.planning.fleet import join_paths
 from services.shared.planning.mission_plans import geodetic_offset, parse_mission, plan_vehicles
-from services.shared.planning.patterns import NoFlyRouter, SearchPath
+from services.shared.planning.no_fly import NoFlyRouter
+from services.shared.planning.search_path import SearchPath
 
 
 class FlightOrders:

@@ -8,7 +8,7 @@ from services.common.messages import CommandAckMsg, MissionCommandMsg
 from services.planner.actions import Actions, ReportedPerson, VehicleView
 from services.planner.autopilot import ArmSequence
 from services.planner.mission import State
-from services.shared.planning.patterns import SearchPath
+from services.shared.planning.search_path import SearchPath
 
 
 class SavedFlight:

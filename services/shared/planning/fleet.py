@@ -17,8 +17,9 @@ from shapely.affinity import rotate
 
 from services.shared.planning.areas import SearchArea, as_polygons
 from services.shared.planning.config import PlannerConfig
-from services.shared.planning.patterns import NoFlyRouter, SearchPath
+from services.shared.planning.no_fly import NoFlyRouter
 from services.shared.planning.plan import MissionPlan, build_plan, check_altitude, lane_spacing
+from services.shared.planning.search_path import SearchPath
 
 
 @dataclass

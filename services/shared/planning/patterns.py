@@ -8,195 +8,25 @@
 - expanding_square: IAMSAR expanding square search from the area's centre (datum): legs of
   1, 1, 2, 2, 3, 3 ... spacings, turning 90 deg, until the square covers the area.
 
-Every connection that would cross a no-fly zone (plus margin) is replaced by the shortest path
-around it (visibility graph over the grown zones' vertices), so no leg ever enters one.
+Each is a SearchPath (search_path.py); every connection that would cross a no-fly zone (plus
+margin) is replaced by the shortest path around it (no_fly.NoFlyRouter), so no leg ever enters
+one.
 """
 from __future__ import annotations
 
-import heapq
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
-from shapely import LineString, Point, Polygon
+from shapely import LineString
 from shapely.affinity import rotate
 from shapely.prepared import prep
 
 from services.shared.planning.areas import SearchArea, as_polygons
+from services.shared.planning.no_fly import NoFlyRouter
+from services.shared.planning.search_path import SearchPath
 
-TURN_THRESHOLD_DEG = 20.0  # a heading change above this counts as a turn
 PATTERNS = ("parallel", "spiral", "expanding_square")
-
-
-@dataclass
-class SearchPath:
-    """waypoints (N, 2) ENU [m]; lane_of_leg[i] = lane id of the leg waypoints[i] ->
-    waypoints[i+1] (-1 for turns, connectors and detours)."""
-    pattern: str
-    waypoints: np.ndarray
-    lane_of_leg: list[int]
-    spacing_m: float
-    grid_angle_deg: float | None = None
-    meta: dict = field(default_factory=dict)
-
-    @property
-    def length_m(self) -> float:
-        return polyline_length(self.waypoints)
-
-    @property
-    def turns(self) -> int:
-        return count_turns(self.waypoints)
-
-    @property
-    def lane_count(self) -> int:
-        return len({i for i in self.lane_of_leg if i >= 0})
-
-    def lanes(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        out = {}
-        for i, lane in enumerate(self.lane_of_leg):
-            if lane >= 0:
-                a = out.get(lane, (self.waypoints[i], None))[0]
-                out[lane] = (a, self.waypoints[i + 1])
-        return out
-
-    def as_linestring(self) -> LineString:
-        return LineString(self.waypoints)
-
-    def to_dict(self) -> dict:
-        """The path as plain data (an order to an executor, its saved state)."""
-        return {"pattern": self.pattern, "waypoints": np.asarray(self.waypoints, float).tolist(),
-                "lane_of_leg": [int(x) for x in self.lane_of_leg], "spacing_m": self.spacing_m,
-                "grid_angle_deg": self.grid_angle_deg}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "SearchPath":
-        """The inverse of to_dict; malformed data raises ValueError naming the problem."""
-        try:
-            wps = np.asarray(d["waypoints"], float)
-            legs = [int(x) for x in d["lane_of_leg"]]
-            spacing = float(d["spacing_m"])
-            angle = d.get("grid_angle_deg")
-            path = cls(str(d.get("pattern", "parallel")), wps, legs, spacing,
-                       None if angle is None else float(angle))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"bad search path: {exc!r}") from None
-        if wps.ndim != 2 or wps.shape[1] != 2 or len(wps) != len(legs) + 1 or not legs \
-                or not np.all(np.isfinite(wps)):
-            raise ValueError("bad search path: needs (N, 2) finite waypoints and N - 1 legs")
-        return path
-
-
-def polyline_length(pts) -> float:
-    pts = np.asarray(pts, float)
-    return float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))) if len(pts) > 1 else 0.0
-
-
-def count_turns(pts, threshold_deg: float = TURN_THRESHOLD_DEG) -> int:
-    pts = _dedupe(np.asarray(pts, float))
-    if len(pts) < 3:
-        return 0
-    d = np.diff(pts, axis=0)
-    h = np.arctan2(d[:, 1], d[:, 0])
-    dh = np.abs(np.angle(np.exp(1j * np.diff(h))))
-    return int(np.sum(dh > math.radians(threshold_deg)))
-
-
-def _dedupe(pts: np.ndarray, tol: float = 1e-6) -> np.ndarray:
-    if len(pts) == 0:
-        return pts
-    keep = [0]
-    for i in range(1, len(pts)):
-        if np.linalg.norm(pts[i] - pts[keep[-1]]) > tol:
-            keep.append(i)
-    return pts[keep]
-
-
-# --- no-fly routing -----------------------------------------------------------------------------
-class NoFlyRouter:
-    """Shortest obstacle-free connections around no-fly zones grown by `margin_m`.
-
-    A leg is clear when it does not meet the zones grown by slightly less than the margin (so
-    lane ends lying exactly on the margin are fine); detours run through vertices of the zones
-    grown by slightly more, so they keep the whole margin."""
-
-    def __init__(self, no_fly_zones: list[Polygon], margin_m: float):
-        self.zones = [z for z in no_fly_zones if not z.is_empty]
-        self.margin = margin_m
-        if not self.zones:
-            self.forbidden = Polygon()
-            self._check = None
-            self.nodes = np.zeros((0, 2))
-            return
-        union = shapely.union_all(self.zones)
-        self.forbidden = union.buffer(margin_m) if margin_m > 0 else union
-        shrink = min(0.1, 0.5 * margin_m) if margin_m > 0 else 0.0
-        check = union.buffer(margin_m - shrink) if margin_m > 0 else union.buffer(-0.01)
-        self._check = prep(check)
-        grow = union.buffer(margin_m + max(0.15, 0.05 * margin_m), quad_segs=4)
-        nodes = []
-        for poly in as_polygons(grow):
-            for ring in [poly.exterior, *poly.interiors]:
-                nodes.extend(list(ring.coords)[:-1])
-        nodes = np.array(nodes) if nodes else np.zeros((0, 2))
-        keep = [not self._check.contains(Point(p)) for p in nodes]
-        self.nodes = nodes[np.array(keep, bool)] if len(nodes) else nodes
-
-    def blocked(self, a, b) -> bool:
-        if self._check is None:
-            return False
-        if np.allclose(a, b):
-            return self._check.contains(Point(a))
-        return self._check.intersects(LineString([a, b]))
-
-    def inside(self, p) -> bool:
-        return self._check is not None and self._check.contains(Point(p))
-
-    def route(self, a, b) -> list[np.ndarray]:
-        """[a, ..., b] avoiding the zones (Dijkstra over the visibility graph)."""
-        a, b = np.asarray(a, float), np.asarray(b, float)
-        if not self.blocked(a, b):
-            return [a, b]
-        pts = [a, b, *self.nodes]
-        n = len(pts)
-        dist = [math.inf] * n
-        prev = [-1] * n
-        dist[0] = 0.0
-        heap = [(0.0, 0)]
-        done = [False] * n
-        while heap:
-            d, i = heapq.heappop(heap)
-            if done[i]:
-                continue
-            done[i] = True
-            if i == 1:
-                break
-            for j in range(1, n):
-                if done[j]:
-                    continue
-                nd = d + float(np.linalg.norm(pts[j] - pts[i]))
-                if nd < dist[j] and not self.blocked(pts[i], pts[j]):
-                    dist[j] = nd
-                    prev[j] = i
-                    heapq.heappush(heap, (nd, j))
-        if not math.isfinite(dist[1]):
-            raise ValueError("no path around the no-fly zones between "
-                             f"({a[0]:.1f}, {a[1]:.1f}) and ({b[0]:.1f}, {b[1]:.1f})")
-        path, i = [], 1
-        while i != -1:
-            path.append(pts[i])
-            i = prev[i]
-        return path[::-1]
-
-    def clean_polyline(self, pts) -> list[np.ndarray]:
-        """Drop points inside the zones and route every leg around them."""
-        pts = [np.asarray(p, float) for p in pts if not self.inside(p)]
-        if not pts:
-            return []
-        out = [pts[0]]
-        for p in pts[1:]:
-            out.extend(self.route(out[-1], p)[1:])
-        return out
 
 
 # --- parallel track -------------------------------------------------------------------------------

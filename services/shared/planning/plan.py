@@ -13,7 +13,9 @@ from services.shared.planning.areas import SearchArea
 from services.shared.planning.camera import Camera
 from services.shared.planning.config import PlannerConfig
 from services.shared.planning.energy import EnergyBudgetError, EnergyModel
-from services.shared.planning.patterns import NoFlyRouter, SearchPath, make_pattern
+from services.shared.planning.no_fly import NoFlyRouter
+from services.shared.planning.patterns import make_pattern
+from services.shared.planning.search_path import SearchPath
 from services.shared.planning.trajectory import Leg, Trajectory
 
 
