@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from services.detector.datasets import (ICG_PERSON_PX, DatasetError, load_sources, read_meta,
-                                        summary)
+from services.detector.datasets import ICG_PERSON_PX, load_sources, read_meta, summary
+from services.detector.real_frame import DatasetError
 
 REPO = Path(__file__).resolve().parents[1]
 ICG_DIR = Path(os.environ.get("SAR_ICG_DIR", REPO.parent / "data" / "icg"))

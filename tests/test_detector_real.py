@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from services.detector import augment
-from services.detector.datasets import (DatasetError, detect_format, load_sources, read_meta,
-                                        summary)
+from services.detector.datasets import load_sources, read_meta, summary
+from services.detector.label_formats import detect_format
+from services.detector.real_frame import DatasetError
 from services.detector.detect import Detection
 from services.detector.evaluate import altitude_band, detect_real, evaluate_real, score_real
 

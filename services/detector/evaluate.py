@@ -237,7 +237,7 @@ def by_person_size(results: list[dict], threshold: float) -> dict:
 
 
 def detect_real(detector: PersonDetector, frames) -> list[dict]:
-    """Run the detector on real frames (services.detector.datasets.RealFrame) as the service
+    """Run the detector on real frames (services.detector.real_frame.RealFrame) as the service
     would (tiles sized from the GSD); per frame: scores, match result (1 TP / 0 FA / -1 ignored)
     and the frame's counts. The detector must have score_threshold <= AP_MIN_SCORE."""
     out = []

@@ -155,7 +155,8 @@ def calibration_batch(model: SSD, cfg, n_frames: int = CALIBRATION_FRAMES) -> np
 def _real_calibration_tiles(model: SSD, cfg) -> list[np.ndarray]:
     """4 tiles (the first with a person, then spread over the frame) of every k-th real
     train-split frame, up to CALIBRATION_REAL_FRAMES."""
-    from services.detector.datasets import DatasetError, load_sources
+    from services.detector.datasets import load_sources
+    from services.detector.real_frame import DatasetError
     from services.detector.tiling import cut_tiles, plan_tiles, tile_overlap_px
     root = Path(__file__).resolve().parents[2] / "data" / "real_aerial"
     if not root.is_dir():

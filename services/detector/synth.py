@@ -115,7 +115,7 @@ def render_frames(seed: int, terrain: str, altitudes, per_altitude: int,
                   real_ground=()) -> list[LabelledFrame]:
     """Frames of one scene: `per_altitude` views at each altitude, centred on random points of
     the scatter area (heading uniform, roll/pitch up to ~6 deg, random body rates).
-    `real_ground` (datasets.RealFrame of person-free ground): each view is drawn over a random
+    `real_ground` (real_frame.RealFrame of person-free ground): each view is drawn over a random
     crop of one of them instead of the world's ground, from the height that gives the sim
     camera the photo's GSD (the altitudes are then not used), so the persons and the world's
     bushes and rocks sit on real ground at its real sharpness, and the camera's blur and noise

@@ -158,7 +158,7 @@ def build_tiles(model: SSD, det_cfg: DetectorConfig, n_frames: int, k: int, seed
     """Render n_frames training frames (and clutter_frames hard-negative frames), tile them as
     the service does, match anchors, and cache the frozen prefix's features. `augment_p`: each
     photometric / sensor transform of services.detector.augment is applied to a tile with this
-    probability. `real_frames` (datasets.RealFrame, the real *train* split): labelled ones are
+    probability. `real_frames` (real_frame.RealFrame, the real *train* split): labelled ones are
     tiled from their GSD the same way, each `real_repeat` times with its own scale jitter and
     augmentation; person-free ones (a `negatives` source) are mined for hard negatives, and
     `ground_frames` more training frames are rendered over crops of them (synth.render_frames
