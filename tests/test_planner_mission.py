@@ -11,7 +11,8 @@ import pytest
 from services.common.flight import VehicleState
 from services.shared.planning.areas import SearchArea
 from services.shared.planning.config import PlannerConfig
-from services.planner.mission import COMMANDS, MissionInputs, MissionManager, State
+from services.planner.mission import MissionManager
+from services.planner.mission_types import COMMANDS, MissionInputs, State
 from services.shared.planning.plan import build_plan
 from services.shared.planning.trajectory import attitude_from_reference
 

@@ -13,7 +13,8 @@ from services.common.flight import VehicleState
 from services.shared.planning.config import PlannerConfig
 from services.planner.coverage import CoverageGrid
 from services.shared.planning.fleet import reassign_lanes
-from services.planner.mission import MissionInputs, MissionManager, State
+from services.planner.mission import MissionManager
+from services.planner.mission_types import MissionInputs, State
 from services.shared.planning.no_fly import NoFlyRouter
 from services.shared.planning.mission_plans import parse_mission, plan_vehicles
 from services.shared.planning.trajectory import attitude_from_reference

@@ -43,7 +43,7 @@ from services.planner.actions import (Actions, AutopilotRequest, EventOut, NO_VI
                                       VehicleView)
 from services.planner.autopilot import Request, new_command_id
 from services.planner.flight import Flight, GroundLink
-from services.planner.mission import COMMANDS, GROUND, MissionInputs, State
+from services.planner.mission_types import COMMANDS, GROUND, MissionInputs, State
 from services.planner.orders import FlightOrders
 from services.planner.recovery import FlightRecovery
 from services.planner.saved_flight import SavedFlight

@@ -14,7 +14,8 @@ import numpy as np
 from services.planner.actions import ReportedPerson
 from services.planner.autopilot import ArmSequence, LandSequence
 from services.planner.coverage import CoverageGrid
-from services.planner.mission import MissionManager, State
+from services.planner.mission import MissionManager
+from services.planner.mission_types import State
 from services.shared.planning.mission_plans import ParsedMission
 from services.shared.planning.no_fly import NoFlyRouter
 

@@ -12,99 +12,37 @@ An invalid command in the current state is rejected with a reason (CommandResult
 
 `tick(t, vehicle_state, inputs)` returns a MissionOutput with the Reference to fly (None on the
 ground), progress (lanes done, area covered, time and energy left), transitions, reports.
+The states and records are in mission_types.py, the references each state flies in
+mission_routes.py, the fleet's and the executor's hand-overs in mission_handover.py.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from enum import Enum
 
 import numpy as np
 
 from services.common.camera_trigger import CameraTrigger
 from services.common.flight import Reference, VehicleState
 from services.planner.coverage import CoverageGrid
+from services.planner.mission_handover import MissionHandover
+from services.planner.mission_routes import inspection, land_here, return_home, to_search
+from services.planner.mission_types import (COMMANDS, GROUND, INTERRUPTIBLE, CommandResult,
+                                            MissionInputs, MissionOutput, Progress, State)
 from services.shared.planning.energy import BudgetMonitor
-from services.shared.planning.plan import MissionPlan, route_legs, search_yaw
+from services.shared.planning.plan import MissionPlan, search_yaw
 from services.shared.planning.search_path import SearchPath
-from services.shared.planning.trajectory import Leg, Trajectory
+from services.shared.planning.trajectory import Trajectory
 
 
 # the energy reserve against the cost of the way home, every this many sim seconds
 ENERGY_CHECK_S = 0.5
 
-
-class State(str, Enum):
-    IDLE = "IDLE"
-    PREFLIGHT = "PREFLIGHT"
-    TAKEOFF = "TAKEOFF"
-    TRANSIT = "TRANSIT"
-    SEARCH = "SEARCH"
-    INSPECT = "INSPECT"
-    RESUME = "RESUME"
-    RTL = "RTL"
-    LAND = "LAND"
-    HOLD = "HOLD"
-    DONE = "DONE"
-
-
-COMMANDS = ("start", "pause", "resume", "abort", "rtl", "land")
-GROUND = {State.IDLE, State.PREFLIGHT, State.DONE}
-# Airborne states an operator may interrupt (LAND is committed, RTL only by land/pause).
-INTERRUPTIBLE = {State.TAKEOFF, State.TRANSIT, State.SEARCH, State.INSPECT, State.RESUME,
-                 State.HOLD}
 _KIND_STATE = {"takeoff": State.TAKEOFF, "transit": State.TRANSIT, "search": State.SEARCH,
                "turn": State.SEARCH, "resume": State.RESUME, "return": State.RTL,
                "land": State.LAND, "inspect": State.INSPECT, "hover": State.HOLD}
 
 
-@dataclass
-class MissionInputs:
-    """What the adapter feeds each tick. Readiness flags are sticky (None = no news) within a
-    mission; `start` clears them, so PREFLIGHT waits for fresh reports."""
-    autopilot_ready: bool | None = None
-    services_ready: bool | None = None
-    person_xy: tuple[float, float] | None = None  # a confirmed person's estimated ENU position
-    commands: list[str] = field(default_factory=list)
-    battery_remaining_wh: float | None = None
-
-
-@dataclass
-class CommandResult:
-    command: str
-    accepted: bool
-    reason: str
-    state_before: State
-    state_after: State
-
-
-@dataclass
-class Progress:
-    state: State
-    lanes_done: int
-    lanes_total: int
-    area_covered: float       # fraction of the region imaged at the required GSD
-    covered_m2: float
-    time_left_s: float        # on the current reference (ends landed, except HOLD/INSPECT)
-    energy_used_wh: float
-    energy_left_wh: float     # above the reserve
-
-
-@dataclass
-class MissionOutput:
-    t: float
-    state: State
-    reference: Reference | None
-    progress: Progress
-    command_results: list[CommandResult] = field(default_factory=list)
-    transitions: list[tuple[State, State, str]] = field(default_factory=list)
-    reports: list[dict] = field(default_factory=list)
-    # the camera trigger this state wants: ("distance", m) | ("interval", s) | ("off", 0)
-    camera: tuple[str, float] = ("off", 0.0)
-    shot: bool = False        # the trigger (as the autopilot runs it) fired on this tick
-
-
-class MissionManager:
+class MissionManager(MissionHandover):
     def __init__(self, plan: MissionPlan):
         self.plan = plan
         self.cfg = plan.config
@@ -362,125 +300,6 @@ class MissionManager:
                         self.monitor.used_wh,
                         self.monitor.remaining_wh - self.monitor.model.reserve_wh)
 
-    # --- multi-vehicle ---------------------------------------------------------------------------
-    def remaining_search(self) -> SearchPath | None:
-        """What this vehicle has still to search, from where its reference is now (the whole
-        planned search before take-off; None when nothing is left). Changes nothing."""
-        if self.state in (State.IDLE, State.PREFLIGHT) and self.search_rem is None \
-                and not self.lanes_done:
-            return self.plan.search
-        rem = self._search_from_here()
-        if rem is None or not any(ln >= 0 and ln not in self.lanes_done
-                                  for ln in rem.lane_of_leg):
-            return None
-        return rem
-
-    def _lane_yaws(self, search: SearchPath) -> dict[int, float]:
-        """Grid-axis yaw of each lane not along this vehicle's own grid axis (yaw_mode grid)."""
-        if self.yaw is None:
-            return {}
-        out = {}
-        for i, ln in enumerate(search.lane_of_leg):
-            d = search.waypoints[i + 1] - search.waypoints[i]
-            if ln < 0 or math.hypot(d[0], d[1]) < 1e-6:
-                continue
-            axis = math.atan2(d[1], d[0]) % math.pi
-            off = abs((axis - self.yaw + math.pi / 2) % math.pi - math.pi / 2)
-            if off > math.radians(5.0):
-                out[ln] = axis
-        return out
-
-    def replace_search(self, search: SearchPath | None, reason: str) -> bool:
-        """Fly `search` (e.g. its own unflown lanes joined with a lost vehicle's, from
-        fleet.reassign_lanes) instead of what was left of the own search; None drops the rest
-        of the search (its lanes went to other vehicles). Returns False, changing nothing, when
-        the vehicle cannot take it: on the ground, landing, or its mission was aborted."""
-        s = self.state
-        if s in GROUND or s == State.LAND or self.aborted:
-            return False
-        if search is None:
-            if s in (State.HOLD, State.INSPECT):
-                self.search_rem = None
-            elif self.search_rem is not None:
-                self._leave_search()
-                self.search_rem = None
-                if s in (State.TAKEOFF, State.TRANSIT, State.SEARCH, State.RESUME):
-                    self._start_rtl(reason)
-            self.lanes_total = len(self.lanes_done)
-            return True
-        if not search.lane_of_leg or len(search.waypoints) != len(search.lane_of_leg) + 1:
-            raise ValueError("replace_search: a search path needs one more waypoint than legs")
-        self.lanes_total = len(self.lanes_done | {ln for ln in search.lane_of_leg if ln >= 0})
-        self.lane_yaw = self._lane_yaws(search)
-        if s in (State.HOLD, State.INSPECT):
-            # Taken up when the pause or the inspection ends.
-            self.search_rem = search
-            if s == State.HOLD and self.paused_from == State.RTL:
-                self.paused_from = State.RESUME
-            return True
-        self.search_rem = search
-        if s in (State.TAKEOFF, State.TRANSIT):
-            self._start_to_search(State.TRANSIT, reason, first_kind="transit")
-        else:  # SEARCH, RESUME, or RTL after finishing its own part
-            self._start_to_search(State.RESUME, reason)
-        return True
-
-    def delay(self, dt: float) -> None:
-        """Shift the current reference dt seconds later: the vehicle stalled (its state stopped
-        coming) and must go on from where it was, not from where the clock got to."""
-        if math.isfinite(dt) and dt > 0:
-            self.offset += dt
-
-    def return_from(self, pos, reason: str) -> bool:
-        """Fly home from `pos` (ENU), dropping the rest of the search: for a vehicle whose
-        reference went stale (lost and back). False on the ground."""
-        if self.state in GROUND:
-            return False
-        p = np.asarray(pos, float)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
-            raise ValueError(f"return_from: position must be a finite (x, y, z), got {pos!r}")
-        self.last_ref = Reference(t=self.t, pos=p.copy(), yaw=self._yaw())
-        self.search_rem = None
-        self.aborted = True  # its lanes went to others: it cannot resume them
-        self._start_rtl(reason)
-        return True
-
-    def continue_from(self, t: float, pos, lanes_done, search: SearchPath | None,
-                      reason: str) -> None:
-        """Take over a flight in progress (the executor restarted in the air): from `pos`
-        (ENU) fly what is left of `search` (None: nothing, home), the lanes in `lanes_done`
-        already flown."""
-        p = np.asarray(pos, float)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
-            raise ValueError(f"continue_from: position must be a finite (x, y, z), got {pos!r}")
-        self.t = float(t)
-        self.last_ref = Reference(t=self.t, pos=p.copy(), yaw=self._yaw())
-        self.lanes_done = {int(x) for x in lanes_done}
-        self.autopilot_ready = self.services_ready = True
-        self.search_rem = search
-        if search is not None:
-            self.lanes_total = len(self.lanes_done | {ln for ln in search.lane_of_leg if ln >= 0})
-            self.lane_yaw = self._lane_yaws(search)
-        if self._search_left():
-            self._start_to_search(State.RESUME, reason)
-        else:
-            self.search_rem = None
-            self._start_rtl(reason)
-
-    def hold_at(self, pos) -> bool:
-        """Re-anchor a HOLD at `pos` (ENU): the autopilot's failsafe landed the vehicle while the
-        mission held, so a later resume must start from where it is, not from the air. False
-        unless holding."""
-        if self.state != State.HOLD:
-            return False
-        p = np.asarray(pos, float)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
-            raise ValueError(f"hold_at: position must be a finite (x, y, z), got {pos!r}")
-        self.last_ref = Reference(t=self.t, pos=p.copy(), yaw=self._yaw())
-        self._set_traj(Trajectory.through(p[None, :], [], self.cfg.limits, t0=0.0,
-                                          initial_yaw=self._yaw()))
-        return True
-
     # --- helpers ----------------------------------------------------------------------------------
     def _go(self, new: State, reason: str) -> None:
         if new != self.state:
@@ -540,86 +359,24 @@ class MissionManager:
         self.search_rem = self._search_from_here()
 
     def _start_to_search(self, state: State, reason: str, first_kind: str = "resume") -> None:
-        pts, legs = route_legs(self.cfg, self.plan.router, self._here(), self.search_rem,
-                               self.alt, self.plan.home_xy, takeoff=False, yaw=self.yaw)
-        k0 = next(i for i, lg in enumerate(legs) if lg.kind in ("search", "turn"))
-        for lg in legs[:k0]:
-            lg.kind = first_kind
-        if self.lane_yaw:
-            # Lanes taken over from another vehicle keep their own grid axis (the landscape
-            # image stays across track); a turn takes the yaw of the lane after it.
-            nxt = None
-            for i in range(len(self.search_rem.lane_of_leg) - 1, -1, -1):
-                ln = self.search_rem.lane_of_leg[i]
-                if ln >= 0:
-                    nxt = ln
-                y = self.lane_yaw.get(nxt) if nxt is not None else None
-                if y is not None and k0 + i < len(legs):
-                    legs[k0 + i].yaw = y
-        self._set_traj(Trajectory.through(pts, legs, self.cfg.limits, initial_velocity=self._vel(),
-                                          initial_yaw=self._yaw()), k0)
+        traj, k0 = to_search(self.plan, self._here(), self.search_rem, self.alt, self.yaw,
+                             self.lane_yaw, first_kind, self._vel(), self._yaw())
+        self._set_traj(traj, k0)
         self._go(state, reason)
 
     def _start_rtl(self, reason: str) -> None:
-        here = self._here()
-        home = self.plan.home_xy
-        lim = self.cfg.limits
-        pts = [here]
-        legs = []
-        if here[2] < self.alt - 0.5:
-            pts.append(np.array([here[0], here[1], self.alt]))
-            legs.append(Leg("return", -1, lim.transit_speed_mps, lim.climb_speed_mps, self.yaw))
-        z = max(here[2], self.alt) if len(pts) > 1 else here[2]
-        for p in self.plan.router.route(pts[-1][:2], home)[1:]:
-            pts.append(np.array([p[0], p[1], z]))
-            legs.append(Leg("return", -1, lim.transit_speed_mps, lim.climb_speed_mps, self.yaw))
-        pts.append(np.array([home[0], home[1], 0.0]))
-        legs.append(Leg("land", -1, lim.transit_speed_mps, lim.descent_speed_mps, self.yaw))
-        self._set_traj(Trajectory.through(np.array(pts), legs, lim, initial_velocity=self._vel(),
-                                          initial_yaw=self._yaw()))
+        self._set_traj(return_home(self.plan, self._here(), self.alt, self.yaw, self._vel(),
+                                   self._yaw()))
         self._go(State.RTL, reason)
 
     def _start_land(self, reason: str) -> None:
-        here = self._here()
-        lim = self.cfg.limits
-        self._set_traj(Trajectory.through(
-            np.array([here, [here[0], here[1], 0.0]]),
-            [Leg("land", -1, lim.transit_speed_mps, lim.descent_speed_mps, None)], lim,
-            initial_velocity=self._vel(), initial_yaw=self._yaw()))
+        self._set_traj(land_here(self._here(), self.cfg.limits, self._vel(), self._yaw()))
         self._go(State.LAND, reason)
 
     def _start_inspect(self, p: np.ndarray) -> None:
-        """Fly to the candidate, descend, look at it obliquely from inspect_views points around
-        it (config.py says why) and end over it."""
+        """Fly to the candidate and look at it from around it (mission_routes.inspection)."""
         self.inspect_xy = p
-        here = self._here()
-        lim = self.cfg.limits
-        ins = self.cfg.inspect_altitude_m
-        yaw = self._yaw()  # held throughout: the offsets then lie along the camera's axes
-        pts = [here]
-        target = self.plan.router.route(here[:2], p)
-        for q in target[1:]:
-            pts.append(np.array([q[0], q[1], here[2]]))
-        legs = [Leg("inspect", -1, lim.transit_speed_mps, lim.climb_speed_mps, yaw)
-                for _ in range(len(pts) - 1)]
-        pts.append(np.array([pts[-1][0], pts[-1][1], ins]))
-        legs.append(Leg("inspect", -1, lim.transit_speed_mps, lim.descent_speed_mps, yaw))
-        r, n = self.cfg.inspect_offset_m, self.cfg.inspect_views
-        views = [p + r * np.array([math.cos(yaw + 2 * math.pi * k / n),
-                                   math.sin(yaw + 2 * math.pi * k / n)])
-                 for k in range(n)] if r > 0 else []
-        if views:
-            # the views are searched too: a no-fly zone keeps its margin (the route avoids it)
-            views = [v for v in views if not self.plan.router.blocked(p, v)]
-        stops = [len(pts) - 1]
-        for v in views + ([p] if views else []):
-            pts.append(np.array([v[0], v[1], ins]))
-            legs.append(Leg("inspect", -1, lim.transit_speed_mps, lim.descent_speed_mps, yaw))
-            stops.append(len(pts) - 1)
-        dwell = self.cfg.inspect_hover_s / len(stops)
-        self._set_traj(Trajectory.through(np.array(pts), legs, lim,
-                                          initial_velocity=self._vel(), initial_yaw=yaw,
-                                          dwell_s={i: dwell for i in stops}))
+        self._set_traj(inspection(self.plan, self._here(), p, self._yaw(), self._vel()))
         self._go(State.INSPECT, "confirmed person")
 
     def _resume_from(self, prev: State | None) -> tuple[bool, str]:

@@ -12,7 +12,8 @@ from services.planner.actions import ReportedPerson
 from services.planner.autopilot import ArmSequence, Request, new_command_id
 from services.planner.coverage import CoverageGrid
 from services.planner.flight import Flight, assignment_starts, plan_digest
-from services.planner.mission import GROUND, MissionManager, State
+from services.planner.mission import MissionManager
+from services.planner.mission_types import GROUND, State
 from services.shared.planning.camera import Camera
 from services.shared.planning.fleet import join_paths
 from services.shared.planning.mission_plans import geodetic_offset, parse_mission, plan_vehicles

@@ -7,7 +7,7 @@ import numpy as np
 
 from services.planner.autopilot import ArmSequence, LandSequence, Request, new_command_id
 from services.planner.flight import TAKERS, Flight
-from services.planner.mission import GROUND, State
+from services.planner.mission_types import GROUND, State
 
 
 class FlightRecovery:

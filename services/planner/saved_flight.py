@@ -7,7 +7,7 @@ import numpy as np
 from services.common.messages import CommandAckMsg, MissionCommandMsg
 from services.planner.actions import Actions, ReportedPerson, VehicleView
 from services.planner.autopilot import ArmSequence
-from services.planner.mission import State
+from services.planner.mission_types import State
 from services.shared.planning.search_path import SearchPath
 
 
