@@ -84,18 +84,28 @@ def test_bad_config_is_a_clear_error_before_the_bench_runs(capsys, tmp_path):
 
 
 def test_every_bench_of_the_cli_shares_the_harness_flags():
-    """Every migrated bench has the one --json / --note / --record-dir; the four not yet on
-    the harness (the detector engineer's three, the page's) are named here until they move."""
-    not_yet = {"detector", "detector-latency", "detector-real", "detector-pool", "gs-page"}
+    """Every bench but `report` is on the harness: the one --json / --note / --record-dir,
+    and the harness's run of it (no bench of its own printing its JSON)."""
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     bench = next(a for a in sub.choices["bench"]._actions
                  if isinstance(a, argparse._SubParsersAction))
-    names = set(bench.choices) - {"report"} - not_yet
+    names = set(bench.choices) - {"report"}
     assert {"bus", "sim", "tracking", "control-rate", "distributed", "coverage", "mavlink",
-            "camera", "gs", "fleet", "mission"} <= names
+            "camera", "gs", "fleet", "mission", "detector", "detector-latency",
+            "detector-real", "detector-pool", "gs-page"} <= names
     for name in names:
-        dests = {a.dest for a in bench.choices[name]._actions}
+        p = bench.choices[name]
+        dests = {a.dest for a in p._actions}
         assert {"json", "note", "record_dir"} <= dests, name
+        json_flags = [a for a in p._actions if a.dest == "json"]
+        assert len(json_flags) == 1 and json_flags[0].help.startswith("print the result record")
+        assert p.get_default("func").__code__ is _harness_func_code(), name
+
+
+def _harness_func_code():
+    """The code of the func that harness.register sets (every registered bench shares it)."""
+    parser = _toy_parser(_toy_run)
+    return parser.parse_args(["bench", "toy"]).func.__code__
 
 
 def test_helpers():

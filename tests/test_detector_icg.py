@@ -1,6 +1,5 @@
 """The LabelMe loader and the ICG Semantic Drone Dataset's layout (a tiny clone the test writes),
 and, where a clone of the mirror is present (SAR_ICG_DIR, default ../data/icg), its real parts."""
-import json
 import os
 from pathlib import Path
 
@@ -72,14 +71,19 @@ def test_labelme_in_a_source_folder_and_its_errors(tmp_path):
         load_sources(tmp_path)
 
 
-def test_bench_detector_real_scores_an_icg_clone_by_part(tmp_path, capsys):
-    from sar_app.cli import main
+@pytest.mark.processes   # the bench's record takes its commit from `git`
+def test_bench_detector_real_scores_an_icg_clone_by_part(tmp_path, tmp_path_factory, capsys):
+    from sar_app.bench.detector_real import format_detector_real
+    from support.bench_record import bench_record
     _clone(tmp_path, [125, 455])          # one val frame, one test frame
-    assert main(["bench", "detector-real", "--data", str(tmp_path), "--only-data",
-                 "--weights", "finetuned", "--sim-scenes", "0", "--no-heridal", "--no-parity",
-                 "--val-threshold", "--json"]) == 0
-    out = json.loads(capsys.readouterr().out)
+    rec = bench_record(capsys, tmp_path_factory.mktemp("records"), "detector-real",
+                       "--data", str(tmp_path), "--only-data", "--weights", "finetuned",
+                       "--sim-scenes", "0", "--no-heridal", "--no-parity", "--val-threshold")
+    assert rec["args"]["val_threshold"] is True and rec["args"]["no_parity"] is True
+    out = rec["figures"]
     r = out["weights"]["finetuned"]
+    assert "int8_vs_float" not in r and "heridal" not in r
+    assert "icg" in format_detector_real(out)
     assert r["real"]["all"]["frames"] == 1 and r["real"]["all"]["persons"] == 2
     assert set(r["real"]["person_size"]["icg"]) <= {"0-24px", "24-48px", "48-96px", ">=96px"}
     assert sum(b["persons"] for b in r["real"]["person_size"]["icg"].values()) == 2

@@ -176,15 +176,29 @@ def test_augmentations_keep_geometry_and_change_appearance():
         augment.augment_tile(img.astype(np.float32), rng)
 
 
-def test_bench_detector_real_json(tmp_path, capsys):
-    from sar_app.cli import main
+@pytest.mark.processes   # the bench's record takes its commit from `git`
+def test_bench_detector_real_record(tmp_path, tmp_path_factory, capsys):
+    from sar_app.bench.detector_real import format_detector_real
+    from support.bench_record import bench_record
     _voc(tmp_path)
     (tmp_path / "source.toml").write_text('person_classes = ["person", "human"]\ngsd_cm = 2\n'
                                           "altitude_m = 15\n")
-    assert main(["bench", "detector-real", "--data", str(tmp_path), "--only-data", "--weights",
-                 "finetuned", "--sim-scenes", "0", "--no-heridal", "--json"]) == 0
-    out = json.loads(capsys.readouterr().out)
+    records = tmp_path_factory.mktemp("records")   # not in --data: the records are no source
+    rec = bench_record(capsys, records, "detector-real", "--data", str(tmp_path), "--only-data",
+                       "--weights", "finetuned", "--sim-scenes", "0", "--no-heridal")
+    assert rec["command"] == ("sar bench detector-real --data " + str(tmp_path) + " --only-data "
+                              "--weights finetuned --sim-scenes 0 --no-heridal")
+    assert rec["args"]["weights"] == ["finetuned"] and rec["args"]["sim_scenes"] == 0
+    assert rec["seeds"] == []          # no synthetic scenes scored
+    out = rec["figures"]
+    assert set(out) == {"data", "split", "threshold", "backend", "sets", "weights", "wall_s"}
     r = out["weights"]["finetuned"]["real"]
+    head = rec["headline"]
+    assert head["detector recall, real frames (test parts), finetuned"] == r["all"]["recall"]
+    assert head["detector false alarms per frame, real frames (test parts), finetuned"] == \
+        r["all"]["fa_per_frame"]
+    text = format_detector_real(out)    # what a person reads without --json
+    assert text.splitlines()[1] == "finetuned:" and "  all: 1 frames, 2 persons: recall" in text
     assert r["all"]["persons"] == 2 and r["all"]["frames"] == 1
     assert set(r) == {"all", "altitude_band", "source", "view", "person_size"}
     assert sum(b["persons"] for b in r["person_size"][tmp_path.name].values()) == 2

@@ -159,17 +159,30 @@ def test_pool_worker_serves_each_vehicle_apart(cfg):
     assert proc.returncode == 0, out[-2000:]
 
 
+def test_bench_detector_pool_refuses_bad_modes_before_it_starts(tmp_path, capsys):
+    from sar_app.cli import main
+    assert main(["bench", "detector-pool", "--modes", "0,99", "--record-dir", str(tmp_path)]) == 2
+    assert "--modes must be comma-separated worker counts" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
 # slow (make test-all): the pool bench end to end (~20 s); test_pool_worker_serves_each_vehicle_apart
 # keeps the pool itself in make test
 @pytest.mark.slow
-def test_bench_detector_pool_json(capsys):
+def test_bench_detector_pool_record(tmp_path, capsys):
     """The pool-vs-per-vehicle bench end to end, tiny: both modes, real processes."""
-    from sar_app.cli import main
-    assert main(["bench", "detector-pool", "--json", "--fleet-size", "2", "--modes", "0,1",
-                 "--window", "3", "--camera-hz", "2", "--warmup", "60"]) == 0
-    import json
-    out = json.loads(capsys.readouterr().out)
+    from sar_app.bench.detector_pool import format_detector_pool
+    from support.bench_record import bench_record
+    rec = bench_record(capsys, tmp_path, "detector-pool", "--fleet-size", "2", "--modes", "0,1",
+                       "--window", "3", "--camera-hz", "2", "--warmup", "60")
+    assert rec["args"]["modes"] == "0,1" and rec["args"]["fleet_size"] == 2
+    out = rec["figures"]
+    assert set(out) == {"detector_pool", "machine"}
+    assert out["machine"]["vehicles"] == 2 and out["machine"]["window_s"] == 3.0
     assert set(out["detector_pool"]) == {"per_vehicle", "pool1"}
+    assert rec["headline"]["detection in a fleet, one shared worker, frames/s in all"] == \
+        out["detector_pool"]["pool1"]["fps_total"]
+    assert len(format_detector_pool(out).splitlines()) == 3
     pv, pool = out["detector_pool"]["per_vehicle"], out["detector_pool"]["pool1"]
     assert pv["processes"] == 2 and pool["processes"] == 1
     for r in (pv, pool):

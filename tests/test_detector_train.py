@@ -103,14 +103,23 @@ def test_clutter_scenes_and_hard_negative_mining():
         finetune(model, cfg, n_frames=1, epochs=1, altitude_m=(20.0, 10.0))
 
 
-# slow (make test-all): the bench's JSON shape over every backend (~30 s); the backends'
+# slow (make test-all): the bench's record over every backend (~30 s); the backends'
 # figures themselves are tested in test_detector_runtime.py
 @pytest.mark.slow
-def test_bench_detector_json_shape(capsys):
+def test_bench_detector_record_shape(tmp_path, capsys):
+    from sar_app.bench.detector import format_detector
+    from services.detector.evaluate import EVAL_SEED_BASE
+    from support.bench_record import bench_record
     fetch_pretrained(DetectorConfig().cache_dir, log=lambda m: None)
-    assert main(["bench", "detector", "--json", "--scenes", "1", "--frames-per-altitude", "1",
-                 "--n", "3"]) == 0
-    out = json.loads(capsys.readouterr().out)
+    rec = bench_record(capsys, tmp_path, "detector", "--scenes", "1", "--frames-per-altitude",
+                       "1", "--n", "3")
+    assert rec["seeds"] == [EVAL_SEED_BASE]         # the held-out scene scored
+    assert rec["args"]["scenes"] == 1 and rec["config"]["run"] is not None
+    out = rec["figures"]
+    assert rec["headline"]["detector recall, synthetic held-out scenes, 15 m, finetuned"] == \
+        out["altitudes"]["15"]["finetuned"]["recall"]
+    assert rec["headline"]["detector frames/s through the pipeline, synthetic frames"] == \
+        out["fps"]
     assert set(out) == {"altitudes", "tile_ms", "fps"}
     assert set(out["altitudes"]) == {"10", "15", "20"}
     for alt in out["altitudes"].values():
@@ -122,6 +131,28 @@ def test_bench_detector_json_shape(capsys):
     assert out["tile_ms"]["median"] > 0 and out["fps"] > 0
     by = out["tile_ms"]["by_backend_threads"]
     assert set(by) >= {"onnxruntime-int8", "onnxruntime", "torch"} and by["torch"]["1"] > 0
+    assert "finetuned@onnxruntime" in format_detector(out)
+
+
+@pytest.mark.slow   # every backend at 1 and 2 threads, side by side
+def test_bench_detector_latency_record_shape(tmp_path, capsys):
+    from sar_app.bench.detector import format_latency
+    from support.bench_record import bench_record
+    fetch_pretrained(DetectorConfig().cache_dir, log=lambda m: None)
+    rec = bench_record(capsys, tmp_path, "detector-latency", "--n", "3", "--altitude", "20")
+    assert rec["command"] == "sar bench detector-latency --n 3 --altitude 20.0"
+    assert rec["seeds"] == []
+    out = rec["figures"]
+    assert set(out) == {"weights", "threads", "backend", "tile_ms", "frame", "fps",
+                        "tile_ms_by_backend_threads"}
+    assert out["frame"]["altitude_m"] == 20.0 and out["fps"] == out["frame"]["fps"] > 0
+    assert out["tile_ms"]["median"] > 0
+    assert rec["headline"] == {"detector tile latency, 300 x 300, median [ms]":
+                               out["tile_ms"]["median"],
+                               "detector frames/s, tiled 1280 x 720 frame": out["fps"]}
+    assert set(out["tile_ms_by_backend_threads"]) >= {"onnxruntime-int8", "onnxruntime",
+                                                      "torch", "torch_over_onnxruntime"}
+    assert "frame at 20 m:" in format_latency(out)
 
 
 def test_pr_curve_threshold_choice_and_recall_at_precision():

@@ -426,3 +426,25 @@ def test_the_picture_follows_the_selected_mission(browser, tmp_path):  # noqa: F
     finally:
         det.close()
         st.close()
+
+
+@pytest.mark.slow   # seeds a mission's mosaic (184 sim frames) and drives the page
+def test_bench_gs_page_record(tmp_path, capsys):
+    """`sar bench gs-page`, small: one load, the plan drawn and started, one corner drag."""
+    from sar_app.bench.gs_page import format_gs_page
+    from support.bench_record import bench_record
+    rec = bench_record(capsys, tmp_path, "gs-page", "--detections", "50", "--minutes", "1",
+                       "--loads", "1", "--drags", "1")
+    assert rec["config"] is None and rec["seeds"] == []      # it builds its own config
+    assert rec["args"]["loads"] == 1 and rec["args"]["drags"] == 1
+    out = rec["figures"]
+    assert out["data"]["detections"] == 50 and out["data"]["track_points"] == 120
+    assert len(out["loads"]) == 1 and out["drawn_ms_median"] == out["loads"][0]["drawn_ms"] > 0
+    assert out["plan_started"] is True and out["plan_actions"] <= out["plan_actions_target"]
+    assert len(out["exact_after_drag_ms"]) == 1 and out["exact_after_drag_ms_median"] > 0
+    assert out["ok"] is (out["drawn_ms_median"] < 1000.0)
+    assert rec["headline"] == {
+        "ground station page, 20-minute mission drawn, median [ms]": out["drawn_ms_median"],
+        "plan on the map, clicks and key presses to start": out["plan_actions"],
+        "plan preview after a corner drag, median [ms]": out["preview_after_drag_ms_median"]}
+    assert "plan on the map: 200 x 150 m drawn" in format_gs_page(out)

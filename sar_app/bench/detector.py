@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 import math
 import statistics
-import sys
 import time
 
-from sar_app.commands.detector import _cfg, _load
+from sar_app.bench.harness import progress, register
+from sar_app.commands.detector import _load, detector_cfg
 
 
 def bench_tile_latency(detector, n: int = 50, batch: int = 8) -> dict:
@@ -76,8 +76,8 @@ def bench_frame(detector, altitude_m: float = 15.0, width=1280, height=720, hfov
             "frame_ms": round(med * 1000, 1), "fps": round(1.0 / med, 2)}
 
 
-def cmd_bench_latency(args) -> int:
-    cfg = _cfg(args, bench=True)
+def run_latency(args, cfg) -> dict:
+    cfg = detector_cfg(cfg, bench=True)
     det = _load(cfg, args.weights)
     out = {"weights": args.weights or cfg.weights, "threads": cfg.threads,
            "backend": det.backend,
@@ -86,14 +86,40 @@ def cmd_bench_latency(args) -> int:
     out["fps"] = out["frame"]["fps"]
     # the service runs cfg.threads = 1 beside the rest of the stack: both counts, both backends
     out["tile_ms_by_backend_threads"] = bench_backends(det.model, cfg, n=args.n)
-    if args.json:
-        print(json.dumps(out))
-    else:
-        print(json.dumps(out, indent=1))
-    return 0
+    return out
 
 
-def cmd_bench_detector(args) -> int:
+def _by_backend(by: dict) -> list[str]:
+    """Lines of bench_backends' figures: per-tile ms per backend and thread count."""
+    lines = [f"  {b:17s} " + "  ".join(f"{t} thread(s) {ms} ms" for t, ms in per.items())
+             for b, per in by.items() if b != "torch_over_onnxruntime"]
+    ratio = by.get("torch_over_onnxruntime") or {}
+    if ratio:
+        lines.append("  torch / onnxruntime: " + "  ".join(f"{t} thread(s) x{r}"
+                                                           for t, r in ratio.items()))
+    return lines
+
+
+def format_latency(fig: dict) -> str:
+    tile, frame = fig["tile_ms"], fig["frame"]
+    batch = next((f"{v} ms per tile in forwards of {k.rsplit('batch', 1)[1]}"
+                  for k, v in tile.items() if k.startswith("median_per_tile_batch")), "")
+    return "\n".join([
+        f"weights {fig['weights']}, backend {fig['backend']}, {fig['threads']} thread(s)",
+        f"tile (300 x 300): {tile['median']} ms median" + (f", {batch}" if batch else ""),
+        f"frame at {frame['altitude_m']:g} m: {frame['tiles']} tiles of {frame['tile_side_px']} "
+        f"px, {frame['frame_ms']} ms, {frame['fps']} frames/s",
+        "per tile by backend and threads (median of rounds, side by side):",
+        *_by_backend(fig["tile_ms_by_backend_threads"])])
+
+
+def scene_seeds(n_scenes: int) -> list[int]:
+    """The held-out scenes' seeds (services/detector/evaluate.py eval_frames)."""
+    from services.detector.evaluate import EVAL_SEED_BASE
+    return [EVAL_SEED_BASE + i for i in range(n_scenes)]
+
+
+def run_detector(args, cfg) -> dict:
     """Held-out synthetic scenes: accuracy per altitude for pretrained and fine-tuned weights,
     per-tile latency and the service's frames/s at the default tiling (15 m)."""
     from services.detector.detect import PersonDetector
@@ -101,8 +127,8 @@ def cmd_bench_detector(args) -> int:
     from services.detector.pipeline import FramePipeline
     from services.detector.synth import camera_message
     from services.detector.weights import load_detector
-    cfg = _cfg(args, bench=True)
-    log = (lambda m: print(m, file=sys.stderr, flush=True)) if not args.json else (lambda m: None)
+    cfg = detector_cfg(cfg, bench=True)
+    log = progress(args)
     altitudes = [float(a) for a in args.altitudes]
     t0 = time.monotonic()
     frames = eval_frames(args.scenes, altitudes, args.frames_per_altitude)
@@ -152,27 +178,46 @@ def cmd_bench_detector(args) -> int:
                           "frame_threshold": cfg.frame_threshold, "scenes": args.scenes,
                           "frames_per_altitude_per_scene": args.frames_per_altitude,
                           "threads": cfg.threads, "wall_s": round(time.monotonic() - t0, 1)}
-    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
-    return 0
+    return out
+
+
+def format_detector(fig: dict) -> str:
+    lines = [f"{'altitude':>8s}  {'weights':28s} {'precision':>9s} {'recall':>7s} "
+             f"{'AP@0.5':>7s} {'R@P90':>7s} {'FA/km^2':>8s}"]
+    for alt, per in fig["altitudes"].items():
+        for name, r in per.items():
+            lines.append(f"{alt + ' m':>8s}  {name:28s} {r['precision']:9.4f} {r['recall']:7.4f} "
+                         f"{r['ap50']:7.4f} {r['recall_at_p90']:7.4f} {r['fa_per_km2']:8.1f}")
+    t = fig["tile_ms"]
+    lines += [f"tile (300 x 300): {t['median']} ms median ({t['backend']}, {t['threads']} "
+              f"thread(s)); by backend and threads:", *_by_backend(t["by_backend_threads"]),
+              f"frames/s through the service's pipeline: {fig['fps']}"]
+    if "details" in fig:
+        lines.append("details: " + json.dumps(fig["details"]))
+    return "\n".join(lines)
 
 
 def add_commands(sub, bench) -> None:
-    from sar_app.cli import add_common_run_args
-    b = bench.add_parser("detector", help="held-out synthetic scenes: precision, recall, AP@0.5, "
-                         "false alarms/km^2 per altitude and weights; tile latency; frames/s")
+    b = register(bench, "detector", run_detector, text=format_detector,
+                 help="held-out synthetic scenes: precision, recall, AP@0.5, false alarms/km^2 "
+                 "per altitude and weights; tile latency; frames/s",
+                 seeds=lambda args, cfg: scene_seeds(args.scenes),
+                 headline={"detector precision, synthetic held-out scenes, 15 m, finetuned":
+                           "altitudes.15.finetuned.precision",
+                           "detector recall, synthetic held-out scenes, 15 m, finetuned":
+                           "altitudes.15.finetuned.recall",
+                           "detector frames/s through the pipeline, synthetic frames": "fps"})
     b.add_argument("--scenes", type=int, default=20, help="held-out scenes (seeds from 900000)")
     b.add_argument("--frames-per-altitude", type=int, default=4, help="per scene and altitude")
     b.add_argument("--altitudes", nargs="+", type=float, default=[10.0, 15.0, 20.0])
     b.add_argument("--weights", nargs="+", default=["pretrained", "finetuned"])
     b.add_argument("--n", type=int, default=50, help="timed single-tile forwards")
     b.add_argument("--details", action="store_true", help="add counts and settings")
-    b.add_argument("--json", action="store_true")
-    add_common_run_args(b)
-    b.set_defaults(func=cmd_bench_detector)
-    b = bench.add_parser("detector-latency", help="per-tile latency and tiled frames/s")
+    b = register(bench, "detector-latency", run_latency, text=format_latency,
+                 help="per-tile latency and tiled frames/s",
+                 seeds=lambda args, cfg: [],
+                 headline={"detector tile latency, 300 x 300, median [ms]": "tile_ms.median",
+                           "detector frames/s, tiled 1280 x 720 frame": "fps"})
     b.add_argument("--weights")
     b.add_argument("--n", type=int, default=50, help="timed single-tile forwards")
     b.add_argument("--altitude", type=float, default=15.0)
-    b.add_argument("--json", action="store_true")
-    add_common_run_args(b)
-    b.set_defaults(func=cmd_bench_latency)

@@ -12,17 +12,21 @@ and after a warm-up (every vehicle has had a frame processed) measures over a wi
   dropped_frac        frames published in the window and never processed
   cpu_pct             CPU time of the detector processes over the window, % of one core
   rss_mb              resident memory of the detector processes at the end (sum)
-Prints {"detector_pool": {"per_vehicle": {...}, "pool1": {...}, ...}, "machine": {...}}.
+Figures: {"detector_pool": {"per_vehicle": {...}, "pool1": {...}, ...}, "machine": {...}}
+("machine": the CPU count and the run's settings: vehicles, camera rate, window, threads per
+process, backend).
 """
 from __future__ import annotations
 
 import json
 import os
 import statistics
-import sys
 import tempfile
 import threading
 import time
+
+from sar_app.bench.detector import scene_seeds
+from sar_app.bench.harness import comma_ints, cpu_seconds, progress, register
 
 
 def _rss_mb(pids: list[int]) -> float:
@@ -48,7 +52,6 @@ def _frames(n: int):
 def run_mode(n_vehicles: int, workers: int, base_cfg, frames, camera_hz: float,
              warmup_s: float, window_s: float, log=lambda s: None) -> dict:
     from services.common import topics as tp
-    from sar_app.bench.fleet import _cpu_seconds
     from sar_app.launcher import free_port
     from services.common.bus import Bus
     from sar_app.launcher import SERVICES, Launcher
@@ -116,9 +119,9 @@ def run_mode(n_vehicles: int, workers: int, base_cfg, frames, camera_hz: float,
             for v in vehicles:
                 got[v].clear()
             n_pub[0] = 0
-        c0, w0 = _cpu_seconds(pids), time.monotonic()
+        c0, w0 = cpu_seconds(pids), time.monotonic()
         time.sleep(window_s)
-        c1, w1 = _cpu_seconds(pids), time.monotonic()
+        c1, w1 = cpu_seconds(pids), time.monotonic()
         with lock:
             res = {v: list(got[v]) for v in vehicles}
             published = n_pub[0]
@@ -146,39 +149,53 @@ def run_mode(n_vehicles: int, workers: int, base_cfg, frames, camera_hz: float,
     }
 
 
-def cmd_bench_detector_pool(args) -> int:
-    from sar_app.bench.fleet import comma_ints
-    from sar_app.cli import config_from_args
+def run_detector_pool(args, cfg) -> dict:
     modes = comma_ints(args.modes, "--modes", 0, 32, "worker counts (0 = one detector per vehicle)")
     if args.fleet_size < 1 or args.window <= 0 or args.warmup <= 0 or args.camera_hz <= 0:
         raise ValueError("--fleet-size >= 1; --window, --warmup and --camera-hz > 0")
-    base = config_from_args(args)
-    say = (lambda s: print(s, file=sys.stderr, flush=True)) if not args.json else (lambda s: None)
+    say = progress(args)
     frames = _frames(4)
     out: dict = {"detector_pool": {}}
     for k in modes:
         name = "per_vehicle" if k == 0 else f"pool{k}"
-        out["detector_pool"][name] = run_mode(args.fleet_size, k, base, frames, args.camera_hz,
+        out["detector_pool"][name] = run_mode(args.fleet_size, k, cfg, frames, args.camera_hz,
                                               args.warmup, args.window, say)
         say(json.dumps({name: out["detector_pool"][name]}))
     out["machine"] = {"cpus": os.cpu_count(), "vehicles": args.fleet_size,
                       "camera_hz": args.camera_hz, "window_s": args.window,
-                      "threads_per_process": base.detector.threads,
-                      "backend": base.detector.backend}
-    print(json.dumps(out, indent=None if args.json else 1))
-    return 0
+                      "threads_per_process": cfg.detector.threads,
+                      "backend": cfg.detector.backend}
+    return out
+
+
+def format_detector_pool(fig: dict) -> str:
+    m = fig["machine"]
+    lines = [f"{m['vehicles']} vehicles, cameras at {m['camera_hz']:g} Hz, {m['window_s']:g} s "
+             f"window, {m['threads_per_process']} thread(s) per process ({m['backend']}), "
+             f"{m['cpus']} CPUs"]
+    for name, r in fig["detector_pool"].items():
+        lat = r["latency_ms"] or {}
+        lines.append(
+            f"{name:12s} {r['processes']} process(es): {r['fps_total']} frames/s in all, per "
+            f"vehicle min {r['fps_per_vehicle']['min']} / median {r['fps_per_vehicle']['median']};"
+            f" latency median {lat.get('median')} / p90 {lat.get('p90')} ms; dropped "
+            f"{r['dropped_frac']}; CPU {r['cpu_pct']} %; {r['rss_mb']:.0f} MB; restarts "
+            f"{r['restarts']}")
+    return "\n".join(lines)
 
 
 def add_commands(sub, bench) -> None:
-    from sar_app.cli import add_common_run_args
-    p = bench.add_parser("detector-pool", help="one detector per vehicle vs a shared pool: "
-                         "frames/s per vehicle, latency, CPU, memory")
+    p = register(bench, "detector-pool", run_detector_pool, text=format_detector_pool,
+                 help="one detector per vehicle vs a shared pool: frames/s per vehicle, "
+                 "latency, CPU, memory",
+                 seeds=lambda args, cfg: scene_seeds(1),
+                 headline={"detection in a fleet, one detector per vehicle, frames/s in all":
+                           "detector_pool.per_vehicle.fps_total",
+                           "detection in a fleet, one shared worker, frames/s in all":
+                           "detector_pool.pool1.fps_total"})
     p.add_argument("--fleet-size", type=int, default=3, help="vehicles (cameras) to serve")
     p.add_argument("--modes", default="0,1,2",
                    help="worker counts to compare, 0 = one detector per vehicle (default %(default)s)")
     p.add_argument("--camera-hz", type=float, default=10.0, help="frames/s per vehicle")
     p.add_argument("--warmup", type=float, default=60.0, help="max seconds to the first frames")
     p.add_argument("--window", type=float, default=30.0)
-    p.add_argument("--json", action="store_true")
-    add_common_run_args(p)
-    p.set_defaults(func=cmd_bench_detector_pool)

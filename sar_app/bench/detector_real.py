@@ -19,11 +19,11 @@ The tile cap is raised to evaluate.REAL_MAX_TILES (it says why).
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
-from sar_app.commands.detector import _cfg
+from sar_app.bench.harness import progress, register
+from sar_app.commands.detector import detector_cfg
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = REPO_ROOT / "data" / "real_aerial"
@@ -93,15 +93,15 @@ def _val_thresholds(det, val_frames, test_results) -> dict:
     return out
 
 
-def cmd_bench_detector_real(args) -> int:
+def run_detector_real(args, cfg) -> dict:
     from services.detector.datasets import load_sources, summary
     from services.detector.detect import PersonDetector
     from services.detector.evaluate import (AP_MIN_SCORE, REAL_MAX_TILES, detect_real,
                                             eval_frames, evaluate, summarise_real)
     from services.detector.manifest import seen_in_training
     from services.detector.weights import load_detector, resolve_weights
-    cfg = _cfg(args, bench=True)
-    log = (lambda m: print(m, file=sys.stderr, flush=True)) if not args.json else (lambda m: None)
+    cfg = detector_cfg(cfg, bench=True)
+    log = progress(args)
     roots = [] if args.only_data and args.data else [DEFAULT_DATA]
     roots += [Path(d) for d in args.data or ()]
     split = None if args.split == "all" else args.split
@@ -117,7 +117,7 @@ def cmd_bench_detector_real(args) -> int:
         return out
     frames = load(split)
     if not frames:
-        raise SystemExit(f"no {args.split} frames under {', '.join(map(str, roots))}")
+        raise RuntimeError(f"no {args.split} frames under {', '.join(map(str, roots))}")
     val = load("val") if args.val_threshold else []
     log(f"{len(frames)} frames, {sum(len(f.boxes) for f in frames)} persons from "
         f"{', '.join(map(str, roots))}")
@@ -156,14 +156,65 @@ def cmd_bench_detector_real(args) -> int:
         out["weights"][name] = row
         log(f"{name}: {json.dumps(row['real']['all'])}")
     out["wall_s"] = round(time.monotonic() - t0, 1)
-    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
-    return 0
+    return out
+
+
+def _score_line(label: str, r: dict | None) -> str:
+    """One score_real figure set as a line (a part with no frames: said so)."""
+    def num(k, fmt=".3f"):
+        return "-" if r.get(k) is None else format(r[k], fmt)
+
+    if not r or not r.get("frames"):
+        return f"  {label}: no frames"
+    return (f"  {label}: {r['frames']} frames, {r['persons']} persons: recall {num('recall')}, "
+            f"precision {num('precision')}, AP@0.5 {num('ap50')}, false alarms per frame "
+            f"{num('fa_per_frame', '.2f')} ({num('fa_per_km2', '.1f')} per km^2)")
+
+
+def format_detector_real(fig: dict) -> str:
+    lines = [f"{', '.join(fig['data'])}: split {fig['split']}, threshold {fig['threshold']}, "
+             f"backend {fig['backend']}"]
+    for name, row in fig["weights"].items():
+        real = row["real"]
+        lines += [f"{name}:", _score_line("all", real["all"])]
+        lines += [_score_line(f"{group} {k}", r) for group in ("source", "altitude_band", "view")
+                  for k, r in real.get(group, {}).items()]
+        for src, bands in real.get("person_size", {}).items():
+            lines.append(f"  recall by person size, {src}: " + ", ".join(
+                f"{band} {b['recall']}" for band, b in bands.items()))
+        for src, v in row.get("val_threshold", {}).items():
+            lines.append(f"  {src}: {v['error']}" if "error" in v else _score_line(
+                f"{src} test at its val threshold {v['threshold']}", v["test"]))
+        if row.get("left_out_trained_on"):
+            lines.append(f"  left out (trained on): {row['left_out_trained_on']}")
+        if row.get("int8_vs_float"):
+            p = row["int8_vs_float"]
+            lines.append(f"  int8 against float: {p['ref_boxes']} float boxes, share "
+                         f"reproduced {p['reproduced']}, share new {p['new']}")
+        if "heridal" in row:
+            h = row["heridal"]
+            lines.append("  HERIDAL frame: not present" if h is None else
+                         f"  HERIDAL frame: {'found' if h['found'] else 'not found'} (best "
+                         f"{h['best_person_score']}), {h['false_alarms']} false alarm(s)")
+        if "sim_15m" in row:
+            r = row["sim_15m"]
+            lines.append(f"  synthetic at 15 m: precision {r['precision']}, recall "
+                         f"{r['recall']}, AP@0.5 {r['ap50']} ({r['persons']} persons)")
+    return "\n".join(lines)
 
 
 def add_commands(sub, bench) -> None:
-    from sar_app.cli import add_common_run_args
-    b = bench.add_parser("detector-real", help="real aerial frames with person boxes: recall, "
-                         "precision, AP@0.5, false alarms per frame and km^2 per altitude band")
+    from sar_app.bench.detector import scene_seeds
+    b = register(bench, "detector-real", run_detector_real, text=format_detector_real,
+                 help="real aerial frames with person boxes: recall, precision, AP@0.5, false "
+                 "alarms per frame and km^2 per altitude band",
+                 seeds=lambda args, cfg: scene_seeds(args.sim_scenes),
+                 headline={"detector recall, real frames (test parts), finetuned":
+                           "weights.finetuned.real.all.recall",
+                           "detector precision, real frames (test parts), finetuned":
+                           "weights.finetuned.real.all.precision",
+                           "detector false alarms per frame, real frames (test parts), "
+                           "finetuned": "weights.finetuned.real.all.fa_per_frame"})
     b.add_argument("--data", nargs="+", metavar="DIR",
                    help=f"source folders, folders of sources or an ICG clone, scored beside "
                         f"{DEFAULT_DATA.relative_to(REPO_ROOT)}")
@@ -190,6 +241,3 @@ def add_commands(sub, bench) -> None:
     b.add_argument("--no-heridal", action="store_true")
     b.add_argument("--no-parity", action="store_true",
                    help="skip the int8-against-float box agreement (a second, float run)")
-    b.add_argument("--json", action="store_true")
-    add_common_run_args(b)
-    b.set_defaults(func=cmd_bench_detector_real)

@@ -172,10 +172,6 @@ def run_fleet(n: int, base_cfg, warmup_s: float, window_s: float, camera_hz: flo
     }
 
 
-# sar_app/bench/detector_pool.py imports these two from here until it runs on the harness
-_cpu_seconds = cpu_seconds
-
-
 def run_fleet_bench(args, base) -> dict:
     counts = comma_ints(args.vehicles_list, "--n", 1, 32, "vehicle counts")
     if args.window <= 0 or args.warmup <= 0:

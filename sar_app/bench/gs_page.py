@@ -15,7 +15,8 @@ from the end of the drag to the first new preview drawn (the page's own timing,
 gsPlan.timings: provisional, the lanes at the angle the planner chose last), and
 `exact_after_drag_ms` to the plan as it will be flown (the planner's search for the best lane
 angle included), against `planning_ms`, the planner's code alone in those answers (target:
-a preview <= 200 ms).
+a preview <= 200 ms). `ok`: the page drawn in < 1 s (median) and, with planning, the plan
+started in <= 12 actions.
 """
 from __future__ import annotations
 
@@ -24,6 +25,8 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+
+from sar_app.bench.harness import register
 
 HOME = (47.397742, 8.545594, 488.0)
 AREA = [[0, 0], [120, 0], [120, 80], [0, 80], [0, 0]]
@@ -164,12 +167,15 @@ def plan_on_the_map(drv, url: str, drags: int) -> dict:
             "preview_target_ms": 200.0}
 
 
-def run(args) -> dict:
+def run_gs_page(args, cfg) -> dict:
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
     from sar_app.bench.gs_harness import GroundStationProcess, gs_config
     from sar_app.config import load_config
+    for exe in (args.chromium, args.chromedriver):
+        if not Path(exe).exists():
+            raise RuntimeError(f"no {exe} (Debian: apt-get install -y chromium chromium-driver)")
     tmp = Path(tempfile.mkdtemp(prefix="sar-gs-page-"))
     counts = seed(tmp / "gs.sqlite3", args.detections, args.minutes)
     base = load_config(env={}, overrides=[
@@ -219,29 +225,34 @@ def run(args) -> dict:
             "target_ms": 1000.0, **plan, "ok": ok}
 
 
-def cmd(args) -> int:
-    res = run(args)
-    if args.json:
-        print(json.dumps(res))
-    else:
-        print(f"data: {res['data']}")
-        print(f"page drawn (median of {len(res['loads'])}): {res['drawn_ms_median']:.0f} ms; "
-              f"mosaic tiles loaded: {res['mosaic_ms_median']} ms; target < 1000 ms")
-        if "plan_actions" in res:
-            print(f"plan on the map: 200 x 150 m drawn, previewed and started in "
-                  f"{res['plan_actions']} clicks and key presses (target <= 12; started: "
-                  f"{res['plan_started']}, {res['plan_lanes']} lanes for "
-                  f"{', '.join(res['plan_vehicles'])}); after a corner drag (median of "
-                  f"{len(res['exact_after_drag_ms'])}): a preview in "
-                  f"{res['preview_after_drag_ms_median']} ms (target <= 200 ms), the plan as "
-                  f"flown in {res['exact_after_drag_ms_median']} ms (the planner's code: "
-                  f"{res['planning_ms_median']} ms of it)")
-    return 0 if res["ok"] else 1
+def format_gs_page(res: dict) -> str:
+    lines = [f"data: {res['data']}",
+             f"page drawn (median of {len(res['loads'])}): {res['drawn_ms_median']:.0f} ms; "
+             f"mosaic tiles loaded: {res['mosaic_ms_median']} ms; target < 1000 ms"]
+    if "plan_actions" in res:
+        lines.append(
+            f"plan on the map: 200 x 150 m drawn, previewed and started in "
+            f"{res['plan_actions']} clicks and key presses (target <= 12; started: "
+            f"{res['plan_started']}, {res['plan_lanes']} lanes for "
+            f"{', '.join(res['plan_vehicles'])}); after a corner drag (median of "
+            f"{len(res['exact_after_drag_ms'])}): a preview in "
+            f"{res['preview_after_drag_ms_median']} ms (target <= 200 ms), the plan as "
+            f"flown in {res['exact_after_drag_ms_median']} ms (the planner's code: "
+            f"{res['planning_ms_median']} ms of it)")
+    lines.append(f"targets met: {'yes' if res['ok'] else 'no'}")
+    return "\n".join(lines)
 
 
 def add_commands(sub, bench) -> None:
-    p = bench.add_parser("gs-page", help="page load and draw time with a 20-minute mission's "
-                         "data (headless Chromium)")
+    p = register(bench, "gs-page", run_gs_page, text=format_gs_page, run_args=False,
+                 help="page load and draw time with a 20-minute mission's data (headless "
+                 "Chromium)",
+                 headline={"ground station page, 20-minute mission drawn, median [ms]":
+                           "drawn_ms_median",
+                           "plan on the map, clicks and key presses to start":
+                           "plan_actions",
+                           "plan preview after a corner drag, median [ms]":
+                           "preview_after_drag_ms_median"})
     p.add_argument("--detections", type=int, default=1200)
     p.add_argument("--minutes", type=float, default=20.0)
     p.add_argument("--loads", type=int, default=5)
@@ -251,5 +262,3 @@ def add_commands(sub, bench) -> None:
                    "preview plans for (none is connected: the run's)")
     p.add_argument("--chromium", default="/usr/bin/chromium")
     p.add_argument("--chromedriver", default="/usr/bin/chromedriver")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd)

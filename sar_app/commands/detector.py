@@ -1,5 +1,5 @@
 """`sar detect`, `sar detector fetch-weights | quantize | finetune | calibrate`,
-`sar bench detector | detector-latency`."""
+and the detector config of `sar bench detector*` (sar_app/bench/detector*.py)."""
 from __future__ import annotations
 
 import json
@@ -8,12 +8,17 @@ import sys
 import time
 
 
+def detector_cfg(cfg, bench: bool = False):
+    """The detector section of a SarConfig (a copy); a bench's runs on detector.bench_threads."""
+    det = cfg.detector.model_copy(deep=True)
+    if bench:
+        det.threads = det.bench_threads
+    return det
+
+
 def _cfg(args, bench: bool = False):
     from sar_app.cli import config_from_args
-    cfg = config_from_args(args).detector
-    if bench:
-        cfg.threads = cfg.bench_threads
-    return cfg
+    return detector_cfg(config_from_args(args), bench)
 
 
 def _load(cfg, weights: str | None):
