@@ -39,7 +39,8 @@ def heridal_case(detector, threshold: float, folder: Path = HERIDAL_DIR) -> dict
     """The named HERIDAL frame: found (a detection >= threshold with IoU >= 0.5 on the person),
     its best matching score, and the false alarms >= threshold in the frame."""
     import numpy as np
-    from services.detector.datasets import RealFrame, image_size
+    from services.detector.label_formats import image_size
+    from services.detector.real_frame import RealFrame
     from services.detector.evaluate import detect_real
     p = folder / HERIDAL_CASE["file"]
     if not p.exists():

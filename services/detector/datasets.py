@@ -43,8 +43,6 @@ import tomllib
 from pathlib import Path
 
 from services.detector.label_formats import FORMATS, LOADERS, detect_format
-# re-exported: sar_app/bench/detector_real.py imports image_size from here
-from services.detector.label_formats import image_size
 from services.detector.real_frame import DatasetError, RealFrame, SourceMeta
 
 
