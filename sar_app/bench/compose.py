@@ -244,6 +244,25 @@ def build_image(engine: Engine, build_args: dict, out: Path) -> None:
         raise RuntimeError(f"image build failed (rc {r.returncode}, log {log})")
 
 
+def image_against_lock(engine: Engine) -> dict:
+    """Every distribution in the image's venv at the version requirements/lock.txt pins (the
+    image takes the runtime part of the same lock `make venv` installs)."""
+    import re
+    pins = {}
+    for line in (REPO / "requirements" / "lock.txt").read_text().splitlines():
+        m = re.fullmatch(r"([A-Za-z0-9_.\-]+)==([^\s;]+)", line.split("#", 1)[0].strip())
+        if m:
+            pins[m.group(1).lower().replace("_", "-").replace(".", "-")] = m.group(2)
+    r = engine.run("run", "--rm", "--entrypoint", "pip", IMAGE, "list", "--format", "json",
+                   timeout=300)
+    installed = {d["name"].lower().replace("_", "-").replace(".", "-"): d["version"]
+                 for d in json.loads(r.stdout)}
+    installed.pop("sar-stack", None)
+    off = {n: {"image": v, "lock": pins.get(n)} for n, v in installed.items()
+           if pins.get(n) != v}
+    return {"distributions": len(installed), "not_as_locked": off}
+
+
 # --------------------------------------------------------------------------- compose
 
 class Compose:
@@ -524,6 +543,10 @@ def run_compose(args, cfg) -> dict:
         fig["build_s"] = round(time.monotonic() - t0, 1)
         fig["image_bytes"] = int(engine.run("image", "inspect", IMAGE, "--format",
                                             "{{.Size}}").stdout.strip())
+        fig["image_lock"] = image_against_lock(engine)
+        if fig["image_lock"]["not_as_locked"]:
+            raise RuntimeError(f"the image's packages are not the lock's: "
+                               f"{fig['image_lock']['not_as_locked']}")
         # identities and a real token (the files the containers mount read-only)
         if not (REPO / "deploy" / "certs" / "ca.pem").exists():
             sh([sys.executable, "-m", "sar_app.cli", "certs"])
