@@ -17,374 +17,26 @@ needs on a machine without systemd or resource-limit rights is written to
 without systemd podman runs no healthcheck timers, so this command runs each container's
 healthcheck itself (`podman healthcheck run`): every 3 s until all are healthy, then every
 10 s (the compose files' interval).
+
+Here: the mission, the comparison and the bench; engines and images in compose_engine.py,
+compose projects and healthchecks in compose_projects.py.
 """
 from __future__ import annotations
 
 import json
 import os
-import resource
-import shutil
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
+from sar_app.bench.compose_engine import (CONTAINER_UID, IMAGE, Engine, build_image,
+                                          ensure_bases, image_against_lock, say, sh)
+from sar_app.bench.compose_projects import (PROJECT, Compose, ComposeFailure, HealthTicker,
+                                            up_and_wait_healthy)
 from sar_app.bench.harness import REPO, register
 
-PROJECT = "sar-smoke"        # the compose project (-p); the field topology: PROJECT-<host>
 RADIO_NETWORK = "sar-smoke-radio"
-IMAGE = "localhost/sar-stack:latest"
-DEBIAN_BASE = "localhost/sar-base:bookworm"
-DEBIAN_NODE = "localhost/sar-node:bookworm"
-DEBIAN_MIRROR = "http://deb.debian.org/debian"
-# the packages the image needs from its base: python3 + venv, CA certificates, GLib for OpenCV
-DEBIAN_INCLUDE = "python3,python3-venv,ca-certificates,libglib2.0-0"
-CONTAINER_UID = 10001     # docker/Dockerfile: the image's unprivileged user
-# the ticker's period while a container is not yet healthy, and after (the compose files'
-# interval for the services)
-HEALTH_START_S, HEALTH_INTERVAL_S = 3.0, 10.0
-
-
-def say(msg: str) -> None:
-    print(f"[compose] {msg}", file=sys.stderr, flush=True)
-
-
-def sh(cmd: list[str], *, env: dict | None = None, timeout: float = 600, check: bool = True,
-       capture: bool = True, input: str | None = None) -> subprocess.CompletedProcess:
-    r = subprocess.run(cmd, env=env, timeout=timeout, text=True, input=input,
-                       capture_output=capture, cwd=REPO)
-    if check and r.returncode != 0:
-        tail = ((r.stderr or "") + (r.stdout or ""))[-3000:] if capture else ""
-        raise RuntimeError(f"{' '.join(cmd[:4])} ... failed (rc {r.returncode}): {tail}")
-    return r
-
-
-def compose_go_binary() -> Path:
-    import importlib.util
-    spec = importlib.util.find_spec("compose")
-    if not spec or not spec.submodule_search_locations:
-        raise RuntimeError("the Docker Compose v2 binary (compose-go, a dev dependency) is not "
-                           "installed: make venv")
-    return Path(list(spec.submodule_search_locations)[0]) / "docker-compose"
-
-
-class Engine:
-    """One container engine: its CLI, its compose command, the environment both need."""
-
-    def __init__(self, name: str, out: Path):
-        self.name = name
-        self.out = out
-        self.env = dict(os.environ)
-        self._service: subprocess.Popen | None = None
-        if name == "docker":
-            self.cli, self.compose_cmd = ["docker"], ["docker", "compose"]
-            return
-        conf = os.environ.get("CONTAINERS_CONF") or str(self._write_containers_conf())
-        self.env["CONTAINERS_CONF"] = conf
-        self.cli = ["podman"]
-        sock = out / "podman.sock"
-        sock.unlink(missing_ok=True)
-        self._service = subprocess.Popen(
-            ["podman", "system", "service", "--time=0", f"unix://{sock}"], env=self.env,
-            stdout=subprocess.DEVNULL, stderr=open(out / "podman-service.log", "w"))
-        deadline = time.monotonic() + 30
-        while not sock.exists() and time.monotonic() < deadline:
-            time.sleep(0.2)
-        if not sock.exists():
-            raise RuntimeError(f"podman system service did not start ({out}/podman-service.log)")
-        self.env["DOCKER_HOST"] = f"unix://{sock}"
-        self.compose_cmd = [str(compose_go_binary())]
-        # the services find the router by its compose name: the network needs a DNS
-        backend = self.run("info", "--format", "{{.Host.NetworkBackend}}", timeout=60).stdout
-        if backend.strip() == "cni" and not any(
-                Path(d, "dnsname").exists() for d in ("/usr/lib/cni", "/opt/cni/bin")):
-            raise RuntimeError("podman's CNI networks have no DNS here, so no container finds "
-                               "another by name: apt-get install "
-                               "golang-github-containernetworking-plugin-dnsname (or netavark "
-                               "aardvark-dns before podman's first use)")
-
-    def _write_containers_conf(self) -> Path:
-        soft_nofile, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
-        soft_nproc, _ = resource.getrlimit(resource.RLIMIT_NPROC)
-        nofile = min(4096, soft_nofile) if soft_nofile > 0 else 4096
-        nproc = min(4096, soft_nproc) if soft_nproc > 0 else 4096
-        p = self.out / "containers.conf"
-        p.write_text(
-            "# written by `sar bench compose` (sar_app/bench/compose.py): podman where crun\n"
-            "# refuses hybrid cgroups, without systemd, without rights to raise limits\n"
-            "[containers]\n"
-            f'default_ulimits = ["nofile={nofile}:{nofile}", "nproc={nproc}:{nproc}"]\n'
-            "[engine]\n"
-            f'runtime = "{"runc" if shutil.which("runc") else "crun"}"\n'
-            'cgroup_manager = "cgroupfs"\n'
-            'events_logger = "file"\n')
-        return p
-
-    @staticmethod
-    def detect(choice: str, out: Path) -> "Engine":
-        if choice in ("auto", "docker") and shutil.which("docker"):
-            if subprocess.run(["docker", "info"], capture_output=True, timeout=60).returncode == 0:
-                return Engine("docker", out)
-            if choice == "docker":
-                raise RuntimeError("docker is installed but its engine does not answer "
-                                   "(docker info)")
-        if choice in ("auto", "podman") and shutil.which("podman"):
-            return Engine("podman", out)
-        raise RuntimeError("no container engine: install Docker, or podman (Debian: apt-get "
-                           "install podman runc iptables debootstrap)")
-
-    def run(self, *args: str, **kw) -> subprocess.CompletedProcess:
-        return sh([*self.cli, *args], env=self.env, **kw)
-
-    def image_exists(self, ref: str) -> bool:
-        return self.run("image", "inspect", ref, check=False, timeout=60).returncode == 0
-
-    def runs_healthchecks(self) -> bool:
-        """Docker runs healthchecks itself; podman only through systemd timers."""
-        return self.name == "docker" or Path("/run/systemd/system").is_dir()
-
-    def close(self) -> None:
-        if self._service is not None:
-            self._service.terminate()
-            try:
-                self._service.wait(10)
-            except subprocess.TimeoutExpired:
-                self._service.kill()
-
-
-# --------------------------------------------------------------------------- images
-
-def ensure_bases(engine: Engine, base: str) -> dict:
-    """The base images: Docker Hub's (base=hub), or made from Debian's packages (debian; auto:
-    debian when python:3.11-slim cannot be pulled). Returns the build arguments."""
-    if base == "auto":
-        pulled = engine.run("pull", "docker.io/library/python:3.11-slim", check=False,
-                            timeout=120).returncode == 0
-        base = "hub" if pulled else "debian"
-        say(f"base images: {'Docker Hub' if pulled else 'made from Debian packages'}")
-    if base == "hub":
-        return {}
-    if not engine.image_exists(DEBIAN_BASE):
-        if not shutil.which("debootstrap") or os.geteuid() != 0:
-            raise RuntimeError("no registry and no base image: making one needs root and "
-                               "debootstrap (apt-get install debootstrap)")
-        rootfs = engine.out / "rootfs"
-        shutil.rmtree(rootfs, ignore_errors=True)
-        say(f"debootstrap bookworm -> {DEBIAN_BASE}")
-        sh(["debootstrap", "--variant=minbase", f"--include={DEBIAN_INCLUDE}", "bookworm",
-            str(rootfs), os.environ.get("SAR_DEBIAN_MIRROR", DEBIAN_MIRROR)], timeout=1200)
-        tar = subprocess.Popen(["tar", "-C", str(rootfs), "-c", "."], stdout=subprocess.PIPE)
-        imp = subprocess.run([*engine.cli, "import", "-", DEBIAN_BASE], stdin=tar.stdout,
-                             env=engine.env, capture_output=True, text=True, timeout=600)
-        tar.wait()
-        shutil.rmtree(rootfs, ignore_errors=True)
-        if imp.returncode != 0:
-            raise RuntimeError(f"import of the base image failed: {imp.stderr[-2000:]}")
-    if not engine.image_exists(DEBIAN_NODE):
-        say(f"Debian's npm on the base -> {DEBIAN_NODE}")
-        engine.run("build", "-f", "docker/node-base.Dockerfile", "--build-arg",
-                   f"BASE={DEBIAN_BASE}", "-t", DEBIAN_NODE, "docker", timeout=1200)
-    return {"PYTHON_BASE": DEBIAN_BASE, "WEB_BASE": DEBIAN_NODE}
-
-
-def pip_settings(out: Path) -> tuple[Path | None, Path | None, list[str]]:
-    """This machine's pip settings for the build (a pip.conf secret, a CA secret) and the local
-    folders they name (mounted read-only into podman's build steps)."""
-    r = subprocess.run([sys.executable, "-m", "pip", "config", "list"], capture_output=True,
-                       text=True, timeout=60)
-    values: dict[str, str] = {}
-    for line in r.stdout.splitlines():
-        key, _, val = line.partition("=")
-        name = key.split(".", 1)[-1]
-        if name in ("index-url", "extra-index-url", "find-links", "trusted-host"):
-            values[name] = val.strip().strip("'\"")
-    for env, name in (("PIP_INDEX_URL", "index-url"), ("PIP_EXTRA_INDEX_URL", "extra-index-url"),
-                      ("PIP_FIND_LINKS", "find-links")):
-        if os.environ.get(env):
-            values[name] = os.environ[env]
-    conf = None
-    dirs: list[str] = []
-    if values:
-        conf = out / "pip.conf"
-        conf.write_text("[global]\n" + "".join(f"{k} = {v}\n" for k, v in values.items()))
-        for v in values.values():
-            for item in v.split():
-                path = item[len("file://"):] if item.startswith("file://") else item
-                if path.startswith("/") and Path(path).exists():
-                    # a local index's pages may point next to their folder: mount its parent
-                    parts = Path(path).parts
-                    dirs.append(str(Path(*parts[:3])) if len(parts) > 3 else path)
-    ca = os.environ.get("PIP_CERT") or os.environ.get("SSL_CERT_FILE")
-    return conf, (Path(ca) if ca and Path(ca).is_file() else None), sorted(set(dirs))
-
-
-def build_image(engine: Engine, build_args: dict, out: Path) -> None:
-    conf, ca, dirs = pip_settings(out)
-    cmd = ["build", "-f", "docker/Dockerfile", "-t", IMAGE]
-    args = dict(build_args)
-    if conf is not None and "find-links" in conf.read_text():
-        args["TORCH_INDEX"] = ""      # the wheel folder has torch's CPU build
-    for k, v in args.items():
-        cmd += ["--build-arg", f"{k}={v}"]
-    if conf is not None:
-        cmd += ["--secret", f"id=pip_conf,src={conf}"]
-    if ca is not None:
-        cmd += ["--secret", f"id=pip_ca,src={ca}"]
-    if engine.name == "podman":
-        cmd += ["--ignorefile", "docker/Dockerfile.dockerignore"]
-        for d in dirs:
-            cmd += ["-v", f"{d}:{d}:ro"]
-    log = out / "build.log"
-    with open(log, "w") as f:
-        r = subprocess.run([*engine.cli, *cmd, "."], env=engine.env, cwd=REPO, stdout=f,
-                           stderr=subprocess.STDOUT, timeout=3600)
-    if r.returncode != 0:
-        print(log.read_text()[-4000:], file=sys.stderr)
-        raise RuntimeError(f"image build failed (rc {r.returncode}, log {log})")
-
-
-def image_against_lock(engine: Engine) -> dict:
-    """Every distribution in the image's venv at the version requirements/lock.txt pins (the
-    image takes the runtime part of the same lock `make venv` installs)."""
-    import re
-    pins = {}
-    for line in (REPO / "requirements" / "lock.txt").read_text().splitlines():
-        m = re.fullmatch(r"([A-Za-z0-9_.\-]+)==([^\s;]+)", line.split("#", 1)[0].strip())
-        if m:
-            pins[m.group(1).lower().replace("_", "-").replace(".", "-")] = m.group(2)
-    r = engine.run("run", "--rm", "--entrypoint", "pip", IMAGE, "list", "--format", "json",
-                   timeout=300)
-    installed = {d["name"].lower().replace("_", "-").replace(".", "-"): d["version"]
-                 for d in json.loads(r.stdout)}
-    installed.pop("sar-stack", None)
-    off = {n: {"image": v, "lock": pins.get(n)} for n, v in installed.items()
-           if pins.get(n) != v}
-    return {"distributions": len(installed), "not_as_locked": off}
-
-
-# --------------------------------------------------------------------------- compose
-
-class Compose:
-    """One compose project: docker-compose.yml's, or one host's of the field topology (its
-    files' paths relative to the first file's folder, as a user runs them)."""
-
-    def __init__(self, engine: Engine, files: list[str], env: dict, project: str = PROJECT):
-        self.engine = engine
-        self.project = project
-        self.base = [*engine.compose_cmd, "-p", project]
-        for f in files:
-            self.base += ["-f", str(REPO / f)]
-        self.env = {**engine.env, **env}
-
-    def __call__(self, *args: str, **kw) -> subprocess.CompletedProcess:
-        return sh([*self.base, *args], env=self.env, **kw)
-
-    def ps(self) -> list[dict]:
-        r = self("ps", "-a", "--format", "json", check=False, timeout=60)
-        out = []
-        for line in (r.stdout or "").splitlines():
-            line = line.strip()
-            if line.startswith("["):
-                out += json.loads(line)
-            elif line:
-                out.append(json.loads(line))
-        return out
-
-    def dump_logs(self, services: list[str]) -> None:
-        for s in services:
-            r = self("logs", "--no-color", "--tail", "60", s, check=False, timeout=60)
-            print(f"----- logs of {s} -----\n{(r.stdout or '')[-6000:]}{r.stderr or ''}",
-                  file=sys.stderr)
-
-
-class HealthTicker:
-    """Runs every running container's healthcheck, for an engine that does not (podman
-    without systemd), at the compose files' interval."""
-
-    def __init__(self, engine: Engine, projects: list[str]):
-        self.engine = engine
-        self.projects = projects
-        self.stop = threading.Event()
-        self.all_healthy = threading.Event()
-        self.thread = threading.Thread(target=self._loop, daemon=True, name="healthchecks")
-
-    def _loop(self) -> None:
-        while not self.stop.is_set():
-            names = []
-            for project in self.projects:
-                r = self.engine.run("ps", "--filter",
-                                    f"label=com.docker.compose.project={project}",
-                                    "--format", "{{.Names}}", check=False, timeout=60)
-                names += [n for n in (r.stdout or "").split() if n]
-            threads = [threading.Thread(target=self.engine.run, args=("healthcheck", "run", n),
-                                        kwargs={"check": False, "timeout": 30}) for n in names]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
-            self.stop.wait(HEALTH_INTERVAL_S if self.all_healthy.is_set() else HEALTH_START_S)
-
-
-def restarts(engine: Engine, project: str) -> dict[str, int]:
-    """Restart count of each of the project's containers, by compose service."""
-    r = engine.run("ps", "-a", "-q", "--filter", f"label=com.docker.compose.project={project}",
-                   check=False, timeout=60)
-    ids = (r.stdout or "").split()
-    if not ids:
-        return {}
-    r = engine.run("inspect", "--format", '{{index .Config.Labels "com.docker.compose.service"}}'
-                   " {{.RestartCount}}", *ids, check=False, timeout=60)
-    out = {}
-    for line in (r.stdout or "").splitlines():
-        name, _, n = line.rpartition(" ")
-        if name and n.isdigit():
-            out[name] = int(n)
-    return out
-
-
-def up_and_wait_healthy(compose: Compose, engine: Engine, timeout_s: float) -> list[dict]:
-    """`compose up -d` (which itself waits for the healthy dependencies) while watching for a
-    container that exits or keeps restarting: such a failure is reported at once, with its
-    log, rather than after the timeout."""
-    log_path = compose.engine.out / f"{compose.project}-up.log"
-    log = open(log_path, "w")
-    up = subprocess.Popen([*compose.base, "up", "-d", "--no-build"], env=compose.env, cwd=REPO,
-                          stdout=log, stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + timeout_s
-    try:
-        while True:
-            time.sleep(2.0)
-            looping = [s for s, n in restarts(engine, compose.project).items() if n >= 2]
-            if looping:
-                raise _Failed(looping, f"restarting again and again: {', '.join(looping)}")
-            ps = compose.ps()
-            # the one-shot run-epoch exits 0; any other container that stops has failed
-            bad = [c for c in ps if c.get("State") in ("exited", "dead") and (
-                   c.get("Service") != "run-epoch" or c.get("ExitCode") != 0)]
-            if bad:
-                raise _Failed([c["Service"] for c in bad], "exited: " + ", ".join(
-                    f"{c['Service']} ({c.get('State')}, rc {c.get('ExitCode')})" for c in bad))
-            waiting = [c["Service"] for c in ps if c.get("Service") != "run-epoch"
-                       and c.get("Health") != "healthy"]
-            if up.poll() is not None and up.returncode != 0:
-                raise _Failed(waiting, f"compose up failed (rc {up.returncode}): "
-                              f"{log_path.read_text()[-2000:]}")
-            if ps and not waiting and up.poll() == 0:
-                return ps
-            if time.monotonic() > deadline:
-                raise _Failed(waiting, f"not healthy after {timeout_s:g} s: "
-                              f"{', '.join(waiting)}")
-    finally:
-        if up.poll() is None:
-            up.terminate()
-        log.close()
-
-
-class _Failed(RuntimeError):
-    def __init__(self, services: list[str], msg: str):
-        super().__init__(msg)
-        self.services = services
 
 
 # --------------------------------------------------------------------------- the mission
@@ -472,7 +124,7 @@ def fly_mission(base_url: str, ca: str, token: str, area: tuple[float, float],
             time.sleep(2.0)
         mission_s = time.monotonic() - t0
         if state != "complete":
-            raise _Failed(["executor", "sim", "controller"],
+            raise ComposeFailure(["executor", "sim", "controller"],
                           f"mission {mid} {state} after {mission_s:.0f} s")
         # what the detector confirmed reaches the store with the last events
         persons = http.get("/api/v1/persons").json()
@@ -591,21 +243,22 @@ def run_compose(args, cfg) -> dict:
         vols = volume_contents(ground, "ground-station")
         fig["volumes"] = vols
         if "ground_station.sqlite3" not in vols["gs"]:
-            raise _Failed(["ground-station"], f"no database on the gs volume: {vols['gs']}")
+            raise ComposeFailure(["ground-station"], f"no database on the gs volume: {vols['gs']}")
         logs = set(vols["logs"]) | set(volume_contents(vehicle, "controller")["logs"])
         fig["volumes"]["logs"] = sorted(logs)
         missing = [s for s in ("controller-v0.log", "detector-v0.log", "executor-v0.log",
                                "sim-v0.log", "ground_station-fleet.log",
                                "coordinator-fleet.log") if s not in logs]
         if missing:
-            raise _Failed(["ground-station"], f"the logs volumes lack {missing}: {sorted(logs)}")
+            raise ComposeFailure(["ground-station"],
+                                 f"the logs volumes lack {missing}: {sorted(logs)}")
         # the main deployment must fly the demo's flight; the field one runs on the wall clock
         # (its flight may differ from the lockstep demo's), so its persons are reported only
         if reference is not None and args.topology == "single" and \
                 not fig["persons"]["same_as_demo"]:
-            raise _Failed(["detector", "executor"], f"persons differ from sar demo: "
+            raise ComposeFailure(["detector", "executor"], f"persons differ from sar demo: "
                           f"{fig['persons']}")
-    except _Failed as exc:
+    except ComposeFailure as exc:
         for h in hosts:
             h.dump_logs(exc.services)
         raise RuntimeError(str(exc)) from None
@@ -625,8 +278,8 @@ def run_compose(args, cfg) -> dict:
 
 def format_compose(f: dict) -> str:
     p = f.get("persons") or {}
-    return (f"{f['engine']}, {f['topology']} topology, base {f['base']}: base images {f['base_s']} s, build "
-            f"{f['build_s']} s, image {f['image_bytes'] / 1e9:.2f} GB; "
+    return (f"{f['engine']}, {f['topology']} topology, base {f['base']}: base images "
+            f"{f['base_s']} s, build {f['build_s']} s, image {f['image_bytes'] / 1e9:.2f} GB; "
             f"{len(f['containers'])} containers healthy {f['up_to_healthy_s']} s after up; "
             f"mission {f['mission_s']} s ({f['mission']['state']}); persons found "
             f"{p.get('found_in_containers')} of {p.get('persons')} (sar demo: "
