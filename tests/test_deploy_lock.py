@@ -43,12 +43,11 @@ def test_lock_pins_every_direct_requirement_within_its_range():
     assert {"pip", "setuptools"} <= set(pins)   # the installer and build backend too
 
 
-def test_installed_closure_is_exactly_the_lock():
-    """Walk the installed requirement graph from pyproject: every distribution reached is
-    installed at its locked version (a drifted or hand-installed version fails here)."""
-    pins = locked()
+def _walk(reqs: list[Requirement]):
+    """Each distribution the requirements reach, once: (requirement, who needs it, its
+    installed distribution)."""
     seen: set[str] = set()
-    todo = [(r, "pyproject.toml") for r in project_requirements()]
+    todo = [(r, "pyproject.toml") for r in reqs]
     while todo:
         req, via = todo.pop()
         name = canonicalize_name(req.name)
@@ -59,31 +58,29 @@ def test_installed_closure_is_exactly_the_lock():
             dist = metadata.distribution(req.name)
         except metadata.PackageNotFoundError:
             raise AssertionError(f"{req.name} (needed by {via}) is not installed") from None
-        assert name in pins, f"{req.name} {dist.version} (needed by {via}) is not in the lock"
-        assert dist.version == pins[name], \
-            f"{req.name} installed {dist.version}, locked {pins[name]} (via {via})"
+        yield req, via, dist
         for sub in dist.requires or []:
             r = Requirement(sub)
             if r.marker is None or any(r.marker.evaluate({"extra": e}) for e in (req.extras or {""})):
                 todo.append((r, req.name))
-    assert len(seen) > 40
 
 
 def _closure(reqs: list[Requirement]) -> set[str]:
-    seen: set[str] = set()
-    todo = [(r, {""}) for r in reqs]
-    while todo:
-        req, extras = todo.pop()
+    return {canonicalize_name(req.name) for req, _, _ in _walk(reqs)}
+
+
+def test_installed_closure_is_exactly_the_lock():
+    """Walk the installed requirement graph from pyproject: every distribution reached is
+    installed at its locked version (a drifted or hand-installed version fails here)."""
+    pins = locked()
+    seen = 0
+    for req, via, dist in _walk(project_requirements()):
         name = canonicalize_name(req.name)
-        if name in seen:
-            continue
-        seen.add(name)
-        for sub in metadata.distribution(req.name).requires or []:
-            r = Requirement(sub)
-            if r.marker is None or any(r.marker.evaluate({"extra": e})
-                                       for e in (req.extras or {""})):
-                todo.append((r, req.extras))
-    return seen
+        assert name in pins, f"{req.name} {dist.version} (needed by {via}) is not in the lock"
+        assert dist.version == pins[name], \
+            f"{req.name} installed {dist.version}, locked {pins[name]} (via {via})"
+        seen += 1
+    assert seen > 40
 
 
 @pytest.mark.processes   # a fresh interpreter: the blocked imports must not be cached

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.common.messages import (AutopilotStatusMsg, CommandAckMsg, ConfirmedPersonMsg,
+                                      EventMsg,
                                       MissionCommandMsg, MissionPlanMsg, ReferenceMsg,
                                       VehicleStateMsg)
 from services.planner.autopilot import Request
@@ -71,6 +72,16 @@ class EventOut:
     level: str = "info"          # info | warning | error | alert
     command_id: str = ""
     accepted: bool = True
+
+    def log_to(self, log) -> None:
+        """Into the service's own log (an alert is a warning there)."""
+        level = {"warning": "warning", "error": "error", "alert": "warning"}.get(self.level,
+                                                                                "info")
+        getattr(log, level)("%s%s", self.text, f" [{self.command_id}]" if self.command_id else "")
+
+    def message(self, stamp: float, source: str) -> EventMsg:
+        return EventMsg(stamp=stamp, level=self.level, source=source, text=self.text,
+                        command_id=self.command_id, accepted=self.accepted)
 
 
 @dataclass(frozen=True)
@@ -139,3 +150,14 @@ class Actions:
     @property
     def orders(self) -> list[OrderOut]:
         return self._of(OrderOut)
+
+
+def current_mission(held, cmd: MissionCommandMsg, nothing: str):
+    """The mission (or flight) an operator command is for: the one held, unless there is none
+    or the command names another (ValueError, the refusal's reason)."""
+    if held is None:
+        raise ValueError(nothing)
+    if cmd.mission_id and cmd.mission_id != held.mission_id:
+        raise ValueError(f"mission {cmd.mission_id!r} is not the current one "
+                         f"({held.mission_id!r})")
+    return held

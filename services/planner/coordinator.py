@@ -32,7 +32,8 @@ import numpy as np
 from services.common import topics as tp
 from services.common.messages import (CommandAckMsg, ConfirmedPersonMsg, FleetStatusMsg,
                                       MissionCommandMsg, MissionStatusMsg)
-from services.planner.actions import Actions, EventOut, OrderOut, ReportedPerson
+from services.planner.actions import (Actions, EventOut, OrderOut, ReportedPerson,
+                                      current_mission)
 from services.planner.fleet_state import FleetMission, OperatorCommand, PendingOrder, VehicleLink
 from services.planner.coverage import CoverageGrid
 from services.planner.flight import plan_digest
@@ -230,12 +231,7 @@ class FleetCoordinator:
         return st.state if st is not None else "unknown"
 
     def _flight(self, name: str, cmd: MissionCommandMsg) -> None:
-        m = self.mission
-        if m is None:
-            raise ValueError(f"no mission loaded: nothing to {name}")
-        if cmd.mission_id and cmd.mission_id != m.mission_id:
-            raise ValueError(f"mission {cmd.mission_id!r} is not the current one "
-                             f"({m.mission_id!r})")
+        m = current_mission(self.mission, cmd, f"no mission loaded: nothing to {name}")
         targets = self._targets(cmd) or m.vehicles
         for v in targets:
             if v not in m.vehicles:

@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from services.common.messages import MissionCommandMsg
-from services.planner.actions import ReportedPerson
+from services.planner.actions import ReportedPerson, current_mission
 from services.planner.autopilot import ArmSequence, Request, new_command_id
 from services.planner.coverage import CoverageGrid
 from services.planner.flight import Flight, assignment_starts, plan_digest
@@ -90,13 +90,7 @@ class FlightOrders:
         return res.reason
 
     def _current(self, cmd: MissionCommandMsg, what: str) -> Flight:
-        f = self.flight
-        if f is None:
-            raise ValueError(f"no mission assigned: nothing to {what}")
-        if cmd.mission_id and cmd.mission_id != f.mission_id:
-            raise ValueError(f"mission {cmd.mission_id!r} is not the current one "
-                             f"({f.mission_id!r})")
-        return f
+        return current_mission(self.flight, cmd, f"no mission assigned: nothing to {what}")
 
     def _after_operator_command(self, f: Flight, name: str) -> None:
         """The operator resumed an airborne vehicle that the pilot, a failsafe or the gateway

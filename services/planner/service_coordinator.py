@@ -23,7 +23,6 @@ import numpy as np
 import zenoh
 
 from services.common import topics as tp
-from services.common.messages import EventMsg
 from services.common.service import ServiceContext
 from services.planner.actions import Actions, EventOut, OrderOut
 from services.planner.coordinator import FleetCoordinator
@@ -34,7 +33,6 @@ CONFIG_SECTIONS = ("planner",)
 FLEET_LEVEL = True   # one process for the whole fleet
 TICK_WALL_S = 0.1
 FLEET_STATUS_WALL_S = 1.0
-_LOG_LEVEL = {"warning": "warning", "error": "error", "alert": "warning"}
 
 
 class CoordinatorService:
@@ -83,11 +81,8 @@ class CoordinatorService:
     def _apply(self, actions: Actions) -> None:
         for a in actions.items:
             if isinstance(a, EventOut):
-                getattr(self.log, _LOG_LEVEL.get(a.level, "info"))(
-                    "%s%s", a.text, f" [{a.command_id}]" if a.command_id else "")
-                self.bus.publish("events", EventMsg(
-                    stamp=self.ctx.clock.now(), level=a.level, source="coordinator",
-                    text=a.text, command_id=a.command_id, accepted=a.accepted))
+                a.log_to(self.log)
+                self.bus.publish("events", a.message(self.ctx.clock.now(), "coordinator"))
             elif isinstance(a, OrderOut):
                 self.bus.publish("executor/command", a.msg, vehicle=a.vehicle)
 

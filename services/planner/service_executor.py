@@ -33,7 +33,7 @@ import zenoh
 
 from services.common import topics as tp
 from services.common.messages import (AutopilotCommandMsg, CommandAckMsg, ConfirmedPersonMsg,
-                                      EventMsg, LockstepAckMsg, VehicleStateMsg)
+                                      LockstepAckMsg, VehicleStateMsg)
 from services.common.service import ServiceContext
 from services.planner.actions import (Actions, AutopilotRequest, EventOut, OrderAck, PlanOut,
                                       ReferenceOut, TickInputs, VehicleView)
@@ -55,7 +55,6 @@ STATE_WAIT_WALL_S = 2.0
 # at start: how long (wall s) to wait for the vehicle's state before deciding on a saved flight
 RESTORE_WAIT_WALL_S = 3.0
 SAVE_EVERY_WALL_S = 1.0
-_LOG_LEVEL = {"warning": "warning", "error": "error", "alert": "warning"}
 
 
 class ExecutorService:
@@ -207,11 +206,8 @@ class ExecutorService:
     def _apply(self, actions: Actions) -> None:
         for a in actions.items:
             if isinstance(a, EventOut):
-                getattr(self.log, _LOG_LEVEL.get(a.level, "info"))(
-                    "%s%s", a.text, f" [{a.command_id}]" if a.command_id else "")
-                self.bus.publish("events", EventMsg(
-                    stamp=self.ctx.clock.now(), level=a.level, source="executor", text=a.text,
-                    command_id=a.command_id, accepted=a.accepted))
+                a.log_to(self.log)
+                self.bus.publish("events", a.message(self.ctx.clock.now(), "executor"))
             elif isinstance(a, AutopilotRequest):
                 req = a.request
                 if self.lockstep:
