@@ -442,7 +442,8 @@ def test_bench_gs_page_record(tmp_path, capsys):
     assert len(out["loads"]) == 1 and out["drawn_ms_median"] == out["loads"][0]["drawn_ms"] > 0
     assert out["plan_started"] is True and out["plan_actions"] <= out["plan_actions_target"]
     assert len(out["exact_after_drag_ms"]) == 1 and out["exact_after_drag_ms_median"] > 0
-    assert out["ok"] is (out["drawn_ms_median"] < 1000.0)
+    assert out["ok"] is (out["drawn_ms_median"] < 1000.0 and out["preview_after_drag_ms_median"]
+                         <= out["preview_target_ms"])
     assert rec["headline"] == {
         "ground station page, 20-minute mission drawn, median [ms]": out["drawn_ms_median"],
         "plan on the map, clicks and key presses to start": out["plan_actions"],

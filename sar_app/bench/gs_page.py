@@ -16,7 +16,7 @@ gsPlan.timings: provisional, the lanes at the angle the planner chose last), and
 `exact_after_drag_ms` to the plan as it will be flown (the planner's search for the best lane
 angle included), against `planning_ms`, the planner's code alone in those answers (target:
 a preview <= 200 ms). `ok`: the page drawn in < 1 s (median) and, with planning, the plan
-started in <= 12 actions.
+started in <= 12 actions and the median preview after a drag within its 200 ms.
 """
 from __future__ import annotations
 
@@ -219,6 +219,8 @@ def run_gs_page(args, cfg) -> dict:
     ok = statistics.median(drawn) < 1000.0
     if plan:
         ok = ok and plan["plan_started"] and plan["plan_actions"] <= 12
+        if plan.get("preview_after_drag_ms_median") is not None:
+            ok = ok and plan["preview_after_drag_ms_median"] <= plan["preview_target_ms"]
     return {"data": counts, "loads": loads,
             "drawn_ms_median": statistics.median(drawn),
             "mosaic_ms_median": statistics.median(mosaic) if mosaic else None,
