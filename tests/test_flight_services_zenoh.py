@@ -250,25 +250,31 @@ def test_camera_only_renders_from_the_published_state(router, tmp_path):
                            "sim.external_state_from_home": "true"})
     svc = Services(cfg, tmp_path)
     bus = Bus(cfg, "gateway", "v1", liveliness=False, health=False)
+    stop = threading.Event()
+    publisher = None
     try:
         frames = bus.queue("camera/frame", 100, vehicle="v1")
         truths = bus.queue("truth", 10, vehicle="v1")
         svc.start("sim", vehicle="v1")
         pub = bus.publisher("state")
-        stop = threading.Event()
 
         def publish_state():
             while not stop.wait(0.02 / SPEED):
                 pub.put(VehicleStateMsg(pos=[10.0, 5.0, 15.0], armed=True, landed=False,
                                         source="px4"), stamp=bus.clock.now())
-        threading.Thread(target=publish_state, daemon=True).start()
+        publisher = threading.Thread(target=publish_state, daemon=True)
+        publisher.start()
         assert wait_until(lambda: len(frames) >= 3, STARTUP_S), svc.logs()
         f = frames.get()[1]
         # a state from the vehicle's own home: v1's home is home_offset + 1 * 3 m in x
         np.testing.assert_allclose(f.cam_pos, [10.0 + 2.0 + 3.0, 5.0, 15.0 - 0.05], atol=1e-6)
         assert len(truths) == 0   # no physics, no truth
-        stop.set()
     finally:
+        # the publishing thread ends before its session closes (a put on a closed session
+        # raises in that thread)
+        stop.set()
+        if publisher is not None:
+            publisher.join(5)
         bus.close()
         svc.stop()
 
