@@ -153,10 +153,14 @@ def demo_area(args) -> tuple[float, float]:
     return w, h
 
 
+def demo_world_sets(area: tuple[float, float]) -> list[str]:
+    """The demo's world for a search area: its defaults, fitted to the area unless it is the
+    default one (`sar demo --area`, and `sar bench compose` for its containers)."""
+    return DEMO_DEFAULTS + (area_world_sets(*area) if area != DEMO_AREA_M else [])
+
+
 def demo_config(args) -> SarConfig:
-    area = demo_area(args)
-    world = area_world_sets(*area) if area != DEMO_AREA_M else []
-    args.set = DEMO_DEFAULTS + world + list(args.set or [])
+    args.set = demo_world_sets(demo_area(args)) + list(args.set or [])
     if args.realtime:
         args.speed = 1.0
     elif args.speed is None:

@@ -11,6 +11,25 @@ from sar_app.demo_monitor import MissionObservations
 MATCH_RADIUS_M = 3.0
 
 
+def match_persons(truth: list, reported: list, radius_m: float = MATCH_RADIUS_M
+                  ) -> tuple[list[tuple[int, int, float]], list[int]]:
+    """Reported positions matched to true ones (x, y), greedy nearest, one to one, within
+    radius_m: the matches (truth index, report index, distance) and the reports that are false
+    alarms (near no person at all; a second report of a found person is a duplicate, not a
+    false alarm)."""
+    pairs = sorted((math.dist(t[:2], f[:2]), i, j) for i, t in enumerate(truth)
+                   for j, f in enumerate(reported))
+    used_t, used_f, matches = set(), set(), []
+    for d, i, j in pairs:
+        if d <= radius_m and i not in used_t and j not in used_f:
+            used_t.add(i)
+            used_f.add(j)
+            matches.append((i, j, d))
+    false_alarms = [j for j, f in enumerate(reported) if j not in used_f and
+                    all(math.dist(t[:2], f[:2]) > radius_m for t in truth)]
+    return matches, false_alarms
+
+
 def score(rec: MissionObservations, radius_m: float = MATCH_RADIUS_M) -> dict:
     """Match confirmed persons to ground truth (greedy nearest, one-to-one, within radius)."""
     truth = [tuple(p[:2]) for p in (rec.world.persons if rec.world else [])]
@@ -18,18 +37,7 @@ def score(rec: MissionObservations, radius_m: float = MATCH_RADIUS_M) -> dict:
     # verify is listed apart, neither found nor a false alarm)
     found = [p for p in rec.persons.values() if p.verified]
     candidates = [p for p in rec.persons.values() if not p.verified]
-    pairs = sorted(((math.dist(t, f.world_pos[:2]), i, j) for i, t in enumerate(truth)
-                    for j, f in enumerate(found)), key=lambda x: x[0])
-    used_t, used_f, matches = set(), set(), []
-    for d, i, j in pairs:
-        if d <= radius_m and i not in used_t and j not in used_f:
-            used_t.add(i)
-            used_f.add(j)
-            matches.append((i, j, d))
-    # a confirmed report near no person at all is a false alarm; a second report of a found
-    # person is a duplicate, not a false alarm
-    false_alarms = [f for j, f in enumerate(found) if j not in used_f and
-                    all(math.dist(t, f.world_pos[:2]) > radius_m for t in truth)]
+    matches, false_alarms = match_persons(truth, [f.world_pos for f in found], radius_m)
     t0 = min(rec.search_started.values()) if rec.search_started else 0.0
     per_person = []
     for i, t in enumerate(truth):

@@ -41,17 +41,13 @@ RADIO_NETWORK = "sar-smoke-radio"
 
 # --------------------------------------------------------------------------- the mission
 
-def world_settings(seed: int, area: tuple[float, float]) -> list[str]:
-    """The demo's world for this seed and area, as `sar demo --seed S --area W,H` builds it."""
-    from sar_app.demo import DEMO_AREA_M, DEMO_DEFAULTS, area_world_sets
-    return DEMO_DEFAULTS + (area_world_sets(*area) if area != DEMO_AREA_M else [])
-
-
 def env_lines(sets: list[str]) -> str:
+    """`section.field=value` settings as the env file's SAR_<SECTION>__<FIELD>=value lines."""
+    from services.common.config import ENV_PREFIX
     out = []
     for s in sets:
         key, _, val = s.partition("=")
-        out.append("SAR_" + "__".join(p.upper() for p in key.split(".")) + "=" + val)
+        out.append(ENV_PREFIX + "__".join(p.upper() for p in key.split(".")) + "=" + val)
     return "\n".join(out) + "\n"
 
 
@@ -72,25 +68,20 @@ def reference_run(seed: int, area: tuple[float, float], out: Path, timeout_s: fl
     return json.loads(summary.read_text())
 
 
-def match_persons(reference: dict, persons: list[dict], radius_m: float) -> dict:
+def compare_persons(reference: dict, persons: list[dict], radius_m: float) -> dict:
     """Which of the reference's persons (truth positions) the containers' verified reports
-    lie within radius_m of (greedy nearest, one to one)."""
-    import math
+    found (sar_app.demo_scoring's matching), against those the demo found."""
+    from sar_app.demo_scoring import match_persons
     truth = [p["truth_xy"] for p in reference["per_person"]]
-    found = [p["world_pos"][:2] for p in persons if p.get("verified")
+    found = [p["world_pos"] for p in persons if p.get("verified")
              and p.get("world_pos") and None not in p["world_pos"][:2]]
-    pairs = sorted((math.dist(t, f), i, j) for i, t in enumerate(truth)
-                   for j, f in enumerate(found))
-    used_t, used_f = set(), set()
-    for d, i, j in pairs:
-        if d <= radius_m and i not in used_t and j not in used_f:
-            used_t.add(i)
-            used_f.add(j)
+    matches, false_alarms = match_persons(truth, found, radius_m)
+    in_containers = sorted(i for i, _, _ in matches)
     demo_found = sorted(i for i, p in enumerate(reference["per_person"]) if p["found"])
     return {"persons": len(truth), "found_by_demo": demo_found,
-            "found_in_containers": sorted(used_t),
-            "false_alarms_in_containers": len(found) - len(used_f),
-            "same_as_demo": sorted(used_t) == demo_found}
+            "found_in_containers": in_containers,
+            "false_alarms_in_containers": len(false_alarms),
+            "same_as_demo": in_containers == demo_found}
 
 
 def fly_mission(base_url: str, ca: str, token: str, area: tuple[float, float],
@@ -169,7 +160,7 @@ def hosts_for(args, engine: Engine, seed: int, out: Path, gs_port: int) -> list[
 # --------------------------------------------------------------------------- the bench
 
 def run_compose(args, cfg) -> dict:
-    from sar_app.demo import demo_area
+    from sar_app.demo import demo_area, demo_world_sets
     from sar_app.demo_scoring import MATCH_RADIUS_M
     from sar_app.launcher import free_port
     out = Path(args.out).resolve()
@@ -208,7 +199,7 @@ def run_compose(args, cfg) -> dict:
         if os.geteuid() == 0:
             # the containers run as the image's user: it must read its own bundle
             sh(["chown", "-R", f"{CONTAINER_UID}", "deploy/identities"])
-        (out / "smoke.env").write_text(env_lines(world_settings(seed, area)))
+        (out / "smoke.env").write_text(env_lines(demo_world_sets(area)))
         gs_port = free_port()
         hosts = hosts_for(args, engine, seed, out, gs_port)
         for h in hosts:
@@ -238,7 +229,7 @@ def run_compose(args, cfg) -> dict:
         fig["mission"] = {"state": record["state"], "summary": record.get("summary", {})}
         fig["persons_reported"] = len(persons)
         if reference is not None:
-            fig["persons"] = match_persons(reference, persons, MATCH_RADIUS_M)
+            fig["persons"] = compare_persons(reference, persons, MATCH_RADIUS_M)
         ground, vehicle = hosts[-1], hosts[0]
         vols = volume_contents(ground, "ground-station")
         fig["volumes"] = vols
