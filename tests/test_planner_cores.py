@@ -10,6 +10,7 @@ import pytest
 
 from services.common.messages import CommandAckMsg, ConfirmedPersonMsg, MissionCommandMsg
 from services.planner.actions import TickInputs
+from services.planner.coordinator import FleetCoordinator
 from services.planner.executor import VehicleExecutor
 from services.planner.flight import BusLinkWatch
 from tests.support.planner_fleet import AREA, DT, ORIGIN, WIDE, Fleet
@@ -393,12 +394,15 @@ def test_the_executor_restarted_in_flight_takes_its_flight_over():
     assert f.run_until(lambda: len(f.execs["v0"].flight.mm.lanes_done) >= 2, 300), f.texts()
     snap = f.execs["v0"].snapshot()
     done_before = set(snap["lanes_done"])
+    covered_before = f.execs["v0"].flight.coverage.fraction
+    assert covered_before > 0
     # the process dies; the autopilot's offboard-loss failsafe holds the vehicle meanwhile
     pm = f.vehicles["v0"]
     pm.mode, pm.failsafe = "AUTO.LOITER", "offboard_loss"
     fresh = VehicleExecutor(f.cfg, ORIGIN, "v0")
     f._take(fresh.restore(snap, f.t, pm.view(f.t)))
     assert fresh.flight is not None and fresh.flight.failsafe_hold   # held until OFFBOARD
+    assert fresh.flight.coverage.fraction == covered_before   # what it reports keeps it
     f.execs["v0"] = fresh
     pm.failsafe = ""
     assert f.run_until(lambda: f.complete, 600), f.texts()
@@ -410,6 +414,60 @@ def test_the_executor_restarted_in_flight_takes_its_flight_over():
     assert not late.restore(snap, f.t, pm.view(f.t)).items and late.flight is None
     assert "not in the air" in late._not_restorable(snap, pm.view(f.t))
     assert "had ended" in late._not_restorable(fresh.snapshot(), pm.view(f.t))
+
+
+def test_a_restarted_coordinator_takes_over_the_mission_its_vehicles_fly():
+    """The ground host restarted mid-search: the new coordinator holds no mission. The durable
+    persons and plans reach it (persons first, as history may), then the statuses: it takes
+    the mission over from the vehicles' assignments, counts the persons and the coverage, and
+    answers the operator for it."""
+    f = Fleet(2)
+    assert f.command("start", area=WIDE, crs_enu=True).accepted
+    assert f.run_until(lambda: all(len(ex.flight.mm.lanes_done) >= 1
+                                   for ex in f.execs.values()), 400), f.texts()
+    p7 = ConfirmedPersonMsg(person_id="p7", world_pos=[90.0, 30.0, 0.0], n_detections=9,
+                            n_frames=6, score=0.9, verified=True)
+    f.persons.append(("v1", p7))
+    f.tick()
+    assert f.coord.mission.persons and f.coord.mission.coverage.fraction > 0
+    mission_id = f.coord.mission.mission_id
+    found = [(p.person_id, p.vehicle) for p in f.coord.mission.persons]
+    coord = FleetCoordinator(f.cfg, ORIGIN, list(f.vehicles))
+    f.coord = coord
+    coord.on_person("v1", p7)               # durable history, before the mission is known
+    assert coord.mission is None
+    for v, ex in f.execs.items():
+        f._take(coord.on_plan(v, ex.plan_message(f.t).msg, f.t))
+    assert coord.mission is None            # no status yet: what does the vehicle fly now?
+    assert f.run_until(lambda: coord.mission is not None and
+                       coord.mission.coverage.fraction > 0, 30), f.texts()
+    m = coord.mission
+    assert m.mission_id == mission_id and m.started
+    assert m.vehicles == ["v0", "v1"] and f.has(f"mission {mission_id!r} taken over")
+    assert [(p.person_id, p.vehicle) for p in m.persons] == found
+    assert coord.fleet_status(f.t, f.t).state == "RUNNING"
+    # an older plan of another mission (the durable history's) changes nothing
+    old = f.execs["v0"].plan_message(0.0).msg
+    old.mission_id, old.stamp = "m-old", 0.0
+    coord.on_plan("v0", old, f.t)
+    assert coord.assignments["v0"][0] == mission_id
+    assert f.command("rtl").accepted       # the operator's command for the taken-over mission
+    assert f.run_until(lambda: f.complete, 600), f.texts()
+    assert sum("complete" in t for t in f.texts() if "taken over" not in t) >= 1
+
+
+def test_a_coordinator_takes_over_nothing_from_a_plan_without_its_assignment():
+    f = Fleet()
+    assert f.command("start", area=AREA, crs_enu=True).accepted
+    f.run_until(lambda: f.state() == "SEARCH", 120)
+    coord = FleetCoordinator(f.cfg, ORIGIN, list(f.vehicles))
+    plan = f.execs["v0"].plan_message(f.t).msg
+    bad = plan.__class__(**{**plan.__dict__, "assignment": {"fleet": ["v0"]}})
+    coord.on_plan("v0", bad, f.t)
+    out = coord.on_status("v0", f.execs["v0"].status(f.t), f.t)
+    assert coord.mission is None
+    assert any("cannot be taken over" in e.text and "no mission definition" in e.text
+               for e in out.events)
 
 
 def test_executor_orders_are_idempotent_and_bad_ones_refused():

@@ -1,13 +1,14 @@
 """The executor killed mid-search and started again (real processes, a real router, the
 point-mass stand-in vehicle): the new process finds the flight it saved, the vehicle still in
 the air, takes it over and flies the lanes that were left; nothing is flown twice from the
-start and the mission completes."""
+start and the mission completes. Then the coordinator (the ground's) is killed and started
+empty: it takes the mission over from the vehicle's durable plan and reports it complete."""
 from __future__ import annotations
 
 import pytest
 
 from conftest import wait_until
-from support.planner_procs import (EXECUTOR, SMALL_AREA, VEHICLE, Observer, Proc, logs, planner,
+from support.planner_procs import (COORDINATOR, EXECUTOR, SMALL_AREA, VEHICLE, Observer, Proc, logs, planner,
                                    run_config)
 
 pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
@@ -34,6 +35,12 @@ def test_a_restarted_executor_takes_its_flight_over(router, tmp_path):
         assert wait_until(lambda: obs.has_text("v0: executor restarted in flight: took over "
                                                "mission 'm1'", "autopilot in OFFBOARD"), 30), \
             (obs.texts(), logs(procs))
+        coordinator = procs[0]
+        assert coordinator.log_path.name.startswith("service_coordinator")
+        coordinator.kill()
+        procs.append(Proc(cfg, COORDINATOR, "fleet", tmp_path, tag="-restarted"))
+        assert wait_until(lambda: obs.has_text("mission 'm1' taken over from v0's assignment"),
+                          30), (obs.texts(), logs(procs))
         assert wait_until(lambda: obs.has_text("mission 'm1' complete"), 120), \
             (obs.texts(), logs(procs))
     finally:

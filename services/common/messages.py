@@ -385,6 +385,9 @@ class MissionPlanMsg(Message):
     home_lat: float = math.nan
     home_lon: float = math.nan
     lanes: int = 0
+    # the executor's assignment it was derived from (mission definition, fleet, starts): a
+    # restarted coordinator takes the mission over from it
+    assignment: dict = field(default_factory=dict)
 
 
 @message("Event")

@@ -31,12 +31,12 @@ import numpy as np
 
 from services.common import topics as tp
 from services.common.messages import (CommandAckMsg, ConfirmedPersonMsg, FleetStatusMsg,
-                                      MissionCommandMsg, MissionStatusMsg)
+                                      MissionCommandMsg, MissionPlanMsg, MissionStatusMsg)
 from services.planner.actions import (Actions, EventOut, OrderOut, ReportedPerson,
                                       current_mission)
 from services.planner.fleet_state import FleetMission, OperatorCommand, PendingOrder, VehicleLink
 from services.planner.coverage import CoverageGrid
-from services.planner.flight import plan_digest
+from services.planner.flight import assignment_starts, plan_digest
 from services.shared.planning.fleet import hand_out_lanes, join_paths, remaining_lanes
 from services.shared.planning.mission_plans import (geodetic_offset, parse_mission,
                                               plan_vehicles)
@@ -52,6 +52,7 @@ ALIASES = {"hold": "pause"}
 # executor states (MissionStatusMsg.state) in which a vehicle can take another's lanes
 TAKER_STATES = {"TAKEOFF", "TRANSIT", "SEARCH", "RESUME", "INSPECT", "HOLD"}
 ENDED_STATES = {"IDLE", "DONE"}
+EARLY_PERSONS_KEPT = 1000   # persons heard before the mission they belong to (a restart)
 _DIGEST = re.compile(r"plan ([0-9a-f]{12})")
 
 
@@ -74,6 +75,9 @@ class FleetCoordinator:
         self.pending: dict[str, PendingOrder] = {}
         self.commands: dict[str, OperatorCommand] = {}
         self._ids = itertools.count(1)
+        # vehicle -> (mission_id, assignment, stamp) of its latest plan
+        self.assignments: dict[str, tuple[str, dict, float]] = {}
+        self.early_persons: list[tuple[str, ConfirmedPersonMsg]] = []
         self._out = Actions()
         self._wall = 0.0
 
@@ -196,14 +200,7 @@ class FleetCoordinator:
                 starts[v] = np.asarray(positions[v][:2], float) + offset
             elif np.any(offset):
                 starts[v] = offset
-        plans = plan_vehicles(spec, vehicles, starts)   # ValueError: refused, nothing sent
-        grid = CoverageGrid(spec.area.region, Camera.from_settings(spec.cfg.camera),
-                            spec.cfg.max_gsd_cm, max(spec.cfg.coverage_cell_m, 0.5))
-        self.mission = FleetMission(
-            mission_id, spec, args, vehicles, {v: p.search for v, p in plans.items()},
-            {v: plan_digest(p.points) for v, p in plans.items()}, offset, grid,
-            NoFlyRouter(spec.area.no_fly_zones, spec.cfg.no_fly_margin_m),
-            started=(name == "start"))
+        plans = self._plan_mission(mission_id, spec, args, vehicles, starts, name == "start")
         for v in vehicles:
             lk = self.link(v)
             lk.reassigned, lk.handover_seen = False, 0
@@ -218,6 +215,60 @@ class FleetCoordinator:
                  "starts": {v: [float(x) for x in xy] for v, xy in starts.items()}}
         self._fan_out(name, cmd, (self._targets(cmd) if not cmd.args else []) or vehicles,
                       "assign" if name == "load" else "start", mission_id, order, head)
+
+    def _plan_mission(self, mission_id: str, spec, args: dict, vehicles: list[str],
+                      starts: dict, started: bool) -> dict:
+        """Plan every vehicle's part as its executor will (the same code, the same starts) and
+        hold the mission; ValueError: refused, nothing held."""
+        plans = plan_vehicles(spec, vehicles, starts)
+        grid = CoverageGrid(spec.area.region, Camera.from_settings(spec.cfg.camera),
+                            spec.cfg.max_gsd_cm, max(spec.cfg.coverage_cell_m, 0.5))
+        self.mission = FleetMission(
+            mission_id, spec, args, vehicles, {v: p.search for v, p in plans.items()},
+            {v: plan_digest(p.points) for v, p in plans.items()},
+            geodetic_offset(self.world_origin, spec.area.home), grid,
+            NoFlyRouter(spec.area.no_fly_zones, spec.cfg.no_fly_margin_m), started=started)
+        return plans
+
+    # ------------------------------------------------------------------ a restart
+    def on_plan(self, v: str, plan: MissionPlanMsg, wall: float) -> Actions:
+        """Each vehicle's plan carries the assignment it was derived from (a durable topic: a
+        restarted coordinator gets every vehicle's latest). A coordinator that holds no mission
+        takes over the one a vehicle's status says it flies."""
+        out = self._begin(wall)
+        held = self.assignments.get(v)
+        if plan.mission_id and isinstance(plan.assignment, dict) and plan.assignment and \
+                (held is None or plan.stamp >= held[2]):   # history may come after a newer one
+            self.assignments[v] = (plan.mission_id, plan.assignment, plan.stamp)
+            self._take_over(v)
+        return out
+
+    def _take_over(self, v: str) -> None:
+        st = self.link(v).status
+        got = self.assignments.get(v)
+        if self.mission is not None or st is None or got is None or got[0] != st.mission_id:
+            return
+        mission_id, order, _ = got
+        try:
+            args = order.get("mission")
+            if not isinstance(args, dict):
+                raise ValueError("the assignment holds no mission definition")
+            spec = parse_mission(args, self.cfg, fallback_home=self.world_origin)
+            fleet = [str(u) for u in (order.get("fleet") or [v])]
+            for u in fleet:
+                tp.check_vehicle_id(u)
+            self._plan_mission(mission_id, spec, dict(args), fleet, assignment_starts(order),
+                               st.state not in ("IDLE", "PREFLIGHT"))
+        except ValueError as exc:
+            del self.assignments[v]
+            self.event(f"{v} flies mission {mission_id!r}, which cannot be taken over: {exc}",
+                       "warning")
+            return
+        self.event(f"mission {mission_id!r} taken over from {v}'s assignment (the coordinator "
+                   f"held none: restarted): {len(fleet)} vehicle(s) ({', '.join(fleet)})")
+        early, self.early_persons = self.early_persons, []
+        for u, p in early:
+            self.on_person(u, p)
 
     def _fan_out(self, name: str, cmd: MissionCommandMsg, vehicles: list[str], order: str,
                  mission_id: str, args: dict, head: str = "") -> None:
@@ -309,6 +360,7 @@ class FleetCoordinator:
                 self._send(v, "handed_over", st.mission_id)
         lk.lost_since = None
         lk.status, lk.heard_wall = st, wall
+        self._take_over(v)
         m = self.mission
         if m is None or st.mission_id != m.mission_id:
             return out
@@ -330,7 +382,11 @@ class FleetCoordinator:
 
     def on_person(self, v: str, p: ConfirmedPersonMsg) -> None:
         m = self.mission
-        if m is None or v not in m.vehicles or not all(math.isfinite(c) for c in p.world_pos[:2]):
+        if m is None:
+            if len(self.early_persons) < EARLY_PERSONS_KEPT:
+                self.early_persons.append((v, p))   # a restart: its mission is not known yet
+            return
+        if v not in m.vehicles or not all(math.isfinite(c) for c in p.world_pos[:2]):
             return
         xy = np.asarray(p.world_pos[:2], float) + m.offset
         r = m.spec.cfg.same_person_radius_m

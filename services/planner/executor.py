@@ -179,7 +179,8 @@ class VehicleExecutor(FlightOrders, FlightRecovery, SavedFlight):
             area=[[float(x) - ox, float(y) - oy] for x, y in p.area.polygon.exterior.coords],
             no_fly=[[[float(x) - ox, float(y) - oy] for x, y in z.exterior.coords]
                     for z in p.area.no_fly_zones],
-            home_lat=home.lat, home_lon=home.lon, lanes=f.mm.lanes_total))
+            home_lat=home.lat, home_lon=home.lon, lanes=f.mm.lanes_total,
+            assignment=dict(f.args)))
 
     def _plan(self) -> None:
         msg = self.plan_message(self._t)

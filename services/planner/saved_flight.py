@@ -2,6 +2,8 @@
 needs to take over a flight in progress, and the taking over."""
 from __future__ import annotations
 
+import base64
+
 import numpy as np
 
 from services.common.messages import CommandAckMsg, MissionCommandMsg
@@ -29,6 +31,9 @@ class SavedFlight:
                              "verified": q.verified, "best_score": q.best_score,
                              "verdict": q.verdict} for q in f.persons],
                 "inspected": [[float(x) for x in q] for q in f.mm.persons],
+                # the cells imaged so far: the coverage it reports (to a coordinator that may
+                # itself have restarted) keeps what was flown before the restart
+                "coverage": base64.b64encode(f.coverage.packed()).decode("ascii"),
                 "answers": list(self.answers)[-64:]}
 
     def restore(self, snap: dict, t: float, view: VehicleView) -> Actions:
@@ -53,6 +58,11 @@ class SavedFlight:
                                     q["best_score"], q["verdict"], self.vehicle)
                      for q in snap.get("persons", [])]
         f.mm.persons = [np.asarray(q, float) for q in snap.get("inspected", [])]
+        if snap.get("coverage"):
+            try:
+                f.coverage.merge_packed(base64.b64decode(snap["coverage"], validate=True))
+            except ValueError as exc:      # binascii.Error is one
+                self.log.warning("saved coverage not taken over: %s", exc)
         for cid in snap.get("answers", []):
             self.answers[cid] = CommandAckMsg(stamp=t, command_id=cid, accepted=True,
                                               result="done before the executor restarted")

@@ -3,7 +3,8 @@ FleetCoordinator (services/planner/coordinator.py).
 
     in:  sar/fleet/mission/command (the ground station, the CLI), sar/*/mission/status and
          sar/*/executor/ack (the executors, over the ground link), sar/*/persons (durable: the
-         finds made during an outage arrive once it is back), sar/*/state or, over a radio
+         finds made during an outage arrive once it is back), sar/*/mission/plan (durable:
+         each vehicle's assignment, which a restarted coordinator takes the mission over from), sar/*/state or, over a radio
          link, sar/*/downlink/state (where each vehicle stands, for planning), the vehicles'
          liveliness (which are up)
     out: sar/<v>/executor/command (orders, resent once a wall second until acknowledged),
@@ -55,6 +56,8 @@ class CoordinatorService:
         b.subscribe_topic("mission/status", lambda k, m: self.inbox.put(("status", _v(k), m)))
         b.subscribe_topic("executor/ack", lambda k, m: self.inbox.put(("ack", _v(k), m)))
         b.subscribe_topic("persons", lambda k, m: self.inbox.put(("person", _v(k), m)))
+        # durable: a restarted coordinator takes over the mission its vehicles fly
+        b.subscribe_topic("mission/plan", lambda k, m: self.inbox.put(("plan", _v(k), m)))
         # where each vehicle stands, for planning: over a radio link its downlink's copy
         b.subscribe_topic("downlink/state" if ctx.cfg.run.ground_link == "field" else "state",
                           self._on_state)
@@ -98,6 +101,8 @@ class CoordinatorService:
             self._apply(c.on_ack(v, msg, wall))
         elif kind == "person":
             c.on_person(v, msg)
+        elif kind == "plan":
+            self._apply(c.on_plan(v, msg, wall))
 
     def run(self) -> None:
         self.log.info("coordinator up: vehicles %s", ", ".join(self.run_vehicles))
