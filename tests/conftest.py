@@ -83,3 +83,11 @@ def _processes_are_marked(request):
     if _SPAWNED[0] > n0 and request.node.get_closest_marker("processes") is None:
         pytest.fail(f"{request.node.nodeid} started {_SPAWNED[0] - n0} OS process(es) without "
                     f"the `processes` marker (pytestmark = pytest.mark.processes)", pytrace=False)
+
+
+# ---------------------------------------------------------------- order, when run side by side
+def pytest_collection_modifyitems(config, items):
+    """The `long` tests first (a stable sort: the rest keep their order), so that under
+    `pytest -n` (make test) a test of minutes starts while the short ones fill the other
+    workers, instead of being the last one left running."""
+    items.sort(key=lambda item: item.get_closest_marker("long") is None)

@@ -12,7 +12,9 @@ import pytest
 from conftest import wait_until
 from support.fault_stack import SIGCONT, SIGKILL, SIGSTOP, Chain, chain_config, wait_mode
 
-pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+# processes: starts OS processes (tests/conftest.py checks); serial: its faults are timed
+# against leases and failsafe timeouts, so `make test` runs it alone, after the others
+pytestmark = [pytest.mark.processes, pytest.mark.serial]
 
 
 def test_controller_sigkill_mid_search_holds_restarts_and_completes(tmp_path):

@@ -24,7 +24,9 @@ from support.fault_stack import SIGKILL, Chain
 from support.planner_procs import SMALL_AREA
 import pytest
 
-pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+# processes: starts OS processes (tests/conftest.py checks); serial: its faults are timed
+# against leases and failsafe timeouts, so `make test` runs it alone, after the others
+pytestmark = [pytest.mark.processes, pytest.mark.serial]
 
 SERVICES = ("sim", "detector", "executor", "coordinator", "ground_station")
 OP = {"Authorization": "Bearer dev-operator"}

@@ -13,7 +13,9 @@ from conftest import wait_until
 from support.fault_stack import SIGKILL, Chain, chain_config
 import pytest
 
-pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+# processes: starts OS processes (tests/conftest.py checks); serial: its faults are timed
+# against leases and failsafe timeouts, so `make test` runs it alone, after the others
+pytestmark = [pytest.mark.processes, pytest.mark.serial]
 
 
 def test_router_killed_mid_search_vehicle_safe_services_reconnect(tmp_path):

@@ -20,7 +20,9 @@ from conftest import wait_until
 from sar_app.config import load_config
 from sar_app.bench import netns
 
-pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+# processes: starts OS processes (tests/conftest.py checks); long: minutes, started first when
+# the tests run side by side
+pytestmark = [pytest.mark.processes, pytest.mark.long]
 
 WHY = netns.unavailable()
 AREA = {"type": "Polygon", "frame": "enu",
