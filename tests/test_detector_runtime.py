@@ -64,3 +64,23 @@ def test_int8_agrees_box_by_box_with_the_float_graph(model):
     shifted = [[Detection("person", d.score, shift(d.box_xyxy_px)) for d in f]
                for f in dets["onnxruntime"]]
     assert box_agreement(dets["onnxruntime"], shifted, cfg.frame_threshold)["reproduced"] == 0.0
+
+
+def test_engines_leave_the_callers_fpu_mode_as_they_found_it(model):
+    """Each engine flushes denormals around its own forward pass only: after making and running
+    one, the thread reads a float32 denormal as itself (onnxruntime's session otherwise leaves
+    denormals-as-zero set on the thread that made it, and a PX4 INT32 parameter 7, carried
+    in a float, read 0 in the same process)."""
+    import struct
+
+    def denormal_survives() -> bool:
+        x = struct.unpack("<f", struct.pack("<i", 7))[0]
+        return struct.unpack("<i", struct.pack("<f", x))[0] == 7
+
+    cfg = DetectorConfig()
+    tile = np.zeros((1, 3, 300, 300), np.float32)
+    for backend in ("torch", "onnxruntime", "onnxruntime-int8"):
+        runner = PersonDetector(model, cfg, backend=backend).runner
+        assert denormal_survives(), backend
+        runner(tile)
+        assert denormal_survives(), backend

@@ -163,13 +163,23 @@ def test_param_backoff_doubles_up_to_the_cap_and_stops_at_the_deadline():
     assert ends == [0.5, 1.5, 3.0, 4.0]
 
 
-def test_param_value_decodes_px4_int32_bytes():
+@pytest.mark.parametrize("flushed", [False, True], ids=["fpu-default", "denormals-flushed"])
+def test_param_value_decodes_px4_int32_bytes(flushed):
+    """Also on a thread whose denormals are flushed to zero (as a numeric library's FPU mode
+    leaves it): the int is read from the wire bytes, not through a float conversion."""
+    import torch
     mav = new_parser(1, 1)
     as_float = struct.unpack("<f", struct.pack("<i", 7))[0]
     m = mavlink.MAVLink_param_value_message(b"COM_OF_LOSS_T", as_float,
                                             mavlink.MAV_PARAM_TYPE_INT32, 10, 1)
-    m.pack(mav)
-    assert param_value(m) == ("COM_OF_LOSS_T", 7.0)
+    wire = m.pack(mav)
+    torch.set_flush_denormal(flushed)
+    try:
+        got = new_parser(1, 1).decode(bytearray(wire))
+        assert param_value(got) == ("COM_OF_LOSS_T", 7.0)
+        assert param_value(m) == ("COM_OF_LOSS_T", 7.0)
+    finally:
+        torch.set_flush_denormal(False)
     m = mavlink.MAVLink_param_value_message(b"MPC_THR_HOVER", 0.42,
                                             mavlink.MAV_PARAM_TYPE_REAL32, 10, 1)
     assert param_value(m)[1] == pytest.approx(0.42)

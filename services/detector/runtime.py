@@ -93,7 +93,12 @@ def _session(model_bytes_or_path, threads: int):
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.add_session_config_entry("session.set_denormal_as_zero", "1")
     src = str(model_bytes_or_path) if isinstance(model_bytes_or_path, Path) else model_bytes_or_path
-    return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
+    try:
+        return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
+    finally:
+        # the session sets denormals-as-zero on the thread that made it and leaves it so:
+        # cleared here, and set around each run only (OnnxRunner), as TorchRunner does
+        torch.set_flush_denormal(False)
 
 
 class OnnxRunner:
@@ -103,7 +108,11 @@ class OnnxRunner:
         self.session = _session(export_onnx(model), threads)
 
     def __call__(self, x: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        rel, logits = self.session.run(None, {"image": np.ascontiguousarray(x, np.float32)})
+        torch.set_flush_denormal(True)
+        try:
+            rel, logits = self.session.run(None, {"image": np.ascontiguousarray(x, np.float32)})
+        finally:
+            torch.set_flush_denormal(False)
         return torch.from_numpy(rel), torch.from_numpy(logits)
 
 

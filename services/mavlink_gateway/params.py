@@ -18,11 +18,28 @@ from services.shared.mavlink.link import mavlink
 
 
 def param_value(m) -> tuple[str, float]:
-    """(name, value) of a PARAM_VALUE. PX4 sends an INT32 parameter's bytes in the float."""
+    """(name, value) of a PARAM_VALUE. PX4 sends an INT32 parameter's bytes in the float.
+
+    Small integers are float32 denormals (7 is 9.8e-45), which a thread with denormals
+    flushed to zero (after a numeric library set its FPU mode) reads as 0.0: the int is taken
+    from the wire bytes (the payload's first field; MAVLink 2 drops trailing zero bytes), and
+    from the float only for a message that was never packed."""
     value = m.param_value
     if m.param_type == mavlink.MAV_PARAM_TYPE_INT32:
-        value = float(struct.unpack("<i", struct.pack("<f", value))[0])
+        value = float(struct.unpack("<i", _first_payload_field(m) or struct.pack("<f", value))[0])
     return px4.param_id_str(m.param_id), float(value)
+
+
+_HEADER_LEN = {0xFD: 10, 0xFE: 6}   # MAVLink 2, MAVLink 1: the bytes before the payload
+
+
+def _first_payload_field(m) -> bytes | None:
+    """The 4 bytes of a message's first payload field as sent (None: it was never packed)."""
+    buf = m.get_msgbuf()
+    if not buf or buf[0] not in _HEADER_LEN or len(buf) < 2:
+        return None
+    start = _HEADER_LEN[buf[0]]
+    return bytes(buf[start:start + min(4, buf[1])]).ljust(4, b"\0")
 
 
 class ParamBackoff:
