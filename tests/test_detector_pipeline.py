@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from services.common.frames import quat_multiply, rotmat_to_quat, euler_to_quat
-from services.common.messages import CameraFrameMsg
 from services.detector.config import DetectorConfig
 from services.detector.detect import PersonDetector
 from services.detector.geolocate import PoseErrors, box_point, geolocate

@@ -3,7 +3,6 @@ staleness, idle, extrapolation) and the sim runtime's parts (setpoint validation
 autopilot's failsafe on the real simulator, the real-time pacer, rate divider, camera worker)."""
 import math
 import threading
-import time
 
 import numpy as np
 import pytest

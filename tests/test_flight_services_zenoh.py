@@ -7,7 +7,6 @@ mavlink link's start-up. The tests publish the reference themselves (no planner)
 from __future__ import annotations
 
 import importlib.util
-import math
 import os
 import signal
 import socket

@@ -14,7 +14,6 @@ import pytest
 from ground_station.store import Store
 from services.common.messages import ConfirmedPersonMsg
 from services.shared.planning.mission_plans import parse_mission, plan_vehicles
-from services.shared.planning.areas import GeoPoint
 from test_ground_station_routes import OP, VIEW, client, station  # noqa: F401 (fixtures)
 
 HOME = (47.397742, 8.545594, 488.0)

@@ -14,7 +14,6 @@ from services.shared.planning.areas import GeoPoint, SearchArea
 from services.shared.planning.camera import Camera
 from services.shared.planning.config import PlannerConfig
 from services.shared.planning.energy import EnergyBudgetError, EnergyModel
-from services.shared.planning.patterns import make_pattern
 from services.shared.planning.plan import build_plan, plan_sorties
 
 CFG = PlannerConfig()

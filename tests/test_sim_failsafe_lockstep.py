@@ -1,5 +1,4 @@
 """Setpoint-loss failsafe, lockstep simulate() and the sim bench of services/sim."""
-import math
 
 import numpy as np
 import pytest

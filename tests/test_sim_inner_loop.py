@@ -7,7 +7,7 @@ import pytest
 from services.common.flight import GRAVITY, AttitudeThrust
 from services.common.frames import euler_to_quat
 from services.shared.airframes import f450_jetson, px4_sih_quadx
-from services.sim.config import InnerLoopConfig, SimConfig
+from services.sim.config import InnerLoopConfig
 from services.sim.inner_loop import (N_S_INNER, S_TAU, attitude_rate_setpoint, butterworth2,
                                      inner_loop_update, mix, pack_inner_params)
 from services.sim.quadrotor import Quadrotor

@@ -61,7 +61,7 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
     epoch = time.time()
     vehicles = tp.vehicle_ids(cfg.run.vehicles)
     hosts = netns.Hosts()
-    procs, probes, ups = {}, [], {}
+    procs, probes = {}, []
     w, h = area_m(args)
     area = {"type": "Polygon", "frame": "enu",
             "coordinates": [[[0, 0], [w, 0], [w, h], [0, h], [0, 0]]]}

@@ -211,7 +211,6 @@ class CameraRenderer:
             gsd = rng_c / self.k[0, 0] / max(0.2, -centre_ray[2])
         else:
             gsd = math.inf
-        res_d = self.world.cfg.detail_resolution_m
         fade = float(np.clip((0.035 - gsd) / 0.015, 0.0, 1.0)) if math.isfinite(gsd) else 0.0
         if fade > 0 and not sky and ground_bgr is None:
             m = self._world_to_det @ img_to_world

@@ -202,7 +202,6 @@ class SimMavlinkEndpoint(TelemetryBuilder):
 
     def _handle(self, link: UdpLink, m) -> None:
         kind = m.get_type()
-        t = self.now_sim()
         if kind == "SET_ATTITUDE_TARGET":
             if not self._for_us(m.target_system):
                 return
