@@ -9,7 +9,8 @@ coordinator and the ground station. Each vehicle's veth link to the ground is ra
 vehicle searches, or (--ground-restart) the whole ground host is killed for --outage s and
 started again with an empty store. Wall clock at --speed (hosts run on the wall clock).
 
-Figures per run: persons found on board (the executors' events), persons at the ground
+Figures per run: persons found on board (the executors' events, and which of the world's
+persons they are: the two runs are compared by those), persons at the ground
 station (fraction of those found, delay after the link returned, duplicates), coverage, mission
 time, bytes/s per vehicle on the link (the vehicle end's veth counters), ground telemetry
 staleness (the ground station's state age, sampled at 1 Hz while the link is up), and what the
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import statistics
 import time
 from pathlib import Path
@@ -58,6 +60,8 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
     base.sim = base.sim.model_copy(update={"world": over.sim.world.model_copy(
         update={"seed": seed})})
     base.run.seed = seed
+    from services.shared.world import generate_world
+    truth = [(p.x, p.y) for p in generate_world(base.sim.world).persons]
     epoch = time.time()
     vehicles = tp.vehicle_ids(cfg.run.vehicles)
     hosts = netns.Hosts()
@@ -222,6 +226,7 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
     delays = [w - back_unix for w in found_walls.values() if cut_unix and w >= cut_unix]
     fig.update({
         "persons_found": sorted(found),
+        "truth": truth_found(truth, found),
         "persons_at_ground": len(at_gs), "persons_at_ground_frac":
             round(len(at_gs) / len(found), 3) if found else 1.0,
         "ground_duplicates": len(gs_ids) - len(set(gs_ids)),
@@ -243,20 +248,35 @@ def _count(out: Path, service: str, text: str) -> int:
     return sum(t.count(text) for t in _logs(out, service))
 
 
-def _found_on_board(out: Path) -> list[str]:
-    """vehicle/person_id of every person an executor reported found."""
-    found = []
-    for p in out.rglob("executor-v*.log"):
-        v = p.name.split("-")[1].split(".")[0]
-        for line in p.read_text(errors="replace").splitlines():
-            if f"{v}: person " in line and " found at " in line:
-                pid = line.split(f"{v}: person ", 1)[1].split()[0]
-                found.append(f"{v}/{pid}")
-    return sorted(set(found))
+_FOUND = re.compile(r"(v\w+): person (\S+) found at ENU \((-?[\d.]+), (-?[\d.]+)\)")
+
+
+def found_reports(log_texts: list[str]) -> dict[str, tuple[float, float]]:
+    """vehicle/person_id -> ENU (x, y) of every person an executor reported found."""
+    out = {}
+    for text in log_texts:
+        for m in _FOUND.finditer(text):
+            out[f"{m.group(1)}/{m.group(2)}"] = (float(m.group(3)), float(m.group(4)))
+    return dict(sorted(out.items()))
+
+
+def _found_on_board(out: Path) -> dict[str, tuple[float, float]]:
+    return found_reports([p.read_text(errors="replace") for p in out.rglob("executor-v*.log")])
 
 
 def _count_found(out: Path) -> int:
     return len(_found_on_board(out))
+
+
+def truth_found(truth: list[tuple[float, float]], found: dict[str, tuple[float, float]]
+                ) -> dict:
+    """Which of the world's persons the fleet found (the demo's one-to-one matching within
+    its radius): person ids carry the time of their confirmation, so two runs are compared by
+    the true persons they found, never by ids."""
+    from sar_app.demo_scoring import match_persons
+    matches, false_alarms = match_persons(truth, list(found.values()))
+    return {"persons": len(truth), "found": sorted(i for i, _, _ in matches),
+            "false_alarms": len(false_alarms)}
 
 
 def _spread(xs: list[float]) -> dict:
@@ -280,11 +300,11 @@ def run_link(args, cfg) -> dict:
     for seed in args.seeds_list:
         base = fly(args, cfg, seed, False, root / f"seed{seed}-baseline", say)
         cut = fly(args, cfg, seed, True, root / f"seed{seed}-outage", say)
-        same = base["persons_found"] == cut["persons_found"]
+        same = base["truth"]["found"] == cut["truth"]["found"]
         runs.append({"seed": seed, "baseline": base, "outage": cut,
                      "same_persons": same})
-        say(f"seed {seed}: baseline {len(base['persons_found'])} found, outage "
-            f"{len(cut['persons_found'])} found ({'same' if same else 'different'}); at the "
+        say(f"seed {seed}: true persons found: baseline {base['truth']['found']}, outage "
+            f"{cut['truth']['found']} ({'same' if same else 'different'}); at the "
             f"ground {cut['persons_at_ground']}/{len(cut['persons_found'])}")
     return {"vehicles": cfg.run.vehicles, "outage_s": args.outage, "rate": args.rate,
             "ground_restart": args.ground_restart, "ground_link": args.ground_link,
@@ -299,8 +319,9 @@ def format_link(fig: dict) -> str:
     for r in fig["runs"]:
         b, c = r["baseline"], r["outage"]
         lines.append(
-            f"seed {r['seed']}: found {len(b['persons_found'])} / {len(c['persons_found'])} "
-            f"(same: {r['same_persons']}); at the ground {c['persons_at_ground']} "
+            f"seed {r['seed']}: true persons found {b['truth']['found']} / "
+            f"{c['truth']['found']} of {c['truth']['persons']} (same: {r['same_persons']}; "
+            f"reports {len(b['persons_found'])} / {len(c['persons_found'])}); at the ground {c['persons_at_ground']} "
             f"(dup {c['ground_duplicates']}); silent {c['controller_silent']}, failsafes "
             f"{c['failsafes']}; B/s per vehicle {c['bytes_per_s_per_vehicle']}; telemetry age "
             f"median {c['telemetry_staleness_s']['median']} s")
