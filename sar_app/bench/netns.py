@@ -115,8 +115,10 @@ class Hosts:
                                 env=e, stdout=f, stderr=subprocess.STDOUT,
                                 stdin=subprocess.PIPE, start_new_session=True)
 
-    def run(self, ns: str, args: list[str], timeout: float = 60.0) -> subprocess.CompletedProcess:
+    def run(self, ns: str, args: list[str], timeout: float = 60.0, env: dict | None = None
+            ) -> subprocess.CompletedProcess:
         e = {k: v for k, v in os.environ.items() if not k.startswith("SAR_")}
+        e.update(env or {})
         return subprocess.run(["ip", "netns", "exec", ns, sys.executable, *args], cwd=REPO,
                               env=e, capture_output=True, text=True, timeout=timeout)
 

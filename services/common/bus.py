@@ -145,14 +145,15 @@ HEARTBEAT_S = 1.0
 class TypedPublisher(Generic[M]):
     def __init__(self, bus: "Bus", key: str, msg_type: type[M], qos: tp.QoS, cache: int = 0):
         self.key, self.msg_type, self._bus = key, msg_type, bus
+        session = bus.session_for(qos)
         if cache > 0:
             import zenoh.ext as zx
             self._pub = zx.declare_advanced_publisher(
-                bus.session, key, cache=zx.CacheConfig(max_samples=cache),
+                session, key, cache=zx.CacheConfig(max_samples=cache),
                 sample_miss_detection=zx.MissDetectionConfig(heartbeat=HEARTBEAT_S),
                 publisher_detection=True, **qos_kwargs(qos))
         else:
-            self._pub = bus.session.declare_publisher(key, **qos_kwargs(qos))
+            self._pub = session.declare_publisher(key, **qos_kwargs(qos))
         self._seq = itertools.count(1)  # next() is atomic in CPython: no lock needed
         self._tx = bus.counters.tx
 
@@ -217,6 +218,16 @@ class Bus:
         self._owns_session = session is None
         self.session = session or open_session(
             cfg.bus, **{"user": security_identity(service, vehicle), **session_kw})
+        # Over a radio link (run.ground_link = "field") what may wait for the link (BLOCK
+        # topics: events, persons, plans, acks, and the durable topics' history replies) is
+        # published from a session of its own. A zenoh router stops reading a session while
+        # one of its BLOCK messages waits for room on a congested link, and with it that
+        # session's state or setpoints: the control loop would stall each time the ground link
+        # comes back and the ground catches up (docs/DEPLOYMENT.md, "Field topology").
+        self._radio_session = None
+        if self._owns_session and cfg.run.ground_link == "field":
+            self._radio_session = open_session(
+                cfg.bus, **{"user": security_identity(service, vehicle), **session_kw})
         self.counters = _Counters(cfg.bus.drop_log_interval_s)
         self.info: dict = {}  # service-specific figures, published in health
         self._subs: list = []
@@ -350,6 +361,14 @@ class Bus:
                 pass
         if self._owns_session:
             self.session.close()
+        if self._radio_session is not None:
+            self._radio_session.close()
+
+    def session_for(self, qos: tp.QoS) -> zenoh.Session:
+        """The session a publisher of `qos` uses: BLOCK traffic apart over a radio link."""
+        if self._radio_session is not None and qos.congestion == "BLOCK":
+            return self._radio_session
+        return self.session
 
     def __enter__(self):
         return self
