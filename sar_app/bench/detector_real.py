@@ -105,6 +105,9 @@ def run_detector_real(args, cfg) -> dict:
     log = progress(args)
     roots = [] if args.only_data and args.data else [DEFAULT_DATA]
     roots += [Path(d) for d in args.data or ()]
+    # each folder once, however it was named (data/real_aerial again would count it twice)
+    named: set = set()
+    roots = [r for r in roots if not (r.resolve() in named or named.add(r.resolve()))]
     split = None if args.split == "all" else args.split
     t0 = time.monotonic()
 
