@@ -15,7 +15,9 @@ from conftest import wait_until
 from sar_app.bench import netns
 from sar_app.config import load_config
 
-pytestmark = pytest.mark.processes  # starts OS processes (tests/conftest.py checks)
+# processes: starts OS processes (tests/conftest.py checks); serial: it times a 100 Hz stream
+# against the gateway's 300 ms silent-controller timeout, so `make test` runs it alone
+pytestmark = [pytest.mark.processes, pytest.mark.serial]
 
 WHY = netns.unavailable()
 PORT = 7447
