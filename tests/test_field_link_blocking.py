@@ -24,7 +24,7 @@ PORT = 7447
 SILENT_MS = 300.0      # the gateway's silent-controller timeout: a gap the control loop notices
 
 
-def _events_heard(log) -> bool:
+def _subscribed(log) -> bool:
     return log.is_file() and "subscribed" in log.read_text()
 
 
@@ -51,7 +51,7 @@ def test_a_burst_for_the_ground_does_not_stall_the_state_stream(tmp_path, ground
             "sub = s.declare_subscriber('sar/fleet/events', lambda x: n.__setitem__(0, n[0] + 1)); "
             "print('subscribed', flush=True)\n"
             "while True: time.sleep(1); print('events', n[0], flush=True)")], ground_sub))
-        assert wait_until(lambda: _events_heard(ground_sub), 30), ground_sub.read_text()
+        assert wait_until(lambda: _subscribed(ground_sub), 30), ground_sub.read_text()
         cfg = load_config(overrides=[f'bus.connect=["tcp/127.0.0.1:{PORT}"]',
                                      f'run.ground_link="{ground_link}"', 'run.clock="wall"'],
                           env={})

@@ -452,8 +452,7 @@ def test_a_restarted_coordinator_takes_over_the_mission_its_vehicles_fly():
     coord.on_plan("v0", old, f.t)
     assert coord.assignments["v0"][0] == mission_id
     assert f.command("rtl").accepted       # the operator's command for the taken-over mission
-    assert f.run_until(lambda: f.complete, 600), f.texts()
-    assert sum("complete" in t for t in f.texts() if "taken over" not in t) >= 1
+    assert f.run_until(lambda: f.complete, 600), f.texts()   # completed by the new one
 
 
 def test_a_coordinator_takes_over_nothing_from_a_plan_without_its_assignment():

@@ -19,6 +19,7 @@ runs both); int8 is checked against the held-out scenes (tests/test_detector_run
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import io
@@ -40,6 +41,19 @@ FLOAT_BACKENDS = ("onnxruntime", "torch")  # reproduce the TF graph to float rou
 log = logging.getLogger("sar.detector")
 
 
+@contextlib.contextmanager
+def denormals_flushed():
+    """Flush float32 denormals to zero inside the block only. Dark or flat image regions drive
+    activations into denormals, ~10x slower on x86; flushing them changes no detection. It is
+    the calling thread's FPU mode, which other code on the thread (a PX4 INT32 parameter
+    carried in a float is a denormal) must not inherit."""
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
 class TorchRunner:
     name = "torch"
 
@@ -50,15 +64,8 @@ class TorchRunner:
     def __call__(self, x: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         torch.set_num_threads(self.threads)
         xt = torch.from_numpy(x).contiguous(memory_format=torch.channels_last)
-        # Dark or flat image regions drive activations into float32 denormals, which are
-        # ~10x slower on x86. Flushing them changes no detection; it is a process-wide FPU
-        # mode, so it is switched on around the forward pass only.
-        torch.set_flush_denormal(True)
-        try:
-            with torch.inference_mode():
-                return self.model(xt)
-        finally:
-            torch.set_flush_denormal(False)
+        with denormals_flushed(), torch.inference_mode():
+            return self.model(xt)
 
 
 def export_onnx(model: SSD) -> bytes:
@@ -89,7 +96,7 @@ def _session(model_bytes_or_path, threads: int):
     so.inter_op_num_threads = 1
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     # Worker threads that spin for work steal a core from the sim and the controller on
-    # a 2-core machine; denormals: see TorchRunner.
+    # a 2-core machine; denormals: see denormals_flushed.
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.add_session_config_entry("session.set_denormal_as_zero", "1")
     src = str(model_bytes_or_path) if isinstance(model_bytes_or_path, Path) else model_bytes_or_path
@@ -97,7 +104,7 @@ def _session(model_bytes_or_path, threads: int):
         return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
     finally:
         # the session sets denormals-as-zero on the thread that made it and leaves it so:
-        # cleared here, and set around each run only (OnnxRunner), as TorchRunner does
+        # cleared here, and set around each run only (denormals_flushed)
         torch.set_flush_denormal(False)
 
 
@@ -108,11 +115,8 @@ class OnnxRunner:
         self.session = _session(export_onnx(model), threads)
 
     def __call__(self, x: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        torch.set_flush_denormal(True)
-        try:
+        with denormals_flushed():
             rel, logits = self.session.run(None, {"image": np.ascontiguousarray(x, np.float32)})
-        finally:
-            torch.set_flush_denormal(False)
         return torch.from_numpy(rel), torch.from_numpy(logits)
 
 

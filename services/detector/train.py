@@ -43,6 +43,7 @@ from services.detector.boxes import box_iou
 from services.detector.config import DetectorConfig
 from services.detector.detect import PersonDetector
 from services.detector.model import SSD
+from services.detector.runtime import denormals_flushed
 from services.detector.augment import augment_tile
 from services.detector.synth import (CLUTTER_SEED_BASE, GROUND_SEED_BASE, TRAIN_SEED_BASE,
                                      TRAIN_TERRAINS,
@@ -349,13 +350,10 @@ def finetune(model: SSD, det_cfg: DetectorConfig, n_frames: int = 400, epochs: i
              clutter_frames: int = 0, mine_score: float = 0.1, augment_p: float = 0.0,
              real_frames=(), real_repeat: int = 1, ground_frames: int = 0, log=print) -> dict:
     """Fine-tune `model` in place; returns a summary (counts, losses, seconds)."""
-    torch.set_flush_denormal(True)  # a process-wide FPU mode: restored on the way out
-    try:
+    with denormals_flushed():
         return _finetune(model, det_cfg, n_frames, epochs, batch, lr, freeze_through, seed,
                          altitude_m, clutter_frames, mine_score, augment_p, real_frames,
                          real_repeat, ground_frames, log)
-    finally:
-        torch.set_flush_denormal(False)
 
 
 def _finetune(model, det_cfg, n_frames, epochs, batch, lr, freeze_through, seed, altitude_m,

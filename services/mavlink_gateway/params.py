@@ -30,7 +30,9 @@ def param_value(m) -> tuple[str, float]:
     return px4.param_id_str(m.param_id), float(value)
 
 
-_HEADER_LEN = {0xFD: 10, 0xFE: 6}   # MAVLink 2, MAVLink 1: the bytes before the payload
+# the bytes before the payload, by the start marker (MAVLink 2, MAVLink 1)
+_HEADER_LEN = {mavlink.PROTOCOL_MARKER_V2: mavlink.HEADER_LEN_V2,
+               mavlink.PROTOCOL_MARKER_V1: mavlink.HEADER_LEN_V1}
 
 
 def _first_payload_field(m) -> bytes | None:
