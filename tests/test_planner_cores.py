@@ -465,7 +465,7 @@ def test_a_coordinator_takes_over_nothing_from_a_plan_without_its_assignment():
     coord.on_plan("v0", bad, f.t)
     out = coord.on_status("v0", f.execs["v0"].status(f.t), f.t)
     assert coord.mission is None
-    assert any("cannot be taken over" in e.text and "no mission definition" in e.text
+    assert any("cannot be taken over" in e.text and "needs the mission definition" in e.text
                for e in out.events)
 
 
@@ -507,3 +507,22 @@ def test_first_mission_hold_stands_time_until_the_first_mission_then_never_again
     off = FirstMissionHold(0.0)
     off.tick(0.0)
     assert off.takes_commands(standing=False) and not off.ticked(0.0)
+
+
+def test_a_coordinator_restarted_after_the_end_does_not_announce_it_again():
+    """The ground host restarted after the mission ended: the new coordinator takes the ended
+    mission over from the plans (the operator sees it, complete), but its end was announced
+    before the restart and is not announced a second time."""
+    f = Fleet()
+    assert f.command("start", area=AREA, crs_enu=True).accepted
+    assert f.run_until(lambda: f.complete, 900), f.texts()
+    ended = sum(" complete: coverage" in t for t in f.texts())
+    assert ended == 1
+    coord = FleetCoordinator(f.cfg, ORIGIN, list(f.vehicles))
+    f.coord = coord
+    for v, ex in f.execs.items():
+        f._take(coord.on_plan(v, ex.plan_message(f.t).msg, f.t))
+    assert f.run_until(lambda: coord.mission is not None and coord.mission.complete, 30), \
+        f.texts()
+    assert coord.fleet_status(f.t, f.t).state == "COMPLETE"
+    assert sum(" complete: coverage" in t for t in f.texts()) == ended, f.texts()

@@ -36,7 +36,7 @@ from services.planner.actions import (Actions, EventOut, OrderOut, ReportedPerso
                                       current_mission)
 from services.planner.fleet_state import FleetMission, OperatorCommand, PendingOrder, VehicleLink
 from services.planner.coverage import CoverageGrid
-from services.planner.flight import assignment_starts, plan_digest
+from services.planner.flight import Assignment, plan_digest
 from services.shared.planning.fleet import hand_out_lanes, join_paths, remaining_lanes
 from services.shared.planning.mission_plans import (geodetic_offset, parse_mission,
                                               plan_vehicles)
@@ -211,8 +211,7 @@ class FleetCoordinator:
                 f"{spec.area.name}, {spec.area.region.area:.0f} m2, {len(vehicles)} vehicle(s) "
                 f"({', '.join(vehicles)}), {lanes} lanes, {spec.cfg.pattern}, "
                 f"{plans[vehicles[0]].altitude_m:g} m, max {e:.1f} Wh per vehicle")
-        order = {"mission": args, "fleet": vehicles,
-                 "starts": {v: [float(x) for x in xy] for v, xy in starts.items()}}
+        order = Assignment(spec, args, vehicles, starts).to_args()
         self._fan_out(name, cmd, (self._targets(cmd) if not cmd.args else []) or vehicles,
                       "assign" if name == "load" else "start", mission_id, order, head)
 
@@ -250,20 +249,16 @@ class FleetCoordinator:
             return
         mission_id, order, _ = got
         try:
-            args = order.get("mission")
-            if not isinstance(args, dict):
-                raise ValueError("the assignment holds no mission definition")
-            spec = parse_mission(args, self.cfg, fallback_home=self.world_origin)
-            fleet = [str(u) for u in (order.get("fleet") or [v])]
-            for u in fleet:
-                tp.check_vehicle_id(u)
-            self._plan_mission(mission_id, spec, dict(args), fleet, assignment_starts(order),
+            a = Assignment.from_args(order, self.cfg, self.world_origin, [v])
+            fleet = a.fleet
+            self._plan_mission(mission_id, a.spec, a.mission, fleet, a.starts,
                                st.state not in ("IDLE", "PREFLIGHT"))
         except ValueError as exc:
             del self.assignments[v]
             self.event(f"{v} flies mission {mission_id!r}, which cannot be taken over: {exc}",
                        "warning")
             return
+        self.mission.taken_over = True
         self.event(f"mission {mission_id!r} taken over from {v}'s assignment (the coordinator "
                    f"held none: restarted): {len(fleet)} vehicle(s) ({', '.join(fleet)})")
         early, self.early_persons = self.early_persons, []
@@ -366,6 +361,8 @@ class FleetCoordinator:
             return out
         if st.state not in ("IDLE", "PREFLIGHT"):
             m.started = True
+        if not st.finished:
+            m.flown_since_take_over = True
         if st.covered_cells:
             try:
                 m.coverage.merge_packed(st.covered_cells)
@@ -481,6 +478,10 @@ class FleetCoordinator:
                for st in sts.values()):
             return
         m.complete = True
+        if m.taken_over and not m.flown_since_take_over:
+            self.log.info("mission %r was over before it was taken over: its end was "
+                          "announced then", m.mission_id)
+            return
         lanes = {v: f"{st.lanes_done}/{st.lanes_total}" for v, st in sts.items()}
         found = sum(1 for q in m.persons if q.found)
         rejected = sum(1 for q in m.persons if q.verdict == "rejected")

@@ -57,4 +57,8 @@ class FleetMission:
     started: bool = False
     complete: bool = False
     fleet_recalled: bool = False
+    # taken over after a restart: whether a vehicle has flown it since (else its end was
+    # announced by the coordinator before the restart, and is not announced twice)
+    taken_over: bool = False
+    flown_since_take_over: bool = False
     persons: list[ReportedPerson] = field(default_factory=list)

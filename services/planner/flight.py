@@ -1,7 +1,7 @@
 """One vehicle's flight as the executor keeps it, and the links it watches (pure, no bus):
 `Flight` (the vehicle's part of the current mission), `GroundLink` (the coordinator heard lately,
 and the lost-link policy's moment), `BusLinkWatch` (the executor's own router), the plan digest
-an assignment's ack carries."""
+an assignment's ack carries, the assignment itself (`Assignment`)."""
 from __future__ import annotations
 
 import hashlib
@@ -11,12 +11,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.common.topics import check_vehicle_id
 from services.planner.actions import ReportedPerson
 from services.planner.autopilot import ArmSequence, LandSequence
 from services.planner.coverage import CoverageGrid
 from services.planner.mission import MissionManager
 from services.planner.mission_types import State
-from services.shared.planning.mission_plans import ParsedMission
+from services.shared.planning.mission_plans import ParsedMission, parse_mission
 from services.shared.planning.no_fly import NoFlyRouter
 
 # States in which a vehicle can take over another's lanes.
@@ -132,6 +133,36 @@ def plan_digest(path) -> str:
     coordinator sees the vehicle derived the same plan it did."""
     q = np.round(np.asarray(path, float) * 1000.0).astype(np.int64)
     return hashlib.sha256(q.tobytes()).hexdigest()[:12]
+
+
+@dataclass
+class Assignment:
+    """What the coordinator sends a vehicle (an order's args) and what both ends plan from:
+    the mission definition, the fleet it is shared by, and each vehicle's start (ENU of the
+    mission's home). One reader for the executor and for a restarted coordinator taking a
+    mission over from a vehicle's plan."""
+    spec: ParsedMission
+    mission: dict                  # the mission definition, as the operator gave it
+    fleet: list[str]
+    starts: dict[str, np.ndarray]
+
+    def to_args(self) -> dict:
+        return {"mission": self.mission, "fleet": list(self.fleet),
+                "starts": {v: [float(x) for x in xy] for v, xy in self.starts.items()}}
+
+    @classmethod
+    def from_args(cls, args: dict | None, cfg, world_origin, default_fleet: list[str]
+                  ) -> "Assignment":
+        """ValueError, saying what is wrong, for an assignment that cannot be planned from."""
+        a = args or {}
+        if not isinstance(a.get("mission"), dict):
+            raise ValueError("an assignment needs the mission definition in args.mission")
+        fleet = a.get("fleet") or default_fleet
+        if not isinstance(fleet, list) or not fleet:
+            raise ValueError(f"an assignment's fleet is a list of vehicle ids, not {fleet!r}")
+        fleet = [check_vehicle_id(str(v)) for v in fleet]
+        spec = parse_mission(a["mission"], cfg, fallback_home=world_origin)
+        return cls(spec, dict(a["mission"]), fleet, assignment_starts(a))
 
 
 def assignment_starts(args: dict) -> dict[str, np.ndarray]:

@@ -11,12 +11,12 @@ from services.common.messages import MissionCommandMsg
 from services.planner.actions import ReportedPerson, current_mission
 from services.planner.autopilot import ArmSequence, Request, new_command_id
 from services.planner.coverage import CoverageGrid
-from services.planner.flight import Flight, assignment_starts, plan_digest
+from services.planner.flight import Assignment, Flight, plan_digest
 from services.planner.mission import MissionManager
 from services.planner.mission_types import GROUND, State
 from services.shared.planning.camera import Camera
 from services.shared.planning.fleet import join_paths
-from services.shared.planning.mission_plans import geodetic_offset, parse_mission, plan_vehicles
+from services.shared.planning.mission_plans import geodetic_offset, plan_vehicles
 from services.shared.planning.no_fly import NoFlyRouter
 from services.shared.planning.search_path import SearchPath
 
@@ -27,24 +27,20 @@ class FlightOrders:
         if f is not None and f.active:
             raise ValueError(f"mission {f.mission_id!r} is running ({f.mm.state.value}); "
                              "abort it first")
-        a = cmd.args or {}
-        if not isinstance(a.get("mission"), dict):
-            raise ValueError("an assignment needs the mission definition in args.mission")
-        fleet = [str(v) for v in (a.get("fleet") or [self.vehicle])]
-        if self.vehicle not in fleet:
-            raise ValueError(f"{self.vehicle} is not in the assignment's fleet {fleet}")
         if not cmd.mission_id:
             raise ValueError("an assignment needs a mission_id")
-        spec = parse_mission(a["mission"], self.cfg, fallback_home=self.world_origin)
+        a = Assignment.from_args(cmd.args, self.cfg, self.world_origin, [self.vehicle])
+        spec, fleet, starts = a.spec, a.fleet, a.starts
+        if self.vehicle not in fleet:
+            raise ValueError(f"{self.vehicle} is not in the assignment's fleet {fleet}")
         offset = geodetic_offset(self.world_origin, spec.area.home)
-        starts = assignment_starts(a)
         if self.vehicle not in starts and self._view.state is not None:
             starts[self.vehicle] = np.asarray(self._view.state.pos[:2], float) + offset
         plan = plan_vehicles(spec, fleet, starts)[self.vehicle]
         grid = CoverageGrid(spec.area.region, Camera.from_settings(spec.cfg.camera),
                             spec.cfg.max_gsd_cm, max(spec.cfg.coverage_cell_m, 0.5))
         router = NoFlyRouter(spec.area.no_fly_zones, spec.cfg.no_fly_margin_m)
-        self.flight = Flight(cmd.mission_id, spec, dict(a), MissionManager(plan), offset, grid,
+        self.flight = Flight(cmd.mission_id, spec, dict(cmd.args), MissionManager(plan), offset, grid,
                              router)
         self._cells_poses = -1
         self._plan()
