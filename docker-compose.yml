@@ -73,6 +73,8 @@ services:
     restart: unless-stopped
     environment:
       RUST_LOG: ${ZENOH_LOG:-info}
+      # zenoh's link-reading threads (bus.router_rx_threads, services/common/config.py)
+      ZENOH_RUNTIME: "${ZENOH_RUNTIME:-(rx: (worker_threads: 16))}"
     volumes:
       - ./deploy/zenoh:/etc/zenoh:ro
       # the router's bundle: its certificate, the CA certificate, the login dictionary

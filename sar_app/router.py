@@ -8,10 +8,19 @@ eclipse/zenoh zenohd image can play this role instead (see docker-compose.yml).
 """
 from __future__ import annotations
 
+import os
 import sys
 
 from services.common.bus import open_session
 from services.common.service import setup_logging, stop_on_signals
+
+
+RUNTIME_ENV = "ZENOH_RUNTIME"
+
+
+def rx_runtime(threads: int) -> str:
+    """zenoh's runtime settings (RON) giving its link-reading runtime `threads` threads."""
+    return f"(rx: (worker_threads: {int(threads)}))"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,6 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     from sar_app.router_configs import COMPOSE_VEHICLES, acl_for
     acl = acl_for(cfg.bus.security, vehicle_ids(max(cfg.run.vehicles, COMPOSE_VEHICLES)))
     connect = [c for c in args.connect if c]   # an empty one (compose's ${VAR:-}): none
+    # read once, when zenoh starts its first runtime: before the session opens
+    os.environ.setdefault(RUNTIME_ENV, rx_runtime(cfg.bus.router_rx_threads))
     session = open_session(cfg.bus, mode="router", listen=listen, connect=connect,
                            access_control=acl)
     log.info("zenoh router %s listening on %s%s", session.zid(), ", ".join(listen),

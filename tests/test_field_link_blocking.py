@@ -1,10 +1,13 @@
 """Head-of-line blocking over a radio link, on real hosts (network namespaces joined by a veth
-link rate-limited to 1 Mbit/s, a zenoh router in each): a vehicle service sends a burst of
-events the link cannot take at once while it publishes its state at 100 Hz. A router stops
+link rate-limited to 1 Mbit/s, a zenoh router in each): vehicle services send bursts of events
+the link cannot take at once while one of them publishes its state at 100 Hz. A router stops
 reading a session while one of its BLOCK messages waits for room on the congested link; with
 the field ground link (run.ground_link = "field") the Bus publishes BLOCK topics from a session
 of its own, so the state stream goes on. The same burst from one session ("full") stalls it:
-the measure can fail."""
+the measure can fail. Several services bursting at once (a vehicle whose link came back: every
+cache answers the ground's catch-up) block as many of the router's reading threads, so the
+router runs with more of them than zenoh's 2 (bus.router_rx_threads): with 2, 4 senders stall
+the state stream for seconds."""
 from __future__ import annotations
 
 import json
@@ -29,8 +32,8 @@ def _subscribed(log) -> bool:
 
 
 @pytest.mark.skipif(bool(WHY), reason=WHY or "-")
-@pytest.mark.parametrize("ground_link", ["field", "full"])
-def test_a_burst_for_the_ground_does_not_stall_the_state_stream(tmp_path, ground_link):
+@pytest.mark.parametrize("ground_link,senders", [("field", 1), ("field", 4), ("full", 1)])
+def test_a_burst_for_the_ground_does_not_stall_the_state_stream(tmp_path, ground_link, senders):
     hosts = netns.Hosts()
     procs = []
     try:
@@ -55,7 +58,8 @@ def test_a_burst_for_the_ground_does_not_stall_the_state_stream(tmp_path, ground
         cfg = load_config(overrides=[f'bus.connect=["tcp/127.0.0.1:{PORT}"]',
                                      f'run.ground_link="{ground_link}"', 'run.clock="wall"'],
                           env={})
-        r = hosts.run(hosts.vehicles["v0"], ["-m", "tests.support.radio_burst"], timeout=120,
+        r = hosts.run(hosts.vehicles["v0"], ["-m", "tests.support.radio_burst", str(senders)],
+                      timeout=120,
                       env={"SAR_CONFIG_JSON": cfg.model_dump_json()})
         assert r.returncode == 0, r.stderr[-3000:]
         got = json.loads(r.stdout.strip().splitlines()[-1])

@@ -6,8 +6,8 @@ whole vehicle stack (sim with its camera and PX4-like autopilot, MAVLink gateway
 controller, detector, executor, downlink) on its own router; the ground host runs the
 coordinator and the ground station. Each vehicle's veth link to the ground is rate-limited
 (tc tbf, --rate) and, in the outage run, cut (ip link set down) for --outage s once every
-vehicle searches, or (--ground-restart) the whole ground host is killed for --outage s and
-started again with an empty store. Wall clock at --speed (hosts run on the wall clock).
+vehicle searches with --cut-after-lanes lanes done, or (--ground-restart) the whole ground
+host is killed for --outage s and started again with an empty store. Wall clock at --speed (hosts run on the wall clock).
 
 Figures per run: persons found on board (the executors' events, and which of the world's
 persons they are: the two runs are compared by those), persons at the ground
@@ -148,7 +148,8 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
                                 stream[k].append(float(gw[k]))
             if outage and cut_at is None and all(
                     (st.get(v) or {}).get("state") == "SEARCH"
-                    and (st.get(v) or {}).get("lanes_done", 0) >= 1 for v in vehicles):
+                    and (st.get(v) or {}).get("lanes_done", 0) >= args.cut_after_lanes
+                    for v in vehicles):
                 cut_at, cut_unix = now, time.time()
                 if args.ground_restart:
                     say(f"seed {seed}: ground host killed for {args.outage:g} s")
@@ -356,6 +357,9 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--seeds", dest="seeds_list", type=comma_ints, default=[1],
                    help="comma-separated seeds")
     p.add_argument("--area", type=_area, default="60,40", help="W,H of the search area [m]")
+    p.add_argument("--cut-after-lanes", type=int, default=1,
+                   help="cut once every vehicle searches with this many lanes done (0: as "
+                        "soon as they all search, so that finds fall inside the outage)")
     p.add_argument("--ground-link", choices=("field", "full"), default="field")
     p.add_argument("--ground-restart", action="store_true",
                    help="kill the whole ground host for --outage s instead of cutting links")

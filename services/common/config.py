@@ -53,6 +53,14 @@ class BusConfig(BaseModel):
     # dropped state or setpoint costs far more than the wait (a lockstep tick waits for it),
     # and a dead link is still noticed by the lease.
     drop_wait_us: int = Field(20000, ge=0, le=1_000_000)
+    # A router forwards each message on the thread that read it, and a BLOCK message waits
+    # there for room on the link it goes to. Over a congested radio link every service's
+    # BLOCK traffic (events, acks, the caches' catch-up after an outage) waits at once, and
+    # with zenoh's 2 reading threads the router stops reading every session, the state's and
+    # setpoints' too. One thread per waiting session keeps one free (ZENOH_RUNTIME set by the
+    # user wins).
+    router_rx_threads: int = Field(16, ge=2, le=256,
+                                   description="a router's threads reading its links (zenoh rx)")
     health_period_s: float = 1.0
     # A client's first connect gives up after this long (a refused login looks like a timeout
     # to zenoh, so it must end); once open, a session still reconnects to a restarted router.

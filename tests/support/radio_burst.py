@@ -1,13 +1,17 @@
 """Run inside a vehicle host (a network namespace, tests/test_field_link_blocking.py): one
-service's Bus publishes its state at 100 Hz while it sends a burst of events that the ground,
-over a rate-limited link, cannot take at once; a second session on the same host listens to the
-state and prints the largest gap between two states (JSON on stdout).
+service's Bus publishes its state at 100 Hz while `senders` services (each a Bus of its own, the
+state's among them) at once send a burst of events that the ground, over a rate-limited link,
+cannot take; a separate session on the same host listens to the state and prints the largest
+gap between two states (JSON on stdout). Several senders are what a vehicle does when its link
+comes back: every service's cache answers the ground's catch-up at the same moment.
 
-    python -m tests.support.radio_burst  (config from SAR_CONFIG_JSON)"""
+    python -m tests.support.radio_burst [senders]  (config from SAR_CONFIG_JSON)"""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import sys
 import threading
 import time
 
@@ -15,11 +19,13 @@ from sar_app.config import load_config
 from services.common.bus import Bus
 from services.common.messages import EventMsg, VehicleStateMsg
 
-BURST = 400            # events of ~2 kB: 800 kB, ~6 s of a 1 Mbit/s link
+BURST = 400            # events of ~2 kB per sender: 800 kB, ~6 s of a 1 Mbit/s link
 BEFORE_S, AFTER_S = 2.0, 8.0
+SENDERS = ("sim", "executor", "detector", "downlink", "mavlink_gateway")
 
 
 def main() -> None:
+    senders = int(sys.argv[1]) if len(sys.argv) > 1 else 1
     cfg = load_config(overrides=[], env={"SAR_CONFIG_JSON": os.environ["SAR_CONFIG_JSON"]})
     gaps: list[float] = []
     last = [None]
@@ -30,7 +36,10 @@ def main() -> None:
             gaps.append(t - last[0])
         last[0] = t
 
-    with Bus(cfg, "sim", "v0") as bus, Bus(cfg, "controller", "v0") as watcher:
+    with contextlib.ExitStack() as stack:
+        buses = [stack.enter_context(Bus(cfg, s, "v0")) for s in SENDERS[:senders]]
+        bus = buses[0]
+        watcher = stack.enter_context(Bus(cfg, "controller", "v0"))
         watcher.subscribe_topic("state", on_state, vehicle="v0")
         stop = threading.Event()
 
@@ -38,19 +47,25 @@ def main() -> None:
             while not stop.is_set():
                 bus.publish("state", VehicleStateMsg(pos=[0.0, 0.0, 15.0]))
                 time.sleep(0.01)
+
+        def burst(b: Bus):
+            for i in range(BURST):
+                b.publish("events", EventMsg(source=b.service, text=f"{i:04d} " + "x" * 2000))
+
         th = threading.Thread(target=stream)
         th.start()
         time.sleep(BEFORE_S)
         n0 = len(gaps)
-        for i in range(BURST):
-            bus.publish("events", EventMsg(source="sim", text=f"{i:04d} " + "x" * 2000))
+        for b in buses:
+            threading.Thread(target=burst, args=(b,), daemon=True).start()
         time.sleep(AFTER_S)
         stop.set()
         th.join()
-    during = gaps[n0:]
-    print(json.dumps({"states": len(gaps) + 1, "max_gap_before_ms": round(max(gaps[:n0]) * 1e3, 1),
-                      "max_gap_burst_ms": round(max(during) * 1e3, 1)}), flush=True)
-    os._exit(0)   # the sessions' threads may hold the interpreter on a congested link
+        during = gaps[n0:]
+        print(json.dumps({"senders": senders, "states": len(gaps) + 1,
+                          "max_gap_before_ms": round(max(gaps[:n0]) * 1e3, 1),
+                          "max_gap_burst_ms": round(max(during) * 1e3, 1)}), flush=True)
+        os._exit(0)   # the sessions' threads may hold the interpreter on a congested link
 
 
 if __name__ == "__main__":
