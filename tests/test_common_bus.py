@@ -173,6 +173,8 @@ def test_no_priority_mixes_block_and_drop():
     for q in [t.qos for t in tp.TOPICS.values()] + [tp.HEALTH]:
         by_priority.setdefault(q.priority, set()).add(q.congestion)
     assert all(len(modes) == 1 for modes in by_priority.values()), by_priority
+    # zenoh's queries and their replies (the caches' catch-up) wait as BLOCK on their lane
+    assert "DROP" not in by_priority.get(tp.ZENOH_QUERY_PRIORITY, set()), by_priority
     assert tp.TOPICS["setpoint/attitude"].qos.priority == tp.CONTROL.priority
     assert tp.TOPICS["camera/frame"].qos.priority != tp.TOPICS["state"].qos.priority
 

@@ -30,6 +30,11 @@ class ProcessConfig(Protocol):
     bus: "BusConfig"
 
 
+# zenoh's transmit queue lanes (one per priority), as its config names them
+ZENOH_LANES = ("control", "real_time", "interactive_high", "interactive_low", "data_high",
+               "data", "data_low", "background")
+
+
 class BusConfig(BaseModel):
     """How a process opens its Zenoh session (services.common.bus)."""
     model_config = ConfigDict(extra="forbid")
@@ -61,6 +66,13 @@ class BusConfig(BaseModel):
     # user wins).
     router_rx_threads: int = Field(16, ge=2, le=256,
                                    description="a router's threads reading its links (zenoh rx)")
+    # A router's queue to each link, per priority lane, in 64 kB batches (zenoh's default 2,
+    # its most 16). A message that finds its lane full waits in the router, and holds the lane
+    # for every other sender of that priority meanwhile (the ground-bound status behind the
+    # caches' catch-up): 16 lets a vehicle's whole catch-up wait in the queue instead.
+    router_tx_queue_batches: int = Field(16, ge=1, le=16,
+                                         description="a router's queue per link and priority, "
+                                                     "in batches")
     health_period_s: float = 1.0
     # A client's first connect gives up after this long (a refused login looks like a timeout
     # to zenoh, so it must end); once open, a session still reconnects to a restarted router.

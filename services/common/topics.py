@@ -77,7 +77,16 @@ PERSON = QoS("DATA_HIGH", "BLOCK", True)
 # persons reach the bus before the ack that lets time move past their frame; express (no
 # batching delay: every lockstep tick waits for some ack)
 LOCKSTEP = QoS("DATA_HIGH", "BLOCK", True)
-STATUS = QoS("DATA", "DROP")
+# A router's queue to a link has one lane per priority, and a message that waits for room in
+# its lane holds the lane for every sender of that priority: a DROP message queued behind a
+# waiting BLOCK one would stall the session that sent it (and that session's state or
+# setpoints) for as long as a congested radio link takes. So no priority carries both, and
+# DATA, zenoh's own for queries and their replies (the caches' catch-up), carries no DROP
+# topic of ours: the status the ground hears shares the state's lane (DROP only), ahead of
+# the catch-up. tests/test_topics.py keeps the rule, tests/test_field_link_blocking.py
+# ("history") measures it.
+ZENOH_QUERY_PRIORITY = "DATA"
+STATUS = QoS("INTERACTIVE_HIGH", "DROP")
 BULK = QoS("DATA_LOW", "DROP")
 HEALTH = QoS("BACKGROUND", "DROP")
 

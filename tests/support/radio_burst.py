@@ -1,11 +1,16 @@
 """Run inside a vehicle host (a network namespace, tests/test_field_link_blocking.py): one
-service's Bus publishes its state at 100 Hz while `senders` services (each a Bus of its own, the
-state's among them) at once send a burst of events that the ground, over a rate-limited link,
-cannot take; a separate session on the same host listens to the state and prints the largest
-gap between two states (JSON on stdout). Several senders are what a vehicle does when its link
-comes back: every service's cache answers the ground's catch-up at the same moment.
+service's Bus publishes its state at 100 Hz (heard on board only) and its autopilot status at
+10 Hz (heard by the ground, DROP) while `senders` services (each a Bus of its own, the state's
+among them) send the ground more events than a rate-limited link can take at once; a separate
+session on the same host listens to the state and prints the largest gap between two states
+(JSON on stdout).
 
-    python -m tests.support.radio_burst [senders]  (config from SAR_CONFIG_JSON)"""
+mode "live": the events are published while the ground listens. Mode "history": they are
+published first, into each service's cache, and the line "cached" printed; the ground then
+joins (the test starts it) and takes them as history, every cache answering at once, as when a
+vehicle's link comes back.
+
+    python -m tests.support.radio_burst SENDERS live|history  (config from SAR_CONFIG_JSON)"""
 from __future__ import annotations
 
 import contextlib
@@ -17,15 +22,17 @@ import time
 
 from sar_app.config import load_config
 from services.common.bus import Bus
-from services.common.messages import EventMsg, VehicleStateMsg
+from services.common.messages import AutopilotStatusMsg, EventMsg, VehicleStateMsg
 
-BURST = 400            # events of ~2 kB per sender: 800 kB, ~6 s of a 1 Mbit/s link
+BURST = 400            # events of ~2 kB per sender: 800 kB, ~6 s of a 1 Mbit/s link (a
+                       # quarter of it each from the caches)
 BEFORE_S, AFTER_S = 2.0, 8.0
 SENDERS = ("sim", "executor", "detector", "downlink", "mavlink_gateway")
 
 
 def main() -> None:
     senders = int(sys.argv[1]) if len(sys.argv) > 1 else 1
+    mode = sys.argv[2] if len(sys.argv) > 2 else "live"
     cfg = load_config(overrides=[], env={"SAR_CONFIG_JSON": os.environ["SAR_CONFIG_JSON"]})
     gaps: list[float] = []
     last = [None]
@@ -44,26 +51,36 @@ def main() -> None:
         stop = threading.Event()
 
         def stream():
+            n = 0
             while not stop.is_set():
                 bus.publish("state", VehicleStateMsg(pos=[0.0, 0.0, 15.0]))
+                if n % 10 == 0:
+                    bus.publish("autopilot/status", AutopilotStatusMsg(connected=True))
+                n += 1
                 time.sleep(0.01)
 
         def burst(b: Bus):
-            for i in range(BURST):
+            for i in range(BURST if mode == "live" else BURST // 4):
                 b.publish("events", EventMsg(source=b.service, text=f"{i:04d} " + "x" * 2000))
 
+        if mode == "history":
+            for b in buses:
+                burst(b)
+            print("cached", flush=True)
         th = threading.Thread(target=stream)
         th.start()
         time.sleep(BEFORE_S)
-        n0 = len(gaps)
-        for b in buses:
-            threading.Thread(target=burst, args=(b,), daemon=True).start()
+        # history: the ground may join at any moment after "cached"; every gap counts
+        n0 = len(gaps) if mode == "live" else 0
+        if mode == "live":
+            for b in buses:
+                threading.Thread(target=burst, args=(b,), daemon=True).start()
         time.sleep(AFTER_S)
         stop.set()
         th.join()
         during = gaps[n0:]
-        print(json.dumps({"senders": senders, "states": len(gaps) + 1,
-                          "max_gap_before_ms": round(max(gaps[:n0]) * 1e3, 1),
+        print(json.dumps({"senders": senders, "mode": mode, "states": len(gaps) + 1,
+                          "max_gap_before_ms": round(max(gaps[:n0]) * 1e3, 1) if n0 else None,
                           "max_gap_burst_ms": round(max(during) * 1e3, 1)}), flush=True)
         os._exit(0)   # the sessions' threads may hold the interpreter on a congested link
 
