@@ -6,12 +6,14 @@ whole vehicle stack (sim with its camera and PX4-like autopilot, MAVLink gateway
 controller, detector, executor, downlink) on its own router; the ground host runs the
 coordinator and the ground station. Each vehicle's veth link to the ground is rate-limited
 (tc tbf, --rate) and, in the outage run, cut (ip link set down) for --outage s once every
-vehicle searches with --cut-after-lanes lanes done, or (--ground-restart) the whole ground
-host is killed for --outage s and started again with an empty store. Wall clock at --speed (hosts run on the wall clock).
+vehicle searches with --cut-after-lanes lanes done (or --cut-at s after the start), or
+(--ground-restart) the whole ground host is killed for --outage s and started again with an
+empty store. Wall clock at --speed (hosts run on the wall clock).
 
 Figures per run: persons found on board (the executors' events, and which of the world's
 persons they are: the two runs are compared by those), persons at the ground
-station (fraction of those found, delay after the link returned, duplicates), coverage, mission
+station (fraction of those found, delay after the link returned for the finds made during the
+outage, delay after the find for the others, duplicates), coverage, mission
 time, bytes/s per vehicle on the link (the vehicle end's veth counters), ground telemetry
 staleness (the ground station's state age, sampled at 1 Hz while the link is up), and what the
 control path noticed (gateway "controller silent", autopilot failsafes).
@@ -146,10 +148,11 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
                         for k in stream:
                             if isinstance(gw.get(k), (int, float)):
                                 stream[k].append(float(gw[k]))
-            if outage and cut_at is None and all(
-                    (st.get(v) or {}).get("state") == "SEARCH"
-                    and (st.get(v) or {}).get("lanes_done", 0) >= args.cut_after_lanes
-                    for v in vehicles):
+            if outage and cut_at is None and (
+                    now - t_start >= args.cut_at if args.cut_at is not None else all(
+                        (st.get(v) or {}).get("state") == "SEARCH"
+                        and (st.get(v) or {}).get("lanes_done", 0) >= args.cut_after_lanes
+                        for v in vehicles)):
                 cut_at, cut_unix = now, time.time()
                 if args.ground_restart:
                     say(f"seed {seed}: ground host killed for {args.outage:g} s")
@@ -221,18 +224,28 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
     gs_ids = [f"{p['vehicle']}/{p['person_id']}" for p in persons_gs]
     at_gs = [k for k in found if k in gs_ids or any(k in (p.get("merged") or []) for p in
                                                     persons_gs)]
-    found_walls = {e["text"].split(" found at ")[0]: e["wall"] for e in events
-                   if " found at " in e.get("text", "") and e.get("source") == "executor"}
-    # a find made while the ground was away: stored once the link was back, this long after
-    delays = [w - back_unix for w in found_walls.values() if cut_unix and w >= cut_unix]
+    # each find the ground stored: when it was made on board (its stamp on the run's wall
+    # clock) and when the ground station stored it
+    speed = cfg.run.speed if cfg.run.speed > 0 else 1.0
+    finds = {e["text"].split(" found at ")[0]: (epoch + float(e["stamp"]) / speed, e["wall"])
+             for e in events
+             if " found at " in e.get("text", "") and e.get("source") == "executor"}
+    # a find made while the ground was away: stored once the link was back, this long after;
+    # any other: stored this long after it was made
+    delays = [stored - back_unix for made, stored in finds.values()
+              if cut_unix and cut_unix <= made <= back_unix]
+    live = [stored - made for made, stored in finds.values()
+            if not (cut_unix and cut_unix <= made <= back_unix)]
     fig.update({
         "persons_found": sorted(found),
         "truth": truth_found(truth, found),
         "persons_at_ground": len(at_gs), "persons_at_ground_frac":
             round(len(at_gs) / len(found), 3) if found else 1.0,
         "ground_duplicates": len(gs_ids) - len(set(gs_ids)),
-        "found_events_at_ground": len(found_walls),
+        "found_events_at_ground": len(finds),
+        "finds_during_outage": len(delays),
         "delivery_after_return_s": _spread(delays),
+        "delivery_outside_outage_s": _spread(live),
         "controller_silent": _count(out, "mavlink_gateway", "controller silent"),
         "failsafes": _count(out, "sim", "Failsafe"),
         "link_lost_reported": any("ground link lost" in e.get("text", "") for e in events),
@@ -357,6 +370,9 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--seeds", dest="seeds_list", type=comma_ints, default=[1],
                    help="comma-separated seeds")
     p.add_argument("--area", type=_area, default="60,40", help="W,H of the search area [m]")
+    p.add_argument("--cut-at", type=float, default=None, metavar="S",
+                   help="cut S wall seconds after the mission's start instead (finds inside "
+                        "the outage)")
     p.add_argument("--cut-after-lanes", type=int, default=1,
                    help="cut once every vehicle searches with this many lanes done (0: as "
                         "soon as they all search, so that finds fall inside the outage)")
