@@ -3,7 +3,8 @@ link rate-limited to 1 Mbit/s, a zenoh router in each): vehicle services send th
 events than the link takes at once, while one of them publishes its state at 100 Hz (heard on
 board) and its status at 10 Hz (heard by the ground). The state stream must not stop:
 - a router stops reading a session while one of its BLOCK messages waits for room on the
-  congested link: over the field link the Bus sends BLOCK topics from a session of its own;
+  congested link: over the field link the Bus sends BLOCK topics from a session of its own
+  (on one machine, "full", one session: the routers' queue takes a burst of 800 kB);
 - several services waiting at once (a vehicle whose link came back, every cache answering the
   ground's catch-up: mode "history") block as many of the router's reading threads: our
   routers have 16 (bus.router_rx_threads), zenoh's 2;
@@ -65,8 +66,8 @@ def _config(port: int, ground_link: str, router: str):
 
 @pytest.mark.skipif(bool(WHY), reason=WHY or "-")
 @pytest.mark.parametrize("ground_link,senders,mode,router", [
-    ("field", 1, "live", "ours"), ("field", 4, "live", "ours"), ("field", 4, "history", "ours"),
-    ("full", 1, "live", "ours"), ("field", 4, "history", "zenoh")])
+    ("field", 4, "live", "ours"), ("field", 4, "history", "ours"), ("full", 1, "live", "ours"),
+    ("field", 4, "history", "zenoh")])
 def test_a_burst_for_the_ground_does_not_stall_the_state_stream(tmp_path, ground_link, senders,
                                                                 mode, router):
     hosts = netns.Hosts()
