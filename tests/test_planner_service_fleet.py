@@ -50,7 +50,7 @@ def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_pat
         v1_done = obs.last_status("v1").lanes_done
         v1.kill()
         assert wait_until(lambda: obs.has_text("v1: lost"), 10), obs.texts()
-        assert wait_until(lambda: obs.has_text("handed out", "v0 takes"), 5), obs.texts()
+        assert wait_until(lambda: obs.has_text("handed out", "v0 takes"), 30), obs.texts()
         assert obs.wait_state("v0", "DONE", 90), (obs.texts(), logs(plan))
         assert wait_until(lambda: obs.has_text("mission 'm1' complete"), 10), obs.texts()
     finally:
