@@ -8,7 +8,7 @@ import json
 import re
 from pathlib import Path
 
-from services.common.config import ZENOH_LANES, BusConfig
+from services.common.config import BusConfig, tx_queue_sizes
 from services.common.security import OPERATOR_USER, PROFILES, SecurityConfig, identity
 
 
@@ -157,8 +157,8 @@ def router_config(profile: str, listen_port: int = 7447) -> dict:
         "listen": {"endpoints": [f"{proto}/[::]:{listen_port}"]},
         "scouting": {"multicast": {"enabled": False}},
         # the queue per link and lane that `sar router` has (bus.router_tx_queue_batches)
-        "transport": {"link": {"tx": {"lease": 1000, "keep_alive": 4, "queue": {"size": {
-            lane: BusConfig().router_tx_queue_batches for lane in ZENOH_LANES}}}},
+        "transport": {"link": {"tx": {"lease": 1000, "keep_alive": 4, "queue": {
+            "size": tx_queue_sizes(BusConfig().router_tx_queue_batches)}}},
                       # shared memory never crosses containers (see docs/DEPLOYMENT.md)
                       "shared_memory": {"enabled": False}},
         # The healthcheck asks the router's admin space through the REST plugin, bound to the

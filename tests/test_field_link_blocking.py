@@ -42,15 +42,15 @@ import sys, time
 from sar_app.config import load_config
 from services.common.bus import Bus
 cfg = load_config(overrides=[], env={"SAR_CONFIG_JSON": sys.argv[1]})
-n = {"events": 0, "status": 0}
+n = [0]
 with Bus(cfg, "ground_station") as b:
-    b.subscribe_topic("events", lambda k, m: n.__setitem__("events", n["events"] + 1))
-    b.subscribe_topic("autopilot/status", lambda k, m: n.__setitem__("status", n["status"] + 1),
-                      vehicle="v0")
+    b.subscribe_topic("events", lambda k, m: n.__setitem__(0, n[0] + 1))
+    # the status crosses the link only while the ground listens: what shares its lane
+    b.subscribe_topic("autopilot/status", lambda k, m: None, vehicle="v0")
     print("subscribed", flush=True)
     while True:
         time.sleep(1)
-        print("events", n["events"], "status", n["status"], flush=True)
+        print("events", n[0], flush=True)
 """
 
 

@@ -232,10 +232,11 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
              if " found at " in e.get("text", "") and e.get("source") == "executor"}
     # a find made while the ground was away: stored once the link was back, this long after;
     # any other: stored this long after it was made
-    delays = [stored - back_unix for made, stored in finds.values()
-              if cut_unix and cut_unix <= made <= back_unix]
-    live = [stored - made for made, stored in finds.values()
-            if not (cut_unix and cut_unix <= made <= back_unix)]
+    def during(made: float) -> bool:
+        return cut_unix is not None and cut_unix <= made <= back_unix
+
+    delays = [stored - back_unix for made, stored in finds.values() if during(made)]
+    live = [stored - made for made, stored in finds.values() if not during(made)]
     fig.update({
         "persons_found": sorted(found),
         "truth": truth_found(truth, found),

@@ -24,7 +24,7 @@ import zenoh
 
 from services.common import topics as tp
 from services.common.clock import Clock, make_clock
-from services.common.config import ZENOH_LANES, BusConfig, ProcessConfig
+from services.common.config import BusConfig, ProcessConfig, tx_queue_sizes
 from services.common.messages import DecodeError, Message, ServiceHealthMsg
 from services.common.security import identity as security_identity
 
@@ -69,8 +69,8 @@ def zenoh_config(bus: BusConfig, mode: str | None = None, listen: list[str] | No
     if mode == "router":
         # room for a burst to a congested link (the catch-up after an outage) in the link's
         # queue, instead of in the sender's thread (bus.router_tx_queue_batches)
-        conf.insert_json5("transport/link/tx/queue/size", json.dumps(
-            {lane: int(bus.router_tx_queue_batches) for lane in ZENOH_LANES}))
+        conf.insert_json5("transport/link/tx/queue/size",
+                          json.dumps(tx_queue_sizes(bus.router_tx_queue_batches)))
     if mode == "router" and connect:
         # a router linked to another (a vehicle's to the ground's): never give up on it, and
         # reconnect after a lost link, whichever side went away
@@ -153,11 +153,8 @@ class TypedPublisher(Generic[M]):
         session = bus.session_for(qos)
         if cache > 0:
             import zenoh.ext as zx
-            # the history replies leave this session on the topic's own lane, not zenoh's
-            # default (DATA, BLOCK); a router forwards them on the query's (topics.py)
             self._pub = zx.declare_advanced_publisher(
-                session, key, cache=zx.CacheConfig(
-                    max_samples=cache, replies_config=zx.RepliesConfig(**qos_kwargs(qos))),
+                session, key, cache=zx.CacheConfig(max_samples=cache),
                 sample_miss_detection=zx.MissDetectionConfig(heartbeat=HEARTBEAT_S),
                 publisher_detection=True, **qos_kwargs(qos))
         else:

@@ -35,6 +35,11 @@ ZENOH_LANES = ("control", "real_time", "interactive_high", "interactive_low", "d
                "data", "data_low", "background")
 
 
+def tx_queue_sizes(batches: int) -> dict[str, int]:
+    """zenoh's `transport.link.tx.queue.size`: `batches` in every lane."""
+    return {lane: int(batches) for lane in ZENOH_LANES}
+
+
 class BusConfig(BaseModel):
     """How a process opens its Zenoh session (services.common.bus)."""
     model_config = ConfigDict(extra="forbid")

@@ -83,7 +83,7 @@ LOCKSTEP = QoS("DATA_HIGH", "BLOCK", True)
 # setpoints) for as long as a congested radio link takes. So no priority carries both, and
 # DATA, zenoh's own for queries and their replies (the caches' catch-up), carries no DROP
 # topic of ours: the status the ground hears shares the state's lane (DROP only), ahead of
-# the catch-up. tests/test_topics.py keeps the rule, tests/test_field_link_blocking.py
+# the catch-up. tests/test_common_bus.py keeps the rule, tests/test_field_link_blocking.py
 # ("history") measures it.
 ZENOH_QUERY_PRIORITY = "DATA"
 STATUS = QoS("INTERACTIVE_HIGH", "DROP")

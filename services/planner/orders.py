@@ -40,8 +40,8 @@ class FlightOrders:
         grid = CoverageGrid(spec.area.region, Camera.from_settings(spec.cfg.camera),
                             spec.cfg.max_gsd_cm, max(spec.cfg.coverage_cell_m, 0.5))
         router = NoFlyRouter(spec.area.no_fly_zones, spec.cfg.no_fly_margin_m)
-        self.flight = Flight(cmd.mission_id, spec, dict(cmd.args), MissionManager(plan), offset, grid,
-                             router)
+        self.flight = Flight(cmd.mission_id, spec, dict(cmd.args), MissionManager(plan), offset,
+                             grid, router)
         self._cells_poses = -1
         self._plan()
         return (f"mission {cmd.mission_id!r} {'planned' if starting else 'loaded'}: "
