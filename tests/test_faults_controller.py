@@ -31,6 +31,7 @@ def test_controller_sigkill_mid_search_holds_restarts_and_completes(tmp_path):
         ch.wait_search(lanes_done=1)
         pid0 = ch.pid("controller")
         t_kill = time.monotonic()
+        before_kill = rec.last_ap_before(t_kill)
         ch.signal("controller", SIGKILL)
         # The gateway stops the stream, the autopilot's failsafe holds. The status history, not
         # the latest one: the autopilot may be back in OFFBOARD by the time we look.
@@ -38,9 +39,9 @@ def test_controller_sigkill_mid_search_holds_restarts_and_completes(tmp_path):
             rec.ap_since(t_kill)
         held = [a for a in rec.ap_since(t_kill) if a.failsafe]
         assert held[0].mode == "HOLD" and held[0].armed, held[:1]
-        # not before COM_OF_LOSS_T (1 s sim) after the last setpoint, sent just before the kill
-        t_held = rec.first_since(t_kill, lambda a: bool(a.failsafe))
-        assert (t_held - t_kill) * cfg.run.speed >= 1.0, t_held - t_kill
+        # not before COM_OF_LOSS_T (1 s sim) after the last setpoint, which was sent after the
+        # last status before the kill; sim stamps, since lockstep may run above its ceiling
+        assert held[0].stamp - before_kill.stamp >= 1.0, (before_kill, held[0])
         assert wait_until(lambda: rec.has_text("holding until the controller streams again"),
                           10), rec.texts()
         assert rec.has_text("controller gone from the bus"), rec.texts()   # not a 10 s wait

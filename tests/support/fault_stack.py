@@ -54,6 +54,11 @@ class Recorder(Observer):
         with self.lock:
             return next((t for t, m in self.ap.get(vehicle, []) if t >= t0 and pred(m)), None)
 
+    def last_ap_before(self, t0: float, vehicle: str = "v0"):
+        """The last status that arrived before wall (monotonic) time t0."""
+        with self.lock:
+            return next((m for t, m in reversed(self.ap.get(vehicle, [])) if t < t0), None)
+
     def last_ap(self, vehicle: str = "v0"):
         with self.lock:
             s = self.ap.get(vehicle)
@@ -64,6 +69,10 @@ class Chain:
     """The chain under a supervising launcher thread, plus a recorder; use as a context."""
 
     def __init__(self, cfg, log_dir: Path, services=CHAIN):
+        # the executor's saved flight in the test's own folder: one left in runs/executor by
+        # a test that stopped mid-flight would be taken over by the next test's executor
+        if not cfg.planner.service.state_dir:
+            cfg.planner.service.state_dir = str(log_dir / "executor")
         self.cfg = cfg
         specs = [s for s in SERVICES if s.name in services]
         self.launcher = Launcher(cfg, services=specs, log_dir=log_dir,
