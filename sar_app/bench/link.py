@@ -8,7 +8,9 @@ coordinator and the ground station. Each vehicle's veth link to the ground is ra
 (tc tbf, --rate) and, in the outage run, cut (ip link set down) for --outage s once every
 vehicle searches with --cut-after-lanes lanes done (or --cut-at s after the start), or
 (--ground-restart) the whole ground host is killed for --outage s and started again with an
-empty store. Wall clock at --speed (hosts run on the wall clock).
+empty store. --unlimited-baseline flies each seed a third time without the rate limit, so that
+the control loop's figures with and without it come from one run. Wall clock at --speed (hosts
+run on the wall clock).
 
 Figures per run: persons found on board (the executors' events, and which of the world's
 persons they are: the two runs are compared by those), persons at the ground
@@ -48,7 +50,8 @@ def _host_config(base, out: Path, role: str, epoch: float, args) -> str:
     return cfg.model_dump_json()
 
 
-def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
+def fly(args, cfg, seed: int, outage: bool, out: Path, say, rate: str | None = "") -> dict:
+    """One flight of seed; rate: the links' tbf rate ("" for --rate, None for no limit)."""
     from sar_app.bench import netns
     from services.common import topics as tp
     out.mkdir(parents=True, exist_ok=True)
@@ -71,11 +74,13 @@ def fly(args, cfg, seed: int, outage: bool, out: Path, say) -> dict:
     w, h = area_m(args)
     area = {"type": "Polygon", "frame": "enu",
             "coordinates": [[[0, 0], [w, 0], [w, h], [0, h], [0, 0]]]}
-    fig: dict = {"seed": seed, "outage_s": args.outage if outage else 0.0}
+    rate = args.rate if rate == "" else rate
+    fig: dict = {"seed": seed, "outage_s": args.outage if outage else 0.0, "rate": rate}
     try:
         links = {v: hosts.add_vehicle(v) for v in vehicles}
         for lk in links.values():
-            lk.rate_limit(args.rate)
+            if rate is not None:
+                lk.rate_limit(rate)
         gcfg = _host_config(base, out, "ground", epoch, args)
         # a restarted ground host starts from an empty store (what it shows came back from
         # the vehicles' caches, not from its own disk)
@@ -318,6 +323,14 @@ def run_link(args, cfg) -> dict:
         same = base["truth"]["found"] == cut["truth"]["found"]
         runs.append({"seed": seed, "baseline": base, "outage": cut,
                      "same_persons": same})
+        if args.unlimited_baseline:
+            # the control loop with and without the rate limit, flown side by side
+            free = fly(args, cfg, seed, False, root / f"seed{seed}-unlimited", say, rate=None)
+            runs[-1]["unlimited"] = free
+            runs[-1]["setpoint_max_gap_p99_ms"] = {
+                k: r["setpoint_max_gap_ms"]["p99"] for k, r in
+                (("unlimited", free), ("limited", base), ("limited_outage", cut))}
+            say(f"seed {seed}: setpoint gap p99 [ms] {runs[-1]['setpoint_max_gap_p99_ms']}")
         say(f"seed {seed}: true persons found: baseline {base['truth']['found']}, outage "
             f"{cut['truth']['found']} ({'same' if same else 'different'}); at the "
             f"ground {cut['persons_at_ground']}/{len(cut['persons_found'])}")
@@ -340,6 +353,8 @@ def format_link(fig: dict) -> str:
             f"(dup {c['ground_duplicates']}); silent {c['controller_silent']}, failsafes "
             f"{c['failsafes']}; B/s per vehicle {c['bytes_per_s_per_vehicle']}; telemetry age "
             f"median {c['telemetry_staleness_s']['median']} s")
+        if "setpoint_max_gap_p99_ms" in r:
+            lines.append(f"  setpoint gap p99 [ms]: {r['setpoint_max_gap_p99_ms']}")
     return "\n".join(lines)
 
 
@@ -380,5 +395,8 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--ground-link", choices=("field", "full"), default="field")
     p.add_argument("--ground-restart", action="store_true",
                    help="kill the whole ground host for --outage s instead of cutting links")
+    p.add_argument("--unlimited-baseline", action="store_true",
+                   help="also fly each seed without the rate limit (the control loop's setpoint "
+                        "figures with and without --rate, side by side)")
     p.add_argument("--timeout", type=float, default=1800.0, help="per run [wall s]")
     p.add_argument("--out", default="", help="where the runs' logs go")
