@@ -92,3 +92,31 @@ def test_tiled_detection_maps_back_to_frame_pixels(detector):
     assert dets
     ious = box_iou(want, torch.tensor([d.box_xyxy_px for d in dets]))[0]
     assert float(ious.max()) >= 0.7
+
+
+def test_tile_scales_tile_the_frame_again_and_merge(detector):
+    """Each of detector.tile_scales plans the frame's tiles at that multiple of the expected
+    body width; the detections of all scales are merged as across tiles, so a scale given
+    twice changes nothing, and a second scale finds the pasted person at its own size too."""
+    fix = Path(__file__).parent / "fixtures" / "detector" / "camera.jpg"
+    person = cv2.resize(cv2.cvtColor(cv2.imread(str(fix)), cv2.COLOR_BGR2RGB), (256, 256),
+                        interpolation=cv2.INTER_AREA)
+    frame = np.full((720, 1280, 3), 128, np.uint8)
+    frame[300:556, 700:956] = person
+    one = detector.detect_tiled(frame, person_px=60.0)
+    model, cfg = detector.model, detector.cfg
+
+    def with_scales(scales):
+        return PersonDetector(model, cfg.model_copy(update={"tile_scales": scales}),
+                              backend=detector.backend)
+    twice = with_scales([1.0, 1.0]).detect_tiled(frame, person_px=60.0)
+    # (a different batching of the same tiles may move a score in its last bits)
+    assert len(twice) == len(one) and one
+    assert np.allclose([d.box_xyxy_px for d in twice], [d.box_xyxy_px for d in one], atol=0.5)
+    assert np.allclose([d.score for d in twice], [d.score for d in one], atol=1e-3)
+    two = with_scales([1.0, 2.0])
+    assert len(two.plan(frame.shape[:2], 60.0)) + len(two.plan(frame.shape[:2], 120.0)) > len(
+        detector.plan(frame.shape[:2], 60.0))
+    assert two.detect_tiled(frame, person_px=60.0)
+    with pytest.raises(ValueError, match="tile_scales"):
+        DetectorConfig(tile_scales=[0.0])

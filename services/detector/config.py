@@ -105,6 +105,12 @@ class DetectorConfig(BaseModel):
         25.0, gt=0.0, description="body width wanted at model input (the fine-tuned weights "
                                   "are trained at this scale; at 15 m a 1280 x 720 frame then "
                                   "needs 8 tiles, one batch: services/detector/README.md)")
+    # A frame's expected body width is a guess where the altitude is unknown or the persons'
+    # sizes spread (a crouching child, a lying adult): each scale plans the frame's tiles again
+    # at that multiple of it, and the detections of all scales are merged as across tiles.
+    tile_scales: list[float] = Field([1.0], min_length=1, max_length=4,
+                                     description="multiples of the expected body width the "
+                                                 "frame is tiled at (one tile plan each)")
     person_width_m: float = Field(0.5, gt=0.0, description="body width used to size tiles")
     person_length_m: float = Field(1.8, gt=0.0, description="body length: tiles overlap by it "
                                                             "so a lying person fits in one")
@@ -152,6 +158,13 @@ class DetectorConfig(BaseModel):
     home_alt: float = Field(0.0, description="m, with home_lat/home_lon")
     geolocation: GeolocationConfig = Field(default_factory=GeolocationConfig)
     confirmation: ConfirmationConfig = Field(default_factory=ConfirmationConfig)
+
+    @field_validator("tile_scales")
+    @classmethod
+    def _scales(cls, v: list[float]) -> list[float]:
+        if not all(0.1 <= x <= 10.0 for x in v):
+            raise ValueError(f"tile_scales must each lie in [0.1, 10], got {v}")
+        return v
 
     @field_validator("backend")
     @classmethod

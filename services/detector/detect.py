@@ -128,7 +128,9 @@ class PersonDetector:
         """person_px: expected body width in source pixels (from altitude and intrinsics, see
         tiling.person_width_px); None = tiles of model size at 1:1."""
         img = _check_image(image_rgb)
-        tiles = self.plan(img.shape[:2], person_px)
+        scales = self.cfg.tile_scales if person_px is not None else [1.0]
+        tiles = [t for k in scales for t in self.plan(
+            img.shape[:2], None if person_px is None else person_px * k)]
         results = self._forward(cut_tiles(img, tiles, self.input_hw))
         h, w = img.shape[:2]
         all_b, all_s, all_t = [], [], []
