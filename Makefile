@@ -2,6 +2,10 @@
 # and reinstall only when pyproject.toml or the lock changed (the stamp file records the last
 # install). `make lock` re-resolves requirements/lock.txt (docs/DEVELOPMENT.md).
 PY ?= python3
+# Python writes the bytecode cache of the project's own modules (the venv's is compiled at
+# install): a shell or CI image that sets PYTHONDONTWRITEBYTECODE would otherwise have each of
+# the hundreds of service processes that the tests and the demo start compile them again.
+unexport PYTHONDONTWRITEBYTECODE
 VENV := .venv
 STAMP := $(VENV)/.installed
 SAR := $(VENV)/bin/sar
