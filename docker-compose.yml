@@ -73,8 +73,8 @@ services:
     restart: unless-stopped
     environment:
       RUST_LOG: ${ZENOH_LOG:-info}
-      # zenoh's link-reading threads (bus.router_rx_threads, services/common/config.py)
-      ZENOH_RUNTIME: "${ZENOH_RUNTIME:-(rx: (worker_threads: 16))}"
+      # zenoh's link-reading and -writing threads (bus.router_rx_threads, router_tx_threads)
+      ZENOH_RUNTIME: "${ZENOH_RUNTIME:-(rx: (worker_threads: 16), tx: (worker_threads: 8))}"
     volumes:
       - ./deploy/zenoh:/etc/zenoh:ro
       # the router's bundle: its certificate, the CA certificate, the login dictionary

@@ -18,9 +18,10 @@ from services.common.service import setup_logging, stop_on_signals
 RUNTIME_ENV = "ZENOH_RUNTIME"
 
 
-def rx_runtime(threads: int) -> str:
-    """zenoh's runtime settings (RON) giving its link-reading runtime `threads` threads."""
-    return f"(rx: (worker_threads: {int(threads)}))"
+def router_runtime(rx_threads: int, tx_threads: int) -> str:
+    """zenoh's runtime settings (RON): threads of its link-reading (rx) and link-writing (tx)
+    runtimes (bus.router_rx_threads, bus.router_tx_threads)."""
+    return f"(rx: (worker_threads: {int(rx_threads)}), tx: (worker_threads: {int(tx_threads)}))"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -46,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     acl = acl_for(cfg.bus.security, vehicle_ids(max(cfg.run.vehicles, COMPOSE_VEHICLES)))
     connect = [c for c in args.connect if c]   # an empty one (compose's ${VAR:-}): none
     # read once, when zenoh starts its first runtime: before the session opens
-    os.environ.setdefault(RUNTIME_ENV, rx_runtime(cfg.bus.router_rx_threads))
+    os.environ.setdefault(RUNTIME_ENV, router_runtime(cfg.bus.router_rx_threads,
+                                                      cfg.bus.router_tx_threads))
     session = open_session(cfg.bus, mode="router", listen=listen, connect=connect,
                            access_control=acl)
     log.info("zenoh router %s listening on %s%s", session.zid(), ", ".join(listen),

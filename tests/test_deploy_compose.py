@@ -291,10 +291,10 @@ def test_field_compose_files_split_the_services_by_host():
         assert cfg.run.clock == "wall" and cfg.run.ground_link == "field"
         mine = [v["source"] for v in svc.get("volumes", []) if "identities" in v["source"]]
         assert all(src.endswith(".v1") for src in mine), (name, mine)
-    # each host's zenohd reads its links with as many threads as `sar router` does
-    from sar_app.router import rx_runtime
+    # each host's zenohd reads and writes its links with as many threads as `sar router` does
+    from sar_app.router import router_runtime
     from services.common.config import BusConfig
-    want = rx_runtime(BusConfig().router_rx_threads)
+    want = router_runtime(BusConfig().router_rx_threads, BusConfig().router_tx_threads)
     for host in (veh, gnd):
         assert host["zenoh"]["environment"]["ZENOH_RUNTIME"] == want
     for name, svc in gnd.items():

@@ -11,8 +11,12 @@ board) and its status at 10 Hz (heard by the ground). The state stream must not 
 - a message that finds its lane (priority) to the link full holds the lane for every sender
   of that priority while it waits: our routers queue 16 batches per lane
   (bus.router_tx_queue_batches), zenoh 2, and no DROP topic shares a lane with BLOCK ones or
-  with zenoh's replies (services/common/topics.py).
-The control case runs the routers as zenoh sets them up: the stream stalls, so the measure
+  with zenoh's replies (services/common/topics.py);
+- zenoh writes every link on one thread: the task writing to the congested link holds it and
+  the router's local links (the state to the session that listens on board) wait behind it:
+  our routers have 8 (bus.router_tx_threads).
+A stream that stops and never comes back within the window counts as a gap to its end. The
+control case runs the routers as zenoh sets them up: the stream stalls, so the measure
 can fail."""
 from __future__ import annotations
 
@@ -54,8 +58,10 @@ with Bus(cfg, "ground_station") as b:
 """
 
 
-# the routers as zenoh sets them up (2 reading threads, 2 batches per lane): the control case
-ZENOH_ROUTER = ["bus.router_rx_threads=2", "bus.router_tx_queue_batches=2"]
+# the routers as zenoh sets them up (2 reading threads, 1 writing, 2 batches per lane): the
+# control case
+ZENOH_ROUTER = ["bus.router_rx_threads=2", "bus.router_tx_threads=1",
+                "bus.router_tx_queue_batches=2"]
 
 
 def _config(port: int, ground_link: str, router: str):

@@ -44,9 +44,9 @@ services:
     image: eclipse/zenoh:1.10.1
     command: ["-c", "/etc/zenoh/router-${SAR_SECURITY:-none}.json5"]
     restart: unless-stopped
-    # zenoh's link-reading threads: enough that services waiting on the congested radio link
-    # leave one reading the rest (bus.router_rx_threads, services/common/config.py)
-    environment: {ZENOH_RUNTIME: "${ZENOH_RUNTIME:-(rx: (worker_threads: 16))}"}
+    # zenoh's link-reading and -writing threads: enough that services waiting on the radio link
+    # leave some for the rest (bus.router_rx_threads, router_tx_threads: services/common/config.py)
+    environment: {ZENOH_RUNTIME: "${ZENOH_RUNTIME:-(rx: (worker_threads: 16), tx: (worker_threads: 8))}"}
     volumes: [../zenoh:/etc/zenoh:ro, ../identities/router:/certs:ro]
     # where the vehicles' routers reach it over the radio network
     ports: ["${ZENOH_BIND:-0.0.0.0}:${ZENOH_PORT:-7447}:7447/tcp"]

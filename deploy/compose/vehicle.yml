@@ -53,9 +53,9 @@ services:
     command: ["-c", "/etc/zenoh/router-${SAR_SECURITY:-none}.json5",
               "-e", "${GROUND_ROUTER:?the ground host's router, e.g. tcp/192.168.1.10:7447}"]
     restart: unless-stopped
-    # zenoh's link-reading threads: enough that services waiting on the congested radio link
-    # leave one reading the rest (bus.router_rx_threads, services/common/config.py)
-    environment: {ZENOH_RUNTIME: "${ZENOH_RUNTIME:-(rx: (worker_threads: 16))}"}
+    # zenoh's link-reading and -writing threads: enough that services waiting on the radio link
+    # leave some for the rest (bus.router_rx_threads, router_tx_threads: services/common/config.py)
+    environment: {ZENOH_RUNTIME: "${ZENOH_RUNTIME:-(rx: (worker_threads: 16), tx: (worker_threads: 8))}"}
     volumes: [../zenoh:/etc/zenoh:ro, ../identities/router:/certs:ro]
     healthcheck:
       test: ["CMD-SHELL", "wget -q -O - 'http://127.0.0.1:8000/@/*/router' | grep -q zid"]

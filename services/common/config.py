@@ -71,6 +71,13 @@ class BusConfig(BaseModel):
     # user wins).
     router_rx_threads: int = Field(16, ge=2, le=256,
                                    description="a router's threads reading its links (zenoh rx)")
+    # zenoh runs every link's transmit task on one thread by default (its tx runtime). A task
+    # writing to a congested radio link holds it, and the router's local links (the state to
+    # the controller on the same host) wait behind: in tests/test_field_link_blocking.py the
+    # on-board state stream stopped for 3-9 s in 19 of 46 runs with 1 thread, in none of 32
+    # with 8 (a user-set ZENOH_RUNTIME wins).
+    router_tx_threads: int = Field(8, ge=1, le=256,
+                                   description="a router's threads writing its links (zenoh tx)")
     # A router's queue to each link, per priority lane, in 64 kB batches (zenoh's default 2,
     # its most 16). A message that finds its lane full waits in the router, and holds the lane
     # for every other sender of that priority meanwhile (the ground-bound status behind the

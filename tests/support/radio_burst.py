@@ -50,10 +50,14 @@ def main() -> None:
         watcher.subscribe_topic("state", on_state, vehicle="v0")
         stop = threading.Event()
 
+        put_s = [0.0]     # the longest publish call: a stall in the sender, not the router
+
         def stream():
             n = 0
             while not stop.is_set():
+                t0 = time.monotonic()
                 bus.publish("state", VehicleStateMsg(pos=[0.0, 0.0, 15.0]))
+                put_s[0] = max(put_s[0], time.monotonic() - t0)
                 if n % 10 == 0:
                     bus.publish("autopilot/status", AutopilotStatusMsg(connected=True))
                 n += 1
@@ -78,10 +82,14 @@ def main() -> None:
         time.sleep(AFTER_S)
         stop.set()
         th.join()
+        # a stream that stopped and never came back is the longest gap of all
+        if last[0] is not None:
+            gaps.append(time.monotonic() - last[0])
         during = gaps[n0:]
         print(json.dumps({"senders": senders, "mode": mode, "states": len(gaps) + 1,
                           "max_gap_before_ms": round(max(gaps[:n0]) * 1e3, 1) if n0 else None,
-                          "max_gap_burst_ms": round(max(during) * 1e3, 1)}), flush=True)
+                          "max_gap_burst_ms": round(max(during) * 1e3, 1),
+                          "max_state_put_ms": round(put_s[0] * 1e3, 1)}), flush=True)
         os._exit(0)   # the sessions' threads may hold the interpreter on a congested link
 
 
