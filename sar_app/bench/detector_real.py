@@ -71,9 +71,10 @@ def _parity(model, cfg, frames, threshold: float) -> dict:
     return box_agreement(dets("onnxruntime"), dets("onnxruntime-int8"), threshold)
 
 
-def _val_thresholds(det, val_frames, test_results) -> dict:
+def _val_thresholds(det, val_frames, test_results, scored_split: str = "test") -> dict:
     """Per source with persons in its val part: the threshold chosen there, the val figures at
-    it, and the test part scored at it (the test part decides nothing)."""
+    it, and the test part scored at it (the test part decides nothing). With --split val (a
+    choice among candidates, made on val alone) only the val figures."""
     from services.detector.evaluate import (choose_threshold, detect_real, real_scores,
                                             score_real, by_person_size)
     out = {}
@@ -87,10 +88,12 @@ def _val_thresholds(det, val_frames, test_results) -> dict:
         except ValueError as exc:
             out[src] = {"error": str(exc)}
             continue
+        out[src] = {"threshold": ch["threshold"], "val": score_real(vr, ch["threshold"])}
+        if scored_split == "val":
+            continue
         test = [r for r in test_results if r["frame"].source == src]
-        out[src] = {"threshold": ch["threshold"], "val": score_real(vr, ch["threshold"]),
-                    "test": score_real(test, ch["threshold"]),
-                    "test_person_size": by_person_size(test, ch["threshold"])}
+        out[src].update({"test": score_real(test, ch["threshold"]),
+                         "test_person_size": by_person_size(test, ch["threshold"])})
     return out
 
 
@@ -147,7 +150,7 @@ def run_detector_real(args, cfg) -> dict:
                                        if (n := sum(1 for f in frames if f.source == src)
                                            - sum(1 for f in mine if f.source == src))}}
         if val:
-            row["val_threshold"] = _val_thresholds(det, mine_val, results)
+            row["val_threshold"] = _val_thresholds(det, mine_val, results, args.split)
         if name == cfg.weights and det.backend == "onnxruntime-int8" and not args.no_parity:
             row["int8_vs_float"] = _parity(model, eval_cfg, mine, threshold)
         if not args.no_heridal:
@@ -187,8 +190,9 @@ def format_detector_real(fig: dict) -> str:
             lines.append(f"  recall by person size, {src}: " + ", ".join(
                 f"{band} {b['recall']}" for band, b in bands.items()))
         for src, v in row.get("val_threshold", {}).items():
+            part = "test" if "test" in v else "val"
             lines.append(f"  {src}: {v['error']}" if "error" in v else _score_line(
-                f"{src} test at its val threshold {v['threshold']}", v["test"]))
+                f"{src} {part} at its val threshold {v['threshold']}", v[part]))
         if row.get("left_out_trained_on"):
             lines.append(f"  left out (trained on): {row['left_out_trained_on']}")
         if row.get("int8_vs_float"):
