@@ -89,6 +89,18 @@ def test_bench_detector_real_scores_an_icg_clone_by_part(tmp_path, tmp_path_fact
     assert sum(b["persons"] for b in r["real"]["person_size"]["icg"].values()) == 2
     v = r["val_threshold"].get("icg")
     assert v is not None and ("error" in v or v["val"]["frames"] == 1)
+    assert "error" in v or v["test"]["frames"] == 1
+    # a choice among candidates on val alone: the val part at its own threshold, no test frame
+    rec = bench_record(capsys, tmp_path_factory.mktemp("records"), "detector-real",
+                       "--data", str(tmp_path), "--only-data", "--weights", "finetuned",
+                       "--sim-scenes", "0", "--no-heridal", "--no-parity", "--val-threshold",
+                       "--split", "val")
+    r = rec["figures"]["weights"]["finetuned"]
+    assert r["real"]["all"]["frames"] == 1
+    v = r["val_threshold"]["icg"]
+    assert "test" not in v and "test_person_size" not in v
+    assert "error" in v or ("icg val at its val threshold" in format_detector_real(
+        rec["figures"]) and v["val"]["frames"] == 1)
 
 
 def test_real_icg_clone_parts():
