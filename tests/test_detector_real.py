@@ -257,6 +257,42 @@ def test_finetune_mixes_real_train_frames_and_refuses_test_frames(tmp_path):
     assert len(rec[tmp_path.name]["files"]["a.jpg"]) == 64
 
 
+def test_real_frames_person_free_tiles_mined_by_score(tmp_path):
+    """--mine-real-empty: a labelled real frame's person-free tiles are kept by the start
+    weights' score (all at mine_score 0, none above 1 with no random keep), features and labels
+    stay aligned, and the tiles with a person are the same as without mining."""
+    from services.detector.config import DetectorConfig
+    from services.detector.train import build_tiles, split_point
+    from services.detector.weights import fetch_pretrained, load_detector
+    cfg = DetectorConfig(threads=1)
+    fetch_pretrained(cfg.cache_dir, log=lambda m: None)
+    model = load_detector("pretrained", cfg.cache_dir, cfg.finetuned_path)
+    _voc(tmp_path)
+    (tmp_path / "source.toml").write_text('person_classes = ["person", "human"]\ngsd_cm = 2\n'
+                                          'test = []\n')
+    real = load_sources(tmp_path)
+    k = split_point(model, "expanded_conv_5")
+    quiet = dict(frames_per_scene=1, real_frames=real, log=lambda m: None)
+    every = build_tiles(model, cfg, 1, k, empty_keep=1.0, **quiet)
+    persons_only = build_tiles(model, cfg, 1, k, empty_keep=0.0, **quiet)
+    n_empty = every.n_real_tiles - persons_only.n_real_tiles
+    assert n_empty >= 1
+    base_neg = persons_only.n_hard_negatives
+    all_mined = build_tiles(model, cfg, 1, k, empty_keep=0.0, mine_real_empty=True,
+                            mine_score=0.0, **quiet)
+    n_mined = all_mined.n_hard_negatives - base_neg
+    # every empty tile but those holding part of a cut person (an ignore region, not background)
+    assert 1 <= n_mined <= n_empty
+    assert all_mined.n_real_tiles == persons_only.n_real_tiles + n_mined
+    assert len(all_mined.features) == len(all_mined.labels) == len(all_mined.targets)
+    # the mined tiles are all background; the person tiles keep their positives
+    assert int((all_mined.labels > 0).sum()) == int((every.labels > 0).sum())
+    none_mined = build_tiles(model, cfg, 1, k, empty_keep=0.0, mine_real_empty=True,
+                             mine_score=1.01, **quiet)
+    assert none_mined.n_real_tiles == persons_only.n_real_tiles
+    assert none_mined.n_hard_negatives == base_neg
+
+
 def test_frames_over_real_ground_keep_the_photo_and_add_the_scene(tmp_path):
     """render_frames(real_ground=...): the photo is the ground, seen from the height that gives
     the sim camera its GSD; the scene's persons are drawn on it with their boxes."""

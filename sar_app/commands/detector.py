@@ -91,7 +91,8 @@ def finetune_args(args) -> dict:
             "freeze_through": args.freeze_through, "seed": args.train_seed,
             "altitude_m": list(args.altitudes), "clutter_frames": args.clutter_frames,
             "mine_score": args.mine_score, "augment_p": args.augment,
-            "real_repeat": args.real_repeat, "ground_frames": args.real_ground_frames}
+            "real_repeat": args.real_repeat, "ground_frames": args.real_ground_frames,
+            "mine_real_empty": args.mine_real_empty}
 
 
 def run_stage(model, cfg, fargs: dict, real, start_name: str, start_path, out, fp16: bool,
@@ -405,6 +406,9 @@ def add_commands(sub, bench) -> None:
     t.add_argument("--real-ground-frames", type=int, default=0, metavar="N",
                    help="render N more training frames over crops of --real's person-free "
                         "frames (persons and clutter on real ground)")
+    t.add_argument("--mine-real-empty", action="store_true",
+                   help="keep a --real frame's person-free tiles that the start weights score "
+                        ">= --mine-score (the rest at random) rather than at random only")
     t.add_argument("--start", help="weights to start from (default: pretrained)")
     t.add_argument("--out", help="default: detector.finetuned_path")
     t.add_argument("--fp16", action="store_true", help="store the weights as float16")

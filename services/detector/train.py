@@ -155,7 +155,8 @@ def build_tiles(model: SSD, det_cfg: DetectorConfig, n_frames: int, k: int, seed
                 frames_per_scene: int = 8, empty_keep: float = 0.3,
                 altitude_m: tuple[float, float] = (7.0, 25.0), clutter_frames: int = 0,
                 mine_score: float = 0.1, augment_p: float = 0.0, real_frames=(),
-                real_repeat: int = 1, ground_frames: int = 0, log=print) -> TileSet:
+                real_repeat: int = 1, ground_frames: int = 0, mine_real_empty: bool = False,
+                log=print) -> TileSet:
     """Render n_frames training frames (and clutter_frames hard-negative frames), tile them as
     the service does, match anchors, and cache the frozen prefix's features. `augment_p`: each
     photometric / sensor transform of services.detector.augment is applied to a tile with this
@@ -163,7 +164,11 @@ def build_tiles(model: SSD, det_cfg: DetectorConfig, n_frames: int, k: int, seed
     tiled from their GSD the same way, each `real_repeat` times with its own scale jitter and
     augmentation; person-free ones (a `negatives` source) are mined for hard negatives, and
     `ground_frames` more training frames are rendered over crops of them (synth.render_frames
-    `real_ground`: the scenes' persons and clutter on real ground, at its GSD)."""
+    `real_ground`: the scenes' persons and clutter on real ground, at its GSD).
+    `mine_real_empty`: a labelled real frame's person-free tiles are mined (kept when the
+    current model scores a person >= mine_score, the rest with probability empty_keep) rather
+    than kept at random only: the real ground beside real persons is where the false alarms
+    on real frames are."""
     detector = PersonDetector(model, det_cfg, backend="torch")  # weights change in training
     anchors = model.anchors(tuple(model.spec.input_hw))
     rng = np.random.default_rng([seed, 21])
@@ -182,16 +187,31 @@ def build_tiles(model: SSD, det_cfg: DetectorConfig, n_frames: int, k: int, seed
             flush()
         return len(ex.boxes)
 
-    def add_frame(image, boxes, ignore, person_px) -> tuple[int, int]:
+    n_mined_real = 0
+
+    def add_frame(image, boxes, ignore, person_px, mine: bool = False) -> tuple[int, int]:
         """One labelled frame tiled as the service tiles it (scale jittered): tiles with a
-        person all kept, empty ones with probability empty_keep; (tiles, persons) added."""
+        person all kept, empty ones with probability empty_keep (or mined, `mine`); (tiles,
+        persons) added."""
+        nonlocal n_mined_real
         tiles = detector.plan(image.shape[:2], person_px * rng.uniform(0.85, 1.2))
         n_t = n_p = 0
+        empties = []
         for ex in cut_examples(image, boxes, ignore, tiles, detector.input_hw):
+            if len(ex.boxes) == 0 and len(ex.ignore) == 0 and mine:
+                empties.append(augment_tile(ex.image, rng, augment_p) if augment_p > 0
+                               else ex.image)
+                continue
             if len(ex.boxes) == 0 and rng.uniform() > empty_keep:
                 continue
             n_p += add(ex)
             n_t += 1
+        if empties:
+            flush()  # _keep_hard appends features and labels together: none may be pending
+            kept, _ = _keep_hard(model, k, len(anchors), empties, mine_score, empty_keep, rng,
+                                 feats, labels, targets)
+            n_t += kept
+            n_mined_real += kept
         return n_t, n_p
 
     def flush():
@@ -222,7 +242,7 @@ def build_tiles(model: SSD, det_cfg: DetectorConfig, n_frames: int, k: int, seed
     for rep in range(real_repeat if labelled else 0):
         for f in labelled:
             n_t, n_p = add_frame(f.load_rgb(), f.boxes, f.ignore,
-                                 f.person_px(det_cfg.person_width_m))
+                                 f.person_px(det_cfg.person_width_m), mine=mine_real_empty)
             n_persons += n_p; n_real_persons += n_p; n_real += n_t
         log(f"  real frames, pass {rep + 1}/{real_repeat}: {n_real} tiles, "
             f"{n_real_persons} persons ({time.monotonic() - t0:.0f} s)")
@@ -243,7 +263,10 @@ def build_tiles(model: SSD, det_cfg: DetectorConfig, n_frames: int, k: int, seed
             done_g += per
         log(f"  {ground_frames} frames over real ground ({time.monotonic() - t0:.0f} s)")
         flush()
-    n_mined = 0
+    n_mined = n_mined_real
+    if mine_real_empty and labelled:
+        log(f"real frames' person-free tiles: {n_mined_real} kept (scored >= {mine_score} or "
+            f"at random {empty_keep})")
     if negatives:
         n_mined += _mine_real_negatives(model, detector, det_cfg, len(anchors), k, negatives,
                                         empty_keep, mine_score, rng, feats, labels, targets,
@@ -348,17 +371,18 @@ def finetune(model: SSD, det_cfg: DetectorConfig, n_frames: int = 400, epochs: i
              batch: int = 16, lr: float = 3e-4, freeze_through: str = "expanded_conv_5",
              seed: int = 0, altitude_m: tuple[float, float] = (7.0, 25.0),
              clutter_frames: int = 0, mine_score: float = 0.1, augment_p: float = 0.0,
-             real_frames=(), real_repeat: int = 1, ground_frames: int = 0, log=print) -> dict:
+             real_frames=(), real_repeat: int = 1, ground_frames: int = 0,
+             mine_real_empty: bool = False, log=print) -> dict:
     """Fine-tune `model` in place; returns a summary (counts, losses, seconds)."""
     with denormals_flushed():
         return _finetune(model, det_cfg, n_frames, epochs, batch, lr, freeze_through, seed,
                          altitude_m, clutter_frames, mine_score, augment_p, real_frames,
-                         real_repeat, ground_frames, log)
+                         real_repeat, ground_frames, mine_real_empty, log)
 
 
 def _finetune(model, det_cfg, n_frames, epochs, batch, lr, freeze_through, seed, altitude_m,
               clutter_frames, mine_score, augment_p, real_frames, real_repeat, ground_frames,
-              log) -> dict:
+              mine_real_empty, log) -> dict:
     if n_frames < 1 or epochs < 1 or batch < 1:
         raise ValueError(f"finetune needs frames, epochs and batch >= 1, got {n_frames}, "
                          f"{epochs}, {batch}")
@@ -377,7 +401,7 @@ def _finetune(model, det_cfg, n_frames, epochs, batch, lr, freeze_through, seed,
     data = build_tiles(model, det_cfg, n_frames, k, seed=seed, altitude_m=altitude_m,
                        clutter_frames=clutter_frames, mine_score=mine_score,
                        augment_p=augment_p, real_frames=real_frames, real_repeat=real_repeat,
-                       ground_frames=ground_frames, log=log)
+                       ground_frames=ground_frames, mine_real_empty=mine_real_empty, log=log)
     t_data = time.monotonic() - t0
     n = len(data.labels)
     log(f"{n} tiles ({data.n_persons} persons, {data.n_hard_negatives} hard negatives) from "
@@ -426,7 +450,7 @@ def _finetune(model, det_cfg, n_frames, epochs, batch, lr, freeze_through, seed,
             "mine_score": mine_score, "hard_negatives": data.n_hard_negatives,
             "augment_p": augment_p, "real_tiles": data.n_real_tiles,
             "real_persons": data.n_real_persons, "real_repeat": real_repeat,
-            "ground_frames": ground_frames, "epochs": epochs,
+            "ground_frames": ground_frames, "mine_real_empty": mine_real_empty, "epochs": epochs,
             "batch": batch, "lr": lr, "freeze_through": freeze_through, "seed": seed,
             "data_s": round(t_data, 1), "total_s": round(time.monotonic() - t0, 1),
             "history": history}
