@@ -36,3 +36,18 @@ def test_two_runs_that_found_the_same_persons_compare_equal_whatever_their_ids()
     assert truth_found(TRUTH, fewer)["found"] == [0, 1]
     far = {**fewer, "v0/x": (90.0, 90.0)}
     assert truth_found(TRUTH, far)["false_alarms"] == 1
+
+
+def test_an_out_folder_holding_an_earlier_run_is_refused(tmp_path):
+    """A flight's ground-station and executor stores live under --out: a second run into the
+    same folder would take the first one's over (and count its persons)."""
+    import argparse
+
+    import pytest
+
+    from sar_app.bench.link import run_link
+    (tmp_path / "seed1-baseline" / "ground").mkdir(parents=True)
+    (tmp_path / "seed1-baseline" / "gs-ground.sqlite3").write_bytes(b"")
+    args = argparse.Namespace(out=str(tmp_path), outage=60.0, seeds_list=[1])
+    with pytest.raises(ValueError, match="earlier run.*seed1-baseline"):
+        run_link(args, None)

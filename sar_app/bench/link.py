@@ -309,13 +309,20 @@ def _spread(xs: list[float]) -> dict:
 
 def run_link(args, cfg) -> dict:
     from sar_app.bench import netns
+    if args.outage <= 0:
+        raise ValueError("--outage must be > 0 s")
+    root = Path(args.out or f"runs/bench-link-{time.strftime('%Y%m%d-%H%M%S')}")
+    # a flight's stores (ground station, executors) live under its folder: an earlier run's
+    # would be taken over and its persons counted as this run's
+    used = sorted(str(d) for seed in args.seeds_list for d in root.glob(f"seed{seed}-*")
+                  if d.is_dir() and any(d.iterdir()))
+    if used:
+        raise ValueError(f"--out {root} holds an earlier run ({', '.join(used)}): give an empty "
+                         "or new folder")
     why = netns.unavailable()
     if why:
         raise RuntimeError(f"cannot make the test hosts: {why}")
-    if args.outage <= 0:
-        raise ValueError("--outage must be > 0 s")
     say = progress(args)
-    root = Path(args.out or f"runs/bench-link-{time.strftime('%Y%m%d-%H%M%S')}")
     runs = []
     for seed in args.seeds_list:
         base = fly(args, cfg, seed, False, root / f"seed{seed}-baseline", say)
