@@ -34,19 +34,31 @@ def two_vehicles(router, tmp_path, *v1_args: str):
     return plan, v0, v1, obs
 
 
+# 4 lanes a vehicle, each about 2 wall s at x10 (SMALL_AREA's 3 take 4 s in all): v0 must still
+# be searching when v1's loss is noticed (2 wall s after the kill) even where v1 started late
+BIG_AREA = {"type": "Polygon",
+            "coordinates": [[[0, 0], [100, 0], [100, 100], [0, 100], [0, 0]]]}
+
+
 def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_path):
     plan, v0, v1, obs = two_vehicles(router, tmp_path)
     try:
-        ans = obs.answer(obs.send("start", area=SMALL_AREA, crs_enu=True))
+        ans = obs.answer(obs.send("start", area=BIG_AREA, crs_enu=True))
         assert ans is not None and ans.accepted and "2 vehicle(s) (v0, v1)" in ans.text, \
             obs.texts()
         plans = obs.first_plans(("v0", "v1"))
         assert plans["v1"].altitude_m > plans["v0"].altitude_m  # altitude separation
         total = plans["v0"].lanes + plans["v1"].lanes
-        # Kill v1 once it has flown one lane and has more to fly.
+        assert min(plans["v0"].lanes, plans["v1"].lanes) >= 4, \
+            {v: p.lanes for v, p in plans.items()}
+        # Kill v1 once it has flown one lane and has more to fly, while v0 has lanes left to
+        # be searching when the loss is noticed (a taker: a vehicle gone home takes nothing).
         assert wait_until(lambda: (s := obs.last_status("v1")) is not None
                           and s.state == "SEARCH" and 1 <= s.lanes_done < s.lanes_total, 40), \
             (obs.texts(), logs(plan))
+        s0 = obs.last_status("v0")
+        assert s0.state in ("TRANSIT", "SEARCH") and s0.lanes_done <= s0.lanes_total - 2, \
+            (s0, obs.texts())
         v1_done = obs.last_status("v1").lanes_done
         v1.kill()
         assert wait_until(lambda: obs.has_text("v1: lost"), 10), obs.texts()
