@@ -43,7 +43,8 @@ BIG_AREA = {"type": "Polygon",
 def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_path):
     plan, v0, v1, obs = two_vehicles(router, tmp_path)
     try:
-        ans = obs.answer(obs.send("start", area=BIG_AREA, crs_enu=True))
+        # generous: beside a busy test run the start's answer has taken 9 s
+        ans = obs.answer(obs.send("start", area=BIG_AREA, crs_enu=True), 60)
         assert ans is not None and ans.accepted and "2 vehicle(s) (v0, v1)" in ans.text, \
             obs.texts()
         plans = obs.first_plans(("v0", "v1"))
@@ -51,11 +52,14 @@ def test_lost_vehicle_lanes_are_reassigned_and_mission_completes(router, tmp_pat
         total = plans["v0"].lanes + plans["v1"].lanes
         assert min(plans["v0"].lanes, plans["v1"].lanes) >= 4, \
             {v: p.lanes for v, p in plans.items()}
-        # Kill v1 once it has flown one lane and has more to fly, while v0 has lanes left to
-        # be searching when the loss is noticed (a taker: a vehicle gone home takes nothing).
-        assert wait_until(lambda: (s := obs.last_status("v1")) is not None
-                          and s.state == "SEARCH" and 1 <= s.lanes_done < s.lanes_total, 40), \
-            (obs.texts(), logs(plan))
+        # Kill v1 on its way through its lanes once it or v0 has flown one, so that v0 still
+        # has lanes to fly when the loss is noticed (a taker: a vehicle gone home takes
+        # nothing), however far apart their starts were.
+        def v1_searching_and_one_lane_flown() -> bool:
+            s1, s0 = obs.last_status("v1"), obs.last_status("v0")
+            return s1 is not None and s0 is not None and s1.state in ("TRANSIT", "SEARCH") \
+                and s1.lanes_done < s1.lanes_total and (s1.lanes_done >= 1 or s0.lanes_done >= 1)
+        assert wait_until(v1_searching_and_one_lane_flown, 60), (obs.texts(), logs(plan))
         s0 = obs.last_status("v0")
         assert s0.state in ("TRANSIT", "SEARCH") and s0.lanes_done <= s0.lanes_total - 2, \
             (s0, obs.texts())
