@@ -272,13 +272,13 @@ def test_real_frames_person_free_tiles_mined_by_score(tmp_path):
                                           'test = []\n')
     real = load_sources(tmp_path)
     k = split_point(model, "expanded_conv_5")
-    quiet = dict(frames_per_scene=1, real_frames=real, log=lambda m: None)
-    every = build_tiles(model, cfg, 1, k, empty_keep=1.0, **quiet)
-    persons_only = build_tiles(model, cfg, 1, k, empty_keep=0.0, **quiet)
+    quiet = dict(frames_per_scene=1, real_frames=real, log=lambda m: None)  # no sim frame
+    every = build_tiles(model, cfg, 0, k, empty_keep=1.0, **quiet)
+    persons_only = build_tiles(model, cfg, 0, k, empty_keep=0.0, **quiet)
     n_empty = every.n_real_tiles - persons_only.n_real_tiles
     assert n_empty >= 1
     base_neg = persons_only.n_hard_negatives
-    all_mined = build_tiles(model, cfg, 1, k, empty_keep=0.0, mine_real_empty=True,
+    all_mined = build_tiles(model, cfg, 0, k, empty_keep=0.0, mine_real_empty=True,
                             mine_score=0.0, **quiet)
     n_mined = all_mined.n_hard_negatives - base_neg
     # every empty tile but those holding part of a cut person (an ignore region, not background)
@@ -287,7 +287,7 @@ def test_real_frames_person_free_tiles_mined_by_score(tmp_path):
     assert len(all_mined.features) == len(all_mined.labels) == len(all_mined.targets)
     # the mined tiles are all background; the person tiles keep their positives
     assert int((all_mined.labels > 0).sum()) == int((every.labels > 0).sum())
-    none_mined = build_tiles(model, cfg, 1, k, empty_keep=0.0, mine_real_empty=True,
+    none_mined = build_tiles(model, cfg, 0, k, empty_keep=0.0, mine_real_empty=True,
                              mine_score=1.01, **quiet)
     assert none_mined.n_real_tiles == persons_only.n_real_tiles
     assert none_mined.n_hard_negatives == base_neg
