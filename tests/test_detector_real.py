@@ -215,10 +215,9 @@ def test_shipped_real_sets_load_with_their_licence():
         assert meta.licence and meta.origin, f"{d}: licence and origin must be recorded"
 
 
-def test_finetune_mixes_real_train_frames_and_refuses_test_frames(tmp_path):
+def _pretrained_and_one_real_frame(tmp_path):
+    """1-thread config, the pretrained SSD and the VOC frame of _voc as a real train source."""
     from services.detector.config import DetectorConfig
-    from services.detector.train import build_tiles, finetune, split_point
-    from services.detector.manifest import real_record
     from services.detector.weights import fetch_pretrained, load_detector
     cfg = DetectorConfig(threads=1)
     fetch_pretrained(cfg.cache_dir, log=lambda m: None)
@@ -226,7 +225,13 @@ def test_finetune_mixes_real_train_frames_and_refuses_test_frames(tmp_path):
     _voc(tmp_path)
     (tmp_path / "source.toml").write_text('person_classes = ["person", "human"]\ngsd_cm = 2\n'
                                           'test = []\n')
-    real = load_sources(tmp_path)
+    return cfg, model, load_sources(tmp_path)
+
+
+def test_finetune_mixes_real_train_frames_and_refuses_test_frames(tmp_path):
+    from services.detector.train import build_tiles, finetune, split_point
+    from services.detector.manifest import real_record
+    cfg, model, real = _pretrained_and_one_real_frame(tmp_path)
     assert [f.split for f in real] == ["train"]
     k = split_point(model, "expanded_conv_5")
     base = build_tiles(model, cfg, 1, k, frames_per_scene=1, empty_keep=1.0, log=lambda m: None)
@@ -261,16 +266,8 @@ def test_real_frames_person_free_tiles_mined_by_score(tmp_path):
     """--mine-real-empty: a labelled real frame's person-free tiles are kept by the start
     weights' score (all at mine_score 0, none above 1 with no random keep), features and labels
     stay aligned, and the tiles with a person are the same as without mining."""
-    from services.detector.config import DetectorConfig
     from services.detector.train import build_tiles, split_point
-    from services.detector.weights import fetch_pretrained, load_detector
-    cfg = DetectorConfig(threads=1)
-    fetch_pretrained(cfg.cache_dir, log=lambda m: None)
-    model = load_detector("pretrained", cfg.cache_dir, cfg.finetuned_path)
-    _voc(tmp_path)
-    (tmp_path / "source.toml").write_text('person_classes = ["person", "human"]\ngsd_cm = 2\n'
-                                          'test = []\n')
-    real = load_sources(tmp_path)
+    cfg, model, real = _pretrained_and_one_real_frame(tmp_path)
     k = split_point(model, "expanded_conv_5")
     quiet = dict(frames_per_scene=1, real_frames=real, log=lambda m: None)  # no sim frame
     every = build_tiles(model, cfg, 0, k, empty_keep=1.0, **quiet)
