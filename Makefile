@@ -62,13 +62,16 @@ run: $(STAMP) $(WEB_STAMP)
 
 # Two passes. Most tests wait (on processes starting, on deadlines) rather than compute, so they
 # run side by side on TEST_WORKERS pytest-xdist workers; the `serial` ones (faults timed against
-# leases and failsafe timeouts) then run alone, so that no other test's load shifts their timing.
-# Both passes always run; the target fails if either did. --durations: the slowest tests.
+# leases and failsafe timeouts) then run on one worker per lane (tests/conftest.py SERIAL_LANES:
+# a flight chain in lockstep, a radio link in wall time), so that no other test of their kind
+# shifts their timing. Both passes always run; the target fails if either did. --durations:
+# the slowest tests.
 TEST_WORKERS ?= 3
 test: $(STAMP) $(WEB_STAMP)
 	@$(VENV)/bin/python -m pytest -q -m "not slow and not serial" -n $(TEST_WORKERS) \
 	    --dist worksteal --durations=15; side=$$?; \
-	  $(VENV)/bin/python -m pytest -q -m "not slow and serial" --durations=5; alone=$$?; \
+	  $(VENV)/bin/python -m pytest -q -m "not slow and serial" -n 2 --dist loadgroup \
+	    --durations=5; alone=$$?; \
 	  echo "make test: side by side: exit $$side; serial: exit $$alone"; \
 	  test $$side -eq 0 -a $$alone -eq 0
 

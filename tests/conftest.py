@@ -86,8 +86,26 @@ def _processes_are_marked(request):
 
 
 # ---------------------------------------------------------------- order, when run side by side
+# The serial tests' lanes: "chain", the flight chain in lockstep under a fault (its waits on
+# leases and failsafes in sim time, a loaded machine would stretch its wall-clock ones); "link",
+# one rate-limited radio link between network namespaces, timing a stream in wall time. One of
+# each at a time: a chain holds about one core, a link test a fraction of one, on a 2-core machine.
+SERIAL_LANES = ("chain", "link")
+
+
 def pytest_collection_modifyitems(config, items):
     """The `long` tests first (a stable sort: the rest keep their order), so that under
     `pytest -n` (make test) a test of minutes starts while the short ones fill the other
     workers, instead of being the last one left running."""
     items.sort(key=lambda item: item.get_closest_marker("long") is None)
+    # a `serial` test's lane (its marker's argument) is its pytest-xdist group: `make test`
+    # runs the serial pass on one worker per lane, so that a test waits only for those of its
+    # own lane and never shares the machine with another of its kind
+    for item in items:
+        serial = item.get_closest_marker("serial")
+        if serial is not None:
+            lane = serial.args[0] if serial.args else "chain"
+            if lane not in SERIAL_LANES:
+                raise pytest.UsageError(f"{item.nodeid}: serial lane {lane!r}: expected one of "
+                                        f"{', '.join(SERIAL_LANES)}")
+            item.add_marker(pytest.mark.xdist_group(f"serial-{lane}"))

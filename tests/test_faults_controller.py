@@ -13,8 +13,9 @@ from conftest import wait_until
 from support.fault_stack import SIGCONT, SIGKILL, SIGSTOP, Chain, chain_config, wait_mode
 
 # processes: starts OS processes (tests/conftest.py checks); serial: its faults are timed
-# against leases and failsafe timeouts, so `make test` runs it alone, after the others
-pytestmark = [pytest.mark.processes, pytest.mark.serial]
+# against leases and failsafe timeouts, so `make test` runs it after the others, one
+# flight-chain test at a time (lane "chain", tests/conftest.py SERIAL_LANES)
+pytestmark = [pytest.mark.processes, pytest.mark.serial("chain")]
 
 
 def test_controller_sigkill_mid_search_holds_restarts_and_completes(tmp_path):

@@ -25,8 +25,9 @@ from support.planner_procs import SMALL_AREA
 import pytest
 
 # processes: starts OS processes (tests/conftest.py checks); serial: its faults are timed
-# against leases and failsafe timeouts, so `make test` runs it alone, after the others
-pytestmark = [pytest.mark.processes, pytest.mark.serial]
+# against leases and failsafe timeouts, so `make test` runs it after the others, one
+# flight-chain test at a time (lane "chain", tests/conftest.py SERIAL_LANES)
+pytestmark = [pytest.mark.processes, pytest.mark.serial("chain")]
 
 SERVICES = ("sim", "detector", "executor", "coordinator", "ground_station")
 OP = {"Authorization": "Bearer dev-operator"}

@@ -32,7 +32,7 @@ def _first_time(pred, timeout: float, step: float = 0.01) -> float | None:
 
 
 @pytest.mark.processes   # starts OS processes (tests/conftest.py checks)
-@pytest.mark.serial      # timed against link timeouts: `make test` runs it alone
+@pytest.mark.serial("chain")   # timed against link timeouts (tests/conftest.py SERIAL_LANES)
 def test_mavlink_loss_delay_flagged_and_failsafe_at_threshold(tmp_path):
     gw_port = free_udp_port()
     # COM_OF_LOSS_T 2 s sim (PX4's default is 1 s): 1 s wall at x2. With 1 s (0.5 s wall, the

@@ -14,8 +14,9 @@ from support.fault_stack import SIGKILL, Chain, chain_config
 import pytest
 
 # processes: starts OS processes (tests/conftest.py checks); serial: its faults are timed
-# against leases and failsafe timeouts, so `make test` runs it alone, after the others
-pytestmark = [pytest.mark.processes, pytest.mark.serial]
+# against leases and failsafe timeouts, so `make test` runs it after the others, one
+# flight-chain test at a time (lane "chain", tests/conftest.py SERIAL_LANES)
+pytestmark = [pytest.mark.processes, pytest.mark.serial("chain")]
 
 
 def test_router_killed_mid_search_vehicle_safe_services_reconnect(tmp_path):

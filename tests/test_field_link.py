@@ -36,7 +36,10 @@ PORT = 7447
 def host_config(tmp_path, role: str, epoch: float) -> str:
     sets = ['run.clock="wall"', "run.speed=2.0", f"run.epoch={epoch}", "run.vehicles=1",
             f'run.log_dir="{tmp_path / role}"', f'bus.connect=["tcp/127.0.0.1:{PORT}"]',
-            "sim.camera_enabled=false", "planner.inspect_hover_s=2.0",
+            "sim.camera_enabled=false",
+            # inspections from straight above, briefly: this test is about the link, and the
+            # oblique views around each of its three finds would add a minute to it
+            "planner.inspect_views=0", "planner.inspect_hover_s=1.0",
             "planner.preflight_timeout_s=600.0",
             f'planner.service.state_dir="{tmp_path / role / "executor"}"',
             f'ground_station.db_path="{tmp_path / "gs.sqlite3"}"',

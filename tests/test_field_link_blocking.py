@@ -28,9 +28,10 @@ from conftest import wait_until
 from sar_app.bench import netns
 from sar_app.config import load_config
 
-# processes: starts OS processes (tests/conftest.py checks); serial: it times a 100 Hz stream
-# against the gateway's 300 ms silent-controller timeout, so `make test` runs it alone
-pytestmark = [pytest.mark.processes, pytest.mark.serial]
+# processes: starts OS processes (tests/conftest.py checks); serial, lane "link": it times a
+# 100 Hz stream against the gateway's 300 ms silent-controller timeout, so `make test` runs it
+# after the others, beside at most one flight-chain test (tests/conftest.py SERIAL_LANES)
+pytestmark = [pytest.mark.processes, pytest.mark.serial("link")]
 
 WHY = netns.unavailable()
 PORT = 7447
