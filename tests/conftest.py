@@ -93,6 +93,14 @@ def _processes_are_marked(request):
 SERIAL_LANES = ("chain", "link")
 
 
+def serial_group(marker_args: tuple) -> str:
+    """The pytest-xdist group of a `serial(lane)` marker; a lane must be named, and known."""
+    if len(marker_args) != 1 or marker_args[0] not in SERIAL_LANES:
+        raise ValueError(f"serial marker {marker_args!r}: expected serial(lane) with lane one "
+                         f"of {', '.join(SERIAL_LANES)}")
+    return f"serial-{marker_args[0]}"
+
+
 def pytest_collection_modifyitems(config, items):
     """The `long` tests first (a stable sort: the rest keep their order), so that under
     `pytest -n` (make test) a test of minutes starts while the short ones fill the other
@@ -104,8 +112,8 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         serial = item.get_closest_marker("serial")
         if serial is not None:
-            lane = serial.args[0] if serial.args else "chain"
-            if lane not in SERIAL_LANES:
-                raise pytest.UsageError(f"{item.nodeid}: serial lane {lane!r}: expected one of "
-                                        f"{', '.join(SERIAL_LANES)}")
-            item.add_marker(pytest.mark.xdist_group(f"serial-{lane}"))
+            try:
+                group = serial_group(serial.args)
+            except ValueError as exc:
+                raise pytest.UsageError(f"{item.nodeid}: {exc}") from None
+            item.add_marker(pytest.mark.xdist_group(group))
