@@ -13,7 +13,8 @@ from services.detector.datasets import load_sources, read_meta, summary
 from services.detector.label_formats import detect_format
 from services.detector.real_frame import DatasetError
 from services.detector.detect import Detection
-from services.detector.evaluate import altitude_band, detect_real, evaluate_real, score_real
+from services.detector.evaluate import (altitude_band, detect_real, evaluate_real, match_frame,
+                                        score_real)
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "data" / "real_aerial"
@@ -152,6 +153,28 @@ def test_real_scorer_counts_and_a_detector_that_must_fail(tmp_path):
     # the threshold counts: the good detections scored under it are not found
     assert score_real(detect_real(good, frames), 0.95)["recall"] == 0
     assert altitude_band(None) == "unknown" and altitude_band(75) == ">=60"
+    # boxes beside a person point at nobody either
+    assert r["all"]["pointing"] == {"recall": 0.0, "precision": 0.0, "false_alarms": 3}
+
+
+def test_pointing_criterion_counts_a_loose_box_on_the_person_only(tmp_path):
+    _voc(tmp_path)
+    (tmp_path / "source.toml").write_text('person_classes = ["person", "human"]\ngsd_cm = 2\n')
+    frames = load_sources(tmp_path)
+    # a box twice the person's size around it (IoU 0.25), one around both persons' centres
+    # at once (it can find only one of them), and one half on the first person (IoU 0.33)
+    # whose centre lies on the person's edge
+    det = _FixedDetector([Detection("person", 0.9, (95, 90, 160, 200)),
+                          Detection("person", 0.8, (110, 120, 540, 320)),
+                          Detection("person", 0.7, (115, 100, 145, 160))])
+    r = evaluate_real(det, frames, 0.5)["all"]
+    assert r["recall"] == 0.0 and r["false_alarms"] == 3  # none bounds a person at IoU 0.5
+    # pointing: the loose box finds person 0, the wide box person 1 (its centre 325, 220 is in
+    # neither box, but person 1's centre is inside it), the half box nobody (person 0 is taken)
+    assert r["pointing"] == {"recall": 1.0, "precision": round(2 / 3, 4), "false_alarms": 1}
+    with pytest.raises(ValueError, match="criterion"):
+        match_frame(np.zeros((1, 4)), np.ones(1), np.ones((1, 4)), np.zeros((0, 4)),
+                    criterion="centre")
 
 
 def test_augmentations_keep_geometry_and_change_appearance():

@@ -175,7 +175,9 @@ def _score_line(label: str, r: dict | None) -> str:
         return f"  {label}: no frames"
     return (f"  {label}: {r['frames']} frames, {r['persons']} persons: recall {num('recall')}, "
             f"precision {num('precision')}, AP@0.5 {num('ap50')}, false alarms per frame "
-            f"{num('fa_per_frame', '.2f')} ({num('fa_per_km2', '.1f')} per km^2)")
+            f"{num('fa_per_frame', '.2f')} ({num('fa_per_km2', '.1f')} per km^2)"
+            + (f"; boxes pointing at a person: recall {pt['recall']}, precision "
+               f"{pt['precision']}" if (pt := r.get("pointing")) else ""))
 
 
 def format_detector_real(fig: dict) -> str:

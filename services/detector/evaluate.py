@@ -42,22 +42,48 @@ def eval_frames(n_scenes: int, altitudes=(10.0, 15.0, 20.0), per_altitude: int =
     return out
 
 
+def _centres_inside(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[len(a), len(b)]: the centre of box a[i] lies inside box b[j] (xyxy)."""
+    c = (a[:, None, :2] + a[:, None, 2:]) / 2
+    return ((c >= b[None, :, :2]) & (c <= b[None, :, 2:])).all(axis=2)
+
+
+def _affinity(boxes: np.ndarray, gt: np.ndarray, criterion: str) -> np.ndarray:
+    """[detections, persons] match strength: the IoU, or for "points" the IoU where one box's
+    centre lies inside the other (else -1), so a pointing box of any IoU still matches."""
+    if len(gt) == 0:
+        return np.zeros((len(boxes), 0))
+    b, g = np.asarray(boxes, float).reshape(-1, 4), np.asarray(gt, float).reshape(-1, 4)
+    iou = box_iou(torch.as_tensor(b, dtype=torch.float32),
+                  torch.as_tensor(g, dtype=torch.float32)).numpy()
+    if criterion == "iou":
+        return iou
+    if criterion == "points":
+        return np.where(_centres_inside(b, g) | _centres_inside(g, b).T, iou, -1.0)
+    raise ValueError(f"match criterion must be 'iou' or 'points', got {criterion!r}")
+
+
 def match_frame(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray, ignore: np.ndarray,
-                iou_threshold: float = 0.5, gt_index: np.ndarray | None = None) -> np.ndarray:
+                iou_threshold: float = 0.5, gt_index: np.ndarray | None = None,
+                criterion: str = "iou") -> np.ndarray:
     """Per detection (in the given order): 1 = true positive, 0 = false alarm, -1 = ignored.
     `gt_index` (optional, [len(scores)] int): filled with the matched person's index (-1
-    where none)."""
+    where none). criterion "iou": a match needs IoU >= iou_threshold (the benchmark's rule);
+    "points": the detection's box centre lies inside the person's box or the person's centre
+    inside the detection's (iou_threshold is not used): the box points the geolocation at the
+    person, however loosely it bounds them."""
     order = np.argsort(-scores, kind="stable")
     res = np.zeros(len(scores), dtype=np.int8)
     if gt_index is not None:
         gt_index[:] = -1
     if len(scores) == 0:
         return res
-    b = torch.as_tensor(boxes, dtype=torch.float32)
-    iou_gt = (box_iou(b, torch.as_tensor(gt, dtype=torch.float32)).numpy() if len(gt)
-              else np.zeros((len(b), 0)))
-    iou_ig = (box_iou(b, torch.as_tensor(ignore, dtype=torch.float32)).numpy().max(axis=1)
-              if len(ignore) else np.zeros(len(b)))
+    if criterion == "points":
+        iou_threshold = 0.0
+    b = np.asarray(boxes, float).reshape(-1, 4)
+    iou_gt = _affinity(b, gt, criterion)
+    iou_ig = (_affinity(b, ignore, criterion).max(axis=1) if len(ignore)
+              else np.full(len(b), -1.0))
     taken = np.zeros(len(gt), dtype=bool)
     for i in order:
         if len(gt):
@@ -260,9 +286,28 @@ def real_scores(results: list[dict]):
     return s, tp, sum(len(r["frame"].boxes) for r in results)
 
 
+def pointing_figures(results: list[dict], threshold: float) -> dict:
+    """Recall and precision at `threshold` when a detection counts as finding a person as soon
+    as it points at them (match_frame's "points" criterion): what a search team sees (a box on
+    the person), beside the IoU >= 0.5 figures, which also ask the box to bound the person as
+    the annotators did."""
+    n_tp = n_fp = n_gt = 0
+    for r in results:
+        f = r["frame"]
+        keep = r["scores"] >= threshold
+        res = match_frame(r["boxes"][keep], r["scores"][keep], f.boxes, f.ignore,
+                          criterion="points")
+        n_tp += int((res == 1).sum()); n_fp += int((res == 0).sum()); n_gt += len(f.boxes)
+    return {"recall": round(n_tp / n_gt, 4) if n_gt else None,
+            "precision": round(n_tp / (n_tp + n_fp), 4) if n_tp + n_fp else None,
+            "false_alarms": n_fp}
+
+
 def score_real(results: list[dict], threshold: float) -> dict:
     """Recall, precision, AP@0.5, recall at precision >= 0.8, false alarms per frame, per
-    4000 x 3000 frame and per km^2 at `threshold`, over the given per-frame results."""
+    4000 x 3000 frame and per km^2 at `threshold`, over the given per-frame results; and
+    `pointing`: recall / precision / false alarms when a box pointing at a person finds them
+    (pointing_figures)."""
     if not results:
         return {"frames": 0, "persons": 0}
     s, tp, n_gt = real_scores(results)
@@ -271,6 +316,7 @@ def score_real(results: list[dict], threshold: float) -> dict:
     op = s >= threshold
     n_tp, n_fp = int(tp[op].sum()), int((1 - tp[op]).sum())
     return {"frames": len(results), "persons": n_gt,
+            "pointing": pointing_figures(results, threshold),
             "recall": round(n_tp / n_gt, 4) if n_gt else None,
             "precision": round(n_tp / (n_tp + n_fp), 4) if n_tp + n_fp else None,
             "ap50": round(average_precision(s, tp, n_gt), 4) if n_gt else None,
