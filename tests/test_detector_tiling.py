@@ -120,3 +120,21 @@ def test_tile_scales_tile_the_frame_again_and_merge(detector):
     assert two.detect_tiled(frame, person_px=60.0)
     with pytest.raises(ValueError, match="tile_scales"):
         DetectorConfig(tile_scales=[0.0])
+
+
+def test_tiles_follow_the_scale_the_weights_were_trained_at(tmp_path):
+    from services.detector.convert import load_model, save_weights
+    shipped = (Path(__file__).resolve().parents[1] / "services" / "detector" / "weights"
+               / "ssdlite_sar_finetuned.pt")
+    model = load_model(shipped)
+    assert model.tile_person_px == 25.0  # the shipped file records its training scale
+    sd = model.state_dict()
+    save_weights(model.spec, sd, tmp_path / "zoom.pt", finetune={"tile_person_px": 40.0})
+    save_weights(model.spec, sd, tmp_path / "none.pt")
+
+    def side(path, **cfg):
+        det = PersonDetector(load_model(path), DetectorConfig(**cfg), backend="torch")
+        return det.plan((1000, 1500), 40.0)[0].w
+    assert side(tmp_path / "zoom.pt") == 300               # 40 px persons at 40 px: 1:1
+    assert side(tmp_path / "none.pt") == side(shipped) == 480  # the default 25 px
+    assert side(tmp_path / "zoom.pt", target_person_px=25.0) == 480  # the config overrides

@@ -100,13 +100,14 @@ def run_stage(model, cfg, fargs: dict, real, start_name: str, start_path, out, f
     """One fine-tuning stage: train, save (no timings in the file, so the bytes are the same
     on a rebuild), and write the manifest (the start's stages + this one)."""
     from services.detector import manifest
+    from services.detector.config import target_person_px
     from services.detector.convert import save_weights
     from services.detector.train import finetune
     summary = finetune(model, cfg, **{**fargs, "altitude_m": tuple(fargs["altitude_m"])},
                        real_frames=real, log=log)
     sd = {k: (v.half() if fp16 and v.is_floating_point() else v)
           for k, v in model.state_dict().items()}
-    summary.update(start=start_name, tile_person_px=cfg.target_person_px,
+    summary.update(start=start_name, tile_person_px=target_person_px(cfg, model),
                    torch_threads=cfg.threads)
     kept = {k: v for k, v in summary.items() if k not in manifest.TIMING_KEYS + ("history",)}
     kept["history"] = [{k: v for k, v in h.items() if k != "s"} for h in summary["history"]]
@@ -351,7 +352,8 @@ def add_commands(sub, bench) -> None:
     p.add_argument("--no-tiling", action="store_true",
                    help="resize the whole image to 300x300 as the TF graph does")
     p.add_argument("--altitude", type=float, help="camera height above ground, m: sizes the "
-                   "tiles so a person is >= detector.target_person_px at model input")
+                   "tiles so a person is >= detector.target_person_px at model input (unset: "
+                   "the weights' training scale)")
     p.add_argument("--hfov-deg", type=float, default=62.2,
                    help="horizontal field of view for --altitude (default: Pi camera v2)")
     p.add_argument("--person-px", type=float,

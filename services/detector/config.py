@@ -9,6 +9,9 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 # camera, which the mission flies; over a real camera a deployment sets its own from the
 # command's `--real` part (that source's val part): services/detector/README.md.
 FRAME_THRESHOLD = 0.376
+# the body width at model input of weights whose file records no training scale (the
+# pretrained graph; the shipped fine-tuned weights record this same value)
+DEFAULT_TARGET_PERSON_PX = 25.0
 
 
 class GeolocationConfig(BaseModel):
@@ -101,10 +104,14 @@ class DetectorConfig(BaseModel):
                                                              "graph's value)")
     merge_iou: float = Field(0.5, gt=0.0, le=1.0, description="NMS IoU across tiles, full frame")
     tiling: bool = True
-    target_person_px: float = Field(
-        25.0, gt=0.0, description="body width wanted at model input (the fine-tuned weights "
-                                  "are trained at this scale; at 15 m a 1280 x 720 frame then "
-                                  "needs 8 tiles, one batch: services/detector/README.md)")
+    # unset: the scale the weights were trained at, so weights trained at another scale tile
+    # right without a setting (resolved by target_person_px() below)
+    target_person_px: float | None = Field(
+        None, gt=0.0, description="body width wanted at model input; unset: the weights' own "
+                                  "training scale (their file's finetune.tile_person_px), "
+                                  f"{DEFAULT_TARGET_PERSON_PX:g} px for weights that record "
+                                  "none (at 15 m a 1280 x 720 frame then needs 8 tiles, one "
+                                  "batch: services/detector/README.md)")
     # A frame's expected body width is a guess where the altitude is unknown or the persons'
     # sizes spread (a crouching child, a lying adult): each scale plans the frame's tiles again
     # at that multiple of it, and the detections of all scales are merged as across tiles.
@@ -172,3 +179,10 @@ class DetectorConfig(BaseModel):
         if v not in ("onnxruntime-int8", "onnxruntime", "torch"):
             raise ValueError(f"backend must be onnxruntime-int8, onnxruntime or torch, got {v!r}")
         return v
+
+
+def target_person_px(cfg: DetectorConfig, model) -> float:
+    """The body width tiles are planned for: the config's when set, else the scale `model`
+    (an SSD from convert.load_model) was trained at, else DEFAULT_TARGET_PERSON_PX."""
+    return (cfg.target_person_px or getattr(model, "tile_person_px", None)
+            or DEFAULT_TARGET_PERSON_PX)

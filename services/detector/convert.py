@@ -385,4 +385,7 @@ def load_model(path: str | Path) -> SSD:
         model.load_state_dict(sd, strict=True)
     except RuntimeError as exc:
         raise ValueError(f"{p}: weights do not fit the model spec: {exc}") from exc
+    if p.suffix != ".pb":
+        scale = ((blob.get("meta") or {}).get("finetune") or {}).get("tile_person_px")
+        model.tile_person_px = float(scale) if scale else None
     return model.eval()

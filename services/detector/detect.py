@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from services.detector.boxes import box_iou
-from services.detector.config import DetectorConfig
+from services.detector.config import DetectorConfig, target_person_px
 from services.detector.model import SSD, tf_resize_bilinear
 from services.detector.runtime import make_runner
 from services.detector.tiling import Tile, cut_tiles, plan_tiles, tile_overlap_px
@@ -65,6 +65,7 @@ class PersonDetector:
         torch.set_num_threads(self.cfg.threads if backend == "torch" else 1)
         self.model = model.eval()
         self.input_hw = tuple(model.spec.input_hw)
+        self.target_person_px = target_person_px(self.cfg, model)
         self._mul = np.float32(model.spec.preprocess_mul)
         self._sub = np.float32(model.spec.preprocess_sub)
         self.person_label_ids = torch.tensor(
@@ -120,7 +121,7 @@ class PersonDetector:
     def plan(self, image_hw: tuple[int, int], person_px: float | None) -> list[Tile]:
         ov = tile_overlap_px(person_px, self.cfg.person_width_m, self.cfg.person_length_m,
                              self.cfg.tile_overlap_px)
-        return plan_tiles(image_hw, person_px, self.input_hw, self.cfg.target_person_px, ov,
+        return plan_tiles(image_hw, person_px, self.input_hw, self.target_person_px, ov,
                           self.cfg.max_tiles)
 
     def detect_tiled(self, image_rgb: np.ndarray, person_px: float | None = None

@@ -217,6 +217,9 @@ class SSD(nn.Module):
     def __init__(self, spec: SSDSpec):
         super().__init__()
         self.spec = spec
+        # the body width at model input these weights were trained at (their file's record,
+        # set by convert.load_model; None: not recorded)
+        self.tile_person_px: float | None = None
         self._anchor_cache: dict[tuple[int, int], torch.Tensor] = {}
         grids = self.feature_grid_sizes(spec.input_hw)
         blocks, hw = {}, tuple(spec.input_hw)

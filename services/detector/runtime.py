@@ -34,6 +34,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from services.detector.config import target_person_px
 from services.detector.model import SSD, TFConv2d
 
 BACKENDS = ("onnxruntime-int8", "onnxruntime", "torch")
@@ -158,7 +159,7 @@ def calibration_batch(model: SSD, cfg, n_frames: int = CALIBRATION_FRAMES) -> np
         ppx = frame_person_px(lf, cfg.person_width_m)
         ov = tile_overlap_px(ppx, cfg.person_width_m, cfg.person_length_m, cfg.tile_overlap_px)
         tiles = plan_tiles(lf.image_rgb.shape[:2], ppx, model.spec.input_hw,
-                           cfg.target_person_px, ov, cfg.max_tiles)
+                           target_person_px(cfg, model), ov, cfg.max_tiles)
         tiles_out.append(cut_tiles(lf.image_rgb, tiles, model.spec.input_hw)[:4])
     tiles_out += _real_calibration_tiles(model, cfg)
     batch = np.concatenate(tiles_out)
@@ -185,8 +186,8 @@ def _real_calibration_tiles(model: SSD, cfg) -> list[np.ndarray]:
         img = f.load_rgb()
         ppx = f.person_px(cfg.person_width_m)
         ov = tile_overlap_px(ppx, cfg.person_width_m, cfg.person_length_m, cfg.tile_overlap_px)
-        tiles = plan_tiles(img.shape[:2], ppx, model.spec.input_hw, cfg.target_person_px, ov,
-                           cfg.max_tiles)
+        tiles = plan_tiles(img.shape[:2], ppx, model.spec.input_hw,
+                           target_person_px(cfg, model), ov, cfg.max_tiles)
         pick = [i for i, t in enumerate(tiles) if any(
             t.x0 <= (b[0] + b[2]) / 2 < t.x0 + t.w and t.y0 <= (b[1] + b[3]) / 2 < t.y0 + t.h
             for b in f.boxes)][:1]

@@ -201,7 +201,7 @@ def run(ctx: ServiceContext) -> None:
     ready = threading.Event()
     lanes = [_VehicleLane(ctx, v, detector, ready) for v in served_vehicles(ctx)]
     ctx.log.info("weights %s: %s; tiles for %.0f px persons; serving %s", cfg.weights,
-                 model.spec.source or "?", cfg.target_person_px,
+                 model.spec.source or "?", detector.target_person_px,
                  ", ".join(lane.vehicle for lane in lanes))
     for lane in lanes:
         lane.ack(ctx)   # here: the sim's lockstep waits for this detector's frames from now on
