@@ -173,7 +173,7 @@ def test_pointing_criterion_counts_a_loose_box_on_the_person_only(tmp_path):
     # neither box, but person 1's centre is inside it), the half box nobody (person 0 is taken)
     assert r["pointing"] == {"recall": 1.0, "precision": round(2 / 3, 4), "false_alarms": 1}
     with pytest.raises(ValueError, match="criterion"):
-        match_frame(np.zeros((1, 4)), np.ones(1), np.ones((1, 4)), np.zeros((0, 4)),
+        match_frame(np.zeros((0, 4)), np.ones(0), np.zeros((0, 4)), np.zeros((0, 4)),
                     criterion="centre")
 
 

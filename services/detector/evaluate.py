@@ -56,11 +56,9 @@ def _affinity(boxes: np.ndarray, gt: np.ndarray, criterion: str) -> np.ndarray:
     b, g = np.asarray(boxes, float).reshape(-1, 4), np.asarray(gt, float).reshape(-1, 4)
     iou = box_iou(torch.as_tensor(b, dtype=torch.float32),
                   torch.as_tensor(g, dtype=torch.float32)).numpy()
-    if criterion == "iou":
-        return iou
     if criterion == "points":
         return np.where(_centres_inside(b, g) | _centres_inside(g, b).T, iou, -1.0)
-    raise ValueError(f"match criterion must be 'iou' or 'points', got {criterion!r}")
+    return iou
 
 
 def match_frame(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray, ignore: np.ndarray,
@@ -72,6 +70,8 @@ def match_frame(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray, ignore: n
     "points": the detection's box centre lies inside the person's box or the person's centre
     inside the detection's (iou_threshold is not used): the box points the geolocation at the
     person, however loosely it bounds them."""
+    if criterion not in ("iou", "points"):
+        raise ValueError(f"match criterion must be 'iou' or 'points', got {criterion!r}")
     order = np.argsort(-scores, kind="stable")
     res = np.zeros(len(scores), dtype=np.int8)
     if gt_index is not None:
