@@ -99,13 +99,15 @@ def test_a_burst_for_the_ground_does_not_stall_the_state_stream(tmp_path, ground
         if mode == "live":
             listen()
         out = tmp_path / "burst.log"
+        go = tmp_path / "go"
         burst = hosts.popen(hosts.vehicles["v0"], ["-m", "tests.support.radio_burst",
-                                                   str(senders), mode], out,
+                                                   str(senders), mode, str(go)], out,
                             {"SAR_CONFIG_JSON": cfg.model_dump_json()})
         procs.append(burst)
         if mode == "history":     # the ground joins once the caches hold the events
             assert wait_until(lambda: "cached" in out.read_text(), 60), out.read_text()
             listen()
+            go.touch()            # the window starts with the ground's catch-up
         assert burst.wait(120) == 0, out.read_text()[-3000:]
         got = json.loads(out.read_text().strip().splitlines()[-1])
         print(ground_link, router, got)

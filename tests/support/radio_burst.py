@@ -8,9 +8,11 @@ session on the same host listens to the state and prints the largest gap between
 mode "live": the events are published while the ground listens. Mode "history": they are
 published first, into each service's cache, and the line "cached" printed; the ground then
 joins (the test starts it) and takes them as history, every cache answering at once, as when a
-vehicle's link comes back.
+vehicle's link comes back. The test creates the file GO once the ground has subscribed, and the
+window runs AFTER_S from then: a ground that was slow to start must not leave its catch-up
+outside the window (or cut it short), where no gap would be measured.
 
-    python -m tests.support.radio_burst SENDERS live|history  (config from SAR_CONFIG_JSON)"""
+    python -m tests.support.radio_burst SENDERS live|history [GO]  (config from SAR_CONFIG_JSON)"""
 from __future__ import annotations
 
 import contextlib
@@ -27,12 +29,14 @@ from services.common.messages import AutopilotStatusMsg, EventMsg, VehicleStateM
 BURST = 400            # events of ~2 kB per sender: 800 kB, ~6 s of a 1 Mbit/s link (a
                        # quarter of it each from the caches)
 BEFORE_S, AFTER_S = 2.0, 8.0
+GO_TIMEOUT_S = 120.0
 SENDERS = ("sim", "executor", "detector", "downlink", "mavlink_gateway")
 
 
 def main() -> None:
     senders = int(sys.argv[1]) if len(sys.argv) > 1 else 1
     mode = sys.argv[2] if len(sys.argv) > 2 else "live"
+    go = sys.argv[3] if len(sys.argv) > 3 else None
     cfg = load_config(overrides=[], env={"SAR_CONFIG_JSON": os.environ["SAR_CONFIG_JSON"]})
     gaps: list[float] = []
     last = [None]
@@ -79,6 +83,13 @@ def main() -> None:
         if mode == "live":
             for b in buses:
                 threading.Thread(target=burst, args=(b,), daemon=True).start()
+        elif go:
+            deadline = time.monotonic() + GO_TIMEOUT_S
+            while not os.path.exists(go):
+                if time.monotonic() > deadline:
+                    print(f"no {go} within {GO_TIMEOUT_S:.0f} s", flush=True)
+                    os._exit(3)
+                time.sleep(0.05)
         time.sleep(AFTER_S)
         stop.set()
         th.join()
