@@ -221,7 +221,10 @@ def test_bench_detector_real_record(tmp_path, tmp_path_factory, capsys):
     assert head["detector false alarms per frame, real frames (test parts), finetuned"] == \
         r["all"]["fa_per_frame"]
     text = format_detector_real(out)    # what a person reads without --json
-    assert text.splitlines()[1] == "finetuned:" and "  all: 1 frames, 2 persons: recall" in text
+    row = out["weights"]["finetuned"]
+    assert row["members"] == 1 and row["detect_s_per_frame"] > 0
+    assert text.splitlines()[1] == f"finetuned: {row['detect_s_per_frame']} s per frame"
+    assert "  all: 1 frames, 2 persons: recall" in text
     assert r["all"]["persons"] == 2 and r["all"]["frames"] == 1
     assert set(r) == {"all", "altitude_band", "source", "view", "person_size"}
     assert sum(b["persons"] for b in r["person_size"][tmp_path.name].values()) == 2

@@ -99,11 +99,11 @@ def _val_thresholds(det, val_frames, test_results, scored_split: str = "test") -
 
 def run_detector_real(args, cfg) -> dict:
     from services.detector.datasets import load_sources, summary
-    from services.detector.detect import PersonDetector
+    from services.detector.ensemble import open_detector
     from services.detector.evaluate import (AP_MIN_SCORE, REAL_MAX_TILES, detect_real,
                                             eval_frames, evaluate, summarise_real)
     from services.detector.manifest import seen_in_training
-    from services.detector.weights import load_detector, resolve_weights
+    from services.detector.weights import resolve_weights
     cfg = detector_cfg(cfg, bench=True)
     log = progress(args)
     roots = [] if args.only_data and args.data else [DEFAULT_DATA]
@@ -136,23 +136,28 @@ def run_detector_real(args, cfg) -> dict:
     sim = eval_frames(args.sim_scenes, [15.0], 4)[15.0] if args.sim_scenes > 0 else []
     for name in args.weights:
         path = resolve_weights(name, cfg.cache_dir, cfg.finetuned_path)
-        model = load_detector(name, cfg.cache_dir, cfg.finetuned_path)
-        det = PersonDetector(model, eval_cfg)
-        # a frame these weights were trained on (any stage of their manifest), or one beside
-        # such a frame in its group, is never scored for them, whatever part its source's
-        # rule now puts it in
+        det = open_detector(name, eval_cfg)
+        # a frame these weights (any member of an ensemble) were trained on, at any stage of
+        # their manifest, or one beside such a frame in its group, is never scored for them,
+        # whatever part its source's rule now puts it in
         seen = {id(f) for f in seen_in_training(frames + val, path)}
         mine = [f for f in frames if id(f) not in seen]
         mine_val = [f for f in val if id(f) not in seen]
+        t_detect = time.monotonic()
         results = detect_real(det, mine)
+        t_detect = time.monotonic() - t_detect
         row = {"real": summarise_real(results, threshold),
+               # the cost beside the figures: an ensemble pays one detector's time per member
+               "detect_s_per_frame": round(t_detect / max(len(mine), 1), 3),
+               "members": len(getattr(det, "members", [det])),
                "left_out_trained_on": {src: n for src in sorted({f.source for f in frames})
                                        if (n := sum(1 for f in frames if f.source == src)
                                            - sum(1 for f in mine if f.source == src))}}
         if val:
             row["val_threshold"] = _val_thresholds(det, mine_val, results, args.split)
-        if name == cfg.weights and det.backend == "onnxruntime-int8" and not args.no_parity:
-            row["int8_vs_float"] = _parity(model, eval_cfg, mine, threshold)
+        if name == cfg.weights and det.backend == "onnxruntime-int8" and not args.no_parity \
+                and hasattr(det, "model"):
+            row["int8_vs_float"] = _parity(det.model, eval_cfg, mine, threshold)
         if not args.no_heridal:
             row["heridal"] = heridal_case(det, threshold,
                                           Path(args.heridal) if args.heridal else HERIDAL_DIR)
@@ -185,7 +190,10 @@ def format_detector_real(fig: dict) -> str:
              f"backend {fig['backend']}"]
     for name, row in fig["weights"].items():
         real = row["real"]
-        lines += [f"{name}:", _score_line("all", real["all"])]
+        lines += [f"{name}:" + (f" {row['members']} members," if row.get("members", 1) > 1
+                                else "")
+                  + (f" {row['detect_s_per_frame']} s per frame" if "detect_s_per_frame" in row
+                     else ""), _score_line("all", real["all"])]
         lines += [_score_line(f"{group} {k}", r) for group in ("source", "altitude_band", "view")
                   for k, r in real.get(group, {}).items()]
         for src, bands in real.get("person_size", {}).items():

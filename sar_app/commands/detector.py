@@ -22,10 +22,8 @@ def _cfg(args, bench: bool = False):
 
 
 def _load(cfg, weights: str | None):
-    from services.detector.detect import PersonDetector
-    from services.detector.weights import load_detector
-    model = load_detector(weights or cfg.weights, cfg.cache_dir, cfg.finetuned_path)
-    return PersonDetector(model, cfg)
+    from services.detector.ensemble import open_detector
+    return open_detector(weights or cfg.weights, cfg)
 
 
 def _read_rgb(path: str):
@@ -214,12 +212,9 @@ def cmd_rebuild(args) -> int:
     return 0
 
 
-def cmd_info(args) -> int:
-    """The weights' file, hash, manifest stages and the terms of every training source."""
+def _weights_info(path) -> dict:
+    """One weights file: its hash, manifest stages and the terms of every training source."""
     from services.detector import manifest
-    from services.detector.weights import resolve_weights
-    cfg = _cfg(args)
-    path = resolve_weights(args.weights or cfg.weights, cfg.cache_dir, cfg.finetuned_path)
     out = {"weights": str(path), "sha256": manifest.sha256_file(path)}
     m = manifest.manifest_path(path)
     if m.is_file():
@@ -238,10 +233,35 @@ def cmd_info(args) -> int:
     else:
         out["licences"] = {}
         out["notes"] = "no manifest beside these weights: their sources are not known"
+    return out
+
+
+def cmd_info(args) -> int:
+    """The weights' file, hash, manifest stages and the terms of every training source; for
+    an ensemble, each member's and the terms of all of them."""
+    from services.detector import manifest
+    from services.detector.ensemble import is_ensemble, read_ensemble
+    from services.detector.weights import resolve_weights
+    cfg = _cfg(args)
+    path = resolve_weights(args.weights or cfg.weights, cfg.cache_dir, cfg.finetuned_path)
+    if is_ensemble(path):
+        ens = read_ensemble(path)
+        members = [_weights_info(p) for p in ens.members]
+        lic: dict = {}
+        for m in members:
+            lic.update(m["licences"])
+        out = {"weights": str(path), "sha256": manifest.sha256_file(path),
+               "fuse_iou": ens.fuse_iou, "members": members, "licences": lic,
+               "notes": "an ensemble: every member's terms apply"}
+    else:
+        out = _weights_info(path)
     if args.json:
         print(json.dumps(out))
     else:
         print(f"{out['weights']}  sha256 {out['sha256']}")
+        for m in out.get("members", []):
+            print(f"  member {m['weights']}  sha256 {m['sha256']}, "
+                  f"{len(m.get('stages', []))} stage(s)")
         for i, st in enumerate(out.get("stages", []), 1):
             print(f"  stage {i}: from {st['start']['name']}, {st['steps'] or '?'} steps, "
                   f"real {st['real'] or 'none'}")
@@ -253,22 +273,34 @@ def cmd_info(args) -> int:
     return 0
 
 
+def cmd_ensemble(args) -> int:
+    from services.detector.ensemble import DEFAULT_FUSE_IOU, write_ensemble
+    if len(args.members) < 2:
+        raise ValueError("an ensemble needs at least two weights files")
+    iou = DEFAULT_FUSE_IOU if args.fuse_iou is None else args.fuse_iou
+    if not 0.0 < iou < 1.0:
+        raise ValueError(f"--fuse-iou must lie in (0, 1), got {iou}")
+    out = write_ensemble(args.out, args.members, iou, args.notes)
+    print(f"wrote {out}: {len(args.members)} members, fuse IoU {iou}")
+    return 0
+
+
 # a confirmed track sends the vehicle for a close look (verified there, or not counted): its
 # peak detection must be a person this often on validation scenes
 # (detector.confirmation.min_peak_score is this rule's value on the default weights)
 PEAK_GATE_PRECISION = 0.98
 
 
-def _calibrate_real(det, folder: str, gsd_cm: float | None) -> dict:
+def _calibrate_real(weights: str, cfg, folder: str, gsd_cm: float | None) -> dict:
     """The same choices on real validation frames: the *val* part of `folder` (never its test
     part, which `sar bench detector-real` reports; services/detector/splits.py)."""
     from pathlib import Path
     from services.detector.datasets import load_sources
-    from services.detector.detect import PersonDetector
+    from services.detector.ensemble import open_detector
     from services.detector.evaluate import (REAL_MAX_TILES, choose_threshold, detect_real,
                                             precision_gate, real_scores)
-    det = PersonDetector(det.model, det.cfg.model_copy(
-        update={"max_tiles": max(det.cfg.max_tiles, REAL_MAX_TILES)}))
+    det = open_detector(weights, cfg.model_copy(
+        update={"max_tiles": max(cfg.max_tiles, REAL_MAX_TILES)}))
     frames = load_sources(Path(folder), gsd_cm=gsd_cm, split="val")
     if not frames:
         raise SystemExit(f"{folder}: no val-part frames to calibrate on")
@@ -311,14 +343,14 @@ def cmd_calibrate(args) -> int:
                    peak_gate_configured=cfg.confirmation.min_peak_score)
         print(json.dumps({"calibration": out}) if args.json else json.dumps(out, indent=1))
         return 0
-    from services.detector.detect import PersonDetector
+    from services.detector.ensemble import open_detector
     from services.detector.evaluate import AP_MIN_SCORE, eval_frames, scored_detections
     from services.detector.synth import EVAL_TERRAIN, VAL_SEED_BASE
-    from services.detector.weights import _sha256, load_detector, resolve_weights
+    from services.detector.weights import _sha256, resolve_weights
     weights = args.weights or cfg.weights
     path = resolve_weights(weights, cfg.cache_dir, cfg.finetuned_path)
-    model = load_detector(weights, cfg.cache_dir, cfg.finetuned_path)
-    det = PersonDetector(model, cfg.model_copy(update={"score_threshold": AP_MIN_SCORE}))
+    det_cfg = cfg.model_copy(update={"score_threshold": AP_MIN_SCORE})
+    det = open_detector(weights, det_cfg)
     frames = eval_frames(args.scenes, [args.altitude], args.frames_per_scene,
                          seed_base=VAL_SEED_BASE, terrain=EVAL_TERRAIN)[float(args.altitude)]
     s, tp, n_gt, _ = scored_detections(det, frames)
@@ -338,7 +370,7 @@ def cmd_calibrate(args) -> int:
                # the track confirmation's peak gate (detector.confirmation.min_peak_score)
                peak_gate_configured=cfg.confirmation.min_peak_score)
     if args.real:
-        out["real"] = _calibrate_real(det, args.real, args.real_gsd_cm)
+        out["real"] = _calibrate_real(weights, det_cfg, args.real, args.real_gsd_cm)
     print(json.dumps({"calibration": out}) if args.json else json.dumps(out, indent=1))
     return 0
 
@@ -436,6 +468,16 @@ def add_commands(sub, bench) -> None:
     inf.add_argument("--json", action="store_true")
     add_common_run_args(inf)
     inf.set_defaults(func=cmd_info)
+
+    en = dsub.add_parser("ensemble", help="write an ensemble file: several weights files run as "
+                         "one detector, their boxes fused (services/detector/ensemble.py)")
+    en.add_argument("members", nargs="+", metavar="WEIGHTS", help="two or more weights files")
+    en.add_argument("--out", required=True, help="the file to write (NAME.ensemble.json)")
+    en.add_argument("--fuse-iou", type=float, default=None,
+                    help="IoU above which boxes of different members are one person "
+                         "(default: ensemble.DEFAULT_FUSE_IOU)")
+    en.add_argument("--notes", default="", help="kept in the file (what chose it, on what)")
+    en.set_defaults(func=cmd_ensemble)
 
     c = dsub.add_parser("calibrate", help="choose the per-frame decision threshold "
                         "(detector.frame_threshold) on validation scenes (seeds from 800000)")

@@ -156,12 +156,17 @@ def trained_names(weights: Path) -> dict[str, set[str]]:
 
 
 def seen_in_training(frames, weights: Path) -> list:
-    """The frames of `frames` that `weights` were trained on, or that have a trained-on
-    neighbour of their group under their source's split rule (a frame a few ids from a
-    training frame shows the same persons): never scored for those weights."""
+    """The frames of `frames` that `weights` (any member, for an ensemble file) were trained
+    on, or that have a trained-on neighbour of their group under their source's split rule (a
+    frame a few ids from a training frame shows the same persons): never scored for them."""
+    from services.detector.ensemble import member_weights
     from services.detector.splits import leaks, rule
-    digests = trained_files(weights)
-    names = trained_names(weights)
+    digests: set[str] = set()
+    names: dict[str, set[str]] = {}
+    for w in member_weights(weights):
+        digests |= trained_files(w)
+        for src, n in trained_names(w).items():
+            names.setdefault(src, set()).update(n)
     out = []
     for f in frames:
         if digests and sha256_file(f.path) in digests:

@@ -183,8 +183,7 @@ def served_vehicles(ctx: ServiceContext) -> list[str]:
 
 
 def run(ctx: ServiceContext) -> None:
-    from services.detector.detect import PersonDetector
-    from services.detector.weights import load_detector
+    from services.detector.ensemble import open_detector
 
     cfg = ctx.cfg.detector
     if cfg.nice:
@@ -193,15 +192,16 @@ def run(ctx: ServiceContext) -> None:
         except OSError as exc:
             ctx.log.warning("could not lower the detector's priority: %s", exc)
     try:
-        model = load_detector(cfg.weights, cfg.cache_dir, cfg.finetuned_path)
+        detector = open_detector(cfg.weights, cfg)   # one detector for every served vehicle
     except ValueError as exc:
         ctx.log.error("cannot load detector weights %r: %s", cfg.weights, exc)
         raise SystemExit(EXIT_NO_WEIGHTS)
-    detector = PersonDetector(model, cfg)   # one network for every served vehicle
     ready = threading.Event()
     lanes = [_VehicleLane(ctx, v, detector, ready) for v in served_vehicles(ctx)]
+    source = ", ".join(m.model.spec.source or "?" for m in getattr(detector, "members",
+                                                                    [detector]))
     ctx.log.info("weights %s: %s; tiles for %.0f px persons; serving %s", cfg.weights,
-                 model.spec.source or "?", detector.target_person_px,
+                 source, detector.target_person_px,
                  ", ".join(lane.vehicle for lane in lanes))
     for lane in lanes:
         lane.ack(ctx)   # here: the sim's lockstep waits for this detector's frames from now on
