@@ -3,11 +3,12 @@ boxes are fused by weighted boxes fusion (Solovyev, Wang, Gabruseva 2021, "Weigh
 fusion: ensembling boxes from different object detection models", Image and Vision
 Computing 107).
 
-Fusion, as that paper's Algorithm 1 gives it: the boxes of all members, best score first, each
-joins the first cluster whose fused box it overlaps by IoU > `fuse_iou`, else opens one; a
+Fusion, after that paper's Algorithm 1: the boxes of all members, best score first, each joins
+the cluster whose fused box it overlaps most, if by IoU > `fuse_iou`, else opens one; a
 cluster's box is the score-weighted mean of its boxes, and its score is the sum of its scores
-over the number of members (at most that many, the best ones, count), so a box only one of four
-members sees keeps a quarter of its score.
+over the number of members N, so a box only one of four members sees keeps a quarter of its
+score. (The paper's score, the mean times min(T, N) / N for T boxes, is the same while T <= N;
+past that, here, only the N best count.)
 
 An ensemble file (`NAME.ensemble.json`) lists the member weights by path (relative to the file)
 and sha256; each member keeps its own manifest, so `sar detector rebuild` makes each again and
