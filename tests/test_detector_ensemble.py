@@ -12,8 +12,8 @@ from sar_app.cli import main
 from services.detector import manifest
 from services.detector.config import DetectorConfig
 from services.detector.ensemble import (ENSEMBLE_FORMAT, EnsembleDetector, fuse_boxes,
-                                        member_weights, open_detector, read_ensemble,
-                                        write_ensemble)
+                                        member_weights, open_detector, parse_member,
+                                        read_ensemble, write_ensemble)
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "services" / "detector" / "weights" / "ssdlite_sar_finetuned.pt"
@@ -56,8 +56,19 @@ def test_ensemble_file_is_checked(tmp_path):
     assert d["format"] == ENSEMBLE_FORMAT and [m["weights"] for m in d["members"]] == ["a.pt",
                                                                                      "b.pt"]
     e = read_ensemble(ens)
-    assert e.members == (a, b) and e.fuse_iou == 0.6
+    assert e.members == (a, b) and e.fuse_iou == 0.6 and e.tile_scales == (None, None)
     assert member_weights(ens) == [a, b] and member_weights(a) == [a]
+    # a member with its own tile scales: kept in the file, applied to that member alone
+    own = write_ensemble(tmp_path / "own.ensemble.json", [a, parse_member(f"{b}@1.0,2.0")])
+    assert json.loads(own.read_text())["members"][1]["tile_scales"] == [1.0, 2.0]
+    assert read_ensemble(own).tile_scales == (None, [1.0, 2.0])
+    det = open_detector(str(own), DetectorConfig().model_copy(update={"threads": 1}))
+    assert [m.cfg.tile_scales for m in det.members] == [[1.0], [1.0, 2.0]]
+    assert det.members[0].cfg.score_threshold == 0.05 and det.cfg.score_threshold == 0.3
+    assert parse_member("x.pt") == ("x.pt", None)
+    for bad in ("x.pt@", "x.pt@a", "x.pt@20", "x.pt@1,1,1,1,1"):
+        with pytest.raises(ValueError, match="tile scales"):
+            parse_member(bad)
 
     def broken(change, match):
         bad = tmp_path / "bad.ensemble.json"
@@ -67,6 +78,8 @@ def test_ensemble_file_is_checked(tmp_path):
     broken(lambda d: {**d, "format": "x"}, "'format' must be")
     broken(lambda d: {**d, "members": d["members"][:1]}, "at least two")
     broken(lambda d: {**d, "fuse_iou": 1.5}, "fuse_iou")
+    broken(lambda d: {**d, "members": [d["members"][0], {**d["members"][1], "tile_scales": [0]}]},
+           "member 1: tile_scales")
     broken(lambda d: {**d, "members": [{"weights": "a.pt"}, d["members"][1]]}, "member 0 needs")
     broken(lambda d: {**d, "members": [d["members"][0], {**d["members"][1], "weights": "z.pt"}]},
            "member 1 .* does not exist")

@@ -250,6 +250,8 @@ def cmd_info(args) -> int:
         lic: dict = {}
         for m in members:
             lic.update(m["licences"])
+        for m, ts in zip(members, ens.tile_scales):
+            m["tile_scales"] = ts
         out = {"weights": str(path), "sha256": manifest.sha256_file(path),
                "fuse_iou": ens.fuse_iou, "members": members, "licences": lic,
                "notes": "an ensemble: every member's terms apply"}
@@ -274,13 +276,13 @@ def cmd_info(args) -> int:
 
 
 def cmd_ensemble(args) -> int:
-    from services.detector.ensemble import DEFAULT_FUSE_IOU, write_ensemble
+    from services.detector.ensemble import DEFAULT_FUSE_IOU, parse_member, write_ensemble
     if len(args.members) < 2:
         raise ValueError("an ensemble needs at least two weights files")
     iou = DEFAULT_FUSE_IOU if args.fuse_iou is None else args.fuse_iou
     if not 0.0 < iou < 1.0:
         raise ValueError(f"--fuse-iou must lie in (0, 1), got {iou}")
-    out = write_ensemble(args.out, args.members, iou, args.notes)
+    out = write_ensemble(args.out, [parse_member(m) for m in args.members], iou, args.notes)
     print(f"wrote {out}: {len(args.members)} members, fuse IoU {iou}")
     return 0
 
@@ -471,7 +473,9 @@ def add_commands(sub, bench) -> None:
 
     en = dsub.add_parser("ensemble", help="write an ensemble file: several weights files run as "
                          "one detector, their boxes fused (services/detector/ensemble.py)")
-    en.add_argument("members", nargs="+", metavar="WEIGHTS", help="two or more weights files")
+    en.add_argument("members", nargs="+", metavar="WEIGHTS[@SCALES]",
+                    help="two or more weights files, each optionally with its own tile scales "
+                         "(s9.pt@1.0, s16.pt@1.0,2.0; else detector.tile_scales)")
     en.add_argument("--out", required=True, help="the file to write (NAME.ensemble.json)")
     en.add_argument("--fuse-iou", type=float, default=None,
                     help="IoU above which boxes of different members are one person "

@@ -11,7 +11,8 @@ score. (The paper's score, the mean times min(T, N) / N for T boxes, is the same
 past that, here, only the N best count.)
 
 An ensemble file (`NAME.ensemble.json`) lists the member weights by path (relative to the file)
-and sha256; each member keeps its own manifest, so `sar detector rebuild` makes each again and
+and sha256, each optionally with its own `tile_scales` (else the config's: members trained at
+different scales may want different ones); each member keeps its own manifest, so `sar detector rebuild` makes each again and
 `sar detector info` gives the terms of all of them. The cost is one detector's time per member.
 """
 from __future__ import annotations
@@ -35,6 +36,7 @@ class EnsembleFile:
     members: tuple[Path, ...]
     sha256: tuple[str, ...]
     fuse_iou: float
+    tile_scales: tuple[list[float] | None, ...] = ()   # per member; None = the config's
 
 
 def is_ensemble(path) -> bool:
@@ -57,11 +59,18 @@ def read_ensemble(path) -> EnsembleFile:
     fuse_iou = d.get("fuse_iou", DEFAULT_FUSE_IOU)
     if not isinstance(fuse_iou, (int, float)) or not 0.0 < fuse_iou < 1.0:
         raise ValueError(f"ensemble {path}: 'fuse_iou' must lie in (0, 1), got {fuse_iou!r}")
-    members, digests = [], []
+    members, digests, scales = [], [], []
     for i, row in enumerate(rows):
         if not isinstance(row, dict) or not isinstance(row.get("weights"), str) \
                 or not isinstance(row.get("sha256"), str):
             raise ValueError(f"ensemble {path}: member {i} needs 'weights' and 'sha256' strings")
+        ts = row.get("tile_scales")
+        if ts is not None:
+            try:
+                ts = check_tile_scales(ts)
+            except ValueError as exc:
+                raise ValueError(f"ensemble {path}: member {i}: {exc}") from exc
+        scales.append(ts)
         p = Path(row["weights"]).expanduser()
         p = p if p.is_absolute() else path.parent / p
         if not p.is_file():
@@ -72,18 +81,41 @@ def read_ensemble(path) -> EnsembleFile:
                              f"lists {row['sha256']} (rebuild it from its manifest)")
         members.append(p)
         digests.append(digest)
-    return EnsembleFile(path, tuple(members), tuple(digests), float(fuse_iou))
+    return EnsembleFile(path, tuple(members), tuple(digests), float(fuse_iou), tuple(scales))
+
+
+def check_tile_scales(v) -> list[float]:
+    """A member's tile_scales, by the rule DetectorConfig.tile_scales keeps."""
+    from services.detector.config import DetectorConfig
+    try:
+        return list(DetectorConfig(tile_scales=v).tile_scales)
+    except Exception as exc:   # pydantic's ValidationError: one line of what is wrong
+        raise ValueError(f"tile_scales {v!r} is not a list of 1-4 scales in [0.1, 10]") from exc
+
+
+def parse_member(text: str) -> tuple[str, list[float] | None]:
+    """`WEIGHTS` or `WEIGHTS@S1,S2`: a member and its own tile scales (the CLI's form)."""
+    path, sep, scales = text.rpartition("@")
+    if not sep:
+        return text, None
+    try:
+        return path, check_tile_scales([float(x) for x in scales.split(",")])
+    except ValueError as exc:
+        raise ValueError(f"member {text!r}: after '@' give tile scales such as 1.0,2.0 "
+                         f"({exc})") from exc
 
 
 def write_ensemble(out, members, fuse_iou: float = DEFAULT_FUSE_IOU, notes: str = "") -> Path:
-    """Write `out` (which must end in .ensemble.json) listing `members` by hash; paths are
-    stored relative to its folder where they lie under it."""
+    """Write `out` (which must end in .ensemble.json) listing `members` (paths, or (path,
+    tile_scales) pairs) by hash; paths are stored relative to its folder where they lie under
+    it."""
     from services.detector.manifest import sha256_file
     out = Path(out).expanduser()
     if not is_ensemble(out):
         raise ValueError(f"{out}: an ensemble file's name must end in {ENSEMBLE_SUFFIX}")
     rows = []
     for m in members:
+        m, scales = m if isinstance(m, tuple) else (m, None)
         p = Path(m).expanduser().resolve()
         if not p.is_file():
             raise ValueError(f"member {m}: no such file")
@@ -93,7 +125,8 @@ def write_ensemble(out, members, fuse_iou: float = DEFAULT_FUSE_IOU, notes: str 
             name = str(p.relative_to(out.parent.resolve()))
         except ValueError:
             name = str(p)
-        rows.append({"weights": name, "sha256": sha256_file(p)})
+        rows.append({"weights": name, "sha256": sha256_file(p)}
+                    | ({"tile_scales": check_tile_scales(scales)} if scales is not None else {}))
     d = {"format": ENSEMBLE_FORMAT, "members": rows, "fuse_iou": fuse_iou, "notes": notes}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(d, indent=1) + "\n")
@@ -184,7 +217,9 @@ def open_detector(choice: str, cfg, backend: str | None = None):
     ens = read_ensemble(path)
     member_cfg = cfg.model_copy(update={"score_threshold": min(cfg.score_threshold,
                                                                MEMBER_MIN_SCORE)})
-    members = [PersonDetector(load_model(p), member_cfg, backend=backend) for p in ens.members]
+    members = [PersonDetector(load_model(p), member_cfg if ts is None else
+                              member_cfg.model_copy(update={"tile_scales": ts}), backend=backend)
+               for p, ts in zip(ens.members, ens.tile_scales)]
     return EnsembleDetector(members, cfg, ens.fuse_iou, [str(p) for p in ens.members])
 
 
