@@ -12,8 +12,9 @@ past that, here, only the N best count.)
 
 An ensemble file (`NAME.ensemble.json`) lists the member weights by path (relative to the file)
 and sha256, each optionally with its own `tile_scales` (else the config's: members trained at
-different scales may want different ones); each member keeps its own manifest, so `sar detector rebuild` makes each again and
-`sar detector info` gives the terms of all of them. The cost is one detector's time per member.
+different scales may want different ones). Each member keeps its own manifest, so `sar detector
+rebuild` makes each again and `sar detector info` gives the terms of all of them. The cost is
+one detector's time per member.
 """
 from __future__ import annotations
 
