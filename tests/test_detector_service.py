@@ -187,3 +187,42 @@ def test_bench_detector_pool_record(tmp_path, capsys):
     for r in (pv, pool):
         assert r["fps_per_vehicle"]["min"] > 0 and r["rss_mb"] > 50 and r["restarts"] == 0
         assert r["latency_ms"]["median"] > 0
+
+
+def test_service_runs_an_ensemble_and_refuses_a_changed_member(cfg, tmp_path):
+    import re
+    import shutil
+    from services.detector.ensemble import write_ensemble
+    shipped = REPO / "services" / "detector" / "weights" / "ssdlite_sar_finetuned.pt"
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    shutil.copy(shipped, a)
+    shutil.copy(shipped, b)
+    ens = write_ensemble(tmp_path / "e.ensemble.json", [a, b])
+    cfg = cfg.model_copy(deep=True)
+    cfg.detector.weights = str(ens)
+    lf = _frames(1)[0]
+    proc = _start(cfg)
+    try:
+        with Bus(cfg, "test", "v0", liveliness=False, health=False) as bus:
+            batches, health = [], []
+            bus.subscribe_topic("detections", lambda k, m: batches.append(m), "v0")
+            bus.subscribe(tp.health_key("v0", "detector"), ServiceHealthMsg,
+                          lambda k, m: health.append(m))
+            assert wait_until(lambda: health and "frames_processed" in health[-1].info, 60), \
+                "detector never reported ready"
+            m = camera_message(lf, 0, 0.1)
+            bus.publisher("camera/frame").put(m, stamp=m.stamp)
+            assert wait_until(lambda: batches, 30), "no detections from the ensemble"
+            assert len(batches[0].detections) >= 1     # the two persons under the camera
+            assert proc.poll() is None, "the detector died"
+    finally:
+        proc.terminate()
+        out = proc.communicate(timeout=10)[0]
+    assert proc.returncode == 0, out[-2000:]
+    assert re.search(rf"weights {re.escape(str(ens))}: [^;]+, [^;]+; tiles", out), out[-2000:]
+    # a member changed since the file was written: the service says so and ends, code 4
+    b.write_bytes(b.read_bytes() + b"x")
+    proc = _start(cfg)
+    out = proc.communicate(timeout=60)[0]
+    assert proc.returncode == 4, out[-2000:]
+    assert "member 1" in out and "has sha256" in out

@@ -113,8 +113,9 @@ def resolve_weights(choice: str, cache_dir: str | Path, finetuned_path: str | Pa
 
 def load_detector(choice: str, cache_dir: str | Path, finetuned_path: str | Path):
     """One network (an ensemble file is several: services.detector.ensemble.open_detector)."""
+    from services.detector.ensemble import is_ensemble
     path = resolve_weights(choice, cache_dir, finetuned_path)
-    if str(path).endswith(".ensemble.json"):
+    if is_ensemble(path):
         raise ValueError(f"{choice}: an ensemble of several weights files; this takes one "
                          "(give one of its members)")
     return load_model(path)
