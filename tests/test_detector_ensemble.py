@@ -90,6 +90,11 @@ def test_ensemble_file_is_checked(tmp_path):
         write_ensemble(tmp_path / "e.json", [a, a])
     with pytest.raises(ValueError, match="cannot hold an ensemble"):
         write_ensemble(tmp_path / "f.ensemble.json", [a, ens])
+    # a bad fuse IoU or one member is refused before anything is written
+    for members, iou, match in (([a, a], 1.0, "fuse_iou"), ([a], 0.5, "at least two")):
+        with pytest.raises(ValueError, match=match):
+            write_ensemble(tmp_path / "g.ensemble.json", members, iou)
+        assert not (tmp_path / "g.ensemble.json").exists()
 
 
 def test_an_ensemble_of_one_weights_file_twice_detects_what_it_detects_alone(tmp_path):

@@ -277,11 +277,7 @@ def cmd_info(args) -> int:
 
 def cmd_ensemble(args) -> int:
     from services.detector.ensemble import DEFAULT_FUSE_IOU, parse_member, write_ensemble
-    if len(args.members) < 2:
-        raise ValueError("an ensemble needs at least two weights files")
     iou = DEFAULT_FUSE_IOU if args.fuse_iou is None else args.fuse_iou
-    if not 0.0 < iou < 1.0:
-        raise ValueError(f"--fuse-iou must lie in (0, 1), got {iou}")
     out = write_ensemble(args.out, [parse_member(m) for m in args.members], iou, args.notes)
     print(f"wrote {out}: {len(args.members)} members, fuse IoU {iou}")
     return 0

@@ -55,11 +55,11 @@ def read_ensemble(path) -> EnsembleFile:
     if not isinstance(d, dict) or d.get("format") != ENSEMBLE_FORMAT:
         raise ValueError(f"ensemble {path}: 'format' must be {ENSEMBLE_FORMAT!r}")
     rows = d.get("members")
-    if not isinstance(rows, list) or len(rows) < 2:
-        raise ValueError(f"ensemble {path}: 'members' must list at least two weights files")
+    try:
+        _check_members_and_iou(rows, d.get("fuse_iou", DEFAULT_FUSE_IOU))
+    except ValueError as exc:
+        raise ValueError(f"ensemble {path}: {exc}") from exc
     fuse_iou = d.get("fuse_iou", DEFAULT_FUSE_IOU)
-    if not isinstance(fuse_iou, (int, float)) or not 0.0 < fuse_iou < 1.0:
-        raise ValueError(f"ensemble {path}: 'fuse_iou' must lie in (0, 1), got {fuse_iou!r}")
     members, digests, scales = [], [], []
     for i, row in enumerate(rows):
         if not isinstance(row, dict) or not isinstance(row.get("weights"), str) \
@@ -83,6 +83,14 @@ def read_ensemble(path) -> EnsembleFile:
         members.append(p)
         digests.append(digest)
     return EnsembleFile(path, tuple(members), tuple(digests), float(fuse_iou), tuple(scales))
+
+
+def _check_members_and_iou(members, fuse_iou) -> None:
+    if not isinstance(members, list) or len(members) < 2:
+        raise ValueError("'members' must list at least two weights files")
+    if isinstance(fuse_iou, bool) or not isinstance(fuse_iou, (int, float)) \
+            or not 0.0 < fuse_iou < 1.0:
+        raise ValueError(f"'fuse_iou' must lie in (0, 1), got {fuse_iou!r}")
 
 
 def check_tile_scales(v) -> list[float]:
@@ -114,6 +122,8 @@ def write_ensemble(out, members, fuse_iou: float = DEFAULT_FUSE_IOU, notes: str 
     out = Path(out).expanduser()
     if not is_ensemble(out):
         raise ValueError(f"{out}: an ensemble file's name must end in {ENSEMBLE_SUFFIX}")
+    members = list(members)
+    _check_members_and_iou(members, fuse_iou)
     rows = []
     for m in members:
         m, scales = m if isinstance(m, tuple) else (m, None)
@@ -135,18 +145,12 @@ def write_ensemble(out, members, fuse_iou: float = DEFAULT_FUSE_IOU, notes: str 
     return out
 
 
-def _iou_one(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    lo = np.maximum(box[:2], boxes[:, :2])
-    hi = np.minimum(box[2:], boxes[:, 2:])
-    inter = np.clip(hi - lo, 0, None).prod(axis=1)
-    area = lambda b: np.clip(b[..., 2:] - b[..., :2], 0, None).prod(axis=-1)  # noqa: E731
-    return inter / np.maximum(area(box) + area(boxes) - inter, 1e-9)
-
-
 def fuse_boxes(boxes: list[np.ndarray], scores: list[np.ndarray], n_members: int,
                iou_threshold: float = DEFAULT_FUSE_IOU) -> tuple[np.ndarray, np.ndarray]:
     """Weighted boxes fusion of the members' xyxy boxes [N_i, 4] and scores [N_i] (the module
     docstring says how): fused boxes [K, 4] and scores [K], best first."""
+    import torch
+    from services.detector.boxes import box_iou
     b = np.concatenate([np.asarray(x, float).reshape(-1, 4) for x in boxes])
     s = np.concatenate([np.asarray(x, float).reshape(-1) for x in scores])
     if len(s) != len(b):
@@ -158,7 +162,7 @@ def fuse_boxes(boxes: list[np.ndarray], scores: list[np.ndarray], n_members: int
     for i in np.argsort(-s, kind="stable"):
         j = -1
         if len(fused):
-            iou = _iou_one(b[i], fused)
+            iou = box_iou(torch.from_numpy(b[i:i + 1]), torch.from_numpy(fused)).numpy()[0]
             j = int(np.argmax(iou))
             if iou[j] <= iou_threshold:
                 j = -1
@@ -177,14 +181,12 @@ class EnsembleDetector:
     """The members' detectors behind PersonDetector's `detect`; `cfg` is the shared config
     (its score_threshold applies to the fused scores)."""
 
-    def __init__(self, members: list, cfg, fuse_iou: float = DEFAULT_FUSE_IOU,
-                 names: list[str] | None = None):
+    def __init__(self, members: list, cfg, fuse_iou: float = DEFAULT_FUSE_IOU):
         if len(members) < 2:
             raise ValueError("an ensemble needs at least two members")
         self.members = members
         self.cfg = cfg
         self.fuse_iou = fuse_iou
-        self.names = names or [f"member {i}" for i in range(len(members))]
 
     @property
     def backend(self) -> str:
@@ -221,7 +223,7 @@ def open_detector(choice: str, cfg, backend: str | None = None):
     members = [PersonDetector(load_model(p), member_cfg if ts is None else
                               member_cfg.model_copy(update={"tile_scales": ts}), backend=backend)
                for p, ts in zip(ens.members, ens.tile_scales)]
-    return EnsembleDetector(members, cfg, ens.fuse_iou, [str(p) for p in ens.members])
+    return EnsembleDetector(members, cfg, ens.fuse_iou)
 
 
 def member_weights(path) -> list[Path]:
